@@ -1,0 +1,604 @@
+"""Scenario files: TOML in, frozen dataclasses out, strict validation.
+
+Every error is a :class:`ScenarioError` whose message is one line naming the
+file, the dotted key and what is wrong, e.g.
+``paper.toml: limits.v_min_mps: must be > 0 (got -1)``.
+Unknown keys are errors so that typos never pass silently.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from formation_core.errors import ScenarioError
+from formation_core.geometry import min_enclosing_circle
+
+__all__ = [
+    "ADR",
+    "EWR",
+    "NFZ",
+    "Blackout",
+    "DmpcConfig",
+    "FormationConfig",
+    "FsmConfig",
+    "Limits",
+    "NetworkConfig",
+    "Origin",
+    "ReferenceConfig",
+    "Scenario",
+    "ScenarioError",
+    "ScenarioEvent",
+    "Segment",
+    "Slot",
+    "VehicleInit",
+    "load_scenario",
+    "parse_scenario",
+]
+
+EVENT_NAMES = ("form", "dissolve", "leave", "join", "task_start", "task_end")
+
+
+@dataclass(frozen=True)
+class Origin:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class Limits:
+    v_min_mps: float
+    v_max_mps: float
+    dv_max_mps2: float
+    dheading_max_dps: float
+    alpha_v: float  # speed lag constant, in control steps (time constant alpha_v * dt_s)
+    alpha_heading: float  # heading lag constant, in control steps
+    heading_min_deg: float | None = None  # absolute course bounds (paper Table 1: 80..110)
+    heading_max_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class Slot:
+    right_m: float
+    forward_m: float
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    d_safe_m: float
+    d_com_m: float
+    comm: str  # "all_pairs" | "connected"
+    slots: tuple[Slot, ...]
+
+    @property
+    def radius_m(self) -> float:
+        """Largest slot distance from the reference point."""
+        return max(math.hypot(s.right_m, s.forward_m) for s in self.slots)
+
+
+@dataclass(frozen=True)
+class Segment:
+    until_s: float
+    speed_mps: float
+    turn_rate_dps: float
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    east_m: float
+    north_m: float
+    heading_deg: float
+    segments: tuple[Segment, ...]
+
+
+@dataclass(frozen=True)
+class VehicleInit:
+    id: int
+    east_m: float
+    north_m: float
+    speed_mps: float
+    heading_deg: float
+
+
+@dataclass(frozen=True)
+class EWR:
+    east_m: float
+    north_m: float
+    range_m: float  # R_max
+    jam_m: float  # R_jam, effective interference distance (7)
+    sense_range_m: float
+
+
+@dataclass(frozen=True)
+class ADR:
+    east_m: float
+    north_m: float
+    range_m: float  # R_max
+    beam_deg: float  # beta
+    jam_m: float  # R_adr (8)
+    sense_range_m: float
+
+
+@dataclass(frozen=True)
+class NFZ:
+    east_m: float
+    north_m: float
+    radius_m: float
+    polygon_m: tuple[tuple[float, float], ...] | None = None  # (east, north) vertices, if given
+
+
+@dataclass(frozen=True)
+class ScenarioEvent:
+    t_s: float
+    event: str
+    id: int | None = None
+
+
+@dataclass(frozen=True)
+class DmpcConfig:
+    horizon: int = 8  # N prediction steps
+    optimizer: str = "rqpso"
+    particles: int = 20  # paper, Section 7
+    iterations: int = 400  # paper, Section 7
+    q_pos: float = 1.0e-4  # 1/m^2: 100 m of slot error costs 1
+    q_speed: float = 1.0e-2  # 1/(m/s)^2: 10 m/s costs 1
+    q_heading: float = 4.0  # 1/rad^2: 0.5 rad costs 1
+    q_terminal: float = 2.0  # terminal weight, multiple of Q at s = N
+    alpha: float = 0.5  # weight of the neighbours' term of (16) (constant in U_i)
+    margin_m: float = 60.0  # planning tightening of d_safe, d_com, zones and radar ranges
+    d_low: float = 0.0004  # paper
+    mutation_l: float = 0.000012  # paper
+    diversity: str = "x"  # "x" (DGQPSO_X) or "p" (DGQPSO_P)
+    b_divergence: float = 1.8
+    warm_start: bool = True
+    physics_dt_s: float = 0.05  # plant integration step
+
+
+@dataclass(frozen=True)
+class FsmConfig:
+    position_tolerance_m: float = 150.0  # I2: slot error under this ...
+    heading_tolerance_deg: float = 10.0  # ... and heading error under this
+    speed_tolerance_mps: float = 15.0
+    nfz_lookahead_m: float = 10000.0  # I3/I4 look-ahead along the current reference path
+    plan_timeout_s: float = 3.0  # a neighbour silent this long counts as a leave (I6)
+
+
+@dataclass(frozen=True)
+class Blackout:
+    start_s: float
+    end_s: float
+    id: int | None = None  # a vehicle, or None for all
+    peer: int | None = None  # with id: only the link id <-> peer
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    latency_ms: float = 0.0
+    loss: float = 0.0
+    blackouts: tuple[Blackout, ...] = ()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float
+    dt_s: float
+    seed: int
+    origin: Origin
+    limits: Limits
+    formation: FormationConfig
+    reference: ReferenceConfig
+    vehicles: tuple[VehicleInit, ...]
+    ewr: tuple[EWR, ...] = ()
+    adr: tuple[ADR, ...] = ()
+    nfz: tuple[NFZ, ...] = ()
+    events: tuple[ScenarioEvent, ...] = ()
+    dmpc: DmpcConfig = field(default_factory=DmpcConfig)
+    fsm: FsmConfig = field(default_factory=FsmConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    source: str = "<scenario>"
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s / self.dt_s))
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(v.id for v in self.vehicles)
+
+    def vehicle(self, vid: int) -> VehicleInit:
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(vid)
+
+    def with_dmpc(self, **changes: Any) -> Scenario:
+        return replace(self, dmpc=replace(self.dmpc, **changes))
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+class _Reader:
+    """Pulls typed values out of one TOML table, remembering the dotted path."""
+
+    def __init__(self, src: str, path: str, table: Any) -> None:
+        self.src = src
+        self.path = path
+        if not isinstance(table, Mapping):
+            self.fail("", f"must be a table (got {type(table).__name__})")
+        self.table = table
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def fail(self, name: str, what: str) -> None:
+        where = self.key(name) if name else self.path
+        raise ScenarioError(f"{self.src}: {where}: {what}")
+
+    def has(self, name: str) -> bool:
+        return name in self.table
+
+    def raw(self, name: str, default: Any = ..., required: bool = True) -> Any:
+        self.used.add(name)
+        if name not in self.table:
+            if default is ...:
+                self.fail(name, "missing required key")
+            return default
+        return self.table[name]
+
+    def number(
+        self,
+        name: str,
+        default: Any = ...,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        le: float | None = None,
+        lt: float | None = None,
+    ) -> float:
+        value = self.raw(name, default)
+        if value is None or value is default and default is not ...:
+            return value
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(name, f"must be a number (got {type(value).__name__} {value!r})")
+        value = float(value)
+        if not math.isfinite(value):
+            self.fail(name, f"must be finite (got {value})")
+        if gt is not None and not value > gt:
+            self.fail(name, f"must be > {gt:g} (got {value:g})")
+        if ge is not None and not value >= ge:
+            self.fail(name, f"must be >= {ge:g} (got {value:g})")
+        if lt is not None and not value < lt:
+            self.fail(name, f"must be < {lt:g} (got {value:g})")
+        if le is not None and not value <= le:
+            self.fail(name, f"must be <= {le:g} (got {value:g})")
+        return value
+
+    def integer(self, name: str, default: Any = ..., *, ge: int | None = None) -> int:
+        value = self.raw(name, default)
+        if value is None or value is default and default is not ...:
+            return value
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(name, f"must be an integer (got {type(value).__name__} {value!r})")
+        if ge is not None and value < ge:
+            self.fail(name, f"must be >= {ge} (got {value})")
+        return int(value)
+
+    def string(self, name: str, default: Any = ..., *, choices: tuple[str, ...] = ()) -> str:
+        value = self.raw(name, default)
+        if not isinstance(value, str):
+            self.fail(name, f"must be a string (got {type(value).__name__} {value!r})")
+        if choices and value not in choices:
+            self.fail(name, f"must be one of {', '.join(choices)} (got {value!r})")
+        return value
+
+    def boolean(self, name: str, default: Any = ...) -> bool:
+        value = self.raw(name, default)
+        if not isinstance(value, bool):
+            self.fail(name, f"must be true or false (got {value!r})")
+        return value
+
+    def array(self, name: str, default: Any = ...) -> list[Any]:
+        value = self.raw(name, default)
+        if not isinstance(value, list):
+            self.fail(name, f"must be an array (got {type(value).__name__})")
+        return value
+
+    def sub(self, name: str, index: int | None = None, value: Any = None) -> _Reader:
+        path = self.key(name) + (f"[{index}]" if index is not None else "")
+        return _Reader(self.src, path, value)
+
+    def done(self) -> None:
+        extra = sorted(set(self.table) - self.used)
+        if extra:
+            self.fail(extra[0], "unknown key")
+
+
+def _table(root: _Reader, name: str) -> _Reader:
+    if not root.has(name):
+        root.fail(name, "missing required table")
+    return root.sub(name, value=root.raw(name))
+
+
+def _optional_table(root: _Reader, name: str) -> _Reader | None:
+    root.used.add(name)
+    return _table(root, name) if root.has(name) else None
+
+
+def _tables(root: _Reader, name: str) -> list[_Reader]:
+    items = root.array(name, [])
+    out = []
+    for i, item in enumerate(items):
+        out.append(root.sub(name, i, item))
+    return out
+
+
+def _dataclass_from(reader: _Reader, cls: type, defaults: Any) -> Any:
+    """Optional tables whose keys mirror a dataclass with defaults."""
+    values: dict[str, Any] = {}
+    for f in fields(cls):
+        default = getattr(defaults, f.name)
+        if isinstance(default, bool):
+            values[f.name] = reader.boolean(f.name, default)
+        elif isinstance(default, int):
+            values[f.name] = reader.integer(f.name, default, ge=1)
+        elif isinstance(default, float):
+            values[f.name] = reader.number(f.name, default, ge=0.0)
+        elif isinstance(default, str):
+            values[f.name] = reader.string(f.name, default)
+    reader.done()
+    return cls(**values)
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
+    """Validate a parsed TOML document and build the :class:`Scenario`."""
+    root = _Reader(source, "", data)
+
+    t = _table(root, "scenario")
+    name = t.string("name")
+    duration_s = t.number("duration_s", gt=0)
+    dt_s = t.number("dt_s", gt=0, le=10)
+    seed = t.integer("seed", 1, ge=0)
+    t.done()
+
+    t = _table(root, "origin")
+    origin = Origin(
+        lat_deg=t.number("lat_deg", ge=-90, le=90),
+        lon_deg=t.number("lon_deg", ge=-180, le=180),
+        alt_m=t.number("alt_m", ge=-500, le=20000),
+    )
+    t.done()
+
+    t = _table(root, "limits")
+    v_min = t.number("v_min_mps", gt=0)
+    v_max = t.number("v_max_mps", gt=0)
+    if v_max < v_min:
+        t.fail("v_max_mps", f"must be >= v_min_mps ({v_max:g} < {v_min:g})")
+    h_min = t.number("heading_min_deg", None, ge=-360, le=360)
+    h_max = t.number("heading_max_deg", None, ge=-360, le=360)
+    if (h_min is None) != (h_max is None):
+        t.fail("heading_max_deg" if h_max is None else "heading_min_deg",
+               "heading_min_deg and heading_max_deg go together")
+    if h_min is not None and h_max is not None and not 0 < (h_max - h_min) < 360:
+        t.fail("heading_max_deg", "must exceed heading_min_deg by less than 360")
+    limits = Limits(
+        v_min_mps=v_min,
+        v_max_mps=v_max,
+        dv_max_mps2=t.number("dv_max_mps2", gt=0),
+        dheading_max_dps=t.number("dheading_max_dps", gt=0),
+        alpha_v=t.number("alpha_v", ge=1.0),
+        alpha_heading=t.number("alpha_heading", ge=1.0),
+        heading_min_deg=h_min,
+        heading_max_deg=h_max,
+    )
+    t.done()
+
+    t = _table(root, "formation")
+    slots = []
+    for s in _tables(t, "slots"):
+        slots.append(Slot(right_m=s.number("right_m"), forward_m=s.number("forward_m")))
+        s.done()
+    if not slots:
+        t.fail("slots", "needs at least one slot")
+    d_safe = t.number("d_safe_m", gt=0)
+    d_com = t.number("d_com_m", gt=0)
+    if d_com <= d_safe:
+        t.fail("d_com_m", f"must be > d_safe_m ({d_com:g} <= {d_safe:g})")
+    formation = FormationConfig(
+        d_safe_m=d_safe,
+        d_com_m=d_com,
+        comm=t.string("comm", choices=("all_pairs", "connected")),
+        slots=tuple(slots),
+    )
+    t.done()
+
+    t = _table(root, "reference")
+    segments = []
+    last = 0.0
+    for i, s in enumerate(_tables(t, "segments")):
+        seg = Segment(
+            until_s=s.number("until_s", gt=last),
+            speed_mps=s.number("speed_mps", gt=0),
+            turn_rate_dps=s.number("turn_rate_dps", ge=-90, le=90),
+        )
+        if not limits.v_min_mps <= seg.speed_mps <= limits.v_max_mps:
+            s.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {seg.speed_mps:g})")
+        del i
+        last = seg.until_s
+        segments.append(seg)
+        s.done()
+    if not segments:
+        t.fail("segments", "needs at least one segment")
+    reference = ReferenceConfig(
+        east_m=t.number("east_m"),
+        north_m=t.number("north_m"),
+        heading_deg=t.number("heading_deg", ge=-360, le=360),
+        segments=tuple(segments),
+    )
+    t.done()
+
+    vehicles = []
+    seen: set[int] = set()
+    for v in _tables(root, "vehicles"):
+        vid = v.integer("id", ge=1)
+        if vid > 254:
+            v.fail("id", f"must be a MAVLink system id 1..254 (got {vid})")
+        if vid in seen:
+            v.fail("id", f"duplicate vehicle id {vid}")
+        seen.add(vid)
+        speed = v.number("speed_mps", gt=0)
+        if not limits.v_min_mps <= speed <= limits.v_max_mps:
+            v.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {speed:g})")
+        vehicles.append(
+            VehicleInit(
+                id=vid,
+                east_m=v.number("east_m"),
+                north_m=v.number("north_m"),
+                speed_mps=speed,
+                heading_deg=v.number("heading_deg", ge=-360, le=360),
+            )
+        )
+        v.done()
+    if not vehicles:
+        root.fail("vehicles", "needs at least one [[vehicles]] entry")
+    if len(vehicles) > len(slots):
+        root.fail("vehicles", f"{len(vehicles)} vehicles but only {len(slots)} formation slots")
+
+    ewr: list[EWR] = []
+    adr: list[ADR] = []
+    nfz: list[NFZ] = []
+    threats = _optional_table(root, "threats")
+    if threats is not None:
+        for r in _tables(threats, "ewr"):
+            rng = r.number("range_m", gt=0)
+            ewr.append(EWR(
+                east_m=r.number("east_m"), north_m=r.number("north_m"), range_m=rng,
+                jam_m=r.number("jam_m", ge=0),
+                sense_range_m=r.number("sense_range_m", ge=rng),
+            ))
+            r.done()
+        for r in _tables(threats, "adr"):
+            rng = r.number("range_m", gt=0)
+            adr.append(ADR(
+                east_m=r.number("east_m"), north_m=r.number("north_m"), range_m=rng,
+                beam_deg=r.number("beam_deg", gt=0, lt=360),
+                jam_m=r.number("jam_m", ge=0),
+                sense_range_m=r.number("sense_range_m", ge=rng),
+            ))
+            r.done()
+        for r in _tables(threats, "nfz"):
+            if r.has("polygon_m"):
+                for k in ("east_m", "north_m", "radius_m"):
+                    if r.has(k):
+                        r.fail(k, "give either polygon_m or east_m/north_m/radius_m, not both")
+                pts = r.array("polygon_m")
+                poly: list[tuple[float, float]] = []
+                for j, p in enumerate(pts):
+                    if (
+                        not isinstance(p, list)
+                        or len(p) != 2
+                        or not all(isinstance(c, int | float) and not isinstance(c, bool)
+                                   for c in p)
+                    ):
+                        r.fail(f"polygon_m[{j}]", "must be [east_m, north_m]")
+                    poly.append((float(p[0]), float(p[1])))
+                if len(poly) < 3:
+                    r.fail("polygon_m", f"needs at least 3 vertices (got {len(poly)})")
+                ce, cn, rad = min_enclosing_circle(poly)
+                nfz.append(NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=tuple(poly)))
+            else:
+                nfz.append(NFZ(
+                    east_m=r.number("east_m"), north_m=r.number("north_m"),
+                    radius_m=r.number("radius_m", gt=0),
+                ))
+            r.done()
+        threats.done()
+
+    events = []
+    for e in _tables(root, "events"):
+        ev = ScenarioEvent(
+            t_s=e.number("t_s", ge=0),
+            event=e.string("event", choices=EVENT_NAMES),
+            id=e.integer("id", None, ge=1),
+        )
+        if ev.event in ("leave", "join") and ev.id is None:
+            e.fail("id", f"event {ev.event!r} needs the vehicle id")
+        if ev.id is not None and ev.id not in seen:
+            e.fail("id", f"no vehicle with id {ev.id}")
+        events.append(ev)
+        e.done()
+
+    dmpc_r = _optional_table(root, "dmpc")
+    dmpc = DmpcConfig() if dmpc_r is None else _dataclass_from(dmpc_r, DmpcConfig, DmpcConfig())
+    if dmpc.optimizer not in ("rqpso", "qpso", "pso"):
+        raise ScenarioError(f"{source}: dmpc.optimizer: must be one of rqpso, qpso, pso "
+                            f"(got {dmpc.optimizer!r})")
+    if dmpc.diversity not in ("x", "p"):
+        raise ScenarioError(f"{source}: dmpc.diversity: must be one of x, p "
+                            f"(got {dmpc.diversity!r})")
+    if dmpc.horizon > 60:
+        raise ScenarioError(f"{source}: dmpc.horizon: must be <= 60 (got {dmpc.horizon})")
+    if dmpc.particles < 2:
+        raise ScenarioError(f"{source}: dmpc.particles: must be >= 2 (got {dmpc.particles})")
+    if not 0 < dmpc.physics_dt_s <= dt_s:
+        raise ScenarioError(f"{source}: dmpc.physics_dt_s: must be in (0, dt_s] "
+                            f"(got {dmpc.physics_dt_s:g})")
+
+    fsm_r = _optional_table(root, "fsm")
+    fsm = FsmConfig() if fsm_r is None else _dataclass_from(fsm_r, FsmConfig, FsmConfig())
+
+    net_r = _optional_table(root, "network")
+    network = NetworkConfig()
+    if net_r is not None:
+        blackouts = []
+        for b in _tables(net_r, "blackouts"):
+            bo = Blackout(
+                start_s=b.number("start_s", ge=0),
+                end_s=b.number("end_s", ge=0),
+                id=b.integer("id", None, ge=1),
+                peer=b.integer("peer", None, ge=1),
+            )
+            if bo.end_s <= bo.start_s:
+                b.fail("end_s", f"must be > start_s ({bo.end_s:g} <= {bo.start_s:g})")
+            if bo.peer is not None and bo.id is None:
+                b.fail("peer", "needs id (a link is id <-> peer)")
+            for k, val in (("id", bo.id), ("peer", bo.peer)):
+                if val is not None and val not in seen:
+                    b.fail(k, f"no vehicle with id {val}")
+            blackouts.append(bo)
+            b.done()
+        network = NetworkConfig(
+            latency_ms=net_r.number("latency_ms", 0.0, ge=0, le=60000),
+            loss=net_r.number("loss", 0.0, ge=0, le=1),
+            blackouts=tuple(blackouts),
+        )
+        net_r.done()
+
+    root.done()
+    return Scenario(
+        name=name, duration_s=duration_s, dt_s=dt_s, seed=seed, origin=origin,
+        limits=limits, formation=formation, reference=reference, vehicles=tuple(vehicles),
+        ewr=tuple(ewr), adr=tuple(adr), nfz=tuple(nfz), events=tuple(events),
+        dmpc=dmpc, fsm=fsm, network=network, source=source,
+    )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; every problem is a one-line ScenarioError."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    return parse_scenario(data, source=p.name)
