@@ -32,6 +32,11 @@ class FormationView:
     - `slots` is the slot index of each member: ((id, slot), ...).
     - `detours` is the chain of no-fly-zone detours of the virtual leader, as
       ((t_entry_s, zone_index), ...): every agent rebuilds the same reference from it.
+    - `ready` are the members that found their own I2 condition true in this epoch.
+    - `known` is the gossip table of the latest state heard of each UAV, directly or
+      relayed: ((id, t_s, north_m, east_m, speed_mps, heading_rad), ...). It carries
+      positions beyond radio range (a jammer's, a far member's) and liveness: a UAV not
+      heard of for `plan_timeout_s` counts as gone (I6).
     """
 
     state: int = S1
@@ -42,6 +47,8 @@ class FormationView:
     jammers: tuple[tuple[str, int], ...] = ()
     slots: tuple[tuple[int, int], ...] = ()
     detours: tuple[tuple[float, int], ...] = ()
+    ready: frozenset[int] = frozenset()
+    known: tuple[tuple[int, float, float, float, float, float], ...] = ()
 
     def order_key(self) -> tuple[int, int]:
         return (self.epoch, -self.author)

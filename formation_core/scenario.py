@@ -146,7 +146,7 @@ class DmpcConfig:
     particles: int = 20  # paper, Section 7
     iterations: int = 400  # paper, Section 7
     q_pos: float = 1.0e-4  # 1/m^2: 100 m of slot error costs 1
-    q_speed: float = 1.0e-2  # 1/(m/s)^2: 10 m/s costs 1
+    q_speed: float = 2.0e-3  # 1/(m/s)^2: 22 m/s costs 1 (low: closing a slot gap at full speed)
     q_heading: float = 4.0  # 1/rad^2: 0.5 rad costs 1
     q_terminal: float = 2.0  # terminal weight, multiple of Q at s = N
     alpha: float = 0.5  # weight of the neighbours' term of (16) (constant in U_i)

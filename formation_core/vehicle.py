@@ -76,8 +76,12 @@ P_DT, P_VMIN, P_VMAX, P_DV, P_DCHI, P_AV, P_ACHI, P_CHILO, P_CHIHI = range(9)
 
 @register_jitable
 def wrap(a):  # type: ignore[no-untyped-def]
-    """Wrap an angle (scalar or array) to (-pi, pi]; numba-compatible."""
-    return math.pi - np.mod(math.pi - a, TWO_PI)
+    """Wrap an angle (scalar or array) to (-pi, pi]; numba-compatible.
+
+    pi - mod(pi - a, 2 pi), with the mod written via floor (several times faster compiled).
+    """
+    b = math.pi - a
+    return math.pi - (b - TWO_PI * np.floor(b / TWO_PI))
 
 
 @register_jitable

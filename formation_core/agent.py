@@ -1,0 +1,448 @@
+"""One onboard agent's logic: FSM formation manager + DMPC controller, as a pure function of
+its inputs (MODEL.md §5, §7). The SITL agent process and `sim` both drive this class; only
+how the inputs arrive differs (MAVLink + zenoh, or memory).
+
+Each control step, `FormationAgent.step` takes the simulated time, the UAV's own state, the
+plans it received (already filtered by the radio model), the liveliness set if the
+transport has one, and the commands given to it; it returns the speed/heading command,
+the plan to publish, and the transitions it made.
+
+Agreement (MODEL.md §7): every agent publishes its `FormationView` inside its plan.
+On receipt, the view with the larger (epoch, -author) is adopted (state, jammer roles,
+slots, detours); the threat set and the gossip table of UAV states are merged by union and
+latest-time. Membership is derived locally from the gossip table (a UAV not heard of,
+directly or relayed, for `plan_timeout_s` is gone), so partitions heal by themselves. When
+no message is lost, all agents that hear each other hold the same state and jammer roles
+one step after a transition, two at most when transitions race.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation_core import dmpc
+from formation_core.constraints import COMM_MODES, components
+from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
+from formation_core.geometry import assign_slots, is_connected, pairwise_distances
+from formation_core.plan import (
+    I1,
+    I2,
+    I3,
+    I4,
+    I5,
+    I6,
+    I7,
+    I8,
+    I9,
+    S1,
+    S2,
+    S3,
+    S4,
+    S5,
+    FormationView,
+    Plan,
+)
+from formation_core.reference import (
+    ReferenceSamples,
+    current_reference,
+    desired_states,
+    path_conflict,
+    slot_positions,
+)
+from formation_core.scenario import Scenario
+from formation_core.vehicle import VehicleParams, predict, wrap
+
+S5_POSITION_WEIGHT = 0.2  # S5 relaxes slot tracking (MODEL.md §7); collision/comm/NFZ stay hard
+TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
+
+
+def radar_keys(scenario: Scenario) -> list[str]:
+    """Radar order used everywhere (ROLE bitmask, report columns): EWRs, then ADRs."""
+    return [f"ewr{k}" for k in range(len(scenario.ewr))] + [
+        f"adr{k}" for k in range(len(scenario.adr))
+    ]
+
+
+def radar_position(scenario: Scenario, key: str) -> tuple[float, float, float]:
+    """(north_m, east_m, sense_range_m) of a radar key."""
+    kind, idx = key[:3], int(key[3:])
+    r = scenario.ewr[idx] if kind == "ewr" else scenario.adr[idx]
+    return r.north_m, r.east_m, r.sense_range_m
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    t_s: float
+    command: NDArray[np.float64]  # (2,) speed_cmd_mps, heading_cmd_rad
+    plan: Plan
+    view: FormationView
+    steps: tuple[Step, ...]
+    desired: NDArray[np.float64]  # (4,) desired state now (NaN outside formation)
+    cost: float = math.nan
+    violation: float = math.nan
+    formation_cost: float = math.nan
+    trace_cost: NDArray[np.float64] | None = None
+    problem: dmpc.DmpcProblem | None = None
+    solved: bool = False
+
+
+class FormationAgent:
+    """The formation manager and DMPC controller of one UAV."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        uav_id: int,
+        *,
+        optimizer: str | None = None,
+        seed: int | None = None,
+        compiled: bool = True,
+        keep_problem: bool = False,
+    ) -> None:
+        if uav_id not in scenario.ids:
+            raise ValueError(f"no vehicle {uav_id} in scenario {scenario.name!r}")
+        self.scenario = scenario
+        self.id = uav_id
+        self.optimizer = optimizer or scenario.dmpc.optimizer
+        self.compiled = compiled
+        self.keep_problem = keep_problem
+        self.vehicle = VehicleParams.from_limits(scenario.limits, scenario.dt_s)
+        cfg = scenario.dmpc
+        self.weights = dmpc.DmpcWeights(cfg.q_pos, cfg.q_speed, cfg.q_heading, cfg.q_terminal)
+        self.rng = np.random.default_rng([scenario.seed if seed is None else seed, uav_id])
+        self.view = FormationView(state=S1, members=frozenset({uav_id}))
+        self.known: dict[int, tuple[float, float, float, float, float]] = {}
+        self.removed: set[int] = set()
+        self.seq = 0
+        self.prev_u: NDArray[np.float64] | None = None
+        self.radars = radar_keys(scenario)
+        self.state_since_s = 0.0
+
+    # ------------------------------------------------------------------ helpers
+
+    def reference(self, view: FormationView | None = None) -> ReferenceSamples:
+        return current_reference(self.scenario, (view or self.view).detours)
+
+    def _positions(self, t_s: float, ids: Iterable[int]) -> dict[int, NDArray[np.float64]]:
+        """Latest known (north, east) of the given UAVs, extrapolated to t_s."""
+        out = {}
+        for i in ids:
+            if i in self.known:
+                tk, n, e, v, chi = self.known[i]
+                dt = t_s - tk
+                out[i] = np.array([n + v * math.cos(chi) * dt, e + v * math.sin(chi) * dt])
+        return out
+
+    def _assign(
+        self, t_s: float, view: FormationView, members: frozenset[int]
+    ) -> tuple[tuple[int, int], ...]:
+        """Slots for the members (MODEL.md §3): the assignment minimising the summed squared
+        UAV-to-slot distance at the current reference point (Hungarian). Jammers get no
+        slot of their own: the radar constraints in the DMPC place them, and the smallest
+        reshuffle keeps reconfiguration short."""
+        ref = self.reference(view).at(t_s)
+        slots_ne = slot_positions(self.scenario, ref)
+        pos = self._positions(t_s, members)
+        ids = sorted(i for i in members if i in pos)
+        cols = assign_slots(np.array([pos[i] for i in ids]).reshape(-1, 2), slots_ne)
+        return tuple((i, int(c)) for i, c in zip(ids, cols, strict=True))
+
+    def _sensed_now(self, t_s: float, members: frozenset[int]) -> set[str]:
+        pos = self._positions(t_s, members)
+        out = set()
+        for key in self.radars:
+            rn, re, sense = radar_position(self.scenario, key)
+            if any(math.hypot(p[0] - rn, p[1] - re) <= sense for p in pos.values()):
+                out.add(key)
+        return out
+
+    def _choose_jammers(
+        self, t_s: float, view: FormationView, members: frozenset[int], sensed: set[str],
+        assign_new: bool,
+    ) -> tuple[tuple[str, int], ...]:
+        """Keep assigned jammers that are still members and whose radar is still sensed; a
+        radar whose jammer left gets a new one, and with `assign_new` (I7) so does each newly
+        sensed radar: the member nearest to it (ties: lower id), preferring UAVs not already
+        jamming (MODEL.md §4, 5.2)."""
+        pos = self._positions(t_s, members)
+        keep = {k: j for k, j in view.jammers if j in members and k in sensed}
+        had = {k for k, _ in view.jammers}
+        for key in self.radars:
+            if key in keep or key not in sensed or not pos:
+                continue
+            if not assign_new and key not in had:
+                continue
+            rn, re, _ = radar_position(self.scenario, key)
+            busy = set(keep.values())
+            cands = sorted(
+                pos, key=lambda i: (i in busy, math.hypot(pos[i][0] - rn, pos[i][1] - re), i)
+            )
+            keep[key] = cands[0]
+        return tuple(sorted(keep.items()))
+
+    # ------------------------------------------------------------------ the step
+
+    def _merge(self, t_s: float, own: NDArray[np.float64], plans: Mapping[int, Plan]) -> None:
+        self.known[self.id] = (t_s, *map(float, own))
+        for p in plans.values():
+            entries = [(p.sender, p.t0_s, *map(float, p.state0))] + list(p.view.known)
+            for uid, tk, n, e, v, chi in entries:
+                if uid == self.id:
+                    continue
+                if uid not in self.known or tk > self.known[uid][0]:
+                    self.known[uid] = (tk, n, e, v, chi)
+        views = [self.view] + [p.view for p in plans.values()]
+        best = max(views, key=FormationView.order_key)
+        sensed = frozenset().union(*(v.sensed for v in views))
+        if best.order_key() > self.view.order_key():
+            if best.state != self.view.state:
+                self.state_since_s = t_s
+            self.view = replace(best, members=self.view.members)
+        ready = frozenset().union(*(
+            v.ready for v in views if v.epoch == self.view.epoch and v.state == self.view.state
+        ))
+        self.view = replace(self.view, sensed=sensed, ready=ready)
+
+    def _own_ready(self, t_s: float, own: NDArray[np.float64], desired: NDArray) -> bool:
+        """I2 for this UAV: own slot and heading errors within tolerance, pair constraints met
+        among the members it knows of."""
+        tol = self.scenario.fsm
+        if not np.all(np.isfinite(desired)):
+            return False
+        if math.hypot(own[0] - desired[0], own[1] - desired[1]) > tol.position_tolerance_m:
+            return False
+        if abs(float(wrap(own[3] - desired[3]))) > math.radians(tol.heading_tolerance_deg):
+            return False
+        if abs(own[2] - desired[2]) > tol.speed_tolerance_mps:
+            return False
+        pos = self._positions(t_s, self.view.members)
+        ids = sorted(pos)
+        if len(ids) < 2:
+            return True
+        pts = np.array([pos[i] for i in ids])
+        d = pairwise_distances(pts[:, 0], pts[:, 1])
+        np.fill_diagonal(d, np.inf)
+        f = self.scenario.formation
+        if d.min() < f.d_safe_m:
+            return False
+        np.fill_diagonal(d, 0.0)
+        if f.comm == "all_pairs":
+            return bool(d[ids.index(self.id)].max() <= f.d_com_m)
+        return is_connected(d <= f.d_com_m)
+
+    def _raise_events(
+        self, t_s: float, members: frozenset[int], sensed: set[str], commands: set[int]
+    ) -> tuple[set[int], int | None]:
+        v = self.view
+        ev = set(commands)
+        if members - v.members:
+            ev.add(I5)
+        if v.members - members:
+            ev.add(I6)
+        if any(k in sensed and v.jammer_of(k) is None for k in self.radars):
+            ev.add(I7)
+        if any(k not in sensed for k, _ in v.jammers):
+            ev.add(I8)
+        zone = None
+        ref = self.reference()
+        lookahead = self.scenario.fsm.nfz_lookahead_m
+        if v.state in (S2, S3, S4):
+            zone = path_conflict(self.scenario, ref, t_s, lookahead)
+            if zone is not None:
+                ev.add(I3)
+        if v.state == S5 and t_s > self.state_since_s:
+            clear = path_conflict(self.scenario, ref, t_s, lookahead) is None
+            turned = abs(ref.rate_at(t_s)) < TURN_DONE_RPS
+            chi_r = float(ref.at(t_s)[3])
+            tol = math.radians(self.scenario.fsm.heading_tolerance_deg)
+            aligned = all(
+                abs(float(wrap(self.known[i][4] - chi_r))) <= tol for i in members if i in self.known
+            )
+            if clear and turned and aligned:
+                ev.add(I4)
+        if v.state in (S2, S4) and members <= v.ready and self.id in v.ready:
+            ev.add(I2)
+        return ev, zone
+
+    def step(
+        self,
+        t_s: float,
+        own_state: NDArray[np.float64],
+        plans: Mapping[int, Plan],
+        *,
+        alive: Iterable[int] | None = None,
+        commands: Iterable[str | tuple[str, int]] = (),
+    ) -> AgentOutput:
+        """One control step at simulated time `t_s` (see the module docstring)."""
+        own = np.asarray(own_state, float)
+        sc = self.scenario
+        # age-aware use of what was heard: a plan older than plan_timeout_s is ignored
+        plans = {k: p for k, p in plans.items()
+                 if k != self.id and t_s - p.t0_s <= sc.fsm.plan_timeout_s + 1e-9}
+        if self.seq == 0:
+            # the mission's initial layout is known in advance: a prior for the first steps,
+            # until the other agents are heard (they leave after plan_timeout_s if never)
+            for v in sc.vehicles:
+                if v.id != self.id:
+                    self.known.setdefault(v.id, (float(t_s), v.north_m, v.east_m, v.speed_mps,
+                                                 math.radians(v.heading_deg)))
+        self._merge(t_s, own, plans)
+
+        cmd_events: set[int] = set()
+        for c in commands:
+            name, uid = (c, None) if isinstance(c, str) else c
+            if name not in EVENT_BY_COMMAND:
+                raise ValueError(f"unknown formation command {name!r}")
+            if name == "leave" and uid is not None:
+                self.removed.add(uid)
+            elif name == "join" and uid is not None:
+                self.removed.discard(uid)
+            else:
+                cmd_events.add(EVENT_BY_COMMAND[name])
+
+        timeout = sc.fsm.plan_timeout_s
+        heard = {i for i, k in self.known.items() if t_s - k[0] <= timeout + 1e-9}
+        if alive is not None:
+            heard &= set(alive) | {self.id}
+        members = frozenset((heard | {self.id}) - (self.removed - {self.id}))
+        if self.id in self.removed:
+            members = frozenset({self.id})
+        sensed = self._sensed_now(t_s, members)
+        self.view = replace(self.view, sensed=self.view.sensed | frozenset(sensed))
+
+        events, zone = self._raise_events(t_s, members, sensed, cmd_events)
+        state, steps = apply_events(self.view.state, events)
+        view = replace(self.view, members=members)
+        for st in steps:
+            if st.event == I9:
+                view = replace(view, slots=(), jammers=())
+            elif st.event == I3 and zone is not None:
+                view = replace(view, detours=(*view.detours, (float(t_s), zone)))
+            elif st.event in (I1, I5, I6, I7, I8):
+                if st.event != I1:
+                    view = replace(view, jammers=self._choose_jammers(
+                        t_s, view, members, sensed, assign_new=st.event == I7))
+                view = replace(view, slots=self._assign(t_s, view, members))
+        if steps:
+            view = replace(view, state=state, epoch=view.epoch + 1, author=self.id,
+                           ready=frozenset())
+            if state != self.view.state:
+                self.state_since_s = t_s
+        self.view = view
+
+        return self._control(t_s, own, plans, tuple(steps))
+
+    def _control(
+        self, t_s: float, own: NDArray[np.float64], plans: Mapping[int, Plan],
+        steps: tuple[Step, ...],
+    ) -> AgentOutput:
+        sc = self.scenario
+        cfg = sc.dmpc
+        n = cfg.horizon
+        view = self.view
+        slot = view.slot_of(self.id)
+        desired_now = np.full(4, np.nan)
+        out_kw: dict = {}
+        if view.state == S1 or slot is None:
+            u = np.concatenate([np.full(n, own[2]), np.full(n, own[3])])
+            states = predict(own, u[None, :n], u[None, n:], self.vehicle)[0]
+            self.prev_u = None
+        else:
+            ref = self.reference()
+            times = t_s + sc.dt_s * np.arange(1, n + 1)
+            desired = desired_states(sc, ref, slot, times)
+            desired_now = desired_states(sc, ref, slot, np.array([t_s]))[0]
+            problem = self._problem(t_s, own, desired, plans)
+            warm = None
+            if cfg.warm_start and self.prev_u is not None and len(self.prev_u) == 2 * n:
+                warm = dmpc.shift_warm_start(self.prev_u, n)
+            sol = dmpc.solve(
+                problem, self.optimizer, self.rng, cfg.particles, cfg.iterations,
+                warm_start=warm, d_low=cfg.d_low, mutation_l=cfg.mutation_l,
+                diversity_mode=0 if cfg.diversity == "x" else 1,
+                b_divergence=cfg.b_divergence, compiled=self.compiled,
+            )
+            self.prev_u = sol.u
+            u = sol.u
+            states = sol.states
+            out_kw = dict(cost=sol.cost, violation=sol.violation,
+                          formation_cost=sol.formation_cost, trace_cost=sol.trace_cost,
+                          problem=problem if self.keep_problem else None, solved=True)
+            if view.state in (S2, S4) and self._own_ready(t_s, own, desired_now):
+                self.view = view = replace(view, ready=view.ready | {self.id})
+        known = tuple(sorted((i, *k) for i, k in self.known.items()))
+        self.view = view = replace(view, known=known)
+        plan = Plan(sender=self.id, seq=self.seq, t0_s=float(t_s), dt_s=sc.dt_s,
+                    state0=own.copy(), states=states, view=view)
+        self.seq += 1
+        return AgentOutput(t_s=t_s, command=np.array([u[0], u[n]]), plan=plan, view=view,
+                           steps=steps, desired=desired_now, **out_kw)
+
+    def _problem(
+        self, t_s: float, own: NDArray[np.float64], desired: NDArray[np.float64],
+        plans: Mapping[int, Plan],
+    ) -> dmpc.DmpcProblem:
+        sc = self.scenario
+        cfg = sc.dmpc
+        n = cfg.horizon
+        view = self.view
+        times = t_s + sc.dt_s * np.arange(1, n + 1)
+        timeout = sc.fsm.plan_timeout_s
+        others = sorted(i for i, k in self.known.items()
+                        if i != self.id and t_s - k[0] <= timeout + 1e-9)
+        trajs = []
+        for i in others:
+            if i in plans and plans[i].t0_s >= self.known[i][0] - 1e-9:
+                trajs.append(plans[i].shifted(t_s, n))
+            else:  # relayed state only: constant speed and heading (age-aware extrapolation)
+                tk, pn, pe, v, chi = self.known[i]
+                dt = times - tk
+                trajs.append(np.stack([pn + v * np.cos(chi) * dt, pe + v * np.sin(chi) * dt,
+                                       np.full(n, v), np.full(n, chi)], axis=1))
+        nb = np.array(trajs).reshape(len(others), n, 4)
+        comp = np.full((len(others), n), -1, dtype=np.int64)
+        mem = [k for k, i in enumerate(others) if i in view.members]
+        if mem:
+            for s in range(n):
+                p = nb[mem, s, :2]
+                adj = pairwise_distances(p[:, 0], p[:, 1]) <= sc.formation.d_com_m
+                comp[mem, s] = components(adj)
+        # the alpha term of (16): neighbours' predictions against their own slots
+        ref = self.reference()
+        nd_cost = 0.0
+        for k, i in enumerate(others):
+            s_i = view.slot_of(i)
+            if s_i is not None and i in plans:
+                nd_cost += dmpc.neighbour_tracking_cost(
+                    nb[k][None], desired_states(sc, ref, s_i, times)[None], self.weights)
+        weights = self.weights
+        if view.state == S5:
+            weights = replace(weights, q_pos=weights.q_pos * S5_POSITION_WEIGHT)
+        nfz = np.array([[z.north_m, z.east_m, z.radius_m] for z in sc.nfz]).reshape(-1, 3)
+        index = {i: k for k, i in enumerate(others)}
+
+        def jam_col(key: str) -> float:
+            j = view.jammer_of(key)
+            if j is None:
+                return float(dmpc.JAM_NONE)
+            if j == self.id:
+                return float(dmpc.JAM_SELF)
+            return float(index.get(j, dmpc.JAM_NONE))
+
+        ewr = np.array([[r.north_m, r.east_m, r.range_m, r.jam_m, jam_col(f"ewr{k}")]
+                        for k, r in enumerate(sc.ewr) if f"ewr{k}" in view.sensed]).reshape(-1, 5)
+        adr = np.array([[r.north_m, r.east_m, r.range_m, r.jam_m, math.radians(r.beam_deg) / 2,
+                         jam_col(f"adr{k}")]
+                        for k, r in enumerate(sc.adr) if f"adr{k}" in view.sensed]).reshape(-1, 6)
+        return dmpc.DmpcProblem(
+            x0=own, desired=desired, vehicle=self.vehicle, weights=weights,
+            neighbours=nb[:, :, :2], neighbour_component=comp,
+            d_safe_m=sc.formation.d_safe_m, d_com_m=sc.formation.d_com_m,
+            margin_m=cfg.margin_m, comm_mode=COMM_MODES[sc.formation.comm],
+            nfz=nfz, ewr=ewr, adr=adr, neighbour_desired_cost=nd_cost, alpha=cfg.alpha,
+        )

@@ -1,0 +1,63 @@
+"""Threat models (paper (7)-(12), MODEL.md §4): radars with cooperative jamming, no-fly zones.
+
+Each formula is one function taking distances (metres) and cosines, written so that it runs
+as plain numpy on arrays and compiled by numba on scalars (``register_jitable``): the DMPC
+kernel, the numpy baseline and the report's detection count share them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba.extending import register_jitable
+
+
+@register_jitable
+def ewr_effective_radius(r_max_m, r_jam_m, jammer_to_radar_m):  # type: ignore[no-untyped-def]
+    """(7) as resolved: R_eff = min(R_max, max(0, |p - p_J| - R_jam))."""
+    return np.minimum(r_max_m, np.maximum(0.0, jammer_to_radar_m - r_jam_m))
+
+
+@register_jitable
+def ewr_violation(uav_to_radar_m, r_eff_m, margin_m):  # type: ignore[no-untyped-def]
+    """(10) read with 3.2.1's text: a UAV must stay beyond R_eff (+ planning margin).
+
+    Returns metres inside the (tightened) detection disc, 0 when safe.
+    """
+    return np.maximum(0.0, r_eff_m + margin_m - uav_to_radar_m)
+
+
+@register_jitable
+def adr_violation(  # type: ignore[no-untyped-def]
+    rho_i_m, rho_j_m, cos_angle, r_max_m, r_adr_m, half_beam_rad, margin_m, jammed
+):
+    """(8)/(11): an air-defence radar sees UAV i unless it is outside R_max, or (with a jammer
+    J assigned) it hides in J's strobe: rho_i - rho_J - R_adr > 0 and the angle between
+    (p_i - p) and (p_J - p) is within beta/2.
+
+    Returns metres of violation: the smaller of "distance to get outside R_max" and (when
+    jammed) "distance to get into the strobe" (range deficit plus the lateral deficit
+    rho_i * (angle - beta/2)); 0 when safe.
+    """
+    outside = np.maximum(0.0, r_max_m + margin_m - rho_i_m)
+    if not jammed:
+        return outside
+    angle = np.arccos(np.minimum(1.0, np.maximum(-1.0, cos_angle)))
+    lateral = np.maximum(0.0, angle - half_beam_rad + margin_m / np.maximum(rho_i_m, 1.0))
+    strobe = np.maximum(0.0, rho_j_m + r_adr_m + margin_m - rho_i_m) + rho_i_m * lateral
+    return np.minimum(outside, strobe)
+
+
+@register_jitable
+def nfz_violation(uav_to_center_m, radius_m, margin_m):  # type: ignore[no-untyped-def]
+    """(9)/(12): outside the zone's circle (+ margin). Metres inside, 0 when clear."""
+    return np.maximum(0.0, radius_m + margin_m - uav_to_center_m)
+
+
+def cos_between(ax: float, ay: float, bx: float, by: float) -> float:
+    """Cosine of the angle between two plane vectors (1 for a zero vector)."""
+    na, nb = math.hypot(ax, ay), math.hypot(bx, by)
+    if na == 0.0 or nb == 0.0:
+        return 1.0
+    return (ax * bx + ay * by) / (na * nb)

@@ -1,0 +1,156 @@
+"""`formation-sitl bench`: solver benchmark on DMPC subproblems captured from a `sim` run.
+
+The same instances are solved by rqpso, qpso and pso (compiled kernel) over several seeds,
+and by RQPSO with the plain vectorised-numpy cost (`numpy_baseline`), all in this one run,
+so the speed-up is a ratio measured side by side on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation_core import dmpc
+from formation_core.errors import ScenarioError
+from formation_core.scenario import Scenario, load_scenario
+from launcher.sim import run_sim
+
+OPTIMIZERS = ("rqpso", "qpso", "pso")
+
+
+def _solve(problem: dmpc.DmpcProblem, scenario: Scenario, optimizer: str, seed: int,
+           compiled: bool) -> tuple[float, dmpc.DmpcSolution]:
+    cfg = scenario.dmpc
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    sol = dmpc.solve(problem, optimizer, rng, cfg.particles, cfg.iterations, d_low=cfg.d_low,
+                     mutation_l=cfg.mutation_l, diversity_mode=0 if cfg.diversity == "x" else 1,
+                     b_divergence=cfg.b_divergence, compiled=compiled)
+    return (time.perf_counter() - t0) * 1000.0, sol
+
+
+def run_bench(
+    scenario: Scenario, *, instances: int = 40, seeds: int = 5, baseline_instances: int = 10,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    """Capture the subproblems of a sim run and benchmark the optimisers on a spread of them."""
+    base_seed = scenario.seed if seed is None else seed
+    captured = run_sim(scenario, seed=base_seed, capture=True).problems
+    if not captured:
+        raise ValueError("the sim run solved no DMPC problem (no formation?)")
+    pick = np.unique(np.linspace(0, len(captured) - 1, min(instances, len(captured))).astype(int))
+    problems = [captured[i][2] for i in pick]
+    # compile every path once outside the timings
+    for opt in OPTIMIZERS:
+        _solve(problems[0], scenario, opt, 0, True)
+    out: dict[str, Any] = {"instances": len(problems), "seeds": seeds,
+                           "particles": scenario.dmpc.particles,
+                           "iterations": scenario.dmpc.iterations,
+                           "horizon": scenario.dmpc.horizon}
+    for opt in OPTIMIZERS:
+        times, costs, viols, traces = [], [], [], []
+        for j, prob in enumerate(problems):
+            for s in range(seeds):
+                ms, sol = _solve(prob, scenario, opt, base_seed * 1000 + 17 * j + s, True)
+                times.append(ms)
+                costs.append(sol.cost)
+                viols.append(sol.violation)
+                traces.append(np.where(sol.trace_violation > 0, np.nan, sol.trace_cost))
+        tr = np.array(traces)
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(np.where(np.isfinite(tr), tr, np.nan), axis=0)
+        out[opt] = {
+            "solve_ms": {"p50": float(np.percentile(times, 50)),
+                         "p95": float(np.percentile(times, 95))},
+            "final_cost": {"median": float(np.median(costs)), "mean": float(np.mean(costs))},
+            "violation_rate": float(np.mean(np.asarray(viols) > 0)),
+            "trace_median": [None if not np.isfinite(v) else float(v) for v in med],
+        }
+    base_times, fast_times = [], []
+    for j, prob in enumerate(problems[:baseline_instances]):
+        ms_np, _ = _solve(prob, scenario, "rqpso", base_seed * 1000 + 17 * j, False)
+        ms_fast, _ = _solve(prob, scenario, "rqpso", base_seed * 1000 + 17 * j, True)
+        base_times.append(ms_np)
+        fast_times.append(ms_fast)
+    out["numpy_baseline"] = {
+        "solve_ms": {"p50": float(np.percentile(base_times, 50)),
+                     "p95": float(np.percentile(base_times, 95))},
+        "instances": len(base_times),
+        "compiled_same_instances_ms_p50": float(np.percentile(fast_times, 50)),
+        "speedup_p50": float(np.percentile(base_times, 50) / np.percentile(fast_times, 50)),
+    }
+    return out
+
+
+def render_bench_figure(bench: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for opt in OPTIMIZERS:
+        tr = np.array([np.nan if v is None else v for v in bench[opt]["trace_median"]])
+        ax1.plot(np.arange(1, len(tr) + 1), tr, label=opt)
+    ax1.set_yscale("log")
+    ax1.set_xlabel("iteration")
+    ax1.set_ylabel("median best feasible cost")
+    ax1.set_title("Convergence on captured DMPC instances (Fig. 14)")
+    ax1.legend()
+    names = [*OPTIMIZERS, "numpy_baseline"]
+    p50 = [bench[n]["solve_ms"]["p50"] for n in names]
+    ax2.bar(names, p50)
+    ax2.set_ylabel("solve time p50 (ms)")
+    ax2.set_yscale("log")
+    ax2.set_title("Solve time per agent-step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="formation-sitl bench", description=__doc__.split("\n")[0])
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--out", type=Path, default=Path("out/bench"))
+    p.add_argument("--instances", type=int, default=40)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--baseline-instances", type=int, default=10)
+    p.add_argument("--seed", type=int, default=None)
+    return p
+
+
+def main(argv: Sequence[str]) -> int:
+    args = build_parser().parse_args(list(argv))
+    for name in ("instances", "seeds", "baseline_instances"):
+        if getattr(args, name) < 1:
+            print(f"formation-sitl bench: --{name.replace('_', '-')}: must be >= 1",
+                  file=sys.stderr)
+            return 2
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"formation-sitl bench: {exc}", file=sys.stderr)
+        return 2
+    bench = run_bench(scenario, instances=args.instances, seeds=args.seeds,
+                      baseline_instances=args.baseline_instances, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench.json").write_text(json.dumps(bench, indent=2) + "\n")
+    render_bench_figure(bench, args.out / "bench.png")
+    for opt in (*OPTIMIZERS, "numpy_baseline"):
+        b = bench[opt]
+        extra = ""
+        if opt in OPTIMIZERS:
+            extra = (f"  final cost median {b['final_cost']['median']:.4g}"
+                     f"  violation rate {b['violation_rate']:.3f}")
+        print(f"{opt:15s} solve p50 {b['solve_ms']['p50']:8.2f} ms  p95 "
+              f"{b['solve_ms']['p95']:8.2f} ms{extra}")
+    print(f"speed-up (numpy baseline / compiled rqpso, p50, same instances): "
+          f"{bench['numpy_baseline']['speedup_p50']:.1f}x")
+    return 0

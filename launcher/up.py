@@ -1,0 +1,410 @@
+"""`formation-sitl up`: the real SITL on one machine, and `formation-sitl demo`.
+
+Starts an embedded zenoh router (a zenoh session in router mode, in this process), the
+recording ground station, one agent process and one vehicle process per UAV — each as the
+same `formation-sitl ...` command a user would type — and supervises them: a child that
+dies is reported, not hidden; everything is stopped on the scenario's end, on Ctrl-C, on
+SIGTERM, on error and on timeout (children also get SIGTERM if this process dies, via
+PR_SET_PDEATHSIG). Afterwards it writes DIR/report.json (same keys as `sim`, computed from
+the ground station's tlog), DIR/run.tlog, DIR/trajectories.npz, per-process logs in
+DIR/logs/, and the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from formation_core.errors import ConfigError, ScenarioError
+from formation_core.scenario import Scenario, load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "scenarios" / "paper.toml"
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    expected_exit: bool = False
+    started_wall: float = 0.0
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = self.log_path.open("w", encoding="utf-8")
+        self.proc = subprocess.Popen(
+            self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env=env, preexec_fn=_die_with_parent, cwd=str(REPO),
+        )
+        log.close()
+        self.started_wall = time.monotonic()
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def stop(self, grace_s: float = 5.0) -> int | None:
+        p = self.proc
+        if p is None:
+            return None
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+                p.wait(5.0)
+        return p.returncode
+
+
+@dataclass
+class UpConfig:
+    scenario_path: Path
+    scenario: Scenario
+    out: Path
+    speedup: float = 1.0
+    loss: float | None = None
+    latency_ms: float | None = None
+    blackouts: list[str] = field(default_factory=list)
+    gcs: bool = True
+    gcs_port: int = 14550
+    api_base_port: int = 14540
+    zenoh_port: int = 7447
+    zenoh_connect: list[str] = field(default_factory=list)
+    kill_agent: list[tuple[int, float]] = field(default_factory=list)
+    figures: bool = True
+    startup_timeout_s: float = 120.0
+    extra_gcs_url: list[str] = field(default_factory=list)
+
+
+def cli_argv(*args: str) -> list[str]:
+    """The command a user would type (`formation-sitl ...`), run with this interpreter."""
+    return [sys.executable, "-m", "formation_sitl_cli", *args]
+
+
+def _port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _wait_for_line(path: Path, needle: str, deadline: float, proc: Child) -> bool:
+    while time.monotonic() < deadline:
+        if proc.returncode is not None:
+            return False
+        with contextlib.suppress(OSError):
+            if needle in path.read_text(encoding="utf-8", errors="replace"):
+                return True
+        time.sleep(0.1)
+    return False
+
+
+class Launcher:
+    def __init__(self, cfg: UpConfig) -> None:
+        self.cfg = cfg
+        self.children: list[Child] = []
+        self.deaths: list[dict[str, Any]] = []
+        self.stopping = False
+        self.logs = cfg.out / "logs"
+
+    def _plan(self) -> tuple[list[Child], list[Child], Child | None]:
+        c = self.cfg
+        sc = c.scenario
+        scen = str(c.scenario_path)
+        duration = f"{sc.duration_s:g}"
+        zenoh = c.zenoh_connect or [f"tcp/127.0.0.1:{c.zenoh_port}"]
+        agents, vehicles = [], []
+        for vid in sc.ids:
+            api = c.api_base_port + vid - 1
+            argv = ["agent", "--id", str(vid), "--scenario", scen,
+                    "--mavlink-url", f"udpin:127.0.0.1:{api}", "--duration", duration,
+                    "--log-jsonl", str(self.logs / f"agent{vid}.jsonl")]
+            for ep in zenoh:
+                argv += ["--zenoh-connect", ep]
+            argv += ["--zenoh-mode", "client"]
+            if c.loss is not None:
+                argv += ["--loss", f"{c.loss:g}"]
+            if c.latency_ms is not None:
+                argv += ["--latency-ms", f"{c.latency_ms:g}"]
+            for b in c.blackouts:
+                argv += ["--blackout", b]
+            agents.append(Child(f"agent{vid}", cli_argv(*argv), self.logs / f"agent{vid}.log"))
+            vargv = ["vehicle", "--id", str(vid), "--scenario", scen,
+                     "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}",
+                     "--api-url", f"udpout:127.0.0.1:{api}",
+                     "--speedup", f"{c.speedup:g}", "--duration", duration]
+            for url in c.extra_gcs_url:
+                vargv += ["--gcs-url", url]
+            vehicles.append(Child(f"vehicle{vid}", cli_argv(*vargv), self.logs / f"vehicle{vid}.log"))
+        gcs = None
+        if c.gcs:
+            gcs = Child("gcs", cli_argv(
+                "gcs", "--listen", f"udpin:127.0.0.1:{c.gcs_port}", "--tlog",
+                str(c.out / "run.tlog"), "--scenario", scen, "--no-view"),
+                self.logs / "gcs.log")
+        return agents, vehicles, gcs
+
+    def run(self) -> int:
+        c = self.cfg
+        c.out.mkdir(parents=True, exist_ok=True)
+        self.logs.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        agents, vehicles, gcs = self._plan()
+        router = None
+        wall0 = time.monotonic()
+        try:
+            if not c.zenoh_connect:
+                from onboard.router import EmbeddedRouter
+
+                router = EmbeddedRouter(listen=[f"tcp/127.0.0.1:{c.zenoh_port}"])
+                router.__enter__()
+            if gcs is not None:
+                self._start(gcs, env)
+            for a in agents:
+                self._start(a, env)
+            deadline = time.monotonic() + c.startup_timeout_s
+            for a in agents:
+                if not _wait_for_line(a.log_path, "mesh open", deadline, a):
+                    raise ConfigError(f"{a.name} did not start (see {a.log_path})")
+            t_vehicles = time.monotonic()
+            for v in vehicles:
+                self._start(v, env)
+            self._supervise(vehicles, agents, t_vehicles)
+        except KeyboardInterrupt:
+            print("formation-sitl up: interrupted, stopping", file=sys.stderr)
+            self.stopping = True
+        finally:
+            self._stop_all()
+            if router is not None:
+                router.__exit__(None, None, None)
+        wall = time.monotonic() - wall0
+        return self._finish(wall)
+
+    def _start(self, child: Child, env: dict[str, str]) -> None:
+        child.start(env)
+        self.children.append(child)
+
+    def _supervise(self, vehicles: list[Child], agents: list[Child], t0: float) -> None:
+        c = self.cfg
+        duration_wall = c.scenario.duration_s / c.speedup
+        hard_deadline = t0 + duration_wall + 60.0
+        kills = sorted(c.kill_agent, key=lambda k: k[1])
+        reported: set[str] = set()
+        while True:
+            now = time.monotonic()
+            while kills and now - t0 >= kills[0][1] / c.speedup:
+                vid, t_kill = kills.pop(0)
+                for a in agents:
+                    if a.name == f"agent{vid}" and a.proc is not None:
+                        a.expected_exit = True
+                        a.proc.kill()
+                        self.deaths.append({"process": a.name, "at_sim_s": t_kill,
+                                            "returncode": None, "killed_by": "--kill-agent"})
+            for ch in self.children:
+                rc = ch.returncode
+                if rc is not None and ch.name not in reported and not ch.expected_exit:
+                    done = ch in vehicles or ch in agents
+                    if rc != 0 or not done:
+                        self.deaths.append({"process": ch.name, "returncode": rc,
+                                            "at_wall_s": round(now - t0, 2)})
+                        print(f"formation-sitl up: {ch.name} exited with {rc} "
+                              f"(log: {ch.log_path})", file=sys.stderr)
+                    reported.add(ch.name)
+            if all(v.returncode is not None for v in vehicles):
+                return
+            if now > hard_deadline:
+                print("formation-sitl up: timeout, stopping", file=sys.stderr)
+                return
+            time.sleep(0.1)
+
+    def _stop_all(self) -> None:
+        # agents and vehicles first; the ground station last so its tlog holds everything
+        order = [ch for ch in self.children if ch.name != "gcs"] + [
+            ch for ch in self.children if ch.name == "gcs"]
+        for ch in order:
+            ch.expected_exit = True
+            ch.stop()
+
+    def _finish(self, wall_s: float) -> int:
+        c = self.cfg
+        processes = {ch.name: ch.returncode for ch in self.children}
+        report: dict[str, Any] = {}
+        tlog = c.out / "run.tlog"
+        if c.gcs and tlog.exists():
+            from formation_core.metrics import compute_report
+            from gcs.runfile import save_record
+            from gcs.tlog import record_from_tlog
+
+            record = record_from_tlog(tlog, c.scenario)
+            report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer)
+            save_record(record, c.out / "trajectories.npz")
+            if c.figures:
+                from gcs.figures import render_figures
+
+                try:
+                    render_figures(record, c.scenario, c.out)
+                except Exception as exc:  # figures must never lose the report
+                    print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
+        report.update({
+            "mode": "sitl",
+            "speedup": c.speedup,
+            "wall_s": round(wall_s, 2),
+            "processes": processes,
+            "deaths": self.deaths,
+            "network": {"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
+            "agents": _agent_summaries(self.logs, c.scenario.ids),
+        })
+        (c.out / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+        with contextlib.suppress(OSError):
+            import shutil
+
+            shutil.copyfile(c.scenario_path, c.out / "scenario.toml")
+        print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall; "
+              f"report {c.out / 'report.json'}"
+              + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
+        return 1 if self.stopping else 0
+
+
+def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
+    """The JSON summary line each agent prints at exit (steps, deadline misses, counters)."""
+    out: dict[str, Any] = {}
+    for vid in ids:
+        path = logs / f"agent{vid}.log"
+        with contextlib.suppress(OSError):
+            for line in reversed(path.read_text(encoding="utf-8", errors="replace").splitlines()):
+                if line.startswith("{") and '"agent"' in line:
+                    with contextlib.suppress(json.JSONDecodeError):
+                        out[str(vid)] = json.loads(line)
+                    break
+    return out
+
+
+def _parse_kill(text: str) -> tuple[int, float]:
+    try:
+        vid_s, t_s = text.split("@")
+        vid, t = int(vid_s), float(t_s)
+    except ValueError:
+        raise ConfigError(f"--kill-agent {text!r}: expected ID@SIM_SECONDS, e.g. 3@60") from None
+    if vid < 1 or not math.isfinite(t) or t < 0:
+        raise ConfigError(f"--kill-agent {text!r}: expected ID@SIM_SECONDS, e.g. 3@60")
+    return vid, t
+
+
+def build_parser(prog: str = "formation-sitl up") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--out", type=Path, default=Path("out/up"))
+    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--loss", type=float, default=None, help="plan loss probability, every link")
+    p.add_argument("--latency-ms", type=float, default=None, help="plan latency, every link")
+    p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]")
+    p.add_argument("--no-gcs", action="store_true", help="no recording ground station")
+    p.add_argument("--gcs-port", type=int, default=14550)
+    p.add_argument("--gcs-url", action="append", default=[], metavar="URL",
+                   help="extra GCS link for every vehicle (e.g. udpout:127.0.0.1:14551 for QGC)")
+    p.add_argument("--api-base-port", type=int, default=14540)
+    p.add_argument("--zenoh-port", type=int, default=7447)
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="use these zenoh routers instead of the embedded one")
+    p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
+                   help="kill agent ID at simulated time S (dropout test)")
+    p.add_argument("--no-figures", action="store_true")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> UpConfig:
+    scenario = load_scenario(args.scenario)
+    if not args.speedup > 0 or args.speedup > 100:
+        raise ConfigError(f"--speedup: must be in (0, 100] (got {args.speedup:g})")
+    if args.loss is not None and not 0 <= args.loss <= 1:
+        raise ConfigError(f"--loss: must be in [0, 1] (got {args.loss:g})")
+    if args.latency_ms is not None and not 0 <= args.latency_ms <= 60000:
+        raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {args.latency_ms:g})")
+    from onboard.radio import parse_blackout
+
+    for b in args.blackout:
+        try:
+            parse_blackout(b)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    cfg = UpConfig(
+        scenario_path=args.scenario.resolve(), scenario=scenario, out=args.out,
+        speedup=args.speedup, loss=args.loss, latency_ms=args.latency_ms,
+        blackouts=list(args.blackout), gcs=not args.no_gcs, gcs_port=args.gcs_port,
+        api_base_port=args.api_base_port, zenoh_port=args.zenoh_port,
+        zenoh_connect=list(args.zenoh_connect),
+        kill_agent=[_parse_kill(k) for k in args.kill_agent], figures=not args.no_figures,
+        extra_gcs_url=list(args.gcs_url),
+    )
+    busy = []
+    if cfg.gcs and not _port_free(cfg.gcs_port):
+        busy.append(f"--gcs-port {cfg.gcs_port} (UDP)")
+    for vid in scenario.ids:
+        if not _port_free(cfg.api_base_port + vid - 1):
+            busy.append(f"--api-base-port: {cfg.api_base_port + vid - 1} (UDP)")
+    if not cfg.zenoh_connect and not _port_free(cfg.zenoh_port, socket.SOCK_STREAM):
+        busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
+    if busy:
+        raise ConfigError("ports in use: " + ", ".join(busy))
+    return cfg
+
+
+def _run(argv: Sequence[str], prog: str) -> int:
+    args = build_parser(prog).parse_args(list(argv))
+    try:
+        cfg = config_from_args(args)
+    except (ScenarioError, ConfigError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    launcher = Launcher(cfg)
+
+    def on_term(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        return launcher.run()
+    except ConfigError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+
+
+def main(argv: Sequence[str]) -> int:
+    return _run(argv, "formation-sitl up")
+
+
+def demo_main(argv: Sequence[str]) -> int:
+    """`up` on the paper's scenario at 10x, output in out/demo (flags pass through)."""
+    rest = list(argv)
+    if not any(a == "--speedup" or a.startswith("--speedup=") for a in rest):
+        rest += ["--speedup", "10"]
+    if not any(a == "--out" or a.startswith("--out=") for a in rest):
+        rest += ["--out", "out/demo"]
+    return _run([str(PAPER), *rest], "formation-sitl demo")

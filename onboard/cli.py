@@ -1,0 +1,105 @@
+"""`formation-sitl agent`: one onboard agent (companion computer, compid 191)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+from formation_core.errors import ConfigError, ScenarioError
+from formation_core.scenario import load_scenario
+from onboard.agent import AgentConfig, OnboardAgent
+from onboard.mesh import MeshConfig
+from onboard.radio import parse_blackout
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"formation-sitl agent: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="formation-sitl agent", description=__doc__.split("\n")[0])
+    p.add_argument("--id", type=int, required=True, help="UAV id = the vehicle's sysid")
+    p.add_argument("--scenario", type=Path, required=True)
+    p.add_argument("--mavlink-url", default=None,
+                   help="link to the vehicle (default udpin:127.0.0.1:<14540+id-1>)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", type=Path, default=None, help="zenoh JSON5 config file")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default=None)
+    p.add_argument("--formation-id", default=None, help="zenoh key chunk (default: scenario name)")
+    p.add_argument("--latency-ms", type=float, default=None,
+                   help="injected plan latency (overrides the scenario's [network])")
+    p.add_argument("--loss", type=float, default=None, help="injected plan loss probability")
+    p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]")
+    p.add_argument("--setpoint-hz", type=float, default=5.0)
+    p.add_argument("--duration", type=float, default=None, help="stop after S simulated s")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--optimizer", choices=("rqpso", "qpso", "pso"), default=None)
+    p.add_argument("--log-jsonl", type=Path, default=None, help="one JSON line per step")
+    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--check", action="store_true",
+                   help="validate flags and scenario, then exit 0 without running")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> AgentConfig:
+    scenario = load_scenario(args.scenario)
+    if args.id not in scenario.ids:
+        raise ConfigError(f"--id: no vehicle {args.id} in {args.scenario}")
+    net = scenario.network
+    latency_ms = net.latency_ms if args.latency_ms is None else args.latency_ms
+    loss = net.loss if args.loss is None else args.loss
+    if not 0 <= latency_ms <= 60000:
+        raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {latency_ms:g})")
+    if not 0 <= loss <= 1:
+        raise ConfigError(f"--loss: must be in [0, 1] (got {loss:g})")
+    if not args.setpoint_hz > 0:
+        raise ConfigError(f"--setpoint-hz: must be > 0 (got {args.setpoint_hz:g})")
+    try:
+        blackouts = tuple(net.blackouts) + tuple(parse_blackout(b) for b in args.blackout)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    mesh = MeshConfig(
+        formation_id=args.formation_id or scenario.name,
+        uav_id=args.id,
+        mode=args.zenoh_mode,
+        connect=tuple(args.zenoh_connect),
+        listen=tuple(args.zenoh_listen),
+        config_file=args.zenoh_config,
+        plan_timeout_s=scenario.fsm.plan_timeout_s,
+    )
+    return AgentConfig(
+        uav_id=args.id, scenario=scenario,
+        mavlink_url=args.mavlink_url or f"udpin:127.0.0.1:{14540 + args.id - 1}",
+        mesh=mesh, latency_s=latency_ms / 1000.0, loss=loss, blackouts=blackouts,
+        setpoint_hz=args.setpoint_hz, duration_s=args.duration, seed=args.seed,
+        optimizer=args.optimizer, log_jsonl=args.log_jsonl,
+    )
+
+
+def main(argv: Sequence[str]) -> int:
+    args = build_parser().parse_args(list(argv))
+    try:
+        cfg = config_from_args(args)
+    except (ScenarioError, ConfigError) as exc:
+        print(f"formation-sitl agent: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        return 0
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format=f"%(asctime)s agent{args.id} %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        return OnboardAgent(cfg).run(stop)
+    except ConfigError as exc:
+        print(f"formation-sitl agent: {exc}", file=sys.stderr)
+        return 2
