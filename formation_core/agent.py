@@ -190,7 +190,7 @@ class FormationAgent:
     def _merge(self, t_s: float, own: NDArray[np.float64], plans: Mapping[int, Plan]) -> None:
         self.known[self.id] = (t_s, *map(float, own))
         for p in plans.values():
-            entries = [(p.sender, p.t0_s, *map(float, p.state0))] + list(p.view.known)
+            entries = [(p.sender, p.t0_s, *map(float, p.state0)), *list(p.view.known)]
             for uid, tk, n, e, v, chi in entries:
                 if uid == self.id:
                     continue
@@ -261,7 +261,8 @@ class FormationAgent:
             chi_r = float(ref.at(t_s)[3])
             tol = math.radians(self.scenario.fsm.heading_tolerance_deg)
             aligned = all(
-                abs(float(wrap(self.known[i][4] - chi_r))) <= tol for i in members if i in self.known
+                abs(float(wrap(self.known[i][4] - chi_r))) <= tol
+                for i in members if i in self.known
             )
             if clear and turned and aligned:
                 ev.add(I4)

@@ -33,13 +33,13 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from formation_core.optimizers import pso, qpso, rqpso
 from formation_core.constraints import (
     COMM_ALL_PAIRS,
     COMM_CONNECTED,
     collision_violation,
     comm_violation,
 )
+from formation_core.optimizers import pso, qpso, rqpso
 from formation_core.threats import (
     adr_violation,
     ewr_effective_radius,

@@ -59,6 +59,8 @@ def apply_events(state: int, events: Iterable[int]) -> tuple[int, list[Step]]:
 
     Self-loops (e.g. S2 -I5-> S2) count as steps: the manager re-plans slots on them.
     """
+    if state not in TRANSITIONS:
+        raise ValueError(f"unknown FSM state {state!r}")
     raised = set(events)
     unknown = raised - set(EVENTS)
     if unknown:

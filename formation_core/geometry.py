@@ -13,7 +13,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius; flat-earth LTP is fine over ~100 km
+EARTH_RADIUS_M = 6371000.0  # mean radius, as PX4's map projection; flat-earth LTP is fine
+# over the ~100 km of a scenario
 
 
 def wrap_pi(angle_rad: ArrayLike) -> NDArray[np.float64] | float:

@@ -29,7 +29,10 @@ HEADING_RESERVE_RAD = math.radians(5.0)  # detours keep this far inside the head
 
 @dataclass(frozen=True)
 class ReferenceSamples:
-    """The reference sampled at `t0_s + k * dt_s`: columns north_m, east_m, speed_mps, heading_rad."""
+    """The reference sampled at `t0_s + k * dt_s`.
+
+    Columns of `states`: north_m, east_m, speed_mps, heading_rad.
+    """
 
     t0_s: float
     dt_s: float
@@ -67,7 +70,7 @@ def mission_reference(scenario: Scenario, extra_s: float) -> ReferenceSamples:
     """Equation (4) stepped at dt_s from t = 0 to duration + extra_s."""
     ref = scenario.reference
     dt = scenario.dt_s
-    n = int(math.ceil((scenario.duration_s + extra_s) / dt)) + 2
+    n = math.ceil((scenario.duration_s + extra_s) / dt) + 2
     states = np.empty((n, 4))
     rates = np.empty(n)
     north, east, chi = ref.north_m, ref.east_m, math.radians(ref.heading_deg)
@@ -141,7 +144,7 @@ def _detour(
 
     dt = base.dt_s
     h = dt / SUBSTEPS
-    k_entry = int(round((t_entry_s - base.t0_s) / dt))
+    k_entry = round((t_entry_s - base.t0_s) / dt)
     k_entry = int(np.clip(k_entry, 0, len(base.states) - 1))
     states = base.states.copy()
     rates = base.turn_rate_rps.copy()

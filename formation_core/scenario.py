@@ -205,7 +205,7 @@ class Scenario:
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration_s / self.dt_s))
+        return round(self.duration_s / self.dt_s)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -240,6 +240,9 @@ class _Reader:
 
     def fail(self, name: str, what: str) -> None:
         where = self.key(name) if name else self.path
+        # keys may hold any character in TOML: escape them so the message stays one line
+        where = where.encode("unicode_escape").decode("ascii")
+        what = what.replace("\n", " ").replace("\r", " ")
         raise ScenarioError(f"{self.src}: {where}: {what}")
 
     def has(self, name: str) -> bool:
@@ -264,7 +267,7 @@ class _Reader:
         lt: float | None = None,
     ) -> float:
         value = self.raw(name, default)
-        if value is None or value is default and default is not ...:
+        if value is None or (value is default and default is not ...):
             return value
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(name, f"must be a number (got {type(value).__name__} {value!r})")
@@ -283,7 +286,7 @@ class _Reader:
 
     def integer(self, name: str, default: Any = ..., *, ge: int | None = None) -> int:
         value = self.raw(name, default)
-        if value is None or value is default and default is not ...:
+        if value is None or (value is default and default is not ...):
             return value
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(name, f"must be an integer (got {type(value).__name__} {value!r})")
@@ -505,13 +508,15 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                         not isinstance(p, list)
                         or len(p) != 2
                         or not all(isinstance(c, int | float) and not isinstance(c, bool)
-                                   for c in p)
+                                   and math.isfinite(c) for c in p)
                     ):
-                        r.fail(f"polygon_m[{j}]", "must be [east_m, north_m]")
+                        r.fail(f"polygon_m[{j}]", "must be [east_m, north_m] of finite numbers")
                     poly.append((float(p[0]), float(p[1])))
                 if len(poly) < 3:
                     r.fail("polygon_m", f"needs at least 3 vertices (got {len(poly)})")
                 ce, cn, rad = min_enclosing_circle(poly)
+                if not rad > 0:
+                    r.fail("polygon_m", "vertices must span an area (enclosing radius is 0)")
                 nfz.append(NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=tuple(poly)))
             else:
                 nfz.append(NFZ(
@@ -597,6 +602,8 @@ def load_scenario(path: str | Path) -> Scenario:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{p}: not UTF-8 text (byte {exc.start})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -45,7 +45,9 @@ def adr_violation(  # type: ignore[no-untyped-def]
         return outside
     angle = np.arccos(np.minimum(1.0, np.maximum(-1.0, cos_angle)))
     lateral = np.maximum(0.0, angle - half_beam_rad + margin_m / np.maximum(rho_i_m, 1.0))
-    strobe = np.maximum(0.0, rho_j_m + r_adr_m + margin_m - rho_i_m) + rho_i_m * lateral
+    # (8) is strict (rho_i - rho_J - R_adr > 0): exactly on the boundary counts as seen
+    behind = rho_j_m + r_adr_m + margin_m - rho_i_m
+    strobe = np.maximum(behind, 0.0) + (behind >= 0.0) * 1e-9 + rho_i_m * lateral
     return np.minimum(outside, strobe)
 
 

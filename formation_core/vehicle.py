@@ -42,8 +42,9 @@ class VehicleParams:
 
     @classmethod
     def from_limits(cls, limits: Limits, dt_s: float) -> VehicleParams:
-        lo = math.radians(limits.heading_min_deg) if limits.heading_min_deg is not None else math.nan
-        hi = math.radians(limits.heading_max_deg) if limits.heading_max_deg is not None else math.nan
+        h_min, h_max = limits.heading_min_deg, limits.heading_max_deg
+        lo = math.radians(h_min) if h_min is not None else math.nan
+        hi = math.radians(h_max) if h_max is not None else math.nan
         return cls(
             dt_s=dt_s,
             v_min_mps=limits.v_min_mps,
@@ -180,7 +181,7 @@ def plant_step(
     dchi = np.clip(dchi, -dchi_max * h_s, dchi_max * h_s)
     v_next = np.clip(v + dv, params.v_min_mps, params.v_max_mps)
     chi_next = clamp_heading(chi + dchi, params.heading_min_rad, params.heading_max_rad)
-    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (4,)))
+    out = np.empty(np.broadcast_shapes(x.shape, (*u.shape[:-1], 4)))
     out[..., NORTH] = x[..., NORTH] + 0.5 * h_s * (v * np.cos(chi) + v_next * np.cos(chi_next))
     out[..., EAST] = x[..., EAST] + 0.5 * h_s * (v * np.sin(chi) + v_next * np.sin(chi_next))
     out[..., SPEED] = v_next
@@ -193,7 +194,7 @@ def plant_advance(
     duration_s: float, h_s: float,
 ) -> NDArray[np.float64]:
     """Integrate the plant over `duration_s` in steps of at most `h_s` (command held)."""
-    n = max(1, int(math.ceil(duration_s / h_s - 1e-9)))
+    n = max(1, math.ceil(duration_s / h_s - 1e-9))
     h = duration_s / n
     x = np.asarray(state, float)
     for _ in range(n):

@@ -91,6 +91,7 @@ class UpConfig:
     blackouts: list[str] = field(default_factory=list)
     gcs: bool = True
     gcs_port: int = 14550
+    relay_port: int = 14551  # the recording GCS's MAVLink relay: `gcs send` goes through it
     api_base_port: int = 14540
     zenoh_port: int = 7447
     zenoh_connect: list[str] = field(default_factory=list)
@@ -161,12 +162,15 @@ class Launcher:
                      "--speedup", f"{c.speedup:g}", "--duration", duration]
             for url in c.extra_gcs_url:
                 vargv += ["--gcs-url", url]
-            vehicles.append(Child(f"vehicle{vid}", cli_argv(*vargv), self.logs / f"vehicle{vid}.log"))
+            vehicles.append(
+                Child(f"vehicle{vid}", cli_argv(*vargv), self.logs / f"vehicle{vid}.log"))
         gcs = None
         if c.gcs:
             gcs = Child("gcs", cli_argv(
                 "gcs", "--listen", f"udpin:127.0.0.1:{c.gcs_port}", "--tlog",
-                str(c.out / "run.tlog"), "--scenario", scen, "--no-view"),
+                str(c.out / "run.tlog"), "--scenario", scen, "--no-view",
+                "--relay", f"udpin:127.0.0.1:{c.relay_port}",
+                "--snapshot", str(c.out / "gcs_snapshot.json")),
                 self.logs / "gcs.log")
         return agents, vehicles, gcs
 
@@ -327,6 +331,8 @@ def build_parser(prog: str = "formation-sitl up") -> argparse.ArgumentParser:
     p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]")
     p.add_argument("--no-gcs", action="store_true", help="no recording ground station")
     p.add_argument("--gcs-port", type=int, default=14550)
+    p.add_argument("--relay-port", type=int, default=14551,
+                   help="the ground station's relay, for `formation-sitl gcs send` during a run")
     p.add_argument("--gcs-url", action="append", default=[], metavar="URL",
                    help="extra GCS link for every vehicle (e.g. udpout:127.0.0.1:14551 for QGC)")
     p.add_argument("--api-base-port", type=int, default=14540)
@@ -358,6 +364,7 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         scenario_path=args.scenario.resolve(), scenario=scenario, out=args.out,
         speedup=args.speedup, loss=args.loss, latency_ms=args.latency_ms,
         blackouts=list(args.blackout), gcs=not args.no_gcs, gcs_port=args.gcs_port,
+        relay_port=args.relay_port,
         api_base_port=args.api_base_port, zenoh_port=args.zenoh_port,
         zenoh_connect=list(args.zenoh_connect),
         kill_agent=[_parse_kill(k) for k in args.kill_agent], figures=not args.no_figures,
@@ -366,6 +373,8 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     busy = []
     if cfg.gcs and not _port_free(cfg.gcs_port):
         busy.append(f"--gcs-port {cfg.gcs_port} (UDP)")
+    if cfg.gcs and not _port_free(cfg.relay_port):
+        busy.append(f"--relay-port {cfg.relay_port} (UDP)")
     for vid in scenario.ids:
         if not _port_free(cfg.api_base_port + vid - 1):
             busy.append(f"--api-base-port: {cfg.api_base_port + vid - 1} (UDP)")

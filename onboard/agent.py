@@ -177,7 +177,8 @@ class OnboardAgent:
                         self.next_step_t = math.ceil(t / sc.dt_s - 1e-9) * sc.dt_s
                     if t >= self.next_step_t:
                         self._control_step(link, mesh, self.next_step_t, t)
-                    if self.command is not None and t - self.last_setpoint_t >= 1.0 / cfg.setpoint_hz:
+                    since_sp = t - self.last_setpoint_t
+                    if self.command is not None and since_sp >= 1.0 / cfg.setpoint_hz:
                         self._send_setpoint(link, t)
                     if t - self.last_heartbeat_t >= 1.0:
                         self._heartbeat(link, t)
@@ -211,16 +212,16 @@ class OnboardAgent:
                 speed = math.hypot(m.vx, m.vy)
                 heading = math.atan2(m.vy, m.vx)
                 self.tel.state = np.array([m.x, m.y, speed, heading])
-            elif kind == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_DO_SET_MODE:
-                if m.result == mavlink2.MAV_RESULT_ACCEPTED:
-                    self.handshake_done = True
-                    log.info("agent %d: vehicle in GUIDED", self.cfg.uav_id)
+            elif (kind == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_DO_SET_MODE
+                  and m.result == mavlink2.MAV_RESULT_ACCEPTED):
+                self.handshake_done = True
+                log.info("agent %d: vehicle in GUIDED", self.cfg.uav_id)
         if kind == "COMMAND_LONG" and m.command == MAV_CMD_FORMATION and m.target_system in (
             0, self.cfg.uav_id) and m.target_component in (0, COMPID):
             self._formation_command(link, m)
 
     def _formation_command(self, link: VehicleLink, m: Any) -> None:
-        event = int(round(m.param1))
+        event = round(m.param1)
         name = COMMAND_BY_EVENT.get(event)
         result = mavlink2.MAV_RESULT_ACCEPTED
         if name is None:
@@ -228,7 +229,7 @@ class OnboardAgent:
             self._statustext(link, f"formation command: unknown event {m.param1:g}",
                              mavlink2.MAV_SEVERITY_WARNING)
         elif name in ("leave", "join"):
-            uid = int(round(m.param2))
+            uid = round(m.param2)
             if uid not in self.cfg.scenario.ids:
                 result = mavlink2.MAV_RESULT_DENIED
                 self._statustext(link, f"formation command: no UAV {uid}",
@@ -262,7 +263,8 @@ class OnboardAgent:
             return
         commands = self.pending_commands
         self.pending_commands = []
-        while self.next_event < len(self.events) and self.events[self.next_event].t_s <= t_step + 1e-9:
+        events = self.events
+        while self.next_event < len(events) and events[self.next_event].t_s <= t_step + 1e-9:
             e = self.events[self.next_event]
             commands.append(e.event if e.id is None or e.event not in ("leave", "join")
                             else (e.event, e.id))
