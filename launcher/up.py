@@ -159,7 +159,8 @@ class Launcher:
             vargv = ["vehicle", "--id", str(vid), "--scenario", scen,
                      "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}",
                      "--api-url", f"udpout:127.0.0.1:{api}",
-                     "--speedup", f"{c.speedup:g}", "--duration", duration]
+                     "--speedup", f"{c.speedup:g}", "--duration", duration,
+                     "--epoch", "{epoch}"]
             for url in c.extra_gcs_url:
                 vargv += ["--gcs-url", url]
             vehicles.append(
@@ -197,9 +198,12 @@ class Launcher:
             for a in agents:
                 if not _wait_for_line(a.log_path, "mesh open", deadline, a):
                     raise ConfigError(f"{a.name} did not start (see {a.log_path})")
-            t_vehicles = time.monotonic()
+            # one epoch for all vehicles: their simulated clocks (and so the agents') agree
+            epoch = time.time() + 1.5 + 0.1 * len(vehicles)
             for v in vehicles:
+                v.argv = [a.replace("{epoch}", f"{epoch:.6f}") for a in v.argv]
                 self._start(v, env)
+            t_vehicles = time.monotonic() + (epoch - time.time())
             self._supervise(vehicles, agents, t_vehicles)
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)

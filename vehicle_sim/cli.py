@@ -1,0 +1,195 @@
+"""`formation-sitl vehicle`: one (or --count K) simulated MAVLink vehicle(s).
+
+    formation-sitl vehicle --id I --scenario FILE [--gcs-url URL] [--api-url URL]
+        [--speedup X] [--signing-key FILE] [--count K] [--duration S]
+
+Bad flags or a bad scenario exit 2 with one line. SIGINT/SIGTERM (or --duration simulated
+seconds) end the run: sockets are closed, a JSON line with every vehicle's counters goes to
+stdout, a one-line summary to stderr, and the exit status is 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+from formation_core.errors import FormationError
+from formation_core.scenario import load_scenario
+from vehicle_sim.autopilot import Autopilot, AutopilotConfig
+from vehicle_sim.clock import SimClock
+from vehicle_sim.host import VehicleNode, run
+from vehicle_sim.link import LinkUrl, UdpLink, parse_url
+from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
+from vehicle_sim.signing import load_key
+
+__all__ = ["main"]
+
+log = logging.getLogger("vehicle_sim")
+
+DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
+API_BASE_PORT = 14540  # vehicle i: 14540 + i - 1
+STREAM_SPREAD_S = 0.1  # --count: vehicle k's streams start at 0.1 * k / K simulated s
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _UsageError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="formation-sitl vehicle", description=__doc__.split("\n\n")[0])
+    p.add_argument("--id", type=int, required=True, help="system id of the (first) vehicle")
+    p.add_argument("--scenario", required=True, help="scenario TOML ([[vehicles]] entries)")
+    p.add_argument("--gcs-url", action="append", default=None,
+                   help=f"ground-station link (default {DEFAULT_GCS_URL}; shared by --count); "
+                        "repeat for more ground stations (e.g. QGroundControl beside a recorder)")
+    p.add_argument("--api-url", default=None,
+                   help="onboard-agent link (default udpout:127.0.0.1:<14540+id-1>); with "
+                        "--count the port is the first vehicle's, +1 per vehicle")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated s per wall s")
+    p.add_argument("--signing-key", default=None,
+                   help="MAVLink 2 signing key file (32 bytes, 64 hex digits or a passphrase)")
+    p.add_argument("--count", type=int, default=1, help="host vehicles id..id+K-1")
+    p.add_argument("--duration", type=float, default=None, help="stop after S simulated s")
+    p.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
+                   help="wall-clock time (time.time()) of simulated t = 0; give every vehicle "
+                        "of a run the same epoch so their clocks agree (default: now)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def _links_for(k: int, vid: int, gcs: LinkUrl, api: LinkUrl | None) -> list[LinkUrl]:
+    """GCS link: a udpout remote is shared, a udpin port is +k; API link: port +k."""
+    g = gcs.with_port_offset(k) if gcs.mode == "udpin" else gcs
+    a = (api.with_port_offset(k) if api is not None
+         else LinkUrl("udpout", "127.0.0.1", API_BASE_PORT + vid - 1))
+    for url in (g, a):
+        if not 0 < url.port < 65536:
+            raise _UsageError(f"vehicle {vid}: link port {url.port} out of range")
+    return [g, a]
+
+
+def main(argv: list[str]) -> int:
+    try:
+        args = _parser().parse_args(argv)
+        if not 1 <= args.id <= 254:
+            raise _UsageError(f"--id: must be 1..254 (got {args.id})")
+        if args.count < 1 or args.id + args.count - 1 > 254:
+            raise _UsageError(f"--count: ids {args.id}..{args.id + args.count - 1} "
+                              "must stay within 1..254")
+        if not (math.isfinite(args.speedup) and args.speedup > 0):
+            raise _UsageError(f"--speedup: must be > 0 (got {args.speedup})")
+        if args.duration is not None and not (math.isfinite(args.duration)
+                                              and args.duration > 0):
+            raise _UsageError(f"--duration: must be > 0 (got {args.duration})")
+        gcs_urls = [parse_url(u) for u in (args.gcs_url or [DEFAULT_GCS_URL])]
+        gcs, extra_gcs = gcs_urls[0], gcs_urls[1:]
+        if args.epoch is not None and not (math.isfinite(args.epoch) and
+                                           abs(args.epoch - time.time()) < 3600):
+            raise _UsageError(f"--epoch: must be a time.time() within an hour of now "
+                              f"(got {args.epoch})")
+        api = parse_url(args.api_url) if args.api_url is not None else None
+        scenario = load_scenario(args.scenario)
+        ids = list(range(args.id, args.id + args.count))
+        missing = [i for i in ids if i not in scenario.ids]
+        if missing:
+            raise _UsageError(f"{scenario.source}: vehicles: no [[vehicles]] entry with id "
+                              f"{missing[0]} (has {', '.join(map(str, scenario.ids))})")
+        key = load_key(args.signing_key) if args.signing_key else None
+        urls = [_links_for(k, vid, gcs, api) for k, vid in enumerate(ids)]
+    except (_UsageError, FormationError) as exc:
+        print(f"formation-sitl vehicle: {exc}", file=sys.stderr)
+        return 2
+
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    nodes: list[VehicleNode] = []
+    try:
+        for k, (vid, (g, a)) in enumerate(zip(ids, urls, strict=True)):
+            links = [UdpLink(g, "GCS")]
+            try:
+                links.append(UdpLink(a, "API"))
+                links.extend(UdpLink(x, f"GCS{j + 2}") for j, x in enumerate(extra_gcs))
+            except FormationError:
+                for lk in links:
+                    lk.close()
+                raise
+            # spread the hosted vehicles over the 10 Hz period: short bursts, low jitter
+            phase = STREAM_SPREAD_S * k / len(ids)
+            ap = Autopilot(AutopilotConfig.from_scenario(scenario, vid, n_links=len(links),
+                                                         stream_phase_s=phase))
+            nodes.append(VehicleNode(ap, links, key=key))
+    except FormationError as exc:
+        for n in nodes:
+            n.close()
+        print(f"formation-sitl vehicle: {exc}", file=sys.stderr)
+        return 2
+    return _serve(nodes, args.speedup, args.duration, ids, urls, key is not None, args.epoch)
+
+
+def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
+           ids: Sequence[int], urls: Sequence[Sequence[LinkUrl]], signing: bool,
+           epoch: float | None = None) -> int:
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+    first, last = ids[0], ids[-1]
+    log.info("vehicle %s: GCS %s (local %s:%d), API %s, speedup %g, signing %s",
+             first if first == last else f"{first}..{last}", urls[0][0],
+             *nodes[0].links[0].local_addr, urls[0][1], speedup, "on" if signing else "off")
+    if epoch is not None:  # shared start: wait for it, then anchor t = 0 at the epoch
+        while not stop.is_set() and time.time() < epoch:
+            time.sleep(min(0.05, max(0.0, epoch - time.time())))
+    clock = SimClock(speedup)
+    if epoch is not None:
+        clock.anchor_wall(epoch, time.time())
+    wall0 = time.monotonic()
+    try:
+        t_end = run(nodes, clock, duration, should_stop=stop.is_set)
+    finally:
+        for node in nodes:
+            c = node.autopilot.counters
+            node.autopilot.say(mavlink.MAV_SEVERITY_INFO,
+                               f"exit: rx {c.rx_frames} ok, {c.rx_errors} bad")
+            node.flush_announcements()
+            node.close()
+    wall = time.monotonic() - wall0
+    report = {
+        "event": "vehicle_exit", "t_s": round(t_end, 3), "wall_s": round(wall, 3),
+        "vehicles": {
+            str(n.sysid): {
+                "mode": CUSTOM_MODE_NAMES.get(n.autopilot.mode, "?"),
+                "north_m": round(float(n.autopilot.state[0]), 3),
+                "east_m": round(float(n.autopilot.state[1]), 3),
+                "speed_mps": round(float(n.autopilot.state[2]), 3),
+                "heading_deg": round(math.degrees(float(n.autopilot.state[3])) % 360.0, 3),
+                "counters": n.autopilot.counters.as_dict(),
+            } for n in nodes
+        },
+    }
+    print(json.dumps(report, separators=(",", ":")), flush=True)
+    rx = sum(n.autopilot.counters.rx_frames for n in nodes)
+    bad = sum(n.autopilot.counters.rx_errors for n in nodes)
+    log.info("vehicle %s: %.1f s simulated in %.1f s wall; %d frames ok, %d dropped",
+             first if first == last else f"{first}..{last}", t_end, wall, rx, bad)
+    return 0
+
+
+build_parser = _parser  # the public name other tools (compose checks) call

@@ -1,0 +1,128 @@
+"""UDP links in pymavlink's URL syntax, non-blocking.
+
+- ``udpout:HOST:PORT`` — send to HOST:PORT from an ephemeral local port (PX4's GCS/API links);
+- ``udpin:HOST:PORT`` (or ``udp:``) — listen on HOST:PORT.
+
+Either way the link also answers every address a valid packet came from ("peers", at most
+:data:`MAX_PEERS`, forgotten after :data:`PEER_TIMEOUT_S` of silence): replies go to the
+sender, streams and forwarded traffic to the configured remote and all live peers.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+from dataclasses import dataclass, replace
+
+from formation_core.errors import ConfigError
+
+__all__ = ["LinkUrl", "UdpLink", "parse_url"]
+
+MAX_PEERS = 8
+PEER_TIMEOUT_S = 30.0  # wall seconds
+RCVBUF_BYTES = 1 << 20
+MAX_DATAGRAM = 65535
+
+Addr = tuple[str, int]
+
+
+@dataclass(frozen=True)
+class LinkUrl:
+    mode: str  # "udpout" | "udpin"
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.mode}:{self.host}:{self.port}"
+
+    def with_port_offset(self, k: int) -> LinkUrl:
+        return replace(self, port=self.port + k)
+
+
+def parse_url(url: str) -> LinkUrl:
+    """`udpout:127.0.0.1:14550` → LinkUrl; ConfigError (one line) for anything else."""
+    parts = url.split(":")
+    if len(parts) != 3 or parts[0] not in ("udpout", "udpin", "udp"):
+        raise ConfigError(f"bad link URL {url!r}: want udpout:HOST:PORT or udpin:HOST:PORT")
+    mode, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ConfigError(f"bad link URL {url!r}: port {port_s!r} is not a number") from None
+    if not 0 < port < 65536:
+        raise ConfigError(f"bad link URL {url!r}: port must be 1..65535")
+    try:
+        ipaddress.IPv4Address(host)
+    except ValueError:
+        if host != "localhost":
+            raise ConfigError(f"bad link URL {url!r}: host must be an IPv4 address") from None
+        host = "127.0.0.1"
+    return LinkUrl("udpin" if mode == "udp" else mode, host, port)
+
+
+class UdpLink:
+    def __init__(self, url: LinkUrl, name: str) -> None:
+        self.url = url
+        self.name = name
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+            if url.mode == "udpin":
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                self.sock.bind((url.host, url.port))
+                self.remote: Addr | None = None
+            else:
+                local = "127.0.0.1" if ipaddress.IPv4Address(url.host).is_loopback else "0.0.0.0"
+                self.sock.bind((local, 0))
+                self.remote = (url.host, url.port)
+        except OSError as exc:
+            self.sock.close()
+            raise ConfigError(f"{name} link {url}: {exc.strerror or exc}") from None
+        self.sock.setblocking(False)
+        self._peers: dict[Addr, float] = {}
+        self.tx_errors = 0
+
+    @property
+    def local_addr(self) -> Addr:
+        host, port = self.sock.getsockname()[:2]
+        return str(host), int(port)
+
+    def learn(self, addr: Addr, now_wall_s: float) -> None:
+        if addr == self.remote:
+            return
+        if addr not in self._peers and len(self._peers) >= MAX_PEERS:
+            oldest = min(self._peers, key=self._peers.__getitem__)
+            del self._peers[oldest]
+        self._peers[addr] = now_wall_s
+
+    def destinations(self, now_wall_s: float) -> list[Addr]:
+        stale = [a for a, t in self._peers.items() if now_wall_s - t > PEER_TIMEOUT_S]
+        for a in stale:
+            del self._peers[a]
+        out = list(self._peers)
+        if self.remote is not None:
+            out.insert(0, self.remote)
+        return out
+
+    def send_to(self, buf: bytes, addr: Addr) -> bool:
+        try:
+            self.sock.sendto(buf, addr)
+            return True
+        except OSError:  # full buffer, unreachable, ...: drop and count
+            self.tx_errors += 1
+            return False
+
+    def recv_batch(self, max_n: int) -> list[tuple[bytes, Addr]]:
+        out: list[tuple[bytes, Addr]] = []
+        for _ in range(max_n):
+            try:
+                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable reported on the socket
+                continue
+            out.append((data, (str(addr[0]), int(addr[1]))))
+        return out
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,388 @@
+"""MAVLink 2 as a codec: frames in, decoded messages out; plain message objects in, bytes out.
+
+pymavlink's generated `common` dialect is used only for its message classes, its packer and its
+decoder; nothing here touches a socket or a clock. Three pieces:
+
+- :class:`Encoder` packs message objects into frames for one (sysid, compid, link): its own
+  sequence number and, when a key is set, MAVLink 2 signing (timestamps come from the caller).
+- :func:`scan_datagram` cuts one UDP datagram into CRC-checked frames and classifies the rest
+  (bad prefix, truncated, bad CRC, ...); :func:`decode_frame` decodes one (:func:`split_datagram`
+  does both). Each datagram is parsed on its own, so a truncated frame never swallows the next
+  datagram, and frames rejected early (CRC, signature) are never decoded.
+- Builders (:func:`heartbeat`, :func:`telemetry`, ...) turn a :class:`Snapshot` of the vehicle
+  into the message objects the vehicle streams.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from formation_core.geometry import ned_to_geodetic, wrap_2pi, wrap_pi
+
+__all__ = [
+    "CUSTOM_MODE_NAMES",
+    "FAILSAFE",
+    "GUIDED",
+    "HOLD",
+    "STREAM_IDS",
+    "Encoder",
+    "Frame",
+    "Snapshot",
+    "autopilot_version",
+    "decode_frame",
+    "heartbeat",
+    "mavlink",
+    "scan_datagram",
+    "split_datagram",
+    "statustext",
+    "target_of",
+    "telemetry",
+]
+
+# Vehicle modes: HEARTBEAT custom_mode (docs/WIRE.md)
+HOLD, GUIDED, FAILSAFE = 1, 2, 3
+CUSTOM_MODE_NAMES = {HOLD: "HOLD", GUIDED: "GUIDED", FAILSAFE: "FAILSAFE"}
+
+MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
+HEADER_V1, HEADER_V2 = 6, 10
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+
+GRAVITY_MPS2 = 9.80665
+UINT16_MAX = 65535
+
+# streamed messages, in the order they are built when several are due at once
+STREAM_IDS = (
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+)
+
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+)
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV  # 0.1.0
+
+SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+)
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+class Encoder:
+    """Packs messages as one (sysid, compid) on one link: own sequence, optional signing.
+
+    Signing uses pymavlink's packer (`MAVLink_message.sign_packet`); the caller passes the
+    current signing timestamp (10 µs units since 2015-01-01, see :mod:`vehicle_sim.signing`)
+    and the encoder keeps its outgoing timestamps strictly increasing.
+    """
+
+    def __init__(
+        self, sysid: int, compid: int, link_id: int = 0, key: bytes | None = None,
+    ) -> None:
+        self._mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        if key is not None:
+            self._mav.signing.secret_key = key
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.link_id = link_id & 0xFF
+
+    @property
+    def signing(self) -> bool:
+        return bool(self._mav.signing.sign_outgoing)
+
+    def encode(self, msg: mavlink.MAVLink_message, signing_ts: int = 0) -> bytes:
+        mav = self._mav
+        if mav.signing.sign_outgoing:
+            mav.signing.timestamp = max(mav.signing.timestamp, signing_ts)
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        return buf
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame cut from a datagram: `msg` when it decoded, else `error` names the reason.
+
+    `raw` is the frame's exact bytes (forwarded unchanged by the router). `error` is one of
+    ``bad_prefix`` (bytes before a start marker), ``truncated``, ``bad_incompat`` (unknown
+    incompat flags), ``bad_crc``, ``bad_payload``, ``unknown_msg`` (msgid not in `common`).
+    """
+
+    raw: bytes
+    msg: mavlink.MAVLink_message | None = None
+    error: str | None = None
+    msgid: int = -1
+    sysid: int = 0
+    compid: int = 0
+    signed: bool = False
+
+    @property
+    def version(self) -> int:
+        return 2 if self.raw[:1] == bytes([MAGIC_V2]) else 1
+
+
+def scan_datagram(data: bytes) -> Iterator[Frame]:
+    """Cut `data` (one UDP datagram) into frames and check their CRC; never raises.
+
+    Frames that pass have `error` None and `msg` None (decode them with :func:`decode_frame`
+    once they are wanted, e.g. after the signature check). A frame whose CRC fails is consumed
+    whole, as the reference C parser does; garbage between frames is one ``bad_prefix`` per
+    run; a header that does not fit, or a frame longer than the datagram, is ``truncated``
+    and the scan resumes on the next start marker.
+    """
+    n = len(data)
+    i = 0
+    while i < n:
+        magic = data[i]
+        if magic != MAGIC_V2 and magic != MAGIC_V1:
+            j2, j1 = data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)
+            j = min((x for x in (j2, j1) if x >= 0), default=n)
+            yield Frame(raw=bytes(data[i:j]), error="bad_prefix")
+            i = j
+            continue
+        header = HEADER_V2 if magic == MAGIC_V2 else HEADER_V1
+        if n - i < header + 2:
+            yield Frame(raw=bytes(data[i:]), error="truncated")
+            return
+        plen = data[i + 1]
+        incompat = data[i + 2] if magic == MAGIC_V2 else 0
+        if incompat & ~IFLAG_SIGNED:
+            yield Frame(raw=bytes(data[i:i + 1]), error="bad_incompat")
+            i += 1  # resynchronise on the next start marker
+            continue
+        signed = bool(incompat & IFLAG_SIGNED)
+        flen = header + plen + 2 + (SIGNATURE_LEN if signed else 0)
+        if n - i < flen:
+            yield Frame(raw=bytes(data[i:i + 1]), error="truncated")
+            i += 1  # a later frame may still start inside this datagram
+            continue
+        raw = bytes(data[i:i + flen])
+        i += flen
+        if magic == MAGIC_V2:
+            sysid, compid = raw[5], raw[6]
+            msgid = raw[7] | (raw[8] << 8) | (raw[9] << 16)
+        else:
+            sysid, compid, msgid = raw[3], raw[4], raw[5]
+        cls = mavlink.mavlink_map.get(msgid)
+        if cls is None:
+            yield Frame(raw=raw, error="unknown_msg", msgid=msgid, sysid=sysid, compid=compid,
+                        signed=signed)
+            continue
+        end = header + plen
+        crc = mavlink.x25crc(raw[1:end])
+        crc.accumulate(bytes((cls.crc_extra,)))
+        if crc.crc != raw[end] | (raw[end + 1] << 8):
+            yield Frame(raw=raw, error="bad_crc", msgid=msgid, sysid=sysid, compid=compid,
+                        signed=signed)
+            continue
+        yield Frame(raw=raw, msgid=msgid, sysid=sysid, compid=compid, signed=signed)
+
+
+def decode_frame(fr: Frame, decoder: mavlink.MAVLink) -> Frame:
+    """The frame with its decoded `msg`, or with error ``bad_payload``; never raises.
+
+    `decoder` is a `mavlink.MAVLink` without a signing key (signatures are checked by
+    :mod:`vehicle_sim.signing`, which, unlike pymavlink's parser, never lets a badly signed
+    frame advance a stream's timestamp).
+    """
+    try:
+        msg = decoder.decode(bytearray(fr.raw))
+    except Exception:  # any decoder surprise (bad strings, ...) is bad input, not a crash
+        return replace(fr, error="bad_payload")
+    if isinstance(msg, mavlink.MAVLink_unknown):
+        return replace(fr, error="unknown_msg")
+    return replace(fr, msg=msg)
+
+
+def split_datagram(data: bytes, decoder: mavlink.MAVLink) -> Iterator[Frame]:
+    """:func:`scan_datagram` then :func:`decode_frame`: every frame, decoded or classified."""
+    for fr in scan_datagram(data):
+        yield fr if fr.error is not None else decode_frame(fr, decoder)
+
+
+def target_of(msg: mavlink.MAVLink_message) -> tuple[int, int] | None:
+    """(target_system, target_component) of a message, None when it has no target fields.
+
+    A message with only `target_system` has component 0 (all components).
+    """
+    ts = getattr(msg, "target_system", None)
+    if ts is None:
+        ts = getattr(msg, "target", None) if msg.get_msgId() in _TARGET_ONLY else None
+        if ts is None:
+            return None
+    tc = getattr(msg, "target_component", 0)
+    return int(ts), int(tc)
+
+
+_TARGET_ONLY = frozenset({mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL})
+
+
+# --------------------------------------------------------------------------- building
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the vehicle's streams report, at simulated time `t_s` (plain values)."""
+
+    t_s: float
+    north_m: float
+    east_m: float
+    speed_mps: float
+    heading_rad: float
+    turn_rate_rps: float
+    speed_cmd_mps: float
+    heading_cmd_rad: float
+    lat0_deg: float
+    lon0_deg: float
+    alt_m: float
+    home_north_m: float
+    home_east_m: float
+    v_min_mps: float
+    v_max_mps: float
+    mode: int
+    armed: bool
+    errors_comm: int = 0
+
+    @property
+    def time_boot_ms(self) -> int:
+        return round(self.t_s * 1000.0) & 0xFFFFFFFF
+
+    @property
+    def time_usec(self) -> int:
+        return round(self.t_s * 1e6)
+
+
+def heartbeat(mode: int, armed: bool) -> mavlink.MAVLink_heartbeat_message:
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if armed:
+        base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    if mode == GUIDED:
+        base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    status = mavlink.MAV_STATE_CRITICAL if mode == FAILSAFE else mavlink.MAV_STATE_ACTIVE
+    return mavlink.MAVLink_heartbeat_message(
+        type=mavlink.MAV_TYPE_FIXED_WING, autopilot=mavlink.MAV_AUTOPILOT_GENERIC,
+        base_mode=base, custom_mode=mode, system_status=status, mavlink_version=3,
+    )
+
+
+def _geodetic(s: Snapshot, north_m: float, east_m: float) -> tuple[int, int]:
+    lat, lon = ned_to_geodetic(s.lat0_deg, s.lon0_deg, north_m, east_m)
+    return round(float(lat) * 1e7), round(float(lon) * 1e7)
+
+
+def _cdeg(angle_rad: float) -> int:
+    return round(math.degrees(float(wrap_2pi(angle_rad))) * 100.0) % 36000
+
+
+def telemetry(msgid: int, s: Snapshot) -> mavlink.MAVLink_message:
+    """The streamed message `msgid` built from the snapshot (HEARTBEAT included)."""
+    vn = s.speed_mps * math.cos(s.heading_rad)
+    ve = s.speed_mps * math.sin(s.heading_rad)
+    if msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+        return heartbeat(s.mode, s.armed)
+    if msgid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+        lat, lon = _geodetic(s, s.north_m, s.east_m)
+        return mavlink.MAVLink_global_position_int_message(
+            time_boot_ms=s.time_boot_ms, lat=lat, lon=lon, alt=round(s.alt_m * 1000),
+            relative_alt=0, vx=round(vn * 100), vy=round(ve * 100), vz=0,
+            hdg=_cdeg(s.heading_rad),
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        return mavlink.MAVLink_local_position_ned_message(
+            time_boot_ms=s.time_boot_ms, x=s.north_m, y=s.east_m, z=0.0, vx=vn, vy=ve, vz=0.0,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+        roll = math.atan(s.speed_mps * s.turn_rate_rps / GRAVITY_MPS2)
+        return mavlink.MAVLink_attitude_message(
+            time_boot_ms=s.time_boot_ms, roll=roll, pitch=0.0, yaw=float(wrap_pi(s.heading_rad)),
+            rollspeed=0.0, pitchspeed=0.0, yawspeed=s.turn_rate_rps,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_VFR_HUD:
+        span = max(s.v_max_mps - s.v_min_mps, 1e-9)
+        throttle = round(100.0 * min(max((s.speed_mps - s.v_min_mps) / span, 0.0), 1.0))
+        return mavlink.MAVLink_vfr_hud_message(
+            airspeed=s.speed_mps, groundspeed=s.speed_mps,
+            heading=_cdeg(s.heading_rad) // 100, throttle=throttle, alt=s.alt_m, climb=0.0,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+        return mavlink.MAVLink_sys_status_message(
+            onboard_control_sensors_present=SENSORS, onboard_control_sensors_enabled=SENSORS,
+            onboard_control_sensors_health=SENSORS, load=100, voltage_battery=UINT16_MAX,
+            current_battery=-1, battery_remaining=-1, drop_rate_comm=0,
+            errors_comm=min(s.errors_comm, UINT16_MAX), errors_count1=0, errors_count2=0,
+            errors_count3=0, errors_count4=0,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
+        lat, lon = _geodetic(s, s.north_m, s.east_m)
+        return mavlink.MAVLink_gps_raw_int_message(
+            time_usec=s.time_usec, fix_type=mavlink.GPS_FIX_TYPE_3D_FIX, lat=lat, lon=lon,
+            alt=round(s.alt_m * 1000), eph=100, epv=150, vel=round(s.speed_mps * 100),
+            cog=_cdeg(s.heading_rad), satellites_visible=12,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+        return mavlink.MAVLink_extended_sys_state_message(
+            vtol_state=mavlink.MAV_VTOL_STATE_UNDEFINED,
+            landed_state=mavlink.MAV_LANDED_STATE_IN_AIR,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+        return mavlink.MAVLink_position_target_local_ned_message(
+            time_boot_ms=s.time_boot_ms, coordinate_frame=mavlink.MAV_FRAME_LOCAL_NED,
+            type_mask=2503, x=0.0, y=0.0, z=0.0,
+            vx=s.speed_cmd_mps * math.cos(s.heading_cmd_rad),
+            vy=s.speed_cmd_mps * math.sin(s.heading_cmd_rad), vz=0.0, afx=0.0, afy=0.0,
+            afz=0.0, yaw=float(wrap_pi(s.heading_cmd_rad)), yaw_rate=0.0,
+        )
+    if msgid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+        lat, lon = _geodetic(s, s.home_north_m, s.home_east_m)
+        return mavlink.MAVLink_home_position_message(
+            latitude=lat, longitude=lon, altitude=round(s.alt_m * 1000),
+            x=s.home_north_m, y=s.home_east_m, z=0.0, q=(1.0, 0.0, 0.0, 0.0),
+            approach_x=0.0, approach_y=0.0, approach_z=0.0, time_usec=s.time_usec,
+        )
+    raise ValueError(f"not a streamed message id: {msgid}")
+
+
+def autopilot_version(sysid: int) -> mavlink.MAVLink_autopilot_version_message:
+    return mavlink.MAVLink_autopilot_version_message(
+        capabilities=CAPABILITIES, flight_sw_version=FLIGHT_SW_VERSION,
+        middleware_sw_version=0, os_sw_version=0, board_version=0,
+        flight_custom_version=list(b"fsitl\x00\x00\x00"), middleware_custom_version=[0] * 8,
+        os_custom_version=[0] * 8, vendor_id=0, product_id=0, uid=sysid,
+    )
+
+
+def statustext(severity: int, text: str) -> mavlink.MAVLink_statustext_message:
+    """STATUSTEXT, cut to the 50 bytes the field holds."""
+    return mavlink.MAVLink_statustext_message(
+        severity=severity, text=text.encode("ascii", "replace")[:50],
+    )
