@@ -1,0 +1,597 @@
+"""The agent's zenoh mesh: publish own plans, hear the others', track who is there.
+
+One :class:`Mesh` per agent, with an explicit lifetime (``with Mesh(cfg, radio) as mesh``).
+It publishes plans on ``formation/<fid>/uav/<id>/plan``, declares the liveliness token
+``formation/<fid>/uav/<id>/alive`` and subscribes to both for every UAV of the formation.
+
+Two sides:
+
+- zenoh's threads hand samples to callbacks that validate and decode them (every bad payload
+  is dropped and counted, never raised) and queue the good plans and the liveliness changes;
+- the agent's loop calls :meth:`Mesh.poll` with its simulated time and position; the poll
+  applies the :class:`~onboard.radio.RadioModel` at the receiver (blackout, range, loss,
+  latency in simulated time) and returns the latest admitted plan of each present sender and
+  the join/leave events since the last poll (:class:`MeshInbox`).
+
+Presence: a sender is present while its liveliness token is alive and it has been heard
+within ``plan_timeout_s`` (heard = the token appearing, or the t0_s of its latest admitted
+plan; age is ``t_s - plan.t0_s``, so this compares simulated clocks of two vehicles). A lost
+token or a silent sender is a leave; a token appearing or fresh plans returning is a join.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import json
+import math
+import re
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from formation_core.errors import ConfigError
+from formation_core.plan import Plan
+from onboard.payload import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
+from onboard.radio import RadioModel
+
+__all__ = [
+    "COUNTER_KEYS",
+    "DEFAULT_LEASE_S",
+    "MAX_QUEUED",
+    "PLAN_CONGESTION",
+    "PLAN_PRIORITY",
+    "PLAN_QUEUE_BATCHES",
+    "Mesh",
+    "MeshConfig",
+    "MeshEvent",
+    "MeshInbox",
+    "ReceivedPlan",
+    "alive_key",
+    "parse_uav_key",
+    "plan_key",
+    "zenoh_config",
+]
+
+DEFAULT_LEASE_S = 2.0
+KEEP_ALIVES_PER_LEASE = 4  # zenoh's transport.link.tx.keep_alive: keep-alives per lease
+# Plans get their own priority so that Block traffic elsewhere cannot stall them
+# (REFERENCES.md, zenoh 1.x); stale plans are worthless, so Drop and no batching.
+PLAN_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+PLAN_CONGESTION = zenoh.CongestionControl.DROP
+# Queue depth (batches) of the plan priority on every link, zenoh's default is 2: with
+# express (one batch per plan) and a busy CPU, 2 slots dropped 0.1-2 % of plans at 5 x 50 Hz
+# (benchmarks/bench_mesh.py); 16 dropped none. Always set, a config file notwithstanding.
+PLAN_QUEUE_BATCHES = 16
+MAX_ID = 254
+MAX_QUEUED = 4096  # samples waiting for a poll; beyond this the oldest plan is dropped
+
+COUNTER_KEYS = (
+    "published",  # plans this mesh put
+    "received",  # samples on a plan key, before any check
+    "decoded",  # of which decoded to a valid plan
+    "dropped_oversize",  # > 4096 bytes
+    "dropped_malformed",  # any other decode failure (or a DELETE on a plan key)
+    "dropped_version",  # another payload version
+    "dropped_formation",  # key of another formation
+    "dropped_key_mismatch",  # key id not an id, or not the payload's sender
+    "dropped_self",  # another session publishing under this mesh's own id
+    "dropped_old_seq",  # not newer than the last plan accepted from that sender
+    "dropped_range",  # radio model: sender farther than d_com_m
+    "dropped_loss",  # radio model: random loss
+    "dropped_blackout",  # radio model: blackout on the link
+    "delayed",  # admitted with a delivery time after the poll that admitted it
+    "delivered",  # became visible to the agent
+    "liveliness_put",
+    "liveliness_delete",
+    "joins",
+    "leaves",
+    "timeouts",  # leaves because the latest plan grew older than plan_timeout_s
+    "restarts",  # sender seq went back with a newer t0_s: taken as a restarted sender
+    "dropped_overflow",  # more than MAX_QUEUED samples waiting for a poll
+    "callback_errors",  # unexpected exceptions inside a zenoh callback (should stay 0)
+)
+
+_BAD_CHUNK = re.compile(r"[/*$?#\s]")
+_ID_CHUNK = re.compile(r"[1-9][0-9]{0,2}")
+
+
+def plan_key(formation_id: str, uav_id: int) -> str:
+    return f"formation/{formation_id}/uav/{uav_id}/plan"
+
+
+def alive_key(formation_id: str, uav_id: int) -> str:
+    return f"formation/{formation_id}/uav/{uav_id}/alive"
+
+
+def parse_uav_key(key: str, leaf: str) -> tuple[str, int] | None:
+    """(formation_id, uav id) of ``formation/<fid>/uav/<id>/<leaf>``, or None if not one.
+
+    The id must be written canonically (``3``, not ``03``) and lie in 1..254.
+    """
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != "formation" or parts[2] != "uav" or parts[4] != leaf:
+        return None
+    if not _ID_CHUNK.fullmatch(parts[3]) or int(parts[3]) > MAX_ID:
+        return None
+    return parts[1], int(parts[3])
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """How an agent joins the mesh.
+
+    Without ``config_file``: ``mode`` None means "peer", ``lease_s`` None means
+    :data:`DEFAULT_LEASE_S` (2 s, for fast leave detection; zenoh's own default is 10 s),
+    multicast scouting is off unless ``multicast_scouting`` is True. With ``config_file`` (a
+    zenoh JSON5 file) the file is the base and only the fields given here (not None, not
+    empty) are written over it. ``connect``/``listen`` are zenoh endpoints
+    (``tcp/10.0.0.1:7447``). In client mode, open() waits up to ``connect_timeout_s`` for a
+    router. ``plan_timeout_s`` is FsmConfig.plan_timeout_s.
+    """
+
+    formation_id: str
+    uav_id: int
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | Path | None = None
+    lease_s: float | None = None
+    multicast_scouting: bool | None = None
+    connect_timeout_s: float = 10.0
+    plan_timeout_s: float = 3.0
+    count_foreign: bool = True  # hear other formations' plan keys to count them as dropped
+
+    def __post_init__(self) -> None:
+        # lists are accepted for convenience and stored as tuples
+        object.__setattr__(self, "connect", tuple(self.connect))
+        object.__setattr__(self, "listen", tuple(self.listen))
+        if not isinstance(self.formation_id, str) or not self.formation_id or _BAD_CHUNK.search(
+            self.formation_id
+        ):
+            raise ConfigError(f"mesh: formation_id must be one key chunk without / * $ ? # or "
+                              f"spaces (got {self.formation_id!r})")
+        if isinstance(self.uav_id, bool) or not isinstance(self.uav_id, int) or not (
+            1 <= self.uav_id <= MAX_ID
+        ):
+            raise ConfigError(f"mesh: uav_id must be 1..{MAX_ID} (got {self.uav_id!r})")
+        if self.mode not in (None, "peer", "client"):
+            raise ConfigError(f"mesh: mode must be 'peer' or 'client' (got {self.mode!r})")
+        if self.mode == "client" and not self.connect and self.config_file is None:
+            raise ConfigError("mesh: client mode needs at least one connect endpoint")
+        for ep in self.connect + self.listen:
+            if not isinstance(ep, str) or "/" not in ep:
+                raise ConfigError(f"mesh: endpoint must look like tcp/HOST:PORT (got {ep!r})")
+        if self.lease_s is not None and not (math.isfinite(self.lease_s) and
+                                             0.1 <= self.lease_s <= 3600):
+            raise ConfigError(f"mesh: lease_s must be in [0.1, 3600] (got {self.lease_s:g})")
+        if not (math.isfinite(self.connect_timeout_s) and self.connect_timeout_s >= 0):
+            raise ConfigError(f"mesh: connect_timeout_s must be >= 0 "
+                              f"(got {self.connect_timeout_s:g})")
+        if not (math.isfinite(self.plan_timeout_s) and self.plan_timeout_s > 0):
+            raise ConfigError(f"mesh: plan_timeout_s must be > 0 (got {self.plan_timeout_s:g})")
+
+
+def _put(conf: zenoh.Config, key: str, value: Any) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
+    """The zenoh Config of ``cfg`` (see :class:`MeshConfig` for the precedence rules)."""
+    if cfg.config_file is not None:
+        conf = zenoh.Config.from_file(str(cfg.config_file))
+        mode, lease_s, multicast = cfg.mode, cfg.lease_s, cfg.multicast_scouting
+    else:
+        conf = zenoh.Config()
+        mode = cfg.mode or "peer"
+        lease_s = DEFAULT_LEASE_S if cfg.lease_s is None else cfg.lease_s
+        multicast = bool(cfg.multicast_scouting)
+    if mode is not None:
+        _put(conf, "mode", mode)
+    if multicast is not None:
+        _put(conf, "scouting/multicast/enabled", multicast)
+    if lease_s is not None:
+        _put(conf, "transport/link/tx/lease", round(lease_s * 1000))
+        _put(conf, "transport/link/tx/keep_alive", KEEP_ALIVES_PER_LEASE)
+    _put(conf, "transport/link/tx/queue/size/interactive_high", PLAN_QUEUE_BATCHES)
+    if cfg.connect:
+        _put(conf, "connect/endpoints", list(cfg.connect))
+    if cfg.listen:
+        _put(conf, "listen/endpoints", list(cfg.listen))
+    if (mode or json.loads(conf.get_json("mode"))) == "client":
+        # wait for the router at open, then keep retrying if it goes away
+        _put(conf, "connect/timeout_ms", round(cfg.connect_timeout_s * 1000))
+        _put(conf, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000,
+                                     "period_increase_factor": 2})
+    return conf
+
+
+# --------------------------------------------------------------------------- inbox
+
+
+@dataclass(frozen=True)
+class ReceivedPlan:
+    """A sender's latest admitted plan as seen at one poll."""
+
+    plan: Plan
+    age_s: float  # t_s - plan.t0_s at this poll (simulated)
+    delivered_t_s: float  # receiver's simulated time at which it became visible
+    rx_monotonic_s: float  # time.monotonic() when zenoh handed the sample over
+
+
+@dataclass(frozen=True)
+class MeshEvent:
+    """A sender joined or left (I5 / I6 material for the agent's FSM)."""
+
+    kind: str  # "join" | "leave"
+    uav_id: int
+    t_s: float  # the poll's simulated time
+    reason: str  # join: "liveliness" | "plan"; leave: "liveliness" | "timeout"
+    rx_monotonic_s: float | None = None  # when the liveliness sample arrived, if any
+
+
+@dataclass(frozen=True)
+class MeshInbox:
+    """What one poll returns."""
+
+    t_s: float
+    plans: dict[int, ReceivedPlan]  # latest admitted plan of each present sender
+    events: tuple[MeshEvent, ...]  # joins/leaves since the previous poll, in order
+    members: frozenset[int]  # senders present now (never this mesh's own id)
+    updated: frozenset[int] = frozenset()  # senders with a plan delivered in this poll
+
+
+@dataclass
+class _Peer:
+    alive: bool = False
+    alive_since_t_s: float = -math.inf
+    alive_rx_s: float | None = None
+    latest: Plan | None = None
+    delivered_t_s: float = -math.inf
+    rx_monotonic_s: float = 0.0
+    present: bool = False
+
+
+@dataclass
+class _SeqState:
+    seq: int
+    t0_s: float
+
+
+@dataclass(order=True)
+class _Pending:
+    delivery_t_s: float
+    order: int
+    plan: Plan = field(compare=False)
+    rx_monotonic_s: float = field(compare=False)
+
+
+# --------------------------------------------------------------------------- mesh
+
+
+class Mesh:
+    """One agent's end of the zenoh mesh (see the module docstring).
+
+    ``poll`` is meant to be called from one thread (the agent's loop); ``publish`` and
+    ``counters`` may be used from any thread. Close it before the program ends (``with``):
+    with zenoh-python 1.10 a session left open at interpreter exit hangs the process.
+    """
+
+    def __init__(
+        self,
+        config: MeshConfig,
+        radio: RadioModel | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config
+        self.radio = radio if radio is not None else RadioModel()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._queue: list[tuple[Any, ...]] = []
+        self._counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
+        self._last_seq: dict[int, _SeqState] = {}
+        self._peers: dict[int, _Peer] = {}
+        self._pending: list[_Pending] = []
+        self._order = 0
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._publisher: zenoh.Publisher | None = None
+        self._token: zenoh.LivelinessToken | None = None
+        self._closed = threading.Event()
+
+    # ------------------------------------------------------------------ lifetime
+
+    def open(self) -> Mesh:
+        if self._session is not None:
+            raise RuntimeError("mesh already open")
+        cfg = self.config
+        fid = cfg.formation_id
+        self._closed.clear()
+        self._session = zenoh.open(zenoh_config(cfg))
+        try:
+            live = self._session.liveliness()
+            self._entities.append(live.declare_subscriber(
+                f"formation/{fid}/uav/*/alive", self._on_alive_sample, history=True))
+            plans = "formation/*/uav/*/plan" if cfg.count_foreign else f"formation/{fid}/uav/*/plan"
+            self._entities.append(self._session.declare_subscriber(
+                plans, self._on_plan_sample, allowed_origin=zenoh.Locality.REMOTE))
+            self._publisher = self._session.declare_publisher(
+                plan_key(fid, cfg.uav_id),
+                congestion_control=PLAN_CONGESTION,
+                priority=PLAN_PRIORITY,
+                express=True,
+            )
+            self._token = live.declare_token(alive_key(fid, cfg.uav_id))
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Undeclare the token (the others see us leave at once), then close the session."""
+        self._closed.set()
+        session, self._session = self._session, None
+        token, self._token = self._token, None
+        publisher, self._publisher = self._publisher, None
+        entities, self._entities = self._entities, []
+        for entity in [token, publisher, *entities]:
+            if entity is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    entity.undeclare()
+        if session is not None:
+            session.close()
+
+    def __enter__(self) -> Mesh:
+        return self if self.is_open else self.open()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("mesh is not open")
+        return self._session
+
+    # ------------------------------------------------------------------ publish
+
+    def publish(self, plan: Plan) -> None:
+        """Encode and put this agent's plan (PlanPayloadError if it cannot be encoded)."""
+        if plan.sender != self.config.uav_id:
+            raise ConfigError(f"mesh: plan sender {plan.sender} is not this mesh's uav "
+                              f"{self.config.uav_id}")
+        data = encode_plan(plan)
+        publisher = self._publisher
+        if publisher is None:
+            raise RuntimeError("mesh is not open")
+        publisher.put(data)
+        self._count("published")
+
+    # ------------------------------------------------------------------ counters
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """A snapshot of every counter (:data:`COUNTER_KEYS`)."""
+        with self._lock:
+            return dict(self._counts)
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[key] += n
+
+    # ------------------------------------------------------------------ zenoh side
+
+    def _on_plan_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            key = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT:
+                self.handle_plan_bytes(key, None)
+            elif len(sample.payload) > MAX_PAYLOAD_BYTES:
+                self._count("received")
+                self._count("dropped_oversize")
+            else:
+                self.handle_plan_bytes(key, sample.payload.to_bytes())
+        except Exception:  # never let a payload take the agent down
+            self._count("callback_errors")
+
+    def handle_plan_bytes(self, key: str, data: bytes | None) -> Plan | None:
+        """Validate one sample on a plan key; queue and return the plan, or count the drop.
+
+        The zenoh callback calls this; it is public so that tests can feed it keys and bytes
+        no well-behaved publisher would produce.
+        """
+        rx = self._clock()
+        with self._lock:
+            self._counts["received"] += 1
+        reason = self._check_key(key)
+        if reason is not None or data is None:
+            self._count(reason or "dropped_malformed")
+            return None
+        try:
+            plan = decode_plan(data)
+        except PlanPayloadError as exc:
+            self._count({"version": "dropped_version", "oversize": "dropped_oversize"}.get(
+                exc.reason, "dropped_malformed"))
+            return None
+        parsed = parse_uav_key(key, "plan")
+        with self._lock:
+            self._counts["decoded"] += 1
+            if parsed is None or plan.sender != parsed[1]:
+                self._counts["dropped_key_mismatch"] += 1
+                return None
+            if plan.sender == self.config.uav_id:
+                self._counts["dropped_self"] += 1
+                return None
+            last = self._last_seq.get(plan.sender)
+            if last is not None and plan.seq <= last.seq:
+                if plan.t0_s <= last.t0_s:
+                    self._counts["dropped_old_seq"] += 1
+                    return None
+                self._counts["restarts"] += 1
+            self._last_seq[plan.sender] = _SeqState(plan.seq, plan.t0_s)
+            if len(self._queue) >= MAX_QUEUED:
+                # nobody polls (a stalled agent) or a flood: the oldest plan goes first
+                for i, item in enumerate(self._queue):
+                    if item[0] == "plan":
+                        del self._queue[i]
+                        self._counts["dropped_overflow"] += 1
+                        break
+            self._queue.append(("plan", plan, rx))
+        return plan
+
+    def _check_key(self, key: str) -> str | None:
+        parts = key.split("/")
+        if len(parts) == 5 and parts[0] == "formation" and parts[1] != self.config.formation_id:
+            return "dropped_formation"
+        if parse_uav_key(key, "plan") is None:
+            return "dropped_key_mismatch"
+        return None
+
+    def _on_alive_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            self.handle_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        except Exception:
+            self._count("callback_errors")
+
+    def handle_liveliness(self, key: str, put: bool) -> int | None:
+        """Queue one liveliness change (PUT: token appeared); returns the uav id or None.
+
+        The zenoh callback calls this; public so that tests can drive presence without a
+        network. Own token and keys of other formations are ignored.
+        """
+        parsed = parse_uav_key(key, "alive")
+        if parsed is None or parsed[0] != self.config.formation_id:
+            return None
+        uav = parsed[1]
+        if uav == self.config.uav_id:
+            return None
+        with self._lock:
+            self._counts["liveliness_put" if put else "liveliness_delete"] += 1
+            if not put:
+                # a sender that comes back starts its sequence afresh
+                self._last_seq.pop(uav, None)
+            self._queue.append(("alive", uav, put, self._clock()))
+        return uav
+
+    # ------------------------------------------------------------------ agent side
+
+    def poll(
+        self,
+        t_s: float,
+        own_pos_ne: Sequence[float],
+        positions_of: Callable[[int, Plan], Sequence[float]] | None = None,
+    ) -> MeshInbox:
+        """Apply the radio model to what arrived, update presence, return the inbox.
+
+        ``t_s`` is this agent's simulated time, ``own_pos_ne`` its (north_m, east_m).
+        A plan that arrived since the last poll is admitted at t_s (blackout at t_s, range
+        from the sender's position - ``positions_of(sender, plan)``, by default the plan's
+        state0 north/east - to own_pos_ne, loss) and becomes visible once its delivery time
+        t_s + latency is <= the t_s of a poll. Joins and leaves are reported in order.
+        """
+        with self._lock:
+            items, self._queue = self._queue, []
+        own = self.config.uav_id
+        counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
+        put_now: dict[int, float] = {}
+        bounced: dict[int, float] = {}
+        for item in items:
+            if item[0] == "alive":
+                _, uav, put, rx = item
+                peer = self._peers.setdefault(uav, _Peer())
+                if put and not peer.alive:
+                    peer.alive = True
+                    peer.alive_since_t_s = t_s
+                    peer.alive_rx_s = rx
+                    put_now[uav] = rx
+                elif not put and peer.alive:
+                    peer.alive = False
+                    peer.alive_rx_s = rx
+                    peer.latest = None
+                    self._pending = [p for p in self._pending if p.plan.sender != uav]
+                    heapq.heapify(self._pending)
+                    bounced[uav] = rx
+                continue
+            _, plan, rx = item
+            if positions_of is None:
+                sender_pos: Sequence[float] = (float(plan.state0[0]), float(plan.state0[1]))
+            else:
+                sender_pos = positions_of(plan.sender, plan)
+            delivery, outcome = self.radio.decide(t_s, plan.sender, own, sender_pos, own_pos_ne)
+            if delivery is None:
+                counts[f"dropped_{outcome}"] += 1
+                continue
+            if delivery > t_s:
+                counts["delayed"] += 1
+            self._order += 1
+            heapq.heappush(self._pending, _Pending(delivery, self._order, plan, rx))
+
+        updated: set[int] = set()
+        while self._pending and self._pending[0].delivery_t_s <= t_s:
+            p = heapq.heappop(self._pending)
+            peer = self._peers.setdefault(p.plan.sender, _Peer())
+            peer.latest = p.plan
+            peer.delivered_t_s = t_s
+            peer.rx_monotonic_s = p.rx_monotonic_s
+            updated.add(p.plan.sender)
+            counts["delivered"] += 1
+
+        timeout = self.config.plan_timeout_s
+        events: list[MeshEvent] = []
+        plans: dict[int, ReceivedPlan] = {}
+        for uav in sorted(self._peers):
+            peer = self._peers[uav]
+            heard = peer.alive_since_t_s
+            if peer.latest is not None:
+                heard = max(heard, peer.latest.t0_s)
+            now = peer.alive and t_s - heard <= timeout
+            was = peer.present
+            if was and uav in bounced:
+                events.append(MeshEvent("leave", uav, t_s, "liveliness", bounced[uav]))
+                was = False
+            if was and not now:
+                if peer.alive:
+                    events.append(MeshEvent("leave", uav, t_s, "timeout"))
+                    counts["timeouts"] += 1
+                else:
+                    events.append(MeshEvent("leave", uav, t_s, "liveliness", peer.alive_rx_s))
+            elif now and not was:
+                if uav in put_now:
+                    events.append(MeshEvent("join", uav, t_s, "liveliness", put_now[uav]))
+                else:
+                    events.append(MeshEvent("join", uav, t_s, "plan"))
+            peer.present = now
+            if now and peer.latest is not None:
+                plans[uav] = ReceivedPlan(
+                    plan=peer.latest,
+                    age_s=t_s - peer.latest.t0_s,
+                    delivered_t_s=peer.delivered_t_s,
+                    rx_monotonic_s=peer.rx_monotonic_s,
+                )
+        counts["joins"] = sum(e.kind == "join" for e in events)
+        counts["leaves"] = sum(e.kind == "leave" for e in events)
+        with self._lock:
+            for key, n in counts.items():
+                self._counts[key] += n
+        return MeshInbox(
+            t_s=t_s,
+            plans=plans,
+            events=tuple(events),
+            members=frozenset(uav for uav, p in self._peers.items() if p.present),
+            updated=frozenset(updated & set(plans)),
+        )
+

@@ -1,0 +1,364 @@
+"""The plan payload: :class:`formation_core.plan.Plan` <-> bytes (docs/WIRE.md, version 1).
+
+Compact, little-endian, versioned. The encoding is canonical: every byte string that decodes
+re-encodes to the same bytes, and ``decode_plan(encode_plan(p))`` equals ``p`` field by field
+(float64 states bit for bit). Anything that is not a valid version-1 payload raises
+:class:`PlanPayloadError` (a :class:`formation_core.errors.PayloadError`) whose ``reason``
+names the check that failed, so the mesh can count drops by cause; nothing else escapes.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import struct
+
+import numpy as np
+
+from formation_core.errors import PayloadError
+from formation_core.plan import S1, S5, FormationView, Plan
+
+__all__ = [
+    "HEADER_SIZE",
+    "MAGIC",
+    "MAX_HORIZON",
+    "MAX_PAYLOAD_BYTES",
+    "REASONS",
+    "VERSION",
+    "PlanPayloadError",
+    "decode_plan",
+    "encode_plan",
+]
+
+MAGIC = b"FP"
+VERSION = 1
+MAX_PAYLOAD_BYTES = 4096
+MAX_HORIZON = 60
+MAX_ID = 254  # MAVLink system ids 1..254
+MAX_SEQ = 2**32 - 1
+
+# magic, version, sender, seq, t0_s, dt_s, fsm state, N, view length L
+_HEADER = struct.Struct("<2sBBIddBBH")
+HEADER_SIZE = _HEADER.size  # 28
+_STATE = 4 * 8  # north_m, east_m, speed_mps, heading_rad as float64
+_MIN_VIEW = 4 + 1 + 5  # epoch, author, five empty counts
+_MIN_SIZE = HEADER_SIZE + _STATE + _MIN_VIEW
+
+_THREAT_KINDS = ("ewr", "adr")  # kind byte 0, 1
+_THREAT_KEY = re.compile(r"(ewr|adr)(0|[1-9][0-9]{0,2})")
+
+_U8 = struct.Struct("<B")
+_U32 = struct.Struct("<I")
+_EPOCH_AUTHOR = struct.Struct("<IB")
+_PAIR = struct.Struct("<BB")
+_JAMMER = struct.Struct("<BBB")
+_DETOUR = struct.Struct("<dB")
+
+# Reasons carried by PlanPayloadError.reason
+REASONS = (
+    "type",  # not bytes-like
+    "short",  # shorter than the fixed part or than its own counts say
+    "oversize",  # more than MAX_PAYLOAD_BYTES
+    "magic",
+    "version",
+    "length",  # total length disagrees with N and L
+    "sender",  # sender id outside 1..254
+    "state",  # FSM state outside 1..5
+    "horizon",  # N > 60
+    "nonfinite",  # NaN or infinity in a float field
+    "dt",  # dt_s <= 0
+    "seq",  # seq outside uint32 (encode only)
+    "shape",  # state arrays of the wrong shape (encode only)
+    "view",  # a view field out of range, duplicated, not canonical or inconsistent with L
+)
+
+
+class PlanPayloadError(PayloadError):
+    """A plan payload failed one check; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(f"plan payload: {reason}: {message}")
+        self.reason = reason
+
+
+def _fail(reason: str, message: str) -> PlanPayloadError:
+    return PlanPayloadError(reason, message)
+
+
+# --------------------------------------------------------------------------- encode
+
+
+def _threat_code(key: str) -> tuple[int, int]:
+    m = _THREAT_KEY.fullmatch(key) if isinstance(key, str) else None
+    if m is None or int(m.group(2)) > 255:
+        raise _fail("view", f"threat key must be 'ewr<k>' or 'adr<k>' with k in 0..255 "
+                            f"(got {key!r})")
+    return _THREAT_KINDS.index(m.group(1)), int(m.group(2))
+
+
+def _int_in(value: object, lo: int, hi: int) -> int | None:
+    """``int(value)`` if it is an integer (not a bool) in lo..hi, else None."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        return None
+    return int(value) if lo <= int(value) <= hi else None
+
+
+def _check_id(value: object, what: str, *, allow_zero: bool = False) -> int:
+    lo = 0 if allow_zero else 1
+    out = _int_in(value, lo, MAX_ID)
+    if out is None:
+        raise _fail("view", f"{what} must be an id {lo}..{MAX_ID} (got {value!r})")
+    return out
+
+
+def _check_u8(value: object, what: str) -> int:
+    out = _int_in(value, 0, 255)
+    if out is None:
+        raise _fail("view", f"{what} must be 0..255 (got {value!r})")
+    return out
+
+
+def _count(n: int, what: str) -> bytes:
+    if n > 255:
+        raise _fail("view", f"too many {what} ({n} > 255)")
+    return _U8.pack(n)
+
+
+def _encode_view(view: FormationView) -> bytes:
+    epoch = _int_in(view.epoch, 0, MAX_SEQ)
+    if epoch is None:
+        raise _fail("view", f"epoch must be a uint32 (got {view.epoch!r})")
+    out = [_EPOCH_AUTHOR.pack(epoch, _check_id(view.author, "author", allow_zero=True))]
+
+    members = sorted(_check_id(m, "member") for m in view.members)
+    out.append(_count(len(members), "members"))
+    out.extend(_U8.pack(m) for m in members)
+
+    sensed = sorted(_threat_code(k) for k in view.sensed)
+    out.append(_count(len(sensed), "sensed threats"))
+    out.extend(_PAIR.pack(kind, index) for kind, index in sensed)
+
+    out.append(_count(len(view.jammers), "jammers"))
+    seen_keys: set[str] = set()
+    for key, jammer in view.jammers:
+        kind, index = _threat_code(key)
+        if key in seen_keys:
+            raise _fail("view", f"radar {key!r} has two jammers")
+        seen_keys.add(key)
+        out.append(_JAMMER.pack(kind, index, _check_id(jammer, f"jammer of {key}")))
+
+    out.append(_count(len(view.slots), "slots"))
+    seen_ids: set[int] = set()
+    for vid, slot in view.slots:
+        vid = _check_id(vid, "slot owner")
+        if vid in seen_ids:
+            raise _fail("view", f"uav {vid} has two slots")
+        seen_ids.add(vid)
+        out.append(_PAIR.pack(vid, _check_u8(slot, f"slot of uav {vid}")))
+
+    out.append(_count(len(view.detours), "detours"))
+    for t_entry_s, zone in view.detours:
+        t = _float(t_entry_s, "detour t_entry_s")
+        out.append(_DETOUR.pack(t, _check_u8(zone, "detour zone index")))
+    return b"".join(out)
+
+
+def _float(value: object, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise _fail("nonfinite", f"{what} must be a number (got {value!r})")
+    out = float(value)
+    if not math.isfinite(out):
+        raise _fail("nonfinite", f"{what} is {out}")
+    return out
+
+
+def _as_states(value: object, what: str, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype="<f8")
+    except (TypeError, ValueError):
+        raise _fail("shape", f"{what} must be a numeric array") from None
+    if arr.shape != shape:
+        raise _fail("shape", f"{what} must have shape {shape} (got {arr.shape})")
+    if not np.isfinite(arr).all():
+        raise _fail("nonfinite", f"{what} has NaN or infinite values")
+    return arr
+
+
+def encode_plan(plan: Plan) -> bytes:
+    """The version-1 payload of ``plan``; raises PlanPayloadError if it cannot be encoded.
+
+    Encodable means: sender 1..254, seq uint32, finite t0_s, finite dt_s > 0, view.state
+    1..5, state0 of shape (4,), states of shape (N, 4) with N <= 60, all finite, a view that
+    fits (docs/WIRE.md) and a total of at most 4096 bytes.
+    """
+    sender = _int_in(plan.sender, 1, MAX_ID)
+    if sender is None:
+        raise _fail("sender", f"sender must be 1..{MAX_ID} (got {plan.sender!r})")
+    seq = _int_in(plan.seq, 0, MAX_SEQ)
+    if seq is None:
+        raise _fail("seq", f"seq must be a uint32 (got {plan.seq!r})")
+    t0_s, dt_s = _float(plan.t0_s, "t0_s"), _float(plan.dt_s, "dt_s")
+    if dt_s <= 0:
+        raise _fail("dt", f"dt_s must be > 0 (got {dt_s})")
+    state = _int_in(plan.view.state, S1, S5)
+    if state is None:
+        raise _fail("state", f"fsm state must be {S1}..{S5} (got {plan.view.state!r})")
+    state0 = _as_states(plan.state0, "state0", (4,))
+    try:
+        raw = np.asarray(plan.states, dtype="<f8")
+    except (TypeError, ValueError):
+        raise _fail("shape", "states must be a numeric (N, 4) array") from None
+    n = raw.shape[0] if raw.ndim == 2 else 0
+    if n > MAX_HORIZON:
+        raise _fail("horizon", f"N must be <= {MAX_HORIZON} (got {n})")
+    states = _as_states(raw, "states", (n, 4))
+    view = _encode_view(plan.view)
+    if len(view) > 0xFFFF:
+        raise _fail("oversize", f"view of {len(view)} bytes")
+    data = b"".join((
+        _HEADER.pack(MAGIC, VERSION, sender, seq, t0_s, dt_s, state, n, len(view)),
+        state0.tobytes(),
+        states.tobytes(),
+        view,
+    ))
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise _fail("oversize", f"{len(data)} bytes > {MAX_PAYLOAD_BYTES}")
+    return data
+
+
+# --------------------------------------------------------------------------- decode
+
+
+class _Cursor:
+    """Reads the view section; every overrun is a PlanPayloadError("view")."""
+
+    def __init__(self, buf: memoryview) -> None:
+        self.buf = buf
+        self.pos = 0
+
+    def take(self, fmt: struct.Struct, what: str) -> tuple:
+        if self.pos + fmt.size > len(self.buf):
+            raise _fail("view", f"view ends inside {what} (L={len(self.buf)})")
+        out = fmt.unpack_from(self.buf, self.pos)
+        self.pos += fmt.size
+        return out
+
+    def count(self, what: str) -> int:
+        return self.take(_U8, f"the {what} count")[0]
+
+
+def _decode_id(value: int, what: str, *, allow_zero: bool = False) -> int:
+    lo = 0 if allow_zero else 1
+    if not lo <= value <= MAX_ID:
+        raise _fail("view", f"{what} {value} is not an id {lo}..{MAX_ID}")
+    return value
+
+
+def _decode_threat(kind: int, index: int) -> str:
+    if kind >= len(_THREAT_KINDS):
+        raise _fail("view", f"threat kind {kind} (0 = ewr, 1 = adr)")
+    return f"{_THREAT_KINDS[kind]}{index}"
+
+
+def _decode_view(buf: memoryview, state: int) -> FormationView:
+    cur = _Cursor(buf)
+    epoch, author = cur.take(_EPOCH_AUTHOR, "epoch/author")
+    _decode_id(author, "author", allow_zero=True)
+
+    members: list[int] = []
+    for _ in range(cur.count("members")):
+        (m,) = cur.take(_U8, "members")
+        _decode_id(m, "member")
+        if members and m <= members[-1]:
+            raise _fail("view", "members not strictly increasing")
+        members.append(m)
+
+    sensed: list[tuple[int, int]] = []
+    for _ in range(cur.count("sensed")):
+        code = cur.take(_PAIR, "sensed")
+        _decode_threat(*code)
+        if sensed and code <= sensed[-1]:
+            raise _fail("view", "sensed threats not strictly increasing")
+        sensed.append(code)
+
+    jammers: list[tuple[str, int]] = []
+    for _ in range(cur.count("jammers")):
+        kind, index, jammer = cur.take(_JAMMER, "jammers")
+        key = _decode_threat(kind, index)
+        if any(k == key for k, _ in jammers):
+            raise _fail("view", f"radar {key} has two jammers")
+        jammers.append((key, _decode_id(jammer, f"jammer of {key}")))
+
+    slots: list[tuple[int, int]] = []
+    for _ in range(cur.count("slots")):
+        vid, slot = cur.take(_PAIR, "slots")
+        _decode_id(vid, "slot owner")
+        if any(v == vid for v, _ in slots):
+            raise _fail("view", f"uav {vid} has two slots")
+        slots.append((vid, slot))
+
+    detours: list[tuple[float, int]] = []
+    for _ in range(cur.count("detours")):
+        t_entry_s, zone = cur.take(_DETOUR, "detours")
+        if not math.isfinite(t_entry_s):
+            raise _fail("nonfinite", f"detour t_entry_s is {t_entry_s}")
+        detours.append((t_entry_s, zone))
+
+    if cur.pos != len(buf):
+        raise _fail("view", f"{len(buf) - cur.pos} bytes after the last view field")
+    return FormationView(
+        state=state,
+        epoch=epoch,
+        author=author,
+        members=frozenset(members),
+        sensed=frozenset(_decode_threat(*c) for c in sensed),
+        jammers=tuple(jammers),
+        slots=tuple(slots),
+        detours=tuple(detours),
+    )
+
+
+def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
+    """Parse a version-1 payload; raises PlanPayloadError (and nothing else) if invalid."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise _fail("type", f"expected bytes (got {type(data).__name__})")
+    buf = memoryview(data).cast("B")
+    size = len(buf)
+    if size > MAX_PAYLOAD_BYTES:
+        raise _fail("oversize", f"{size} bytes > {MAX_PAYLOAD_BYTES}")
+    if size < 3:
+        raise _fail("short", f"{size} bytes")
+    if bytes(buf[:2]) != MAGIC:
+        raise _fail("magic", f"{bytes(buf[:2])!r} is not {MAGIC!r}")
+    if buf[2] != VERSION:
+        raise _fail("version", f"version {buf[2]} (this build reads {VERSION})")
+    if size < _MIN_SIZE:
+        raise _fail("short", f"{size} bytes < {_MIN_SIZE}")
+    _, _, sender, seq, t0_s, dt_s, state, n, view_len = _HEADER.unpack_from(buf, 0)
+    if not 1 <= sender <= MAX_ID:
+        raise _fail("sender", f"sender {sender} is not an id 1..{MAX_ID}")
+    if not S1 <= state <= S5:
+        raise _fail("state", f"fsm state {state} (must be {S1}..{S5})")
+    if n > MAX_HORIZON:
+        raise _fail("horizon", f"N = {n} > {MAX_HORIZON}")
+    expected = HEADER_SIZE + _STATE * (n + 1) + view_len
+    if size != expected:
+        raise _fail("length", f"{size} bytes, but N = {n} and L = {view_len} need {expected}")
+    if not (math.isfinite(t0_s) and math.isfinite(dt_s)):
+        raise _fail("nonfinite", f"t0_s = {t0_s}, dt_s = {dt_s}")
+    if dt_s <= 0:
+        raise _fail("dt", f"dt_s = {dt_s} (must be > 0)")
+    values = np.frombuffer(buf, dtype="<f8", count=4 * (n + 1), offset=HEADER_SIZE)
+    if not np.isfinite(values).all():
+        raise _fail("nonfinite", "NaN or infinite state value")
+    values = values.astype(np.float64)  # a writable native copy
+    view = _decode_view(buf[HEADER_SIZE + _STATE * (n + 1):], state)
+    return Plan(
+        sender=sender,
+        seq=seq,
+        t0_s=t0_s,
+        dt_s=dt_s,
+        state0=values[:4].copy(),
+        states=values[4:].reshape(n, 4),
+        view=view,
+    )

@@ -1,0 +1,282 @@
+"""The radio model at the receiver (INTERFACES.md "The zenoh mesh"): range, latency, loss,
+blackouts. Pure: simulated time is passed in, loss draws come from a seeded numpy Generator.
+
+Also the ``--latency-ms``, ``--loss`` and ``--blackout ID:START:END[:PEER]`` flags, which
+merge over a scenario's ``[network]`` table (:func:`add_network_arguments`,
+:func:`network_from_args`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from formation_core.errors import ConfigError
+from formation_core.scenario import Blackout, NetworkConfig
+
+__all__ = [
+    "DROP_REASONS",
+    "RadioModel",
+    "add_network_arguments",
+    "blackout_applies",
+    "merge_network",
+    "network_from_args",
+    "parse_blackout",
+]
+
+MAX_ID = 254
+DROP_REASONS = ("blackout", "range", "loss")
+
+
+def blackout_applies(blackout: Blackout, t_s: float, a: int, b: int) -> bool:
+    """Whether ``blackout`` cuts the link a <-> b at simulated time t_s.
+
+    Active on ``start_s <= t_s < end_s``. No id: every link. id only: every link to or from
+    that vehicle. id and peer: only the link id <-> peer (both directions).
+    """
+    if not blackout.start_s <= t_s < blackout.end_s:
+        return False
+    if blackout.id is None:
+        return True
+    if blackout.peer is None:
+        return blackout.id in (a, b)
+    return {a, b} == {blackout.id, blackout.peer}
+
+
+def _check_blackout(bo: Blackout) -> None:
+    if not (math.isfinite(bo.start_s) and math.isfinite(bo.end_s)) or bo.end_s <= bo.start_s:
+        raise ConfigError(f"blackout: end_s must be > start_s (got {bo.start_s:g}..{bo.end_s:g})")
+    if bo.peer is not None and bo.id is None:
+        raise ConfigError("blackout: peer needs id (a link is id <-> peer)")
+
+
+class RadioModel:
+    """Decides, at the receiver, whether and when a message from a sender is delivered.
+
+    ``admit`` checks, in this order: a blackout active at t_s on the link (reason
+    ``blackout``), the distance between the two vehicles' own positions against d_com_m
+    (``range``; distance exactly d_com_m passes; a non-finite position counts as out of
+    range), then loss (``loss``, probability ``loss``). Exactly one uniform number is drawn
+    from ``rng`` per call whatever the outcome, so a run is reproducible from the seed and the
+    sequence of calls. Delivery time is ``t_s + latency_s``.
+
+    ``counters`` holds ``admitted`` and one count per drop reason.
+    """
+
+    def __init__(
+        self,
+        d_com_m: float = math.inf,
+        latency_s: float = 0.0,
+        loss: float = 0.0,
+        blackouts: tuple[Blackout, ...] = (),
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        if not d_com_m > 0:
+            raise ConfigError(f"radio: d_com_m must be > 0 (got {d_com_m:g})")
+        if not (math.isfinite(latency_s) and latency_s >= 0):
+            raise ConfigError(f"radio: latency_s must be finite and >= 0 (got {latency_s:g})")
+        if not 0.0 <= loss <= 1.0:
+            raise ConfigError(f"radio: loss must be in [0, 1] (got {loss:g})")
+        for bo in blackouts:
+            _check_blackout(bo)
+        self.d_com_m = float(d_com_m)
+        self.latency_s = float(latency_s)
+        self.loss = float(loss)
+        self.blackouts = tuple(blackouts)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.counters: dict[str, int] = {"admitted": 0, **dict.fromkeys(DROP_REASONS, 0)}
+
+    @classmethod
+    def from_network(
+        cls, network: NetworkConfig, d_com_m: float, rng: np.random.Generator | None = None
+    ) -> RadioModel:
+        """The model of a scenario's ``[network]`` table (latency in ms) and d_com_m."""
+        return cls(
+            d_com_m=d_com_m,
+            latency_s=network.latency_ms / 1000.0,
+            loss=network.loss,
+            blackouts=network.blackouts,
+            rng=rng,
+        )
+
+    def link_blacked_out(self, t_s: float, a: int, b: int) -> bool:
+        return any(blackout_applies(bo, t_s, a, b) for bo in self.blackouts)
+
+    def _drop_reason(
+        self,
+        t_s: float,
+        sender_id: int,
+        receiver_id: int,
+        sender_pos_ne: Sequence[float],
+        receiver_pos_ne: Sequence[float],
+    ) -> str | None:
+        u = self.rng.random()  # drawn on every call: the stream never depends on the outcome
+        if self.link_blacked_out(t_s, sender_id, receiver_id):
+            return "blackout"
+        try:
+            distance = math.hypot(
+                float(sender_pos_ne[0]) - float(receiver_pos_ne[0]),
+                float(sender_pos_ne[1]) - float(receiver_pos_ne[1]),
+            )
+        except (TypeError, ValueError, IndexError):
+            distance = math.nan
+        if not math.isfinite(distance) or distance > self.d_com_m:
+            return "range"
+        if u < self.loss:
+            return "loss"
+        return None
+
+    def decide(
+        self,
+        t_s: float,
+        sender_id: int,
+        receiver_id: int,
+        sender_pos_ne: Sequence[float],
+        receiver_pos_ne: Sequence[float],
+    ) -> tuple[float | None, str]:
+        """(delivery time or None, outcome) where outcome is "admitted" or a drop reason."""
+        reason = self._drop_reason(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne)
+        if reason is not None:
+            self.counters[reason] += 1
+            return None, reason
+        self.counters["admitted"] += 1
+        return t_s + self.latency_s, "admitted"
+
+    def admit(
+        self,
+        t_s: float,
+        sender_id: int,
+        receiver_id: int,
+        sender_pos_ne: Sequence[float],
+        receiver_pos_ne: Sequence[float],
+    ) -> float | None:
+        """Delivery time (t_s + latency_s) of a message arriving at t_s, or None if dropped."""
+        return self.decide(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne)[0]
+
+
+# --------------------------------------------------------------------------- flags
+
+
+def _vehicle_id(text: str, what: str, flag: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_ID} "
+                         f"(got {text!r})") from None
+    if not 1 <= value <= MAX_ID:
+        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_ID} (got {value})")
+    return value
+
+
+def _time(text: str, what: str, flag: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{flag}: {what} must be a time in s (got {text!r})") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{flag}: {what} must be a finite time >= 0 s (got {text!r})")
+    return value
+
+
+def parse_blackout(text: str) -> Blackout:
+    """``ID:START:END[:PEER]`` -> Blackout; ID ``*`` (or ``all``) means every vehicle.
+
+    Examples: ``3:10:20`` (vehicle 3 hears and is heard by nobody for 10 <= t < 20 s),
+    ``3:10:20:4`` (only the link 3 <-> 4), ``*:10:20`` (every link). Raises ValueError with
+    a one-line message naming the flag and the bad part.
+    """
+    flag = f"--blackout {text!r}"
+    parts = text.strip().split(":")
+    if len(parts) not in (3, 4):
+        raise ValueError(f"{flag}: expected ID:START:END[:PEER] (got {len(parts)} fields)")
+    vid = None if parts[0].strip() in ("*", "all") else _vehicle_id(parts[0], "ID", flag)
+    start_s = _time(parts[1], "START", flag)
+    end_s = _time(parts[2], "END", flag)
+    if end_s <= start_s:
+        raise ValueError(f"{flag}: END must be > START ({end_s:g} <= {start_s:g})")
+    peer = None
+    if len(parts) == 4:
+        if vid is None:
+            raise ValueError(f"{flag}: PEER needs a vehicle ID (a link is ID <-> PEER)")
+        peer = _vehicle_id(parts[3], "PEER", flag)
+        if peer == vid:
+            raise ValueError(f"{flag}: PEER must differ from ID")
+    return Blackout(start_s=start_s, end_s=end_s, id=vid, peer=peer)
+
+
+def merge_network(
+    network: NetworkConfig,
+    *,
+    latency_ms: float | None = None,
+    loss: float | None = None,
+    blackouts: Iterable[Blackout] = (),
+    known_ids: Iterable[int] | None = None,
+) -> NetworkConfig:
+    """The scenario's [network] with the flags merged over it.
+
+    A given latency_ms or loss replaces the scenario's; blackouts from flags are added to the
+    scenario's. With ``known_ids``, a blackout naming another vehicle is a ValueError.
+    """
+    if latency_ms is not None and not (math.isfinite(latency_ms) and 0 <= latency_ms <= 60000):
+        raise ValueError(f"--latency-ms: must be in [0, 60000] (got {latency_ms:g})")
+    if loss is not None and not 0.0 <= loss <= 1.0:
+        raise ValueError(f"--loss: must be in [0, 1] (got {loss:g})")
+    extra = tuple(blackouts)
+    if known_ids is not None:
+        ids = set(known_ids)
+        for bo in extra:
+            for what, vid in (("ID", bo.id), ("PEER", bo.peer)):
+                if vid is not None and vid not in ids:
+                    raise ValueError(f"--blackout: {what} {vid} is not a vehicle of the scenario")
+    return replace(
+        network,
+        latency_ms=network.latency_ms if latency_ms is None else float(latency_ms),
+        loss=network.loss if loss is None else float(loss),
+        blackouts=network.blackouts + extra,
+    )
+
+
+def _blackout_arg(text: str) -> Blackout:
+    try:
+        return parse_blackout(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _float_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite (got {text!r})")
+    return value
+
+
+def add_network_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--latency-ms``, ``--loss`` and ``--blackout`` (repeatable) to a CLI parser."""
+    group = parser.add_argument_group("radio model (merged over the scenario's [network])")
+    group.add_argument("--latency-ms", type=_float_arg, default=None, metavar="MS",
+                       help="one-way plan latency in simulated ms (replaces the scenario's)")
+    group.add_argument("--loss", type=_float_arg, default=None, metavar="P",
+                       help="plan loss probability in [0, 1] (replaces the scenario's)")
+    group.add_argument("--blackout", type=_blackout_arg, action="append", default=[],
+                       metavar="ID:START:END[:PEER]",
+                       help="add a blackout (ID '*' = all vehicles); repeatable")
+
+
+def network_from_args(
+    network: NetworkConfig, args: argparse.Namespace, known_ids: Iterable[int] | None = None
+) -> NetworkConfig:
+    """Merge the parsed flags of :func:`add_network_arguments` over ``network``."""
+    return merge_network(
+        network,
+        latency_ms=args.latency_ms,
+        loss=args.loss,
+        blackouts=args.blackout,
+        known_ids=known_ids,
+    )
