@@ -393,9 +393,12 @@ class FormationAgent:
         n = cfg.horizon
         view = self.view
         times = t_s + sc.dt_s * np.arange(1, n + 1)
-        timeout = sc.fsm.plan_timeout_s
+        # collision avoidance also covers UAVs that left (a dead agent's vehicle holds speed
+        # and heading in failsafe): their last state is extrapolated for track_memory_s
+        memory = max(sc.fsm.track_memory_s, sc.fsm.plan_timeout_s)
         others = sorted(i for i, k in self.known.items()
-                        if i != self.id and t_s - k[0] <= timeout + 1e-9)
+                        if i != self.id and t_s - k[0] <= memory + 1e-9)
+        heard_ids = {i for i in others if t_s - self.known[i][0] <= sc.fsm.plan_timeout_s + 1e-9}
         trajs = []
         for i in others:
             if i in plans and plans[i].t0_s >= self.known[i][0] - 1e-9:
@@ -407,7 +410,7 @@ class FormationAgent:
                                        np.full(n, v), np.full(n, chi)], axis=1))
         nb = np.array(trajs).reshape(len(others), n, 4)
         comp = np.full((len(others), n), -1, dtype=np.int64)
-        mem = [k for k, i in enumerate(others) if i in view.members]
+        mem = [k for k, i in enumerate(others) if i in view.members and i in heard_ids]
         if mem:
             for s in range(n):
                 p = nb[mem, s, :2]

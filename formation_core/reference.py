@@ -168,14 +168,13 @@ def _detour(
     side = min(sides)[2]
 
     i_proj = int(np.argmin(np.hypot(mpts[:, 0] - north, mpts[:, 1] - east)))
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(mpts, axis=0).T))])
     # rejoin target: the mission point a carrot's length beyond the last one inside the zone
     inside = np.flatnonzero(np.hypot(mpts[:, 0] - cn, mpts[:, 1] - ce) < radius)
     inside = inside[inside >= i_proj]
     j_rejoin = -1
     if inside.size:
-        seg_all = np.hypot(*np.diff(mpts[inside[-1]:], axis=0).T)
-        j_rejoin = min(inside[-1] + int(np.searchsorted(np.cumsum(seg_all), carrot_m)) + 1,
-                       len(mpts) - 1)
+        j_rejoin = min(int(np.searchsorted(arc, arc[inside[-1]] + carrot_m)) + 1, len(mpts) - 1)
     for k in range(k_entry, len(states) - 1):
         t = base.t0_s + k * dt
         omega_max = formation_turn_rate_limit_rps(scenario, v)
@@ -186,9 +185,7 @@ def _detour(
             hi_i = min(len(mpts), i_proj + 50)
             i_proj = lo_i + int(np.argmin(np.hypot(mpts[lo_i:hi_i, 0] - north,
                                                    mpts[lo_i:hi_i, 1] - east)))
-            seg = np.hypot(*np.diff(mpts[i_proj:], axis=0).T)
-            ahead = np.searchsorted(np.cumsum(seg), carrot_m)
-            j = min(i_proj + int(ahead) + 1, len(mpts) - 1)
+            j = min(int(np.searchsorted(arc, arc[i_proj] + carrot_m)) + 1, len(mpts) - 1)
             if i_proj < j_rejoin:
                 j = max(j, j_rejoin)
             tn, te = mpts[j]

@@ -165,7 +165,8 @@ class FsmConfig:
     heading_tolerance_deg: float = 10.0  # ... and heading error under this
     speed_tolerance_mps: float = 15.0
     nfz_lookahead_m: float = 10000.0  # I3/I4 look-ahead along the current reference path
-    plan_timeout_s: float = 3.0  # a neighbour silent this long counts as a leave (I6)
+    plan_timeout_s: float = 5.0  # a UAV not heard of (directly or relayed) this long has left (I6)
+    track_memory_s: float = 60.0  # ... but its last state, extrapolated, is avoided this long
 
 
 @dataclass(frozen=True)

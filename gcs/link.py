@@ -176,6 +176,23 @@ class _Peer:
     sysids: set[int] = field(default_factory=set)
 
 
+RCVBUF_BYTES = 8 << 20  # a formation at 10x sends ~3,000 datagrams/s: ride out stalls
+
+
+def _grow_receive_buffer(sock: socket.socket) -> None:
+    """Ask for a large receive buffer (beyond rmem_max when allowed: SO_RCVBUFFORCE needs
+    CAP_NET_ADMIN), so a busy moment of this process does not drop telemetry."""
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    for opt in (force, socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RCVBUF_BYTES)
+            return
+        except OSError:
+            continue
+
+
 class UdpLink:
     """One UDP socket speaking MAVLink (see the module docstring for the two modes)."""
 
@@ -189,6 +206,7 @@ class UdpLink:
         self._peers: dict[Address, _Peer] = {}
         self._remote: Address | None = None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        _grow_receive_buffer(self.sock)
         try:
             if endpoint.mode == "udpin":
                 self.sock.bind((endpoint.host, endpoint.port))

@@ -41,6 +41,14 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+def _die_with_parent_niced() -> None:
+    """For the recording ground station: it must never take CPU from the control loops
+    (its socket buffer absorbs the delay), so it runs at a lower priority."""
+    _die_with_parent()
+    with contextlib.suppress(OSError):
+        os.nice(10)
+
+
 @dataclass
 class Child:
     name: str
@@ -49,13 +57,15 @@ class Child:
     proc: subprocess.Popen | None = None
     expected_exit: bool = False
     started_wall: float = 0.0
+    background: bool = False  # lower CPU priority (the recording ground station)
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("w", encoding="utf-8")
         self.proc = subprocess.Popen(
             self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=env, preexec_fn=_die_with_parent, cwd=str(REPO),
+            env=env, preexec_fn=_die_with_parent_niced if self.background else _die_with_parent,
+            cwd=str(REPO),
         )
         log.close()
         self.started_wall = time.monotonic()
@@ -108,6 +118,8 @@ def cli_argv(*args: str) -> list[str]:
 
 def _port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
     with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:  # a listener may rebind over TIME_WAIT, as zenoh does
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -172,7 +184,7 @@ class Launcher:
                 str(c.out / "run.tlog"), "--scenario", scen, "--no-view",
                 "--relay", f"udpin:127.0.0.1:{c.relay_port}",
                 "--snapshot", str(c.out / "gcs_snapshot.json")),
-                self.logs / "gcs.log")
+                self.logs / "gcs.log", background=True)
         return agents, vehicles, gcs
 
     def run(self) -> int:

@@ -45,6 +45,10 @@ COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 MAV_CMD_FORMATION = 31010  # MAV_CMD_USER_1: formation commands (docs/WIRE.md)
 GUIDED = 2  # vehicle custom_mode (docs/WIRE.md)
 MASK_VELOCITY_YAW = 2503
+# telemetry the agent does not read, switched off on its own (API) link to save CPU:
+# GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD, SYS_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE,
+# POSITION_TARGET_LOCAL_NED, HOME_POSITION (LOCAL_POSITION_NED and HEARTBEAT stay)
+UNUSED_STREAMS = (33, 30, 74, 1, 24, 245, 85, 242)
 COMMAND_BY_EVENT = {1: "form", 9: "dissolve", 7: "task_start", 8: "task_end", 6: "leave",
                     5: "join"}
 
@@ -122,6 +126,7 @@ class _Stats:
     steps: int = 0
     deadline_misses: int = 0
     solve_ms: list[float] = field(default_factory=list)
+    late_s: list[float] = field(default_factory=list)
     commands: int = 0
 
 
@@ -186,6 +191,10 @@ class OnboardAgent:
                            "deadline_misses": self.stats.deadline_misses,
                            "solve_ms_p50": float(np.median(self.stats.solve_ms))
                            if self.stats.solve_ms else None,
+                           "late_s_p50": float(np.median(self.stats.late_s))
+                           if self.stats.late_s else None,
+                           "late_s_max": float(np.max(self.stats.late_s))
+                           if self.stats.late_s else None,
                            "mesh": mesh.counters, "link": link.counters,
                            "radio": radio.counters}
                 print(json.dumps(summary), flush=True)
@@ -216,6 +225,10 @@ class OnboardAgent:
                   and m.result == mavlink2.MAV_RESULT_ACCEPTED):
                 self.handshake_done = True
                 log.info("agent %d: vehicle in GUIDED", self.cfg.uav_id)
+                for msgid in UNUSED_STREAMS:
+                    link.send(mavlink2.MAVLink_command_long_message(
+                        self.cfg.uav_id, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, -1,
+                        0, 0, 0, 0, 0))
         if kind == "COMMAND_LONG" and m.command == MAV_CMD_FORMATION and m.target_system in (
             0, self.cfg.uav_id) and m.target_component in (0, COMPID):
             self._formation_command(link, m)
@@ -277,9 +290,11 @@ class OnboardAgent:
         self.command = (float(out.command[0]), float(out.command[1]))
         self._send_setpoint(link, t_now)
         mesh.publish(out.plan)
+        # deadline = one control period: step k's setpoint must leave before step k+1 is due
         late_s = (self.tel.t_s or t_now) - t_step
-        if late_s > 0.5 * sc.dt_s:
+        if late_s > sc.dt_s:
             self.stats.deadline_misses += 1
+        self.stats.late_s.append(late_s)
         self.stats.steps += 1
         if out.solved:
             self.stats.solve_ms.append(solve_ms)

@@ -41,7 +41,7 @@ MAX_SEQ = 2**32 - 1
 _HEADER = struct.Struct("<2sBBIddBBH")
 HEADER_SIZE = _HEADER.size  # 28
 _STATE = 4 * 8  # north_m, east_m, speed_mps, heading_rad as float64
-_MIN_VIEW = 4 + 1 + 5  # epoch, author, five empty counts
+_MIN_VIEW = 4 + 1 + 7  # epoch, author, seven empty counts
 _MIN_SIZE = HEADER_SIZE + _STATE + _MIN_VIEW
 
 _THREAT_KINDS = ("ewr", "adr")  # kind byte 0, 1
@@ -53,6 +53,7 @@ _EPOCH_AUTHOR = struct.Struct("<IB")
 _PAIR = struct.Struct("<BB")
 _JAMMER = struct.Struct("<BBB")
 _DETOUR = struct.Struct("<dB")
+_KNOWN = struct.Struct("<Bddddd")  # id, t_s, north_m, east_m, speed_mps, heading_rad
 
 # Reasons carried by PlanPayloadError.reason
 REASONS = (
@@ -160,6 +161,20 @@ def _encode_view(view: FormationView) -> bytes:
     for t_entry_s, zone in view.detours:
         t = _float(t_entry_s, "detour t_entry_s")
         out.append(_DETOUR.pack(t, _check_u8(zone, "detour zone index")))
+
+    ready = sorted(_check_id(m, "ready member") for m in view.ready)
+    out.append(_count(len(ready), "ready members"))
+    out.extend(_U8.pack(m) for m in ready)
+
+    known = sorted(view.known)
+    out.append(_count(len(known), "known states"))
+    last_id = 0
+    for uid, *values in known:
+        uid = _check_id(uid, "known uav")
+        if uid == last_id:
+            raise _fail("view", f"uav {uid} has two known states")
+        last_id = uid
+        out.append(_KNOWN.pack(uid, *(_float(v, f"known state of uav {uid}") for v in values)))
     return b"".join(out)
 
 
@@ -304,6 +319,24 @@ def _decode_view(buf: memoryview, state: int) -> FormationView:
             raise _fail("nonfinite", f"detour t_entry_s is {t_entry_s}")
         detours.append((t_entry_s, zone))
 
+    ready: list[int] = []
+    for _ in range(cur.count("ready")):
+        (m,) = cur.take(_U8, "ready")
+        _decode_id(m, "ready member")
+        if ready and m <= ready[-1]:
+            raise _fail("view", "ready members not strictly increasing")
+        ready.append(m)
+
+    known: list[tuple[int, float, float, float, float, float]] = []
+    for _ in range(cur.count("known")):
+        uid, *values = cur.take(_KNOWN, "known")
+        _decode_id(uid, "known uav")
+        if known and uid <= known[-1][0]:
+            raise _fail("view", "known states not strictly increasing by id")
+        if not all(math.isfinite(v) for v in values):
+            raise _fail("nonfinite", f"known state of uav {uid} is not finite")
+        known.append((uid, *values))
+
     if cur.pos != len(buf):
         raise _fail("view", f"{len(buf) - cur.pos} bytes after the last view field")
     return FormationView(
@@ -315,6 +348,8 @@ def _decode_view(buf: memoryview, state: int) -> FormationView:
         jammers=tuple(jammers),
         slots=tuple(slots),
         detours=tuple(detours),
+        ready=frozenset(ready),
+        known=tuple(known),
     )
 
 

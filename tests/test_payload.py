@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
@@ -95,7 +96,8 @@ def test_layout_matches_wire_md() -> None:
     assert view[14:21] == bytes([2, 0, 0, 3, 1, 1, 1])
     assert view[21:28] == bytes([3, 1, 0, 2, 2, 3, 1])
     assert view[28] == 2 and struct.unpack_from("<dB", view, 29) == (12.5, 0)
-    assert len(view) == 29 + 2 * 9
+    assert view[47] == 0 and view[48] == 0  # no ready members, no known states
+    assert len(view) == 29 + 2 * 9 + 2
 
 
 def test_round_trip_example_and_decoded_arrays_are_writable() -> None:
@@ -129,7 +131,7 @@ def test_special_floats_survive_bit_for_bit() -> None:
 def test_zero_horizon_and_empty_view() -> None:
     plan = Plan(254, 2**32 - 1, 0.0, 1.0, np.zeros(4), np.zeros((0, 4)), FormationView())
     data = encode_plan(plan)
-    assert len(data) == 28 + 32 + 10
+    assert len(data) == 28 + 32 + 12
     assert_same(decode_plan(data), plan)
 
 
@@ -301,3 +303,19 @@ def test_fuzz_bit_flips_never_raise_anything_else() -> None:
     # flips land both in float fields (still decodes) and in checked fields
     assert None in outcomes
     assert {"magic", "version", "length", "view"} <= outcomes
+
+
+def test_gossip_fields_round_trip() -> None:
+    """The view's `ready` set and `known` table (relayed states) survive the wire exactly."""
+    view = FormationView(
+        state=S3, epoch=9, author=4, members=frozenset({1, 2, 4}), ready=frozenset({1, 4}),
+        known=((1, 10.0, 8200.5, 3800.25, 152.0, 1.5707963267948966),
+               (4, 9.0, -7.0, 1.0e5, 100.0, -3.0)),
+    )
+    plan = Plan(4, 3, 10.0, 1.0, np.array([1.0, 2.0, 150.0, 0.5]), np.zeros((2, 4)), view)
+    out = decode_plan(encode_plan(plan))
+    assert out.view.ready == view.ready
+    assert out.view.known == view.known
+    with pytest.raises(PlanPayloadError):
+        bad = FormationView(known=((2, 1.0, math.nan, 0.0, 0.0, 0.0),))
+        encode_plan(Plan(4, 3, 10.0, 1.0, np.zeros(4), np.zeros((0, 4)), bad))
