@@ -48,6 +48,9 @@ from formation_core.threats import (
 )
 from formation_core.vehicle import VehicleParams, discrete_step, predict, wrap
 
+# Constraint priority: communication is weighted below safety (collision, zones, radars), so
+# that a plan which cannot satisfy everything gives up connectivity first.
+COMM_WEIGHT = 0.1
 JAM_NONE, JAM_SELF = -1, -2  # jammer column: -1 none assigned, -2 this agent, k >= 0 neighbour k
 
 Params = tuple  # the packed problem handed to the cost functions (tuple of arrays)
@@ -206,7 +209,7 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
                 d = _dist(n - nb[k, s, 0], e - nb[k, s, 1])
                 g += collision_violation(d, d_safe, margin)
                 if mode == COMM_ALL_PAIRS:
-                    g += comm_violation(d, d_com, margin)
+                    g += COMM_WEIGHT * comm_violation(d, d_com, margin)
                 elif mode == COMM_CONNECTED:
                     ck = comp[k, s]
                     if ck >= 0 and d < mind[ck]:
@@ -214,7 +217,7 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
             if mode == COMM_CONNECTED:
                 for ck in range(K):
                     if mind[ck] < np.inf:
-                        g += comm_violation(mind[ck], d_com, margin)
+                        g += COMM_WEIGHT * comm_violation(mind[ck], d_com, margin)
             for r in range(ewr.shape[0]):
                 j = int(ewr[r, 4])
                 dr = _dist(n - ewr[r, 0], e - ewr[r, 1])
@@ -283,15 +286,16 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
                      pe[:, :, None] - nb[None, :, :, 1].transpose(0, 2, 1))  # (M, N, K)
         g += collision_violation(d, d_safe, margin).sum(axis=2)
         if mode == COMM_ALL_PAIRS:
-            g += comm_violation(d, d_com, margin).sum(axis=2)
+            g += COMM_WEIGHT * comm_violation(d, d_com, margin).sum(axis=2)
         elif mode == COMM_CONNECTED:
             compT = comp.T  # (N, K)
             for ck in range(K):
                 mask = compT == ck  # (N, K)
                 present = mask.any(axis=1)  # (N,)
                 mind = np.where(mask[None], d, np.inf).min(axis=2)  # (M, N)
-                g += np.where(present[None], comm_violation(np.where(present[None], mind, 0.0),
-                                                            d_com, margin), 0.0)
+                g += COMM_WEIGHT * np.where(
+                    present[None], comm_violation(np.where(present[None], mind, 0.0), d_com,
+                                                  margin), 0.0)
     for r in range(len(ewr)):
         j = int(ewr[r, 4])
         dr = np.hypot(pn - ewr[r, 0], pe - ewr[r, 1])
