@@ -1,0 +1,154 @@
+"""`formation-sitl sim` and `bench`: the paper's bars, reproducibility, other scenarios."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation_core.scenario import load_scenario
+from gcs.runfile import load_record
+from launcher.sim import run_sim
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIOS = REPO / "scenarios"
+REPORT_KEYS = {
+    "scenario", "vehicles", "duration_s", "optimizer", "min_separation_m",
+    "separation_violations", "max_pair_distance_m", "comm_violations", "disconnected_steps",
+    "nfz_incursions", "radar_detections", "tracking_error_m", "solve_ms", "fsm_timeline",
+    "solve_cost",
+}
+FIGURES = ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png", "distances.png",
+           "convergence.png")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "formation_sitl_cli", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=300, check=False)
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("paper")
+    proc = _cli("sim", str(SCENARIOS / "paper.toml"), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_paper_safety_and_fsm_timeline(paper_run: Path) -> None:
+    report = json.loads((paper_run / "report.json").read_text())
+    assert set(report) >= REPORT_KEYS
+    for key in ("separation_violations", "nfz_incursions", "radar_detections",
+                "disconnected_steps", "comm_violations"):
+        assert report[key] == 0, (key, report[key])
+    assert report["min_separation_m"] >= 500.0
+    steps = [(t["from"], t["to"], t["event"]) for t in report["fsm_timeline"]]
+    for needed in (("S1", "S2", "I1"), ("S2", "S3", "I2"), ("S5", "S2", "I4")):
+        assert needed in steps, (needed, steps)
+    assert any(to == "S5" and ev == "I3" for _, to, ev in steps), steps
+    assert any(to == "S4" and ev == "I7" for _, to, ev in steps), steps
+    # S5 is a short manoeuvre phase (MODEL.md §7), not a state that lasts while a zone is near
+    t_in = next(t["t_s"] for t in report["fsm_timeline"] if t["to"] == "S5")
+    t_out = next(t["t_s"] for t in report["fsm_timeline"] if t["from"] == "S5" and t["to"] != "S5")
+    assert 0 < t_out - t_in <= 30.0
+    assert report["agreement"]["max_disagreement_steps"] <= 2
+
+
+def test_paper_outputs(paper_run: Path) -> None:
+    for name in FIGURES:
+        assert (paper_run / name).stat().st_size > 10_000, name
+    record = load_record(paper_run / "trajectories.npz")
+    assert record.states.shape == (201, 5, 4)
+    assert np.isfinite(record.states).all()
+    assert set(record.traces) == {"rqpso", "pso"}
+
+
+def test_no_progress_bar_when_not_a_tty(paper_run: Path, tmp_path: Path) -> None:
+    short = tmp_path / "short.toml"
+    text = (SCENARIOS / "turns.toml").read_text().replace("duration_s = 200.0", "duration_s = 20.0")
+    short.write_text(text)
+    proc = _cli("sim", str(short), "--out", str(tmp_path / "o"), "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 1 and "report.json" in lines[0]
+    assert "\r" not in proc.stdout and "━" not in proc.stdout
+
+
+def test_same_seed_same_report_and_trajectories_bit_for_bit(tmp_path: Path) -> None:
+    short = tmp_path / "short.toml"
+    short.write_text((SCENARIOS / "paper.toml").read_text()
+                     .replace("duration_s = 200.0", "duration_s = 60.0"))
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        proc = _cli("sim", str(short), "--out", str(out), "--no-figures", "--seed", "5")
+        assert proc.returncode == 0, proc.stderr
+        outs.append(out)
+    first, second = ((o / "trajectories.npz").read_bytes() for o in outs)
+    assert first == second
+    ra, rb = (json.loads((o / "report.json").read_text()) for o in outs)
+    for r in (ra, rb):  # timings are the only thing allowed to differ
+        for key in ("solve_ms", "wall_s"):
+            r.pop(key)
+    ra_rec, rb_rec = (load_record(o / "trajectories.npz") for o in outs)
+    assert np.array_equal(ra_rec.states, rb_rec.states)
+    assert np.array_equal(ra_rec.commands, rb_rec.commands, equal_nan=True)
+    assert ra_rec.solve_cost == rb_rec.solve_cost
+    assert ra == rb
+
+
+def test_another_seed_gives_another_run() -> None:
+    scenario = load_scenario(SCENARIOS / "turns.toml")
+    short = dataclasses.replace(scenario, duration_s=20.0)
+    r1 = run_sim(short, seed=1).record
+    r2 = run_sim(short, seed=2).record
+    assert not np.array_equal(r1.states, r2.states)
+
+
+@pytest.mark.parametrize("name", ["turns.toml", "swarm.toml"])
+def test_safety_holds_on_other_scenarios(name: str) -> None:
+    scenario = load_scenario(SCENARIOS / name)
+    report = run_sim(scenario).report
+    for key in ("separation_violations", "nfz_incursions", "radar_detections"):
+        assert report[key] == 0, (name, key, report[key])
+    states = [t["to"] for t in report["fsm_timeline"]]
+    assert "S3" in states
+
+
+def test_turn_through_north_tracks_the_short_way() -> None:
+    """turns.toml's reference turns 330 -> 50 deg through north: the UAVs' headings must
+    change by +80 deg, never spin the long way (-280 deg)."""
+    scenario = dataclasses.replace(load_scenario(SCENARIOS / "turns.toml"), duration_s=100.0)
+    rec = run_sim(scenario).record
+    hdg = np.unwrap(rec.states[:, :, 3], axis=0)
+    total = np.degrees(hdg[-1] - hdg[0])
+    assert np.all((total > 60) & (total < 100)), total
+    rate = np.degrees(np.abs(np.diff(hdg, axis=0)))
+    assert rate.max() <= scenario.limits.dheading_max_dps * scenario.dt_s + 1e-6
+
+
+def test_bench_writes_the_documented_shape(tmp_path: Path) -> None:
+    proc = _cli("bench", str(SCENARIOS / "paper.toml"), "--out", str(tmp_path), "--instances",
+                "4", "--seeds", "2", "--baseline-instances", "2")
+    assert proc.returncode == 0, proc.stderr
+    bench = json.loads((tmp_path / "bench.json").read_text())
+    for opt in ("rqpso", "qpso", "pso"):
+        b = bench[opt]
+        assert set(b["solve_ms"]) == {"p50", "p95"}
+        assert set(b["final_cost"]) == {"median", "mean"}
+        assert 0.0 <= b["violation_rate"] <= 1.0
+        assert len(b["trace_median"]) == bench["iterations"] == 400
+    assert set(bench["numpy_baseline"]["solve_ms"]) == {"p50", "p95"}
+    assert bench["instances"] == 4 and bench["seeds"] == 2
+    assert (tmp_path / "bench.png").stat().st_size > 10_000
+    assert "speed-up" in proc.stdout
+
+
+def test_bad_optimizer_flag_exits_2() -> None:
+    proc = _cli("sim", str(SCENARIOS / "paper.toml"), "--optimizer", "ga")
+    assert proc.returncode == 2
