@@ -79,6 +79,8 @@ services:
       - "udpout:172.28.2.1:14540"
       - "--speedup"
       - "1"
+      - "--epoch"
+      - "next:20"
     networks:
       formation:
         ipv4_address: "172.28.1.1"
@@ -121,6 +123,8 @@ services:
       - "udpout:172.28.2.2:14541"
       - "--speedup"
       - "1"
+      - "--epoch"
+      - "next:20"
     networks:
       formation:
         ipv4_address: "172.28.1.2"
@@ -163,6 +167,8 @@ services:
       - "udpout:172.28.2.3:14542"
       - "--speedup"
       - "1"
+      - "--epoch"
+      - "next:20"
     networks:
       formation:
         ipv4_address: "172.28.1.3"
@@ -205,6 +211,8 @@ services:
       - "udpout:172.28.2.4:14543"
       - "--speedup"
       - "1"
+      - "--epoch"
+      - "next:20"
     networks:
       formation:
         ipv4_address: "172.28.1.4"
@@ -247,6 +255,8 @@ services:
       - "udpout:172.28.2.5:14544"
       - "--speedup"
       - "1"
+      - "--epoch"
+      - "next:20"
     networks:
       formation:
         ipv4_address: "172.28.1.5"

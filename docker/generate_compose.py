@@ -114,7 +114,8 @@ def build_compose(scenario: Scenario, scenario_rel: str, *, speedup: float = 1.0
         services[f"vehicle{i}"] = _project_service(
             ["vehicle", "--id", str(i), "--scenario", scen,
              "--gcs-url", f"udpout:{ip['gcs']}:{GCS_PORT}",
-             "--api-url", f"udpout:{ip[f'agent{i}']}:{api_port}", "--speedup", sp],
+             "--api-url", f"udpout:{ip[f'agent{i}']}:{api_port}", "--speedup", sp,
+             "--epoch", "next:20"],
             ip[f"vehicle{i}"],
             depends_on=["gcs", f"agent{i}"],
         )

@@ -285,7 +285,9 @@ class OnboardAgent:
         inbox = mesh.poll(t_step, (float(state[0]), float(state[1])))
         plans = {k: rp.plan for k, rp in inbox.plans.items()}
         w0 = self.wall()
-        out = self.core.step(t_step, state, plans, commands=commands)
+        # liveliness gives fast leaves (a dead agent's token goes with its session); the
+        # gossip table keeps members that are alive but beyond radio range
+        out = self.core.step(t_step, state, plans, alive=inbox.alive, commands=commands)
         solve_ms = (self.wall() - w0) * 1000.0
         self.command = (float(out.command[0]), float(out.command[1]))
         self._send_setpoint(link, t_now)

@@ -244,6 +244,7 @@ class MeshInbox:
     events: tuple[MeshEvent, ...]  # joins/leaves since the previous poll, in order
     members: frozenset[int]  # senders present now (never this mesh's own id)
     updated: frozenset[int] = frozenset()  # senders with a plan delivered in this poll
+    alive: frozenset[int] = frozenset()  # senders whose liveliness token is alive now
 
 
 @dataclass
@@ -593,5 +594,6 @@ class Mesh:
             events=tuple(events),
             members=frozenset(uav for uav, p in self._peers.items() if p.present),
             updated=frozenset(updated & set(plans)),
+            alive=frozenset(uav for uav, p in self._peers.items() if p.alive),
         )
 

@@ -57,7 +57,10 @@ def test_generator_scales_with_the_scenario(tmp_path) -> None:
     data = yaml.safe_load(gen.render(gen.build_compose(scenario, "scenarios/paper.toml",
                                                        speedup=4.0), "x"))
     assert data == gen.build_compose(scenario, "scenarios/paper.toml", speedup=4.0)
-    assert data["services"]["vehicle3"]["command"][-2:] == ["--speedup", "4"]
+    cmd = data["services"]["vehicle3"]["command"]
+    assert cmd[cmd.index("--speedup") + 1] == "4"
+    # separately started containers share simulated time through an aligned epoch
+    assert cmd[cmd.index("--epoch") + 1].startswith("next:")
     with pytest.raises(ValueError, match="subnet"):
         gen.addresses("10.1.2.0/24", (1, 2))
 
@@ -181,7 +184,7 @@ def test_each_service_command_is_a_valid_command_of_this_project(compose, role, 
         assert Path(ns.scenario).exists()
         if role == "vehicle":
             link = importlib.import_module("vehicle_sim.link")
-            for url in (ns.gcs_url, ns.api_url):  # parsed only: nothing is opened
+            for url in (*ns.gcs_url, ns.api_url):  # parsed only: nothing is opened
                 link.parse_url(url)
 
 

@@ -47,6 +47,23 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(message)
 
 
+def _epoch(text: str) -> float:
+    """`--epoch`: a time.time() value, or `next:N` (the next multiple of N s, >= 2 s away)."""
+    if text.startswith("next:"):
+        try:
+            n = float(text[5:])
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"bad --epoch {text!r}: next:N wants seconds") from None
+        if not (math.isfinite(n) and n > 0):
+            raise argparse.ArgumentTypeError(f"bad --epoch {text!r}: N must be > 0")
+        return math.ceil((time.time() + 2.0) / n) * n
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad --epoch {text!r}: want UNIX_S or next:N") from None
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="formation-sitl vehicle", description=__doc__.split("\n\n")[0])
     p.add_argument("--id", type=int, required=True, help="system id of the (first) vehicle")
@@ -62,9 +79,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing key file (32 bytes, 64 hex digits or a passphrase)")
     p.add_argument("--count", type=int, default=1, help="host vehicles id..id+K-1")
     p.add_argument("--duration", type=float, default=None, help="stop after S simulated s")
-    p.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
+    p.add_argument("--epoch", type=_epoch, default=None, metavar="UNIX_S|next:N",
                    help="wall-clock time (time.time()) of simulated t = 0; give every vehicle "
-                        "of a run the same epoch so their clocks agree (default: now)")
+                        "of a run the same epoch so their clocks agree (default: now). "
+                        "next:N = the next multiple of N wall seconds at least 2 s away, for "
+                        "vehicles started separately within N s of each other (containers)")
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
