@@ -10,6 +10,7 @@ clock: a seed fixes the run bit for bit (timings aside).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import shutil
@@ -210,7 +211,8 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
     if traces:
         result.record.traces.update(traces)
     (out / "report.json").write_text(json.dumps(result.report, indent=2) + "\n")
-    save_record(result.record, out / "trajectories.npz")
+    # timings live in report.json only, so the trajectory file is bit for bit reproducible
+    save_record(dataclasses.replace(result.record, solve_ms=[]), out / "trajectories.npz")
     if scenario_path.resolve() != (out / "scenario.toml").resolve():
         shutil.copyfile(scenario_path, out / "scenario.toml")
     if figures:

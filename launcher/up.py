@@ -34,6 +34,7 @@ from formation_core.scenario import Scenario, load_scenario
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
 _PR_SET_PDEATHSIG = 1
+AGENT_EXIT_GRACE_S = 3.0  # wall: agents stop themselves at the scenario's end
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -127,6 +128,12 @@ def _port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
     return True
 
 
+def _wait_exit(children: Sequence[Child], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while any(ch.returncode is None for ch in children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
 def _wait_for_line(path: Path, needle: str, deadline: float, proc: Child) -> bool:
     while time.monotonic() < deadline:
         if proc.returncode is not None:
@@ -197,6 +204,11 @@ class Launcher:
         router = None
         wall0 = time.monotonic()
         try:
+            # compile the solver once here (numba caches it on disk), so the agents load it
+            # instead of compiling it N times at once
+            from onboard.agent import warmup
+
+            warmup(c.scenario)
             if not c.zenoh_connect:
                 from onboard.router import EmbeddedRouter
 
@@ -210,17 +222,31 @@ class Launcher:
             for a in agents:
                 if not _wait_for_line(a.log_path, "mesh open", deadline, a):
                     raise ConfigError(f"{a.name} did not start (see {a.log_path})")
-            # one epoch for all vehicles: their simulated clocks (and so the agents') agree
-            epoch = time.time() + 1.5 + 0.1 * len(vehicles)
+            # the recording ground station must be listening before the first vehicle
+            # packet, or the tlog (and so report.json) loses the start of the run
+            if gcs is not None and not _wait_for_line(
+                    gcs.log_path, "formation-sitl gcs  listen", deadline, gcs):
+                raise ConfigError(f"gcs did not start (see {gcs.log_path})")
+            # one epoch for all vehicles: their simulated clocks (and so the agents') agree.
+            # Every vehicle must be up before it (~0.7 s of CPU to start one, all at once on
+            # a small machine): a vehicle that starts late begins at t > 0 without its agent
+            epoch = time.time() + 1.5 + 0.5 * len(vehicles)
             for v in vehicles:
                 v.argv = [a.replace("{epoch}", f"{epoch:.6f}") for a in v.argv]
                 self._start(v, env)
             t_vehicles = time.monotonic() + (epoch - time.time())
             self._supervise(vehicles, agents, t_vehicles)
+            # the agents end by themselves after their vehicle's last telemetry: let them
+            # finish, or the SIGTERM lands in their interpreter's shutdown (handlers reset)
+            # and a clean run reports them killed (-15)
+            _wait_exit(agents, AGENT_EXIT_GRACE_S)
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)
             self.stopping = True
         finally:
+            # a second Ctrl-C must not cut the stop short: children are still being stopped
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
             self._stop_all()
             if router is not None:
                 router.__exit__(None, None, None)
@@ -337,8 +363,13 @@ def _parse_kill(text: str) -> tuple[int, float]:
     return vid, t
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: {message}\n")  # one line, as every other command
+
+
 def build_parser(prog: str = "formation-sitl up") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
+    p = _Parser(prog=prog, description=__doc__.split("\n")[0])
     p.add_argument("scenario", type=Path)
     p.add_argument("--out", type=Path, default=Path("out/up"))
     p.add_argument("--speedup", type=float, default=1.0)

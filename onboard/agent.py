@@ -163,7 +163,8 @@ class OnboardAgent:
                                                   cfg.uav_id, 0xA9]))
         link = VehicleLink(cfg.mavlink_url, cfg.uav_id)
         if cfg.log_jsonl is not None:
-            self.jsonl = cfg.log_jsonl.open("w", encoding="utf-8")
+            # line-buffered: a killed agent's log still holds its last step
+            self.jsonl = cfg.log_jsonl.open("w", encoding="utf-8", buffering=1)
         try:
             with Mesh(cfg.mesh, radio) as mesh:
                 log.info("agent %d: mesh open, waiting for vehicle on %s", cfg.uav_id,
@@ -381,4 +382,9 @@ def warmup(scenario: Scenario) -> None:
         neighbours=np.zeros((1, n, 2)) + 5000.0, neighbour_component=np.zeros((1, n), np.int64),
         d_safe_m=100.0, d_com_m=1e5, margin_m=0.0, comm_mode=2,
     )
-    dmpc.solve(prob, scenario.dmpc.optimizer, np.random.default_rng(0), 4, 2)
+    rng = np.random.default_rng(0)
+    sol = dmpc.solve(prob, scenario.dmpc.optimizer, rng, 4, 2)
+    # a warm-started solve is another specialisation of the compiled solver (every step
+    # after the first): load it now too, not at t = 1 when every agent would at once
+    dmpc.solve(prob, scenario.dmpc.optimizer, rng, 4, 2,
+               warm_start=dmpc.shift_warm_start(sol.u, n))
