@@ -117,7 +117,8 @@ def cli_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "formation_sitl_cli", *args]
 
 
-def _port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
+def port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
+    """True if `port` on 127.0.0.1 can be bound now (TCP: TIME_WAIT does not count)."""
     with socket.socket(socket.AF_INET, kind) as s:
         if kind == socket.SOCK_STREAM:  # a listener may rebind over TIME_WAIT, as zenoh does
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -418,14 +419,14 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         extra_gcs_url=list(args.gcs_url),
     )
     busy = []
-    if cfg.gcs and not _port_free(cfg.gcs_port):
+    if cfg.gcs and not port_free(cfg.gcs_port):
         busy.append(f"--gcs-port {cfg.gcs_port} (UDP)")
-    if cfg.gcs and not _port_free(cfg.relay_port):
+    if cfg.gcs and not port_free(cfg.relay_port):
         busy.append(f"--relay-port {cfg.relay_port} (UDP)")
     for vid in scenario.ids:
-        if not _port_free(cfg.api_base_port + vid - 1):
+        if not port_free(cfg.api_base_port + vid - 1):
             busy.append(f"--api-base-port: {cfg.api_base_port + vid - 1} (UDP)")
-    if not cfg.zenoh_connect and not _port_free(cfg.zenoh_port, socket.SOCK_STREAM):
+    if not cfg.zenoh_connect and not port_free(cfg.zenoh_port, socket.SOCK_STREAM):
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:
         raise ConfigError("ports in use: " + ", ".join(busy))

@@ -292,6 +292,9 @@ class OnboardAgent:
         solve_ms = (self.wall() - w0) * 1000.0
         self.command = (float(out.command[0]), float(out.command[1]))
         self._send_setpoint(link, t_now)
+        # CLOCK_MONOTONIC is one clock for every process of a machine, as is the mesh's
+        # rx_monotonic_s: the jsonl's pub_mono_s and rx give publish -> receive latency
+        pub_mono_s = time.monotonic()
         mesh.publish(out.plan)
         # deadline = one control period: step k's setpoint must leave before step k+1 is due
         late_s = (self.tel.t_s or t_now) - t_step
@@ -318,6 +321,9 @@ class OnboardAgent:
                 "jammers": out.view.jammers, "solve_ms": solve_ms, "late_s": late_s,
                 "heard": sorted(plans), "members": sorted(out.view.members),
                 "steps": [(s.from_state, s.to_state, s.event) for s in out.steps],
+                "seq": out.plan.seq, "pub_mono_s": pub_mono_s,
+                "rx": {str(k): [rp.plan.seq, rp.rx_monotonic_s]
+                       for k, rp in sorted(inbox.plans.items()) if k in inbox.updated},
             }) + "\n")
 
     def _send_setpoint(self, link: VehicleLink, t_s: float) -> None:

@@ -14,6 +14,7 @@ import pytest
 
 from formation_core.constraints import COMM_ALL_PAIRS, COMM_CONNECTED, COMM_NONE
 from formation_core.dmpc import (
+    COMM_WEIGHT,
     JAM_NONE,
     JAM_SELF,
     DmpcProblem,
@@ -222,10 +223,11 @@ def test_nfz_violation_is_sum_over_steps() -> None:
 def test_collision_and_all_pairs_comm_hand_computed() -> None:
     U, traj = hold(3)
     # neighbour A 300 m east of every predicted position: collision 500 + 10 - 300 = 210/step
-    # neighbour B 2500 m west: comm 2500 - (2000 - 10) = 510/step (all pairs)
+    # neighbour B 2500 m west: comm 2500 - (2000 - 10) = 510/step (all pairs), weighted by
+    # COMM_WEIGHT below the safety constraints
     nb = np.stack([traj[:, :2] + [0.0, 300.0], traj[:, :2] + [0.0, -2500.0]])
     _, viol = both(make(X0, traj.copy(), neighbours=nb, comm=COMM_ALL_PAIRS), U)
-    assert viol[0] == pytest.approx(3 * (210.0 + 510.0))
+    assert viol[0] == pytest.approx(3 * (210.0 + COMM_WEIGHT * 510.0))
     # no comm constraint: only the collision part
     _, viol = both(make(X0, traj.copy(), neighbours=nb, comm=COMM_NONE), U)
     assert viol[0] == pytest.approx(3 * 210.0)
@@ -242,16 +244,16 @@ def test_connected_comm_per_component_hand_computed() -> None:
     # components {1500}, {2500, 3000}: the second needs its nearest, 2500 - 1990 = 510/step
     comp = np.array([[0, 0, 0], [1, 1, 1], [1, 1, 1]])
     _, viol = both(make(X0, traj.copy(), neighbours=nb, comp=comp, comm=COMM_CONNECTED), U)
-    assert viol[0] == pytest.approx(3 * 510.0)
+    assert viol[0] == pytest.approx(COMM_WEIGHT * 3 * 510.0)
     # each alone: 510 + (3000 - 1990 = 1010) per step
     comp = np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2]])
     _, viol = both(make(X0, traj.copy(), neighbours=nb, comp=comp, comm=COMM_CONNECTED), U)
-    assert viol[0] == pytest.approx(3 * (510.0 + 1010.0))
+    assert viol[0] == pytest.approx(COMM_WEIGHT * 3 * (510.0 + 1010.0))
     # label -1 = not a member: ignored. Step 1 only: 3000 is a non-member -> 510 at steps 1..3
     # plus 1010 at steps 2..3
     comp = np.array([[0, 0, 0], [1, 1, 1], [-1, 2, 2]])
     _, viol = both(make(X0, traj.copy(), neighbours=nb, comp=comp, comm=COMM_CONNECTED), U)
-    assert viol[0] == pytest.approx(3 * 510.0 + 2 * 1010.0)
+    assert viol[0] == pytest.approx(COMM_WEIGHT * (3 * 510.0 + 2 * 1010.0))
 
 
 # one step, own UAV ends at (north 150, east 0)

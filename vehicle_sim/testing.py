@@ -265,13 +265,17 @@ segments = [{{ until_s = 600.0, speed_mps = 150.0, turn_rate_dps = 0.0 }}]
     return path
 
 
-def free_port_block(n: int, tries: int = 50) -> int:
-    """First port of `n` consecutive UDP ports on 127.0.0.1 that were all free a moment ago."""
+def free_port_block(n: int, tries: int = 200) -> int:
+    """First port of `n` consecutive UDP ports on 127.0.0.1 that were all free a moment ago.
+
+    Chosen below Linux's ephemeral range (32768-60999), so that ports the kernel hands out
+    meanwhile (bind to port 0) cannot land in the block.
+    """
     import random
 
     rng = random.Random()
     for _ in range(tries):
-        base = rng.randrange(20000, 60000 - n)
+        base = rng.randrange(20000, 32700 - n)
         socks: list[socket.socket] = []
         try:
             for p in range(base, base + n):

@@ -1,0 +1,709 @@
+"""End to end: `formation-sitl up` (the real SITL: zenoh router, ground station, one agent and
+one vehicle process per UAV) against `formation-sitl sim` and the bars of issues 4 and 5.
+
+Each `up` runs once per module (module-scoped fixtures) and its outputs are shared by the
+tests below: the paper scenario at 10x; the same with 30 % loss and 100 ms latency on every
+link; one with UAV 3 blacked out for 10 s and agent 5 killed later; and a short threat-free
+copy of the paper scenario driven by `gcs send dissolve` / `gcs send form` during the run.
+One SITL at a time (the machine has 2 cores). Every run gets free ports chosen at test time,
+is waited for by polling its files and its process (never by sleeping a fixed time), and is
+checked for processes or ports left behind. See docs/SITL.md for the measured numbers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from formation_core.scenario import load_scenario
+from gcs.runfile import load_record
+from gcs.tlog import iter_tlog
+from launcher.up import port_free
+from vehicle_sim.testing import free_port_block
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+SCENARIO = load_scenario(PAPER)
+IDS = list(SCENARIO.ids)
+DT = SCENARIO.dt_s
+PLAN_TIMEOUT_S = SCENARIO.fsm.plan_timeout_s  # 5 s: silent this long = gone (I6)
+SPEEDUP = 10.0
+STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
+
+# Tracks of `up` vs `sim` (same scenario, same seed; both sampled at the control rate).
+# The SITL is not bit-identical to sim (real clocks: plans arrive within the step or one step
+# late, setpoints are sample-and-hold at 5 Hz, the tlog is sampled at 10 Hz), so the tracks
+# drift apart by tens of metres. Measured on the 2-core dev machine at 10x, position
+# difference per UAV and control step over 200 s, 5 UAVs (see docs/SITL.md):
+#   median 8.7 / 9.3 / 9.5 / 9.0 m, max 201 / 76 / 105 / 123 m
+# (one run with a 0.2 s stall of every process at t = 178 s gave the 201 m).
+# Tolerance, with margin for a loaded CI machine:
+TRACK_MEDIAN_TOL_M = 100.0
+TRACK_MAX_TOL_M = 600.0
+
+BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
+KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
+FAILSAFE = 3  # vehicle custom_mode (docs/WIRE.md)
+AGENT_COMPID = 191
+FSM_TEXT = re.compile(r"FSM (S[1-5])>(S[1-5]) I(\d) t=([0-9.]+)")
+FIGURES = ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png", "distances.png")
+
+
+# --------------------------------------------------------------------------- ports
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class Ports:
+    gcs: int
+    relay: int
+    api_base: int
+    zenoh: int
+
+    @classmethod
+    def pick(cls, n: int) -> Ports:
+        while True:
+            gcs, relay = _free_udp_port(), _free_udp_port()
+            if gcs != relay:
+                return cls(gcs, relay, free_port_block(n), _free_tcp_port())
+
+    def args(self) -> list[str]:
+        return ["--gcs-port", str(self.gcs), "--relay-port", str(self.relay),
+                "--api-base-port", str(self.api_base), "--zenoh-port", str(self.zenoh)]
+
+    def busy(self, n: int) -> list[str]:
+        out = [f"udp {p}" for p in (self.gcs, self.relay, *range(self.api_base,
+                                                                  self.api_base + n))
+               if not port_free(p)]
+        if not port_free(self.zenoh, socket.SOCK_STREAM):
+            out.append(f"tcp {self.zenoh}")
+        return out
+
+
+# --------------------------------------------------------------------------- /proc
+
+
+def _proc_cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(
+            errors="replace")
+    except OSError:
+        return ""
+
+
+def _proc_ppid_state(pid: int) -> tuple[int, str] | None:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    rest = stat[stat.rindex(")") + 2:].split()
+    return int(rest[1]), rest[0]
+
+
+def _all_pids() -> list[int]:
+    return [int(p) for p in os.listdir("/proc") if p.isdigit()]
+
+
+def _children_of(pid: int) -> set[int]:
+    out = set()
+    for p in _all_pids():
+        st = _proc_ppid_state(p)
+        if st is not None and st[0] == pid:
+            out.add(p)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    st = _proc_ppid_state(pid)
+    return st is not None and st[1] != "Z"
+
+
+def _processes_matching(markers: list[str], exclude: set[int]) -> list[tuple[int, str]]:
+    """Live formation_sitl_cli processes whose command line holds one of the markers."""
+    out = []
+    for p in _all_pids():
+        if p in exclude or not _alive(p):
+            continue
+        cmd = _proc_cmdline(p)
+        if "formation_sitl_cli" in cmd and any(m in cmd for m in markers):
+            out.append((p, cmd[:160]))
+    return out
+
+
+# --------------------------------------------------------------------------- runs
+
+
+def wait_until(pred: Callable[[], Any], timeout_s: float, what: str,
+               proc: subprocess.Popen | None = None, poll_s: float = 0.2) -> Any:
+    """Poll `pred` until truthy; fail after timeout_s, or early if `proc` exits first."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = pred()
+        if value:
+            return value
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: `up` exited ({proc.returncode}) first")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The complete lines of an agent's step log (the last one may still be half written)."""
+    out = []
+    with contextlib.suppress(OSError):
+        for line in path.read_text(encoding="utf-8").splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                out.append(json.loads(line))
+    return out
+
+
+def read_snapshot(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+@dataclass
+class SitlRun:
+    out: Path
+    ports: Ports
+    proc: subprocess.Popen
+    n: int
+    wall0: float = field(default_factory=time.monotonic)
+    children: set[int] = field(default_factory=set)
+    live_snapshots: list[dict[str, Any]] = field(default_factory=list)
+    returncode: int | None = None
+    wall_s: float = math.nan
+    leftovers: list[tuple[int, str]] = field(default_factory=list)
+    busy_ports: list[str] = field(default_factory=list)
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    # while running ------------------------------------------------------------
+
+    def poll(self) -> bool:
+        """Record up's children and the live snapshot; True while up runs."""
+        running = self.proc.poll() is None
+        if running:
+            self.children |= _children_of(self.proc.pid)
+            snap = read_snapshot(self.out / "gcs_snapshot.json")
+            if snap is not None and snap.get("uavs"):
+                self.live_snapshots.append({
+                    "wall_s": time.monotonic() - self.wall0,
+                    "uavs": [{k: u.get(k) for k in ("id", "fsm_state", "fsm", "link",
+                                                     "sim_time_s")} for u in snap["uavs"]]})
+        return running
+
+    def wait_for(self, pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
+        def check() -> Any:
+            self.poll()
+            return pred()
+        return wait_until(check, timeout_s, what, self.proc)
+
+    def jsonl(self, vid: int) -> list[dict[str, Any]]:
+        return read_jsonl(self.out / "logs" / f"agent{vid}.jsonl")
+
+    def fsm_now(self) -> dict[int, int | None]:
+        out: dict[int, int | None] = {}
+        for vid in IDS:
+            rows = self.jsonl(vid)
+            out[vid] = rows[-1]["fsm"] if rows else None
+        return out
+
+    def finish(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self.poll():
+            if time.monotonic() > deadline:
+                self.kill()
+                raise AssertionError(f"`up` did not finish within {timeout_s:g} s")
+            time.sleep(0.25)
+        self.returncode = self.proc.returncode
+        self.wall_s = time.monotonic() - self.wall0
+        # what `up` left behind: its own children, or anything else of this run
+        markers = [str(self.out), f"127.0.0.1:{self.ports.gcs}"]
+        left = {p for p in self.children if _alive(p) and "formation_sitl_cli" in
+                _proc_cmdline(p)}
+        self.leftovers = sorted({*((p, _proc_cmdline(p)[:160]) for p in left),
+                                 *_processes_matching(markers, {os.getpid()})})
+        self.busy_ports = self.ports.busy(self.n)
+
+    def kill(self) -> None:
+        """Finalizer: stop up's process group and anything of this run still alive."""
+        if self.proc.poll() is None:
+            for sig, wait in ((signal.SIGTERM, 15), (signal.SIGKILL, 5)):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, sig)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.proc.wait(wait)
+                    break
+        markers = [str(self.out), f"127.0.0.1:{self.ports.gcs}"]
+        for pid, _ in _processes_matching(markers, {os.getpid()}):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+    # afterwards -------------------------------------------------------------------
+
+    @property
+    def report(self) -> dict[str, Any]:
+        return json.loads((self.out / "report.json").read_text())
+
+    def stderr(self) -> str:
+        return (self.out.parent / f"{self.out.name}.stderr").read_text(errors="replace")
+
+
+def start_up(scenario: Path, out: Path, *extra: str, n: int = len(IDS)) -> SitlRun:
+    """`formation-sitl up` in the background with free ports (a port taken between the
+    choice and up's own check is retried with new ports)."""
+    for _ in range(3):
+        ports = Ports.pick(n)
+        out.mkdir(parents=True, exist_ok=True)
+        err = (out.parent / f"{out.name}.stderr").open("w")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "formation_sitl_cli", "up", str(scenario), "--out", str(out),
+             "--speedup", f"{SPEEDUP:g}", "--no-figures", *ports.args(), *extra],
+            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT,
+            start_new_session=True)
+        err.close()
+        run = SitlRun(out, ports, proc, n)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            if proc.wait(1.0) == 2 and "ports in use" in run.stderr():
+                continue
+        return run
+    raise AssertionError(f"`up` kept finding its ports taken: {run.stderr()}")
+
+
+def run_to_end(scenario: Path, out: Path, *extra: str, duration_s: float) -> SitlRun:
+    run = start_up(scenario, out, *extra)
+    try:
+        run.finish(timeout_s=duration_s / SPEEDUP + 150.0)
+    finally:
+        run.kill()
+    return run
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def sim_paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("sim_paper")
+    subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(PAPER), "--out",
+                    str(out), "--no-figures"], cwd=ROOT, check=True, timeout=240,
+                   stdout=subprocess.DEVNULL)
+    return {"report": json.loads((out / "report.json").read_text()),
+            "record": load_record(out / "trajectories.npz")}
+
+
+@pytest.fixture(scope="module")
+def run_paper(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    return run_to_end(PAPER, tmp_path_factory.mktemp("up_paper") / "run",
+                      duration_s=SCENARIO.duration_s)
+
+
+@pytest.fixture(scope="module")
+def run_lossy(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    return run_to_end(PAPER, tmp_path_factory.mktemp("up_lossy") / "run",
+                      "--loss", "0.3", "--latency-ms", "100", duration_s=SCENARIO.duration_s)
+
+
+@pytest.fixture(scope="module")
+def run_dropout(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    return run_to_end(
+        PAPER, tmp_path_factory.mktemp("up_dropout") / "run",
+        "--blackout", f"{BLACKOUT_ID}:{BLACKOUT_START_S:g}:{BLACKOUT_END_S:g}",
+        "--kill-agent", f"{KILL_ID}@{KILL_AT_S:g}", duration_s=SCENARIO.duration_s)
+
+
+def calm_scenario(path: Path, duration_s: float) -> Path:
+    """The paper scenario without threats, shortened: S3 at ~25 s, nothing else happens.
+    (With the paper's radars, `dissolve` clears the jammer roles, so `form` is followed by
+    S2 -I7-> S4 -I2-> S3 rather than S2 -I2-> S3.)"""
+    lines, skip = [], False
+    for line in PAPER.read_text().splitlines():
+        head = line.strip()
+        if head.startswith("["):
+            skip = head.startswith("[[threats.")
+        if not skip:
+            lines.append(line)
+    text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {duration_s:.1f}",
+                  "\n".join(lines) + "\n")
+    path.write_text(text)
+    sc = load_scenario(path)
+    assert sc.duration_s == duration_s and not (sc.ewr or sc.adr or sc.nfz)
+    return path
+
+
+def gcs_send(action: str, relay: int) -> tuple[int, str, float]:
+    """`formation-sitl gcs send ACTION` through the run's ground-station relay."""
+    t0 = time.monotonic()
+    p = subprocess.run(
+        [sys.executable, "-m", "formation_sitl_cli", "gcs", "send", action, "--listen",
+         f"udpout:127.0.0.1:{relay}", "--target", "all", "--scenario", str(PAPER),
+         "--timeout", "5", "--discover", "5"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60)
+    return p.returncode, p.stdout + p.stderr, time.monotonic() - t0
+
+
+@pytest.fixture(scope="module")
+def run_commands(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    """dissolve once the formation holds S3, form once every agent is back in S1."""
+    base = tmp_path_factory.mktemp("up_commands")
+    duration = 110.0
+    run = start_up(calm_scenario(base / "calm.toml", duration), base / "run")
+    try:
+        def everyone_in(state: int) -> bool:
+            return all(s == state for s in run.fsm_now().values())
+
+        def latest_t() -> float:
+            return max((r[-1]["t_s"] for r in map(run.jsonl, IDS) if r), default=-1.0)
+
+        run.wait_for(lambda: everyone_in(3), 90, "every agent in S3")
+        run.notes["dissolve_sent_t_s"] = latest_t()
+        run.notes["dissolve"] = gcs_send("dissolve", run.ports.relay)
+        run.wait_for(lambda: everyone_in(1), 30, "every agent in S1 after dissolve")
+        run.notes["form_sent_t_s"] = latest_t()
+        run.notes["form"] = gcs_send("form", run.ports.relay)
+        run.finish(timeout_s=duration / SPEEDUP + 120.0)
+    finally:
+        run.kill()
+    return run
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def timeline_pairs(report: dict[str, Any]) -> list[tuple[str, str]]:
+    return [(tr["from"], tr["to"]) for tr in report["fsm_timeline"]]
+
+
+def state_sequence(report: dict[str, Any], min_hold_s: float) -> list[str]:
+    """States visited (from S1), dropping states held for less than min_hold_s.
+
+    In the paper scenario the formation becomes ready (I2) at ~25 s, one control step
+    before the no-fly-zone detour (I3) at 26 s: `sim` goes S2 -I2-> S3 -I3-> S5, while
+    the SITL, whose tracks differ by metres, may reach the tolerance one step later and go
+    S2 -I3-> S5 directly. Measured: both orders occur in `up` on an idle machine. A state
+    held for a single step is that race, not a different behaviour.
+    """
+    tl = report["fsm_timeline"]
+    seq, current = ["S1"], "S1"
+    for k, tr in enumerate(tl):
+        assert tr["from"] == current, f"timeline is not a chain at {tr}"
+        current = tr["to"]
+        t_next = tl[k + 1]["t_s"] if k + 1 < len(tl) else math.inf
+        if t_next - tr["t_s"] < min_hold_s:
+            continue  # transient: the next transition leaves it again at once
+        if current != seq[-1]:
+            seq.append(current)
+    return seq
+
+
+def sim_times(tlog: Path) -> Iterator[tuple[float | None, Any]]:
+    """(latest simulated time of the sender's system, message) for every tlog record."""
+    t_of: dict[int, float] = {}
+    for _, m in iter_tlog(tlog):
+        sysid = m.get_srcSystem()
+        tb = getattr(m, "time_boot_ms", None)
+        if tb is not None:
+            t_of[sysid] = tb / 1000.0
+        yield t_of.get(sysid), m
+
+
+# --------------------------------------------------------------------------- issue 4
+
+
+def test_up_paper_completes_with_the_safety_results_of_sim(run_paper, sim_paper) -> None:
+    assert run_paper.returncode == 0, run_paper.stderr()
+    rep, sim = run_paper.report, sim_paper["report"]
+    assert rep["mode"] == "sitl" and rep["speedup"] == SPEEDUP
+    assert rep["deaths"] == []
+    assert rep["duration_s"] == pytest.approx(SCENARIO.duration_s, abs=1.0), \
+        "the tlog must cover the whole run"
+    # same keys as sim, but sim's own extras (its seed, its in-memory radio counters and the
+    # feasible share of its solves: `up` has per-agent radio counters in "agents" instead)
+    assert set(rep) >= set(sim) - {"seed", "radio", "solve_violation"}, set(sim) - set(rep)
+    for key in ("separation_violations", "nfz_incursions", "radar_detections",
+                "disconnected_steps", "comm_violations"):
+        assert sim[key] == 0, f"sim: {key}"
+        assert rep[key] == 0, f"up: {key} = {rep[key]} (sim {sim[key]})"
+
+
+def test_up_paper_visits_the_fsm_states_of_sim(run_paper, sim_paper) -> None:
+    up, sim = run_paper.report, sim_paper["report"]
+    sim_pairs, up_pairs = timeline_pairs(sim), timeline_pairs(up)
+    # the paper's mission: form, detour around the no-fly zone, re-form, jam the radars
+    assert ("S3", "S4") in sim_pairs and ("S5", "S2") in sim_pairs, sim_pairs
+    if up_pairs != sim_pairs:  # only the one-step I2/I3 race (state_sequence) may differ
+        assert state_sequence(up, 1.5 * DT) == state_sequence(sim, 1.5 * DT), \
+            f"up {up['fsm_timeline']}\nsim {sim['fsm_timeline']}"
+    t_up = {(tr["from"], tr["to"], tr["event"]): tr["t_s"] for tr in up["fsm_timeline"]}
+    for tr in sim["fsm_timeline"]:  # the landmark events at about the same times
+        key = (tr["from"], tr["to"], tr["event"])
+        if key in (("S5", "S2", "I4"), ("S3", "S4", "I7")):
+            assert key in t_up, (key, up["fsm_timeline"])
+            assert abs(t_up[key] - tr["t_s"]) <= 3 * DT, (key, t_up[key], tr["t_s"])
+
+
+def test_up_paper_tracks_stay_within_tolerance_of_sim(run_paper, sim_paper) -> None:
+    up = load_record(run_paper.out / "trajectories.npz")
+    sim = sim_paper["record"]
+    assert up.ids.tolist() == sim.ids.tolist() == IDS
+    t_up, t_sim = np.round(up.t_s, 6), np.round(sim.t_s, 6)
+    common = np.intersect1d(t_up, t_sim)
+    assert len(common) >= 0.95 * len(t_sim), "up's record must cover sim's control times"
+    iu, isim = np.searchsorted(t_up, common), np.searchsorted(t_sim, common)
+    d = np.hypot(up.states[iu, :, 0] - sim.states[isim, :, 0],
+                 up.states[iu, :, 1] - sim.states[isim, :, 1])
+    ok = up.alive[iu] & sim.alive[isim] & np.isfinite(d)
+    assert ok.mean() > 0.98
+    median, worst = float(np.median(d[ok])), float(d[ok].max())
+    print(f"up vs sim track difference: median {median:.1f} m, p95 "
+          f"{np.percentile(d[ok], 95):.1f} m, max {worst:.1f} m")
+    assert median < TRACK_MEDIAN_TOL_M
+    assert worst < TRACK_MAX_TOL_M
+
+
+def test_up_paper_has_no_deadline_misses_at_10x(run_paper) -> None:
+    agents = run_paper.report["agents"]
+    assert sorted(map(int, agents)) == IDS, "every agent's exit summary"
+    steps = int(SCENARIO.duration_s / DT)
+    for vid, summary in agents.items():
+        assert summary["steps"] >= steps - 1, (vid, summary["steps"])
+    misses = {vid: a["deadline_misses"] for vid, a in agents.items()}
+    late = {vid: round(a["late_s_max"], 2) for vid, a in agents.items()}
+    assert all(m == 0 for m in misses.values()), f"deadline misses {misses}, late_s_max {late}"
+
+
+def test_agents_agree_on_state_and_jammers_within_two_steps(run_paper) -> None:
+    assert run_paper.report["agreement"]["max_disagreement_steps"] <= 2
+    logs = {vid: {r["t_s"]: r for r in run_paper.jsonl(vid)} for vid in IDS}
+    times = sorted(set.intersection(*(set(rows) for rows in logs.values())))
+    assert len(times) >= 0.95 * SCENARIO.duration_s / DT
+    longest = run = 0
+    runs = []
+    for t in times:
+        views = {(logs[v][t]["fsm"], tuple(map(tuple, logs[v][t]["jammers"]))) for v in IDS}
+        if len(views) > 1:
+            run += 1
+            longest = max(longest, run)
+        else:
+            if run:
+                runs.append((t - run * DT, run))
+            run = 0
+    print(f"disagreement runs (start t_s, steps): {runs}")
+    assert longest <= 2, runs
+    # agreement is about something: the roles were assigned and the state changed
+    assert any(logs[IDS[0]][t]["jammers"] for t in times)
+    assert len({logs[IDS[0]][t]["fsm"] for t in times}) >= 3
+
+
+def test_up_with_loss_and_latency_stays_safe(run_lossy) -> None:
+    assert run_lossy.returncode == 0, run_lossy.stderr()
+    rep = run_lossy.report
+    assert rep["network"] == {"loss": 0.3, "latency_ms": 100.0, "blackouts": []}
+    print("loss 0.3, latency 100 ms:", {k: rep[k] for k in (
+        "separation_violations", "nfz_incursions", "radar_detections", "disconnected_steps",
+        "comm_violations", "min_separation_m", "agreement")},
+        [(tr["t_s"], tr["from"], tr["to"], tr["event"]) for tr in rep["fsm_timeline"]],
+        {v: a["deadline_misses"] for v, a in rep["agents"].items()})
+    radio = [a["radio"] for a in rep["agents"].values()]
+    got = sum(r["admitted"] + r["loss"] for r in radio)
+    assert 0.2 < sum(r["loss"] for r in radio) / got < 0.4, "the loss was applied"
+    assert all(a["mesh"]["delayed"] > 0 for a in rep["agents"].values()), "latency applied"
+    assert rep["separation_violations"] == 0
+    assert rep["nfz_incursions"] == 0
+
+
+def _members_over_time(rows: list[dict[str, Any]]) -> list[tuple[float, list[int]]]:
+    return [(r["t_s"], r["members"]) for r in rows]
+
+
+def test_blacked_out_agent_leaves_and_rejoins_the_others(run_dropout) -> None:
+    assert run_dropout.returncode == 0, run_dropout.stderr()
+    assert run_dropout.report["network"]["blackouts"] == [
+        f"{BLACKOUT_ID}:{BLACKOUT_START_S:g}:{BLACKOUT_END_S:g}"]
+    t_leave_max = BLACKOUT_START_S + PLAN_TIMEOUT_S + 3 * DT
+    for vid in (i for i in IDS if i != BLACKOUT_ID):
+        rows = run_dropout.jsonl(vid)
+        by_t = {r["t_s"]: r for r in rows}
+        before = [r for r in rows if BLACKOUT_START_S - 10 <= r["t_s"] < BLACKOUT_START_S]
+        assert before and all(BLACKOUT_ID in r["members"] for r in before)
+        # leave: the first step without UAV 3 raised I6, within plan_timeout + margin
+        gone = next(r for r in rows if r["t_s"] > BLACKOUT_START_S
+                    and BLACKOUT_ID not in r["members"])
+        assert gone["t_s"] <= t_leave_max, (vid, gone["t_s"])
+        assert any(ev == 6 for _, _, ev in gone["steps"]), (vid, gone)
+        # while it is gone the formation is re-planned without it (a new view: epoch up)
+        assert gone["epoch"] > by_t[BLACKOUT_START_S - DT]["epoch"]
+        # rejoin: back in members soon after the blackout ends, by I5, re-planned again
+        back = next(r for r in rows if r["t_s"] > gone["t_s"] and BLACKOUT_ID in r["members"])
+        assert BLACKOUT_END_S <= back["t_s"] <= BLACKOUT_END_S + 3 * DT, (vid, back["t_s"])
+        assert any(ev == 5 for _, _, ev in back["steps"]), (vid, back)
+        assert back["epoch"] > gone["epoch"]
+        # members 5 -> fewer -> 5 (UAV 3 also relayed UAV 5's state to some of them)
+        counts = [len(m) for t, m in _members_over_time(rows)
+                  if BLACKOUT_START_S - 5 <= t <= BLACKOUT_END_S + 5]
+        assert counts[0] == len(IDS) and min(counts) < len(IDS) and counts[-1] == len(IDS)
+    # the blacked-out agent sees every other one leave, and return
+    rows3 = run_dropout.jsonl(BLACKOUT_ID)
+    alone = [r for r in rows3 if BLACKOUT_START_S < r["t_s"] < BLACKOUT_END_S
+             and r["members"] == [BLACKOUT_ID]]
+    assert alone, "UAV 3 alone during its blackout"
+    assert any(r["t_s"] >= BLACKOUT_END_S and len(r["members"]) == len(IDS) for r in rows3)
+
+
+def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> None:
+    rep = run_dropout.report
+    assert run_dropout.returncode == 0
+    deaths = [d for d in rep["deaths"] if d["process"] == f"agent{KILL_ID}"]
+    assert deaths and deaths[0]["at_sim_s"] == KILL_AT_S, rep["deaths"]
+    assert [d["process"] for d in rep["deaths"]] == [f"agent{KILL_ID}"], "no other death"
+    assert rep["processes"][f"agent{KILL_ID}"] == -signal.SIGKILL
+    assert rep["processes"][f"vehicle{KILL_ID}"] == 0
+    assert str(KILL_ID) not in rep["agents"], "a killed agent prints no exit summary"
+    # the report is whole: computed over the full run from the tlog
+    assert rep["duration_s"] == pytest.approx(SCENARIO.duration_s, abs=1.0)
+    # the vehicle of agent 5: GUIDED until the setpoints stop, then FAILSAFE (1 s timeout)
+    modes = [(t, m.custom_mode) for t, m in sim_times(run_dropout.out / "run.tlog")
+             if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == KILL_ID
+             and m.get_srcComponent() == 1 and t is not None]
+    assert any(m == 2 for t, m in modes if KILL_AT_S - 10 < t < KILL_AT_S)
+    fs = [t for t, m in modes if m == FAILSAFE and t > KILL_AT_S]
+    assert fs, "vehicle 5 never reported FAILSAFE after its agent died"
+    assert fs[0] <= KILL_AT_S + 4.0, fs[0]
+    assert all(m == FAILSAFE for t, m in modes if t >= fs[0]), "FAILSAFE until the end"
+    # the others: I6 after 140 s, and members without 5 from then on
+    for vid in (i for i in IDS if i != KILL_ID):
+        rows = [r for r in run_dropout.jsonl(vid) if r["t_s"] > KILL_AT_S]
+        gone = next(r for r in rows if KILL_ID not in r["members"])
+        assert gone["t_s"] <= KILL_AT_S + PLAN_TIMEOUT_S + 3 * DT, (vid, gone["t_s"])
+        assert any(ev == 6 for _, _, ev in gone["steps"]), (vid, gone)
+        assert all(KILL_ID not in r["members"] for r in rows if r["t_s"] >= gone["t_s"])
+        assert sorted(gone["members"]) == [i for i in IDS if i != KILL_ID]
+
+
+# --------------------------------------------------------------------------- issue 5
+
+
+def test_live_view_lists_every_uav_with_its_fsm_state(run_paper) -> None:
+    live = run_paper.live_snapshots
+    assert live, "no ground-station snapshot was written during the run"
+    full = [s for s in live if sorted(u["id"] for u in s["uavs"]) == IDS
+            and all(u["fsm_state"] in range(1, 6) for u in s["uavs"])]
+    assert full, f"no live snapshot with FSM states for UAVs {IDS}: {live[-1]}"
+    # the live view follows the run: S3 (in formation) is shown while it is flown
+    assert any(all(u["fsm_state"] == 3 and u["link"] == "OK" for u in s["uavs"])
+               for s in full)
+    final = read_snapshot(run_paper.out / "gcs_snapshot.json")
+    assert final is not None and sorted(u["id"] for u in final["uavs"]) == IDS
+    assert all(u["fsm"] in STATE for u in final["uavs"])
+
+
+def test_tlog_holds_heartbeats_positions_and_fsm_transitions(run_paper) -> None:
+    tlog = run_paper.out / "run.tlog"
+    conn = mavutil.mavlink_connection(str(tlog), dialect="common")
+    heartbeats: set[int] = set()
+    positions: dict[int, int] = {}
+    texts: list[tuple[int, str]] = []
+    try:
+        while True:
+            m = conn.recv_match(type=["HEARTBEAT", "GLOBAL_POSITION_INT", "STATUSTEXT"])
+            if m is None:
+                break
+            sysid, compid, kind = m.get_srcSystem(), m.get_srcComponent(), m.get_type()
+            if kind == "HEARTBEAT" and compid == 1:
+                heartbeats.add(sysid)
+            elif kind == "GLOBAL_POSITION_INT" and compid == 1:
+                positions[sysid] = positions.get(sysid, 0) + 1
+            elif kind == "STATUSTEXT" and compid == AGENT_COMPID:
+                texts.append((sysid, m.text))
+    finally:
+        conn.close()
+    assert sorted(heartbeats) == IDS
+    assert sorted(positions) == IDS
+    # GLOBAL_POSITION_INT at 10 Hz simulated, for the 200 s
+    assert all(n >= 0.9 * 10 * SCENARIO.duration_s for n in positions.values()), positions
+    fsm = [(s, *FSM_TEXT.match(t).groups()) for s, t in texts if FSM_TEXT.match(t)]
+    assert {s for s, *_ in fsm} == set(IDS), "every agent reports its transitions"
+    pairs = {(a, b, f"I{e}") for _, a, b, e, _ in fsm}
+    for tr in run_paper.report["fsm_timeline"]:
+        assert (tr["from"], tr["to"], tr["event"]) in pairs, tr
+    assert ("S2", "S3", "I2") in pairs or ("S4", "S3", "I2") in pairs
+
+
+def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -> None:
+    p = subprocess.run(
+        [sys.executable, "-m", "formation_sitl_cli", "plot", str(run_paper.out / "run.tlog"),
+         "--scenario", str(PAPER), "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    for name in FIGURES:
+        data = (tmp_path / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    summary = (tmp_path / "summary.md").read_text()
+    assert "paper" in summary and "S3" in summary
+
+
+def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
+    notes = run_commands.notes
+    for action in ("dissolve", "form"):
+        rc, out, _wall = notes[action]
+        assert rc == 0, f"gcs send {action}: {out}"
+        assert f"acknowledged by {len(IDS)}/{len(IDS)}" in out, out
+    assert run_commands.returncode == 0, run_commands.stderr()
+    tl = [(tr["t_s"], tr["from"], tr["to"], tr["event"])
+          for tr in run_commands.report["fsm_timeline"]]
+    t_dissolve, t_form = notes["dissolve_sent_t_s"], notes["form_sent_t_s"]
+    first_s3 = next(t for t, a, b, e in tl if (a, b, e) == ("S2", "S3", "I2"))
+    assert first_s3 <= t_dissolve
+    dissolved = [t for t, a, b, e in tl if (a, b, e) == ("S3", "S1", "I9")]
+    assert dissolved and t_dissolve <= dissolved[0] <= t_form, tl
+    formed = [t for t, a, b, e in tl if (a, b, e) == ("S1", "S2", "I1") and t > dissolved[0]]
+    assert formed and formed[0] >= t_form, tl
+    again = [t for t, a, b, e in tl if (a, b, e) == ("S2", "S3", "I2") and t > formed[0]]
+    assert again, f"the formation did not re-form after `form`: {tl}"
+    # and every agent made the same trip (its own command, or the view it adopted first)
+    for vid in IDS:
+        states = [r["fsm"] for r in run_commands.jsonl(vid) if r["t_s"] >= t_dissolve - DT]
+        trip = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
+        assert trip == [3, 1, 2, 3], (vid, trip)
+
+
+# --------------------------------------------------------------------------- hygiene
+
+
+@pytest.mark.parametrize("name", ["run_paper", "run_lossy", "run_dropout", "run_commands"])
+def test_up_leaves_no_process_or_port_behind(name, request) -> None:
+    run: SitlRun = request.getfixturevalue(name)
+    assert run.returncode is not None
+    assert len(run.children) >= 2 * len(IDS) + 1, "saw up's children while it ran"
+    assert run.leftovers == [], f"left behind by `up`: {run.leftovers}"
+    assert run.busy_ports == [], f"ports still in use after `up`: {run.busy_ports}"
