@@ -386,6 +386,8 @@ def run_commands(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
             return max((r[-1]["t_s"] for r in map(run.jsonl, IDS) if r), default=-1.0)
 
         run.wait_for(lambda: everyone_in(3), 90, "every agent in S3")
+        # each agent's step that was seen in S3 (an agent may adopt S3 a step after another)
+        run.notes["seen_in_s3_t_s"] = {vid: run.jsonl(vid)[-1]["t_s"] for vid in IDS}
         run.notes["dissolve_sent_t_s"] = latest_t()
         run.notes["dissolve"] = gcs_send("dissolve", run.ports.relay)
         run.wait_for(lambda: everyone_in(1), 30, "every agent in S1 after dissolve")
@@ -692,7 +694,8 @@ def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
     assert again, f"the formation did not re-form after `form`: {tl}"
     # and every agent made the same trip (its own command, or the view it adopted first)
     for vid in IDS:
-        states = [r["fsm"] for r in run_commands.jsonl(vid) if r["t_s"] >= t_dissolve - DT]
+        t_seen = notes["seen_in_s3_t_s"][vid]
+        states = [r["fsm"] for r in run_commands.jsonl(vid) if r["t_s"] >= t_seen]
         trip = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
         assert trip == [3, 1, 2, 3], (vid, trip)
 
