@@ -19,7 +19,7 @@ from gcs.model import SEVERITY_NAMES, GcsModel, UavRow
 FSM_STYLE = {1: "white", 2: "yellow", 3: "bold green", 4: "cyan", 5: "magenta"}
 FSM_LABEL = {1: "S1 free", 2: "S2 forming", 3: "S3 keeping", 4: "S4 reconf", 5: "S5 avoid"}
 LINK_STYLE = {"OK": "green", "STALE": "yellow", "LOST": "bold red", "NONE": "dim"}
-VEHICLE_MODES = {1: "HOLD", 2: "GUIDED", 3: "FAILSAFE"}  # docs/WIRE.md, vehicle custom_mode
+VEHICLE_MODES = {7: "HOLD", 15: "GUIDED", 9: "FAILSAFE"}  # docs/WIRE.md, vehicle custom_mode
 
 
 def _num(value: float | None, fmt: str) -> str:

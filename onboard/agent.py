@@ -43,7 +43,7 @@ log = logging.getLogger("onboard.agent")
 
 COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 MAV_CMD_FORMATION = 31010  # MAV_CMD_USER_1: formation commands (docs/WIRE.md)
-GUIDED = 2  # vehicle custom_mode (docs/WIRE.md)
+GUIDED, FAILSAFE = 15, 9  # vehicle custom_mode (docs/WIRE.md)
 MASK_VELOCITY_YAW = 2503
 # telemetry the agent does not read, switched off on its own (API) link to save CPU:
 # GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD, SYS_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE,
@@ -215,7 +215,7 @@ class OnboardAgent:
                 self.tel.mode = int(m.custom_mode)
                 self.tel.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.tel.heartbeats += 1
-                if self.handshake_done and self.tel.mode not in (GUIDED, 3):
+                if self.handshake_done and self.tel.mode not in (GUIDED, FAILSAFE):
                     self.handshake_done = False  # someone took GUIDED away: ask again
             elif kind == "LOCAL_POSITION_NED":
                 self.tel.t_s = m.time_boot_ms / 1000.0

@@ -59,7 +59,7 @@ TRACK_MAX_TOL_M = 600.0
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
-FAILSAFE = 3  # vehicle custom_mode (docs/WIRE.md)
+GUIDED, FAILSAFE = 15, 9  # vehicle custom_mode (docs/WIRE.md)
 AGENT_COMPID = 191
 FSM_TEXT = re.compile(r"FSM (S[1-5])>(S[1-5]) I(\d) t=([0-9.]+)")
 FIGURES = ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png", "distances.png")
@@ -597,7 +597,7 @@ def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> Non
     modes = [(t, m.custom_mode) for t, m in sim_times(run_dropout.out / "run.tlog")
              if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == KILL_ID
              and m.get_srcComponent() == 1 and t is not None]
-    assert any(m == 2 for t, m in modes if KILL_AT_S - 10 < t < KILL_AT_S)
+    assert any(m == GUIDED for t, m in modes if KILL_AT_S - 10 < t < KILL_AT_S)
     fs = [t for t, m in modes if m == FAILSAFE and t > KILL_AT_S]
     assert fs, "vehicle 5 never reported FAILSAFE after its agent died"
     assert fs[0] <= KILL_AT_S + 4.0, fs[0]

@@ -212,7 +212,7 @@ def test_every_command_is_acked_and_unknown_ones_unsupported() -> None:
     for c in (0, 1, 16, 20, 22, 31010, 43001, 65535):
         assert ack_result(cmd(ap, c), c) == M.MAV_RESULT_UNSUPPORTED
     assert ap.counters.cmd_unsupported == 8
-    ci = M.MAVLink_command_int_message(3, 1, 0, 176, 0, 0, 1, 2, 0, 0, 0, 0, 0)
+    ci = M.MAVLink_command_int_message(3, 1, 0, 176, 0, 0, 1, GUIDED, 0, 0, 0, 0, 0)
     assert ack_result(ap.handle(wire(ci), 0, 0.0), 176) == M.MAV_RESULT_ACCEPTED
 
 
@@ -220,7 +220,7 @@ def test_set_mode_semantics() -> None:
     ap = make()
     assert ack_result(cmd(ap, 176, 0, GUIDED), 176) == M.MAV_RESULT_DENIED  # no custom flag
     assert ack_result(cmd(ap, 176, 1, FAILSAFE), 176) == M.MAV_RESULT_DENIED
-    assert ack_result(cmd(ap, 176, 1, 7), 176) == M.MAV_RESULT_DENIED
+    assert ack_result(cmd(ap, 176, 1, 2), 176) == M.MAV_RESULT_DENIED  # not a mode here
     assert ack_result(cmd(ap, 176, 1, math.nan), 176) == M.MAV_RESULT_DENIED
     assert ap.mode == HOLD
     guided(ap)
@@ -228,6 +228,37 @@ def test_set_mode_semantics() -> None:
     sm = M.MAVLink_set_mode_message(3, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
     assert ack_result(ap.handle(wire(sm), 0, 0.0), 11) == M.MAV_RESULT_ACCEPTED
     assert ap.mode == GUIDED
+
+
+def test_mode_numbers_read_as_arduplane_names_in_pymavlink() -> None:
+    # MAVProxy names a fixed-wing's custom_mode by ArduPlane's table: the names must be true
+    from pymavlink import mavutil
+
+    names = {mode: mavutil.mode_string_v10(wire(M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        mode, M.MAV_STATE_ACTIVE, 3), (3, 1))) for mode in (HOLD, GUIDED, FAILSAFE)}
+    assert names == {HOLD: "CRUISE", GUIDED: "GUIDED", FAILSAFE: f"Mode({FAILSAFE})"}
+
+
+def test_ftp_requests_are_refused_at_once() -> None:
+    ap = make()
+    before = ap.counters.handled
+    # OpenFileRO "@PARAM/param.pck" (what MAVProxy's parameter download sends first), seq 7
+    header = (7).to_bytes(2, "little") + bytes([42, 4, 16, 0, 0, 0]) + bytes(4)
+    req = M.MAVLink_file_transfer_protocol_message(
+        0, 3, 1, list((header + b"@PARAM/param.pck").ljust(251, b"\0")))
+    (nak,) = ap.handle(wire(req), 0, 0.0)
+    assert nak.get_type() == "FILE_TRANSFER_PROTOCOL"
+    assert (nak.target_system, nak.target_component) == GCS
+    body = bytes(wire(nak, (3, 1)).payload)
+    seq, session, opcode, size, req_opcode = int.from_bytes(body[:2], "little"), *body[2:6]
+    assert (seq, session, opcode, size, req_opcode, body[12]) == (8, 42, 129, 1, 4, 7)
+    assert ap.counters.handled == before + 1
+    # a reply (ACK/NAK) is never answered
+    assert ap.handle(wire(nak), 0, 0.0) == []
+    assert ap.handle(wire(M.MAVLink_file_transfer_protocol_message(0, 3, 1, [0] * 251)), 0,
+                     0.0) != []  # opcode 0 (None) is still a request: NAK
+    assert ap.mode == HOLD and ap.state.tolist()[2] == SCENARIO.vehicle(3).speed_mps
 
 
 def test_arm_disarm() -> None:

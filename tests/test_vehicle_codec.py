@@ -185,12 +185,12 @@ def roundtrip(msg: M.MAVLink_message) -> M.MAVLink_message:
 
 def test_heartbeat_flags_per_mode() -> None:
     hb = roundtrip(msgs.heartbeat(msgs.GUIDED, True))
-    assert (hb.type, hb.autopilot, hb.custom_mode) == (1, 0, 2)
+    assert (hb.type, hb.autopilot, hb.custom_mode) == (1, 0, msgs.GUIDED)
     assert hb.base_mode == (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_SAFETY_ARMED
                             | M.MAV_MODE_FLAG_GUIDED_ENABLED)
     assert hb.system_status == M.MAV_STATE_ACTIVE
     fs = roundtrip(msgs.heartbeat(msgs.FAILSAFE, True))
-    assert fs.custom_mode == 3 and fs.system_status == M.MAV_STATE_CRITICAL
+    assert fs.custom_mode == msgs.FAILSAFE and fs.system_status == M.MAV_STATE_CRITICAL
     assert not fs.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
     hold = roundtrip(msgs.heartbeat(msgs.HOLD, False))
     assert hold.base_mode == M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

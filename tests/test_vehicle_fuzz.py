@@ -22,7 +22,7 @@ import pytest
 
 from formation_core.scenario import load_scenario
 from formation_core.vehicle import VehicleParams, plant_advance
-from vehicle_sim.messages import Encoder, mavlink
+from vehicle_sim.messages import GUIDED, Encoder, mavlink
 from vehicle_sim.signing import SigningVerifier, signing_timestamp
 from vehicle_sim.testing import MavClient, Received, VehicleProcess
 
@@ -98,7 +98,7 @@ def test_signing_rejects_unsigned_bad_and_replayed_commands(rig: Rig) -> None:
         gcs.send_raw(raw, addr)  # replay
         assert no_ack(gcs, 410)
         # unsigned setpoints do not move it either
-        ack = gcs.command(addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, 2])
+        ack = gcs.command(addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, GUIDED])
         assert ack.result == M.MAV_RESULT_ACCEPTED
         for _ in range(5):
             unsigned.send(setpoint(200.0, 80.0), rig.api_addr)
@@ -145,7 +145,7 @@ class Hostile:
             M.MAVLink_command_long_message(3, 1, 54321, 0, 0, 0, 0, 0, 0, 0, 0),
             M.MAVLink_param_request_read_message(3, 1, b"LIM_V_MAX", -1),
             M.MAVLink_param_set_message(3, 1, b"LIM_V_MIN", 500.0, 9),
-            M.MAVLink_command_long_message(3, 1, 176, 0, 1, 7, 0, 0, 0, 0, 0),
+            M.MAVLink_command_long_message(3, 1, 176, 0, 1, 99, 0, 0, 0, 0, 0),  # no such mode
         )]
         self.valid = [*self.unsigned, *self.badsig, *captured]
 
@@ -197,7 +197,7 @@ def lpn_state(r: Received) -> tuple[float, np.ndarray]:
 
 def test_fuzz_100k_frames(rig: Rig) -> None:
     gcs, api = rig.gcs, rig.api
-    ack = api.command(rig.api_addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, 2])
+    ack = api.command(rig.api_addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, GUIDED])
     assert ack.result == M.MAV_RESULT_ACCEPTED
     # legit setpoints of an old command, captured for replay
     old = setpoint(195.0, 82.0)

@@ -20,7 +20,7 @@ from formation_core.geometry import ned_to_geodetic
 from formation_core.scenario import load_scenario
 from formation_core.vehicle import VehicleParams, plant_advance
 from vehicle_sim import cli
-from vehicle_sim.messages import mavlink
+from vehicle_sim.messages import FAILSAFE, GUIDED, HOLD, mavlink
 from vehicle_sim.params import PARAMS
 from vehicle_sim.testing import MavClient, Received, VehicleProcess
 
@@ -134,7 +134,7 @@ def test_autopilot_version_after_request_message(shared: Rig) -> None:
 @pytest.mark.parametrize(("command", "params", "result"), [
     (M.MAV_CMD_REQUEST_MESSAGE, [M.MAVLINK_MSG_ID_HOME_POSITION], M.MAV_RESULT_ACCEPTED),
     (M.MAV_CMD_REQUEST_MESSAGE, [12345], M.MAV_RESULT_DENIED),
-    (M.MAV_CMD_DO_SET_MODE, [1, 1], M.MAV_RESULT_ACCEPTED),
+    (M.MAV_CMD_DO_SET_MODE, [1, HOLD], M.MAV_RESULT_ACCEPTED),
     (M.MAV_CMD_COMPONENT_ARM_DISARM, [1], M.MAV_RESULT_ACCEPTED),
     (M.MAV_CMD_COMPONENT_ARM_DISARM, [0], M.MAV_RESULT_DENIED),
     (M.MAV_CMD_GET_MESSAGE_INTERVAL, [33], M.MAV_RESULT_ACCEPTED),
@@ -262,7 +262,7 @@ def stream(rig: Rig, sp: M.MAVLink_message | None, sim_s: float, keep: list[Rece
 
 
 def test_velocity_yaw_setpoint_turns_at_model_rates_then_failsafe(rig: Rig) -> None:
-    ack = rig.api.command(rig.api_addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, 2])
+    ack = rig.api.command(rig.api_addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, GUIDED])
     assert ack.result == M.MAV_RESULT_ACCEPTED
     keep: list[Received] = []
     sp = setpoint(180.0, 104.0)
@@ -302,13 +302,13 @@ def test_velocity_yaw_setpoint_turns_at_model_rates_then_failsafe(rig: Rig) -> N
     assert frozen and max(abs(x[3] - frozen[0][3]) for x in frozen) < 1e-6
     assert math.degrees(frozen[0][3]) > 90.0  # stopped well short of 81 deg
     hb = rig.gcs.wait(lambda r: r.type == "HEARTBEAT" and r.sysid == 3, keep=keep)
-    assert hb.msg.custom_mode == 3 and hb.msg.system_status == M.MAV_STATE_CRITICAL
+    assert hb.msg.custom_mode == FAILSAFE and hb.msg.system_status == M.MAV_STATE_CRITICAL
     assert any(r.type == "STATUSTEXT" and "FAILSAFE" in r.msg.text for r in keep)
 
     # a setpoint resumes GUIDED
     stream(rig, setpoint(150.0, 95.0), 1.2, keep)
     hb = rig.gcs.wait(lambda r: r.type == "HEARTBEAT", keep=keep)
-    assert hb.msg.custom_mode == 2 and hb.msg.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
+    assert hb.msg.custom_mode == GUIDED and hb.msg.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
 
     # the timeout is the FS_SP_TIMEOUT parameter
     rig.gcs.send(M.MAVLink_param_set_message(3, 1, b"FS_SP_TIMEOUT", 2.0, 9), rig.gcs_addr)
@@ -328,7 +328,7 @@ def test_velocity_yaw_setpoint_turns_at_model_rates_then_failsafe(rig: Rig) -> N
 
 
 def test_clamped_setpoint_is_reported(rig: Rig) -> None:
-    rig.api.command(rig.api_addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, 2])
+    rig.api.command(rig.api_addr, (3, 1), M.MAV_CMD_DO_SET_MODE, [1, GUIDED])
     rig.api.send(setpoint(300.0, 100.0), rig.api_addr)
     st = rig.gcs.wait(lambda r: r.type == "STATUSTEXT" and "clamped" in r.msg.text)
     assert "200.0" in st.msg.text

@@ -29,7 +29,7 @@ from formation_core.vehicle import (
     wrap,
 )
 from vehicle_sim import messages as msgs
-from vehicle_sim.messages import FAILSAFE, GUIDED, HOLD, Snapshot, mavlink
+from vehicle_sim.messages import FAILSAFE, GUIDED, HOLD, Snapshot, ftp_nak, mavlink
 from vehicle_sim.mission import MISSION_MSG_IDS, MissionStore
 from vehicle_sim.params import DEFAULT_FS_TIMEOUT_S, ParamTable
 from vehicle_sim.streams import StreamSchedule
@@ -291,6 +291,9 @@ class Autopilot:
         if mid == M.MAVLINK_MSG_ID_SET_MODE:
             result = self._set_mode(msg.base_mode, msg.custom_mode)
             return [self._ack(M.MAVLINK_MSG_ID_SET_MODE, result, src)]
+        if mid == M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
+            nak = ftp_nak(msg, src)
+            return [] if nak is None else [nak]
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             return []
         c.handled -= 1

@@ -16,6 +16,7 @@ decoder; nothing here touches a socket or a clock. Three pieces:
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
@@ -34,6 +35,7 @@ __all__ = [
     "Snapshot",
     "autopilot_version",
     "decode_frame",
+    "ftp_nak",
     "heartbeat",
     "mavlink",
     "scan_datagram",
@@ -44,7 +46,10 @@ __all__ = [
 ]
 
 # Vehicle modes: HEARTBEAT custom_mode (docs/WIRE.md)
-HOLD, GUIDED, FAILSAFE = 1, 2, 3
+# The numbers mean the same in ArduPlane's numbering, which MAVProxy and pymavlink's
+# mode_string_v10 apply to every fixed-wing: 7 CRUISE (hold heading and speed), 15 GUIDED;
+# 9 is unassigned there, so no tool shows a wrong name for the failsafe.
+HOLD, GUIDED, FAILSAFE = 7, 15, 9
 CUSTOM_MODE_NAMES = {HOLD: "HOLD", GUIDED: "GUIDED", FAILSAFE: "FAILSAFE"}
 
 MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
@@ -91,6 +96,9 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
 )
+# No geofence, so none is breached: the GEOFENCE health bit is set as ArduPilot sets it
+# (MAVProxy announces "fence breach" for a vehicle whose health lacks it).
+NO_BREACH = mavlink.MAV_SYS_STATUS_GEOFENCE
 
 
 # --------------------------------------------------------------------------- encoding
@@ -337,7 +345,8 @@ def telemetry(msgid: int, s: Snapshot) -> mavlink.MAVLink_message:
     if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
         return mavlink.MAVLink_sys_status_message(
             onboard_control_sensors_present=SENSORS, onboard_control_sensors_enabled=SENSORS,
-            onboard_control_sensors_health=SENSORS, load=100, voltage_battery=UINT16_MAX,
+            onboard_control_sensors_health=SENSORS | NO_BREACH, load=100,
+            voltage_battery=UINT16_MAX,
             current_battery=-1, battery_remaining=-1, drop_rate_comm=0,
             errors_comm=min(s.errors_comm, UINT16_MAX), errors_count1=0, errors_count2=0,
             errors_count3=0, errors_count4=0,
@@ -379,6 +388,33 @@ def autopilot_version(sysid: int) -> mavlink.MAVLink_autopilot_version_message:
         flight_custom_version=list(b"fsitl\x00\x00\x00"), middleware_custom_version=[0] * 8,
         os_custom_version=[0] * 8, vendor_id=0, product_id=0, uid=sysid,
     )
+
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL): the vehicle has no files to serve (it does not
+# advertise MAV_PROTOCOL_CAPABILITY_FTP), so it refuses every request at once with NAK
+# UnknownCommand, as the FTP spec has a server answer an opcode it does not support; clients
+# that try FTP first (MAVProxy's parameter download) then fall back without waiting for
+# their timeouts.
+FTP_ACK, FTP_NAK = 128, 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+_FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opcode,
+#                                            burst_complete, padding, offset; then data
+
+
+def ftp_nak(request: mavlink.MAVLink_file_transfer_protocol_message, src: tuple[int, int],
+            ) -> mavlink.MAVLink_file_transfer_protocol_message | None:
+    """The NAK (UnknownCommand) for an FTP request from `src`; None for a reply or a runt."""
+    data = bytes(request.payload)
+    if len(data) < _FTP_HEADER.size:
+        return None
+    seq, session, opcode = _FTP_HEADER.unpack_from(data)[:3]
+    if opcode in (FTP_ACK, FTP_NAK):
+        return None  # never answer an answer
+    body = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, FTP_NAK, 1, opcode, 0, 0, 0)
+    payload = body + bytes([FTP_ERR_UNKNOWN_COMMAND])
+    return mavlink.MAVLink_file_transfer_protocol_message(
+        target_network=0, target_system=src[0], target_component=src[1],
+        payload=list(payload.ljust(251, b"\0")))
 
 
 def statustext(severity: int, text: str) -> mavlink.MAVLink_statustext_message:
