@@ -11,7 +11,8 @@ Agreement (MODEL.md §7): every agent publishes its `FormationView` inside its p
 On receipt, the view with the larger (epoch, -author) is adopted (state, jammer roles,
 slots, detours); the threat set and the gossip table of UAV states are merged by union and
 latest-time. Membership is derived locally from the gossip table (a UAV not heard of,
-directly or relayed, for `plan_timeout_s` is gone), so partitions heal by themselves. When
+directly or relayed, for `plan_timeout_s` and not vouched for by a fresh neighbour's plan is
+gone: `present_ids`), so partitions heal by themselves. When
 no message is lost, all agents that hear each other hold the same state and jammer roles
 one step after a transition, two at most when transitions race.
 """
@@ -59,6 +60,26 @@ from formation_core.vehicle import VehicleParams, predict, wrap
 
 S5_POSITION_WEIGHT = 0.2  # S5 relaxes slot tracking (MODEL.md §7); collision/comm/NFZ stay hard
 TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
+
+
+def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
+                plans: Mapping[int, Plan], timeout_s: float) -> set[int]:
+    """The UAVs an agent counts as present at simulated time `t_s`.
+
+    Present: news of it (its own plan, or relayed in another's `known` table) at most
+    `timeout_s` old here; or vouched for by a plan at most `timeout_s` old whose sender had
+    news of it at most `timeout_s` old at its own t0_s. The vouch is judged by the relayed
+    entry's own time stamp, never by another vouch, so a UAV that falls silent is gone
+    everywhere at most 2 x timeout_s later (the sender's next plan withdraws it after one
+    timeout). It keeps a far UAV, heard only through neighbours, from flapping under loss:
+    a leave then needs a neighbour's plans lost for a whole timeout, not one of two hops.
+    """
+    eps = 1e-9
+    out = {i for i, k in known.items() if t_s - k[0] <= timeout_s + eps}
+    for p in plans.values():
+        if t_s - p.t0_s <= timeout_s + eps:
+            out.update(e[0] for e in p.view.known if p.t0_s - e[1] <= timeout_s + eps)
+    return out
 
 
 def radar_keys(scenario: Scenario) -> list[str]:
@@ -306,8 +327,7 @@ class FormationAgent:
             else:
                 cmd_events.add(EVENT_BY_COMMAND[name])
 
-        timeout = sc.fsm.plan_timeout_s
-        heard = {i for i, k in self.known.items() if t_s - k[0] <= timeout + 1e-9}
+        heard = present_ids(t_s, self.known, plans, sc.fsm.plan_timeout_s)
         if alive is not None:
             heard &= set(alive) | {self.id}
         members = frozenset((heard | {self.id}) - (self.removed - {self.id}))

@@ -1,0 +1,59 @@
+"""formation_core.agent.present_ids: who an agent counts as present (I5/I6), hand-built cases."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from formation_core.agent import present_ids
+from formation_core.plan import FormationView, Plan
+
+T = 5.0  # plan_timeout_s
+
+
+def entry(uid: int, t_s: float) -> tuple[int, float, float, float, float, float]:
+    return (uid, t_s, 0.0, 0.0, 150.0, 0.0)
+
+
+def plan(sender: int, t0_s: float, *known: tuple[int, float]) -> Plan:
+    view = FormationView(known=tuple(entry(u, t) for u, t in ((sender, t0_s), *known)))
+    return Plan(sender, 1, t0_s, 1.0, np.zeros(4), np.zeros((0, 4)), view)
+
+
+def table(**ages: float) -> dict[int, tuple[float, ...]]:
+    return {int(k[1:]): (t, 0.0, 0.0, 150.0, 0.0) for k, t in ages.items()}
+
+
+def test_news_at_most_one_timeout_old_is_presence() -> None:
+    known = table(u1=100.0, u2=95.0, u3=94.9)
+    assert present_ids(100.0, known, {}, T) == {1, 2}
+
+
+def test_a_fresh_neighbour_vouches_for_what_it_heard_within_the_timeout() -> None:
+    # UAV 3 is far: here its latest news (relayed) is 7 s old, but neighbour 2's plan of 1 s
+    # ago says 2 had news of 3 from 3 s before that
+    known = table(u1=100.0, u2=99.0, u3=93.0)
+    assert present_ids(100.0, known, {2: plan(2, 99.0, (3, 96.0))}, T) == {1, 2, 3}
+    # 2's news of 3 was itself too old at 2's t0: no vouch
+    assert present_ids(100.0, known, {2: plan(2, 99.0, (3, 93.5))}, T) == {1, 2}
+    # 2's plan is too old here to vouch (and 2 itself is then gone too)
+    old = table(u1=100.0, u2=94.0, u3=93.0)
+    assert present_ids(100.0, old, {2: plan(2, 94.0, (3, 93.5))}, T) == {1}
+
+
+def test_a_silent_uav_is_gone_everywhere_within_two_timeouts() -> None:
+    # UAV 3 published last at t = 0; neighbour 2 keeps relaying its entry unchanged
+    last = 0.0
+    present_until = None
+    for t in np.arange(0.0, 20.0, 1.0):
+        known = table(u1=float(t), u2=float(t) - 1.0, u3=last)
+        p2 = plan(2, float(t) - 1.0, (3, last))
+        if 3 in present_ids(float(t), known, {2: p2}, T):
+            present_until = float(t)
+    # here directly until 5 s, by 2's vouch until 2's t0 passes 5 s (t = 6 s)
+    assert present_until == 6.0
+    # and with 2's plans lost after t0 = 4, its last vouch carries 3 until 4 + T = 9 s
+    stale = plan(2, 4.0, (3, last))
+    gone_at = next(float(t) for t in np.arange(0.0, 20.0, 1.0)
+                   if 3 not in present_ids(float(t), table(u1=float(t), u3=last),
+                                           {2: stale}, T))
+    assert gone_at == 10.0 and gone_at <= last + 2 * T
