@@ -15,6 +15,8 @@ At each control time ``t_k = k * dt`` the latest sample at or before ``t_k`` is 
 - FSM state: NAMED_VALUE_INT ``FSM``, the agent HEARTBEAT's `custom_mode` and the ``to``
   state of FSM STATUSTEXTs; jammer roles: ``ROLE``;
 - desired slot position: the agent's optional ``DES_N`` / ``DES_E`` (m), NaN otherwise;
+- reference (virtual leader) north/east: the optional ``REF_N`` / ``REF_E`` (m) of the
+  lowest-id agent that sends them at that time; no reference without them;
 - `solve_ms`, `solve_cost`, `solve_violation`: every ``SOLVE_MS`` / ``COST`` / ``VIOL``.
 
 Commands and desired positions older than `HOLD_STEPS` control steps count as absent
@@ -135,6 +137,8 @@ class _Uav:
     role: _Series = field(default_factory=_Series)
     des_n: _Series = field(default_factory=_Series)
     des_e: _Series = field(default_factory=_Series)
+    ref_n: _Series = field(default_factory=_Series)
+    ref_e: _Series = field(default_factory=_Series)
 
 
 def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = None
@@ -190,6 +194,10 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
                 u.des_n.add(t, value)
             elif name == "DES_E":
                 u.des_e.add(t, value)
+            elif name == "REF_N":
+                u.ref_n.add(t, value)
+            elif name == "REF_E":
+                u.ref_e.add(t, value)
             elif name == "SOLVE_MS":
                 solve_ms.append(value)
             elif name == "COST":
@@ -250,6 +258,17 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
         fsm_state[:, j] = np.where(np.isfinite(f[:, 0]), f[:, 0], 0).astype(np.int64)
         r, _ = u.role.hold(grid, 1)
         role_masks[:, j] = np.where(np.isfinite(r[:, 0]), r[:, 0], 0).astype(np.int64)
+    reference = None
+    for vid in ids:  # the lowest id whose agent reports the virtual leader, at each time
+        u = uavs[vid]
+        if not u.ref_n.t:
+            continue
+        rn, _ = u.ref_n.hold(grid, 1, hold_s)
+        re_, _ = u.ref_e.hold(grid, 1, hold_s)
+        if reference is None:
+            reference = np.full((T, 4), np.nan)
+        fill = np.isnan(reference[:, 0]) & np.isfinite(rn[:, 0]) & np.isfinite(re_[:, 0])
+        reference[fill, 0], reference[fill, 1] = rn[fill, 0], re_[fill, 0]
     for k in range(n_radars):  # lowest id claiming radar k (ids are sorted)
         claims = ((role_masks >> k) & 1).astype(bool) & alive
         first = np.argmax(claims, axis=1)
@@ -278,6 +297,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
         solve_violation=solve_viol,
         transitions=transitions,
         timeline=formation_timeline(transitions),
+        reference=reference,
     )
 
 

@@ -365,9 +365,11 @@ class OnboardAgent:
                             ("DLMISS", self.stats.deadline_misses)):
             link.send(mavlink2.MAVLink_named_value_int_message(ms, name.encode(), int(value)))
         des = out.desired
+        ref = self.core.reference(view).at(t_s)  # the virtual leader, for the map figure
         for name, value in (("SOLVE_MS", solve_ms), ("COST", out.cost), ("VIOL", out.violation),
                             ("VCMD", out.command[0]), ("HDGCMD", math.degrees(out.command[1])),
-                            ("DES_N", des[0]), ("DES_E", des[1])):
+                            ("DES_N", des[0]), ("DES_E", des[1]),
+                            ("REF_N", ref[0]), ("REF_E", ref[1])):
             link.send(mavlink2.MAVLink_named_value_float_message(ms, name.encode(), float(value)))
         for st in out.steps:
             self._statustext(

@@ -32,8 +32,9 @@ def truth(vid: int, t: float) -> tuple[float, float, float, float]:
     return 8000.0 + 500.0 * vid, 2000.0 + 150.0 * t, 150.0, math.radians(90.0 + vid)
 
 
-def write_run(path: Path, paper, *, stop_uav3_at: float = 14.0) -> None:
-    """20 s of 3 UAVs at 5 Hz; agents step at 1 Hz; UAV 3 falls silent at `stop_uav3_at`."""
+def write_run(path: Path, paper, *, stop_uav3_at: float = 14.0, ref: bool = True) -> None:
+    """20 s of 3 UAVs at 5 Hz; agents step at 1 Hz; UAV 3 falls silent at `stop_uav3_at`;
+    with `ref`, agents 2 and 3 (not 1) report the virtual leader as REF_N/REF_E."""
     vehicles = {v: Codec(v, 1) for v in (1, 2, 3)}
     agents = {v: Codec(v, 191) for v in (1, 2, 3)}
     fsm = {1: 1, 2: 1, 3: 1}
@@ -76,6 +77,10 @@ def write_run(path: Path, paper, *, stop_uav3_at: float = 14.0) -> None:
                                     ("SOLVE_MS", 10.0 + vid)):
                     put(agents[vid], mavlink2.MAVLink_named_value_float_message(
                         ms, name.encode(), value), t)
+                if ref and vid >= 2:
+                    for name, value in (("REF_N", 7000.0 + vid), ("REF_E", 2000.0 + 150.0 * t)):
+                        put(agents[vid], mavlink2.MAVLink_named_value_float_message(
+                            ms, name.encode(), value), t)
                 if fsm[vid] >= 2:
                     for name, value in (("DES_N", n + 30.0), ("DES_E", e - 40.0)):
                         put(agents[vid], mavlink2.MAVLink_named_value_float_message(
@@ -167,3 +172,19 @@ def test_formation_timeline_dedupes_agents() -> None:
     tl = formation_timeline(tr)
     assert [(t.t_s, t.uav, t.from_state, t.to_state) for t in tl] == [
         (12.0, 0, 2, 3), (30.0, 0, 3, 1), (31.0, 0, 1, 2)]
+
+
+def test_reference_from_the_lowest_agent_that_reports_it(tmp_path, paper) -> None:
+    path = tmp_path / "run.tlog"
+    write_run(path, paper)
+    rec = record_from_tlog(path, paper)
+    assert rec.reference is not None and rec.reference.shape == (21, 4)
+    # agent 1 sends none, agent 2 does: its values, to the end (agent 2 never falls silent)
+    np.testing.assert_allclose(rec.reference[:, 0], 7002.0)
+    np.testing.assert_allclose(rec.reference[:, 1], 2000.0 + 150.0 * np.arange(21.0))
+    assert np.isnan(rec.reference[:, 2:]).all()  # speed and heading are not reported
+    # it survives the run file, and a tlog without REF_N/REF_E has no reference at all
+    save_record(rec, tmp_path / "rec.npz")
+    np.testing.assert_array_equal(load_record(tmp_path / "rec.npz").reference, rec.reference)
+    write_run(tmp_path / "old.tlog", paper, ref=False)
+    assert record_from_tlog(tmp_path / "old.tlog", paper).reference is None

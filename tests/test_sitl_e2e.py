@@ -493,6 +493,22 @@ def test_up_paper_tracks_stay_within_tolerance_of_sim(run_paper, sim_paper) -> N
     assert worst < TRACK_MAX_TOL_M
 
 
+def test_up_record_carries_the_reference_path_of_sim(run_paper, sim_paper) -> None:
+    # the agents report the virtual leader (REF_N/REF_E), so a SITL map has sim's dashed line
+    up, sim = load_record(run_paper.out / "trajectories.npz"), sim_paper["record"]
+    assert up.reference is not None and sim.reference is not None
+    t_up, t_sim = np.round(up.t_s, 6), np.round(sim.t_s, 6)
+    common = np.intersect1d(t_up, t_sim)
+    iu, isim = np.searchsorted(t_up, common), np.searchsorted(t_sim, common)
+    d = np.hypot(up.reference[iu, 0] - sim.reference[isim, 0],
+                 up.reference[iu, 1] - sim.reference[isim, 1])
+    ok = np.isfinite(d)
+    assert ok.mean() > 0.95
+    # the same path: detours start on the same control step or one apart (152 m per step)
+    print(f"up vs sim reference: median {np.median(d[ok]):.1f} m, max {d[ok].max():.1f} m")
+    assert np.median(d[ok]) < 1.0 and d[ok].max() < 400.0
+
+
 def test_up_paper_has_no_deadline_misses_at_10x(run_paper) -> None:
     agents = run_paper.report["agents"]
     assert sorted(map(int, agents)) == IDS, "every agent's exit summary"
