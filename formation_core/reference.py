@@ -11,6 +11,7 @@ whole formation can follow. Every agent rebuilds the same path from the same
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -115,6 +116,21 @@ def path_conflict(
     return None if best is None else best[1]
 
 
+def _wrap_f(a: float) -> float:
+    """`vehicle.wrap` on a Python float (same formula, bit for bit; no numpy per call)."""
+    b = math.pi - a
+    return math.pi - (b - 2.0 * math.pi * math.floor(b / (2.0 * math.pi)))
+
+
+def _clamp_heading_f(chi: float, lo: float, hi: float) -> float:
+    """`vehicle.clamp_heading` on Python floats (same formula, bit for bit)."""
+    if math.isnan(lo):
+        return chi
+    half = 0.5 * (hi - lo)
+    off = _wrap_f(chi - 0.5 * (lo + hi))
+    return chi + (min(max(off, -half), half) - off)
+
+
 def _detour(
     scenario: Scenario, base: ReferenceSamples, t_entry_s: float, zone_index: int, extra_s: float
 ) -> ReferenceSamples:
@@ -175,33 +191,47 @@ def _detour(
     j_rejoin = -1
     if inside.size:
         j_rejoin = min(int(np.searchsorted(arc, arc[inside[-1]] + carrot_m)) + 1, len(mpts) - 1)
+    # plain floats in this inner loop: it runs ~1,400 times per detour, in every agent at the
+    # same control step, and numpy's per-call overhead there made a stall of every agent
+    mn, me = mpts[:, 0].tolist(), mpts[:, 1].tolist()
+    arc_l = arc.tolist()
+    n_m = len(mn)
+    ks = np.arange(k_entry, len(states) - 1)
+    v_next = mission.at((base.t0_s + ks * dt) + dt)[:, 2].tolist() if ks.size else []
     for k in range(k_entry, len(states) - 1):
-        t = base.t0_s + k * dt
         omega_max = formation_turn_rate_limit_rps(scenario, v)
         chi_start = chi
         for _ in range(SUBSTEPS):
-            # projection onto the mission path, searched forward from the last one
-            lo_i = max(0, i_proj - 5)
-            hi_i = min(len(mpts), i_proj + 50)
-            i_proj = lo_i + int(np.argmin(np.hypot(mpts[lo_i:hi_i, 0] - north,
-                                                   mpts[lo_i:hi_i, 1] - east)))
-            j = min(int(np.searchsorted(arc, arc[i_proj] + carrot_m)) + 1, len(mpts) - 1)
+            # projection onto the mission path: the nearest sample, walked to from the last
+            # one (the leader moves less than a sample per substep; the path is smooth)
+            best_d = math.hypot(mn[i_proj] - north, me[i_proj] - east)
+            while i_proj + 1 < n_m:
+                d_i = math.hypot(mn[i_proj + 1] - north, me[i_proj + 1] - east)
+                if d_i >= best_d:
+                    break
+                best_d, i_proj = d_i, i_proj + 1
+            while i_proj > 0:
+                d_i = math.hypot(mn[i_proj - 1] - north, me[i_proj - 1] - east)
+                if d_i >= best_d:
+                    break
+                best_d, i_proj = d_i, i_proj - 1
+            j = min(bisect.bisect_left(arc_l, arc_l[i_proj] + carrot_m) + 1, n_m - 1)
             if i_proj < j_rejoin:
                 j = max(j, j_rejoin)
-            tn, te = mpts[j]
+            tn, te = mn[j], me[j]
             desired = math.atan2(te - east, tn - north)
             b_lo, b_hi = lo, hi
             if _segment_hits_circle(north, east, tn, te, cn, ce, radius):
                 desired = tangent_heading(north, east, side)
                 b_lo, b_hi = lo_full, hi_full  # clearing the zone may use the whole range
-            desired = chi + float(wrap(desired - chi))
-            desired = float(clamp_heading(desired, b_lo, b_hi))
-            dchi = float(np.clip(wrap(desired - chi), -omega_max * h, omega_max * h))
+            desired = chi + _wrap_f(desired - chi)
+            desired = _clamp_heading_f(desired, b_lo, b_hi)
+            dchi = min(max(_wrap_f(desired - chi), -omega_max * h), omega_max * h)
             chi_next = chi + dchi
             north += 0.5 * v * (math.cos(chi) + math.cos(chi_next)) * h
             east += 0.5 * v * (math.sin(chi) + math.sin(chi_next)) * h
             chi = chi_next
-        v = float(mission.at(t + dt)[2])
+        v = v_next[k - k_entry]
         states[k + 1] = (north, east, v, chi)
         rates[k] = (chi - chi_start) / dt
     return ReferenceSamples(base.t0_s, dt, states, rates)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import errno
 import signal
+import socket
 import sys
 import threading
 import time
@@ -144,14 +145,36 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
     )
 
 
+def _bind_fails(endpoint: Endpoint) -> bool:
+    """True if binding `endpoint` (udpin) now fails with "address in use", as UdpLink would."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((endpoint.host, endpoint.port))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
+
+
+def _in_use(flag: str, endpoint: Endpoint) -> OSError:
+    return OSError(errno.EADDRINUSE,
+                   f"{flag} {endpoint}: UDP port {endpoint.port} is already in use")
+
+
 def _open_station(cfg: MonitorConfig) -> GroundStation:
     model = GcsModel(cfg.scenario, own_sysid=cfg.sysid)
     try:
         return GroundStation(cfg.listen, model, relay=cfg.relay, tlog=cfg.tlog,
                              forwards=cfg.forwards, sysid=cfg.sysid)
     except OSError as exc:
-        if cfg.relay is None or exc.errno != errno.EADDRINUSE or not cfg.relay_is_default:
+        if exc.errno != errno.EADDRINUSE:
             raise
+        # which bind failed? the vehicle link is opened first, then the relay
+        if _bind_fails(cfg.listen):
+            raise _in_use("--listen", cfg.listen) from None
+        if cfg.relay is None or not _bind_fails(cfg.relay):
+            raise
+        if not cfg.relay_is_default:
+            raise _in_use("--relay", cfg.relay) from None
     # the default relay port is taken (another gcs?): run without a relay
     print(f"gcs: relay {cfg.relay} in use; running without a relay", file=sys.stderr)
     return GroundStation(cfg.listen, model, relay=None, tlog=cfg.tlog,

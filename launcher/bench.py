@@ -20,6 +20,7 @@ import numpy as np
 from formation_core import dmpc
 from formation_core.errors import ScenarioError
 from formation_core.scenario import Scenario, load_scenario
+from launcher import OneLineParser
 from launcher.sim import run_sim
 
 OPTIMIZERS = ("rqpso", "qpso", "pso")
@@ -116,13 +117,18 @@ def render_bench_figure(bench: dict[str, Any], path: Path) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="formation-sitl bench", description=__doc__.split("\n")[0])
-    p.add_argument("scenario", type=Path)
-    p.add_argument("--out", type=Path, default=Path("out/bench"))
-    p.add_argument("--instances", type=int, default=40)
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--baseline-instances", type=int, default=10)
-    p.add_argument("--seed", type=int, default=None)
+    p = OneLineParser(prog="formation-sitl bench", description=__doc__.split("\n")[0])
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--out", type=Path, default=Path("out/bench"),
+                   help="output directory (default %(default)s)")
+    p.add_argument("--instances", type=int, default=40,
+                   help="DMPC instances captured from the sim run (default %(default)s)")
+    p.add_argument("--seeds", type=int, default=5,
+                   help="solver seeds per instance and optimizer (default %(default)s)")
+    p.add_argument("--baseline-instances", type=int, default=10,
+                   help="instances also solved by the numpy baseline (default %(default)s)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the sim run and of the solvers (default: the scenario's)")
     return p
 
 

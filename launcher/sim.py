@@ -30,6 +30,7 @@ from formation_core.plan import Plan
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario, load_scenario
 from formation_core.vehicle import VehicleParams, plant_advance
+from launcher import OneLineParser
 from onboard.radio import RadioModel
 
 
@@ -194,11 +195,13 @@ def convergence_traces(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="formation-sitl sim", description=__doc__.split("\n")[0])
-    p.add_argument("scenario", type=Path)
-    p.add_argument("--out", type=Path, default=Path("out/sim"), help="output directory")
-    p.add_argument("--optimizer", choices=("rqpso", "qpso", "pso"), default=None)
-    p.add_argument("--seed", type=int, default=None)
+    p = OneLineParser(prog="formation-sitl sim", description=__doc__.split("\n")[0])
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--out", type=Path, default=Path("out/sim"),
+                   help="output directory (default %(default)s)")
+    p.add_argument("--optimizer", choices=("rqpso", "qpso", "pso"), default=None,
+                   help="DMPC solver (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     return p
 

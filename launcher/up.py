@@ -28,13 +28,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation_core.errors import ConfigError, ScenarioError
+from formation_core.errors import ConfigError, PayloadError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
+from launcher import OneLineParser
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
 _PR_SET_PDEATHSIG = 1
 AGENT_EXIT_GRACE_S = 3.0  # wall: agents stop themselves at the scenario's end
+DEMO_SPEEDUP = 10.0
+DEMO_OUT = Path("out/demo")
+# the counters of each vehicle's exit line that go into report.json's "vehicle_counters"
+VEHICLE_COUNTERS = (
+    "rx_frames", "bad_crc", "bad_payload", "unknown_msg", "wrong_target", "bad_signature",
+    "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value", "sp_not_guided",
+    "failsafe",
+)
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -303,16 +312,22 @@ class Launcher:
         c = self.cfg
         processes = {ch.name: ch.returncode for ch in self.children}
         report: dict[str, Any] = {}
+        error: str | None = None
         tlog = c.out / "run.tlog"
         if c.gcs and tlog.exists():
             from formation_core.metrics import compute_report
             from gcs.runfile import save_record
             from gcs.tlog import record_from_tlog
 
-            record = record_from_tlog(tlog, c.scenario)
-            report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer)
-            save_record(record, c.out / "trajectories.npz")
-            if c.figures:
+            try:
+                record = record_from_tlog(tlog, c.scenario)
+            except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
+                record = None
+                error = f"no safety numbers: {exc}"
+            if record is not None:
+                report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer)
+                save_record(record, c.out / "trajectories.npz")
+            if record is not None and c.figures:
                 from gcs.figures import render_figures
 
                 try:
@@ -327,7 +342,11 @@ class Launcher:
             "deaths": self.deaths,
             "network": {"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
             "agents": _agent_summaries(self.logs, c.scenario.ids),
+            # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
+            "vehicle_counters": vehicle_summaries(self.logs, c.scenario.ids),
         })
+        if error is not None:
+            report["error"] = error
         (c.out / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
         with contextlib.suppress(OSError):
             import shutil
@@ -336,6 +355,9 @@ class Launcher:
         print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall; "
               f"report {c.out / 'report.json'}"
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
+        if error is not None:
+            print(f"formation-sitl up: {error}", file=sys.stderr)
+            return 1
         return 1 if self.stopping else 0
 
 
@@ -353,6 +375,42 @@ def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
     return out
 
 
+def vehicle_summaries(logs: Path, ids: Sequence[int]) -> dict[str, dict[str, Any]]:
+    """Each vehicle's counters from the JSON line it prints at exit (DIR/logs/vehicleI.log).
+
+    {"I": {"mode": ..., "failsafe": n, "sp_clamped": n, ...}}; a vehicle whose log or exit
+    line is missing or unreadable is left out.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for vid in ids:
+        key = str(vid)
+        try:
+            lines = (logs / f"vehicle{vid}.log").read_text(
+                encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            continue
+        for line in reversed(lines):
+            if not (line.startswith("{") and '"vehicle_exit"' in line):
+                continue
+            try:
+                entry = json.loads(line)["vehicles"][key]
+                counters = entry["counters"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                break
+            if not isinstance(counters, dict):
+                break
+            summary: dict[str, Any] = {}
+            if isinstance(entry.get("mode"), str):
+                summary["mode"] = entry["mode"]
+            for name in VEHICLE_COUNTERS:
+                n = counters.get(name)
+                if isinstance(n, int) and not isinstance(n, bool):
+                    summary[name] = n
+            out[key] = summary
+            break
+    return out
+
+
 def _parse_kill(text: str) -> tuple[int, float]:
     try:
         vid_s, t_s = text.split("@")
@@ -364,33 +422,61 @@ def _parse_kill(text: str) -> tuple[int, float]:
     return vid, t
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: {message}\n")  # one line, as every other command
-
-
-def build_parser(prog: str = "formation-sitl up") -> argparse.ArgumentParser:
-    p = _Parser(prog=prog, description=__doc__.split("\n")[0])
-    p.add_argument("scenario", type=Path)
-    p.add_argument("--out", type=Path, default=Path("out/up"))
-    p.add_argument("--speedup", type=float, default=1.0)
+def build_parser(prog: str = "formation-sitl up", demo: bool = False
+                 ) -> argparse.ArgumentParser:
+    """`up`'s flags; with `demo`, `demo`'s: no scenario, other defaults for --out/--speedup."""
+    if demo:
+        p: argparse.ArgumentParser = OneLineParser(prog=prog, description=(
+            f"`formation-sitl up` on the paper's scenario ({PAPER.relative_to(REPO)}), "
+            f"by default at --speedup {DEMO_SPEEDUP:g} with its output in {DEMO_OUT}/. "
+            "Takes no scenario; every other flag of `up` is accepted."))
+    else:
+        p = OneLineParser(prog=prog, description=__doc__.split("\n")[0])
+        p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--out", type=Path, default=DEMO_OUT if demo else Path("out/up"),
+                   help="run directory: report.json, run.tlog, logs/, figures "
+                        "(default %(default)s)")
+    p.add_argument("--speedup", type=float, default=DEMO_SPEEDUP if demo else 1.0,
+                   help="simulated seconds per wall second, in (0, 100] (default %(default)g)")
     p.add_argument("--loss", type=float, default=None, help="plan loss probability, every link")
     p.add_argument("--latency-ms", type=float, default=None, help="plan latency, every link")
-    p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]")
+    p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]",
+                   help="vehicle ID (* for all) hears and is heard by nobody (only the link "
+                        "ID <-> PEER with PEER) for START <= t < END simulated s; repeatable, "
+                        "added to the scenario's blackouts")
     p.add_argument("--no-gcs", action="store_true", help="no recording ground station")
-    p.add_argument("--gcs-port", type=int, default=14550)
+    p.add_argument("--gcs-port", type=int, default=14550,
+                   help="UDP port of the recording ground station, vehicles send their "
+                        "telemetry to it (default %(default)s)")
     p.add_argument("--relay-port", type=int, default=14551,
-                   help="the ground station's relay, for `formation-sitl gcs send` during a run")
+                   help="UDP port of the ground station's relay, for `formation-sitl gcs send` "
+                        "during a run (default %(default)s)")
     p.add_argument("--gcs-url", action="append", default=[], metavar="URL",
-                   help="extra GCS link for every vehicle (e.g. udpout:127.0.0.1:14551 for QGC)")
-    p.add_argument("--api-base-port", type=int, default=14540)
-    p.add_argument("--zenoh-port", type=int, default=7447)
+                   help="extra GCS link for every vehicle, repeatable; for QGC (listening on "
+                        "14550) move the recording GCS away: --gcs-port 14560 "
+                        "--gcs-url udpout:127.0.0.1:14550")
+    p.add_argument("--api-base-port", type=int, default=14540,
+                   help="vehicle I and its agent talk MAVLink on UDP port BASE+I-1 "
+                        "(default %(default)s)")
+    p.add_argument("--zenoh-port", type=int, default=7447,
+                   help="TCP port of the embedded zenoh router (default %(default)s)")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="use these zenoh routers instead of the embedded one")
     p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
                    help="kill agent ID at simulated time S (dropout test)")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     return p
+
+
+def _port(flag: str, port: int) -> None:
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"{flag}: must be in 1..65535 (got {port})")
+
+
+def _vehicle(flag: str, vid: int, ids: Sequence[int]) -> None:
+    if vid not in ids:
+        raise ConfigError(f"{flag}: {vid} is not a vehicle of the scenario "
+                          f"(vehicles {', '.join(map(str, ids))})")
 
 
 def config_from_args(args: argparse.Namespace) -> UpConfig:
@@ -402,12 +488,34 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     if args.latency_ms is not None and not 0 <= args.latency_ms <= 60000:
         raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {args.latency_ms:g})")
     from onboard.radio import parse_blackout
+    from vehicle_sim.link import parse_url
 
+    ids = list(scenario.ids)
     for b in args.blackout:
         try:
-            parse_blackout(b)
+            blackout = parse_blackout(b)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+        if blackout.id is not None:
+            _vehicle(f"--blackout {b!r}: ID", blackout.id, ids)
+        if blackout.peer is not None:
+            _vehicle(f"--blackout {b!r}: PEER", blackout.peer, ids)
+    kills = [_parse_kill(k) for k in args.kill_agent]
+    for text, (vid, _) in zip(args.kill_agent, kills, strict=True):
+        _vehicle(f"--kill-agent {text!r}: ID", vid, ids)
+    for url in args.gcs_url:
+        try:
+            parse_url(url)
+        except ConfigError as exc:
+            raise ConfigError(f"--gcs-url: {exc}") from None
+    for flag, port in (("--gcs-port", args.gcs_port), ("--relay-port", args.relay_port),
+                       ("--api-base-port", args.api_base_port),
+                       ("--zenoh-port", args.zenoh_port)):
+        _port(flag, port)
+    last_api = args.api_base_port + max(ids) - 1
+    if last_api > 65535:
+        raise ConfigError(f"--api-base-port: {args.api_base_port} + {max(ids) - 1} (UAV "
+                          f"{max(ids)}) = {last_api} is above 65535")
     cfg = UpConfig(
         scenario_path=args.scenario.resolve(), scenario=scenario, out=args.out,
         speedup=args.speedup, loss=args.loss, latency_ms=args.latency_ms,
@@ -415,7 +523,7 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         relay_port=args.relay_port,
         api_base_port=args.api_base_port, zenoh_port=args.zenoh_port,
         zenoh_connect=list(args.zenoh_connect),
-        kill_agent=[_parse_kill(k) for k in args.kill_agent], figures=not args.no_figures,
+        kill_agent=kills, figures=not args.no_figures,
         extra_gcs_url=list(args.gcs_url),
     )
     busy = []
@@ -433,8 +541,7 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     return cfg
 
 
-def _run(argv: Sequence[str], prog: str) -> int:
-    args = build_parser(prog).parse_args(list(argv))
+def _run(args: argparse.Namespace, prog: str) -> int:
     try:
         cfg = config_from_args(args)
     except (ScenarioError, ConfigError) as exc:
@@ -454,14 +561,13 @@ def _run(argv: Sequence[str], prog: str) -> int:
 
 
 def main(argv: Sequence[str]) -> int:
-    return _run(argv, "formation-sitl up")
+    prog = "formation-sitl up"
+    return _run(build_parser(prog).parse_args(list(argv)), prog)
 
 
 def demo_main(argv: Sequence[str]) -> int:
-    """`up` on the paper's scenario at 10x, output in out/demo (flags pass through)."""
-    rest = list(argv)
-    if not any(a == "--speedup" or a.startswith("--speedup=") for a in rest):
-        rest += ["--speedup", "10"]
-    if not any(a == "--out" or a.startswith("--out=") for a in rest):
-        rest += ["--out", "out/demo"]
-    return _run([str(PAPER), *rest], "formation-sitl demo")
+    """`up` on the paper's scenario, by default at 10x with its output in out/demo."""
+    prog = "formation-sitl demo"
+    args = build_parser(prog, demo=True).parse_args(list(argv))
+    args.scenario = PAPER
+    return _run(args, prog)

@@ -178,6 +178,7 @@ class OnboardAgent:
                     if t is None or self.tel.state is None:
                         continue
                     if t >= duration:
+                        self._count_skipped(t)
                         break
                     if self.next_step_t is None:
                         self.next_step_t = math.ceil(t / sc.dt_s - 1e-9) * sc.dt_s
@@ -283,6 +284,9 @@ class OnboardAgent:
             commands.append(e.event if e.id is None or e.event not in ("leave", "join")
                             else (e.event, e.id))
             self.next_event += 1
+        # refresh the held setpoint first: the vehicle's setpoint-loss clock must not run
+        # through this step's solve as well as through the wait before it
+        self._send_setpoint(link, t_now)
         inbox = mesh.poll(t_step, (float(state[0]), float(state[1])))
         plans = {k: rp.plan for k, rp in inbox.plans.items()}
         w0 = self.wall()
@@ -296,7 +300,11 @@ class OnboardAgent:
         # rx_monotonic_s: the jsonl's pub_mono_s and rx give publish -> receive latency
         pub_mono_s = time.monotonic()
         mesh.publish(out.plan)
-        # deadline = one control period: step k's setpoint must leave before step k+1 is due
+        # deadline = one control period: step k's setpoint must leave before step k+1 is due.
+        # The vehicle's clock moved on while this step ran: read what it sent meanwhile, so
+        # the lateness is that of the setpoint's departure, solve time included
+        for m in link.recv(0.0):
+            self._on_message(link, m)
         late_s = (self.tel.t_s or t_now) - t_step
         if late_s > sc.dt_s:
             self.stats.deadline_misses += 1
@@ -325,6 +333,12 @@ class OnboardAgent:
                 "rx": {str(k): [rp.plan.seq, rp.rx_monotonic_s]
                        for k, rp in sorted(inbox.plans.items()) if k in inbox.updated},
             }) + "\n")
+
+    def _count_skipped(self, t_s: float) -> None:
+        """At the end of the run: control steps that were due before `t_s` and never ran."""
+        dt = self.cfg.scenario.dt_s
+        if self.next_step_t is not None and t_s >= self.next_step_t + dt:
+            self.stats.deadline_misses += int((t_s - self.next_step_t) // dt)
 
     def _send_setpoint(self, link: VehicleLink, t_s: float) -> None:
         if self.command is None:

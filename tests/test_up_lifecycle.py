@@ -233,6 +233,11 @@ def test_normal_end_stops_everything_and_writes_the_report(up: Up) -> None:
     assert report["fsm_timeline"][0]["event"] == "I1"
     assert (up.out / "run.tlog").stat().st_size > 0
     assert "done in" in up.stdout
+    # each vehicle's exit counters, from its log's exit line
+    counters = report["vehicle_counters"]
+    assert set(counters) == {str(i) for i in range(1, N_UAV + 1)}, counters
+    for c in counters.values():
+        assert c["sp_accepted"] > 0 and c["bad_crc"] == 0 and "failsafe" in c, c
 
 
 @pytest.mark.parametrize("how", ["sigint", "ctrl-c-group", "sigterm"])
@@ -345,6 +350,10 @@ def test_bad_scenario_file_exits_2_with_one_line_naming_the_key(
     (("--loss", "2"), "--loss"),
     (("--kill-agent", "x"), "--kill-agent"),
     (("--no-such-flag",), "--no-such-flag"),
+    (("--kill-agent", "3@1"), "--kill-agent"),  # the 2-UAV scenario has no UAV 3
+    (("--blackout", "1:1:2:3"), "--blackout"),
+    (("--gcs-url", "bogus"), "--gcs-url"),
+    (("--gcs-port", "70000"), "--gcs-port"),
 ])
 def test_bad_flag_exits_2_with_one_line_naming_it(up: Up, flags: tuple[str, ...],
                                                    key: str) -> None:

@@ -145,6 +145,20 @@ def test_non_finite_setpoints_are_ignored() -> None:
     assert ap.counters.sp_bad_value == 1 and ap.cmd.tolist() == before.tolist()
 
 
+def test_setpoints_at_a_limit_are_not_reported_as_clamped() -> None:
+    # an agent commanding exactly v_max and the heading bound: float32 on the wire makes
+    # them 200.00001 m/s or 80.000004 deg; clamped silently, not reported, not counted
+    ap = make()
+    guided(ap)
+    ap.take_announcements()
+    for speed, heading in ((200.0, 80.0), (100.0, 110.0), (200.0, 110.0)):
+        sp_local(ap, speed, heading)
+    assert ap.counters.sp_clamped == 0 and texts(ap) == []
+    assert ap.cmd[0] == pytest.approx(200.0) and ap.cmd[0] <= 200.0
+    sp_local(ap, 200.01, 95.0)  # beyond the wire's rounding: a real clamp
+    assert ap.counters.sp_clamped == 1
+
+
 def test_out_of_range_setpoints_are_clamped_and_reported() -> None:
     ap = make()
     guided(ap)

@@ -48,6 +48,10 @@ GLOBAL_FRAMES = frozenset({
     M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
 })
 SAY_INTERVAL_S = 1.0  # rate limit of repeated STATUSTEXT reports (simulated s)
+# A setpoint is reported as clamped only beyond the float32 rounding of the wire: a command
+# exactly at a limit arrives as e.g. 200.00001 m/s, which is clamped silently
+SPEED_WIRE_TOL_MPS = 1e-3
+HEADING_WIRE_TOL_RAD = 1e-5
 EPS = 1e-9
 
 
@@ -346,7 +350,7 @@ class Autopilot:
         clamped = False
         if speed is not None:
             v = min(max(speed, vp.v_min_mps), vp.v_max_mps)
-            if abs(v - speed) > 1e-6:
+            if abs(v - speed) > SPEED_WIRE_TOL_MPS:
                 clamped = True
                 self._say(M.MAV_SEVERITY_WARNING, f"speed {speed:.1f} clamped to {v:.1f} m/s",
                           key="clamp_v")
@@ -354,7 +358,7 @@ class Autopilot:
         if heading is not None:
             chi = float(wrap(heading))
             chi_c = float(clamp_heading(chi, vp.heading_min_rad, vp.heading_max_rad))
-            if abs(float(wrap(chi_c - chi))) > 1e-9:
+            if abs(float(wrap(chi_c - chi))) > HEADING_WIRE_TOL_RAD:
                 clamped = True
                 self._say(M.MAV_SEVERITY_WARNING,
                           f"heading {math.degrees(chi):.1f} clamped to "
@@ -526,7 +530,7 @@ class Autopilot:
         if self.armed and self.mode == HOLD:  # changes the held speed
             vp = self.params.vehicle
             v = min(max(speed, vp.v_min_mps), vp.v_max_mps)
-            if abs(v - speed) > 1e-6:
+            if abs(v - speed) > SPEED_WIRE_TOL_MPS:
                 self.counters.sp_clamped += 1
                 self._say(M.MAV_SEVERITY_WARNING, f"speed {speed:.1f} clamped to {v:.1f} m/s",
                           key="clamp_v")

@@ -1,0 +1,291 @@
+"""Usage errors of `formation-sitl sim|bench|up|demo|gcs`: exit 2 and one line naming the flag;
+accurate help texts; `up`'s report when the tlog has no vehicle position; the per-vehicle
+summary in report.json. All in-process: no SITL run, nothing is started."""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+import formation_sitl_cli
+import gcs.cli as gcs_cli
+from formation_core.errors import ConfigError
+from formation_core.scenario import load_scenario
+from launcher import up
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "scenarios" / "paper.toml"
+
+
+def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """Run `formation-sitl ARGV` in-process: (exit status, stdout, stderr)."""
+    try:
+        rc = formation_sitl_cli.main(argv)
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else 1
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _lines(text: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.strip()]
+
+
+def _flat(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _flag_help(help_text: str, flag: str) -> str:
+    """The help of FLAG in an argparse --help output ("" if it has none)."""
+    options = _flat(help_text.split("\noptions:", 1)[1])
+    m = re.search(rf"(?:^| ){flag}(?: [A-Z_:\[\]@]+)? (.*?)(?= --[a-z]|$)", options)
+    return m.group(1) if m else ""
+
+
+# ------------------------------------------------------------------ 1: sim and bench
+
+
+@pytest.mark.parametrize(("argv", "key"), [
+    (["sim", str(PAPER), "--seed", "abc"], "--seed"),
+    (["sim"], "scenario"),
+    (["sim", str(PAPER), "--optimizer", "nope"], "--optimizer"),
+    (["bench", str(PAPER), "--seeds", "x"], "--seeds"),
+    (["bench"], "scenario"),
+])
+def test_sim_and_bench_usage_errors_are_one_line(
+        argv: list[str], key: str, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = _cli(argv, capsys)
+    lines = _lines(err)
+    assert rc == 2
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"formation-sitl {argv[0]}: ") and key in lines[0], lines
+    assert out == ""
+
+
+def test_bench_help_gives_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _ = _cli(["bench", "--help"], capsys)
+    assert rc == 0
+    for flag, default in (("--instances", "40"), ("--seeds", "5"),
+                          ("--baseline-instances", "10")):
+        assert f"(default {default})" in _flag_help(out, flag), (flag, out)
+
+
+# ------------------------------------------------------------------ 2, 3: help texts
+
+
+def test_demo_help_is_its_own(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _ = _cli(["demo", "--help"], capsys)
+    assert rc == 0
+    usage = _flat(out.split("\n\n")[0])
+    assert usage.startswith("usage: formation-sitl demo ")
+    assert "scenario" not in usage and "positional arguments" not in out
+    text = _flat(out)
+    assert "scenarios/paper.toml" in text and "--speedup 10" in text and "out/demo" in text
+    assert "(default out/demo)" in text and "(default 10)" in text
+
+
+def test_demo_takes_no_scenario(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = _cli(["demo", str(PAPER)], capsys)
+    lines = _lines(err)
+    assert rc == 2
+    assert len(lines) == 1 and lines[0].startswith("formation-sitl demo: "), lines
+    assert "unrecognized arguments" in lines[0]
+    assert out == ""
+
+
+def test_up_help_qgc_recipe_and_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _ = _cli(["up", "--help"], capsys)
+    text = _flat(out)
+    assert rc == 0
+    assert "14551 for QGC" not in text
+    assert "--gcs-port 14560 --gcs-url udpout:127.0.0.1:14550" in text
+    for flag, default in (("--out", "out/up"), ("--speedup", "1"), ("--gcs-port", "14550"),
+                          ("--relay-port", "14551"), ("--api-base-port", "14540"),
+                          ("--zenoh-port", "7447")):
+        assert f"(default {default})" in _flag_help(out, flag), (flag, out)
+    assert "START <= t < END" in _flag_help(out, "--blackout"), out
+
+
+# ------------------------------------------------------------------ 4, 5, 6a: up's config
+
+
+def _config(*flags: str) -> up.UpConfig:
+    return up.config_from_args(up.build_parser().parse_args([str(PAPER), *flags]))
+
+
+@pytest.mark.parametrize(("flags", "key"), [
+    (("--gcs-port", "70000"), "--gcs-port"),
+    (("--gcs-port", "0"), "--gcs-port"),
+    (("--relay-port", "-1"), "--relay-port"),
+    (("--api-base-port", "0"), "--api-base-port"),
+    (("--api-base-port", "65533"), "--api-base-port"),  # 5 UAVs: up to 65537
+    (("--zenoh-port", "65536"), "--zenoh-port"),
+    (("--kill-agent", "7@10"), "--kill-agent"),
+    (("--blackout", "9:1:2"), "--blackout"),
+    (("--blackout", "1:1:2:9"), "PEER"),
+    (("--gcs-url", "bogus"), "--gcs-url"),
+    (("--gcs-url", "udpout:127.0.0.1:99999"), "--gcs-url"),
+])
+def test_up_refuses_bad_values_at_config_time(flags: tuple[str, ...], key: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        _config(*flags)
+    msg = str(err.value)
+    assert key in msg and "\n" not in msg, msg
+
+
+@pytest.mark.parametrize("blackout", ["*:1:2", "5:1:2:1"])
+def test_up_accepts_blackouts_of_its_vehicles(blackout: str) -> None:
+    # whatever the ports on this machine: an id error would come before the port check
+    try:
+        cfg = _config("--blackout", blackout)
+    except ConfigError as exc:
+        assert str(exc).startswith("ports in use"), exc
+    else:
+        assert cfg.blackouts == [blackout]
+
+
+@pytest.mark.parametrize(("flags", "key"), [
+    (("--gcs-port", "70000"), "--gcs-port"),
+    (("--kill-agent", "7@10"), "--kill-agent"),
+    (("--gcs-url", "bogus"), "--gcs-url"),
+])
+def test_up_bad_value_exits_2_with_one_line(
+        flags: tuple[str, ...], key: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out_dir = tmp_path / "out"
+    try:  # a bad check would start a run: make sure it fails early instead
+        _config(*flags)
+    except ConfigError:
+        pass
+    else:
+        pytest.fail(f"up accepted {flags}")
+    rc, out, err = _cli(["up", str(PAPER), "--out", str(out_dir), *flags], capsys)
+    lines = _lines(err)
+    assert rc == 2
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("formation-sitl up: ") and key in lines[0], lines
+    assert out == ""
+    assert not out_dir.exists()
+
+
+# ------------------------------------------------------------------ 6b, 8: up's report
+
+
+def _vehicle_exit_line(vid: int, **counters: int) -> str:
+    base = {"rx_frames": 10, "bad_crc": 0, "unknown_msg": 0, "wrong_target": 0,
+            "sp_accepted": 0, "sp_clamped": 0, "failsafe": 0, "tx_packets": 5}
+    base.update(counters)
+    return json.dumps({"event": "vehicle_exit", "t_s": 60.0, "wall_s": 12.0, "vehicles": {
+        str(vid): {"mode": "GUIDED", "north_m": 1.0, "east_m": 2.0, "speed_mps": 20.0,
+                   "heading_deg": 90.0, "counters": base}}}, separators=(",", ":"))
+
+
+def test_vehicle_summaries_from_exit_lines(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "vehicle1.log").write_text(
+        "INFO starting\n" + _vehicle_exit_line(1, failsafe=2, sp_clamped=7, sp_accepted=300,
+                                               bad_crc=3, unknown_msg=4, wrong_target=5)
+        + "\nINFO vehicle 1: 60.0 s simulated\n", encoding="utf-8")
+    (logs / "vehicle2.log").write_text('{"event":"vehicle_exit","vehicles":{"2":\n',
+                                       encoding="utf-8")  # cut short
+    (logs / "vehicle3.log").write_text("Traceback (most recent call last):\n", encoding="utf-8")
+    (logs / "vehicle4.log").write_text(_vehicle_exit_line(5), encoding="utf-8")  # not its id
+    # vehicle5.log: missing
+    got = up.vehicle_summaries(logs, [1, 2, 3, 4, 5])
+    assert set(got) == {"1"}
+    v1 = got["1"]
+    assert v1["failsafe"] == 2 and v1["sp_clamped"] == 7 and v1["sp_accepted"] == 300
+    assert v1["bad_crc"] == 3 and v1["unknown_msg"] == 4 and v1["wrong_target"] == 5
+    assert "tx_packets" not in v1
+    assert up.vehicle_summaries(tmp_path / "nowhere", [1]) == {}
+
+
+@pytest.fixture
+def launcher_without_positions(tmp_path: Path) -> Iterator[up.Launcher]:
+    """A Launcher whose run produced a tlog without any vehicle position."""
+    cfg = up.UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
+                      out=tmp_path / "out", figures=False)
+    launcher = up.Launcher(cfg)
+    launcher.logs.mkdir(parents=True)
+    (cfg.out / "run.tlog").write_bytes(b"")
+    (launcher.logs / "vehicle1.log").write_text(_vehicle_exit_line(1, failsafe=1) + "\n",
+                                                encoding="utf-8")
+    launcher.deaths.append({"process": "vehicle2", "returncode": 2, "at_wall_s": 0.1})
+    yield launcher
+
+
+def test_up_report_without_positions_is_written_with_an_error(
+        launcher_without_positions: up.Launcher, capsys: pytest.CaptureFixture[str]) -> None:
+    launcher = launcher_without_positions
+    rc = launcher._finish(1.5)
+    _, err = capsys.readouterr()
+    assert rc == 1
+    lines = _lines(err)
+    assert len(lines) == 1 and lines[0].startswith("formation-sitl up: "), lines
+    assert "no vehicle position" in lines[0]
+    report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
+    assert "no vehicle position" in report["error"]
+    assert report["deaths"] == launcher.deaths
+    assert "processes" in report and "agents" in report
+    assert report["vehicle_counters"]["1"]["failsafe"] == 1
+    assert "min_separation_m" not in report
+
+
+# ------------------------------------------------------------------ 7: gcs port in use
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _holding_udp(port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    return s
+
+
+def test_gcs_listen_in_use_names_the_port_not_the_relay(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    listen, relay = _free_udp_port(), _free_udp_port()
+    monkeypatch.setattr(gcs_cli, "DEFAULT_RELAY", f"udpin:127.0.0.1:{relay}")
+    with _holding_udp(listen):
+        rc = gcs_cli.main(["--no-view", "--duration", "0.3",
+                           "--listen", f"udpin:127.0.0.1:{listen}"])
+    _, err = capsys.readouterr()
+    lines = _lines(err)
+    assert rc == 1
+    assert len(lines) == 1, lines
+    assert "relay" not in lines[0] and str(listen) in lines[0] and "--listen" in lines[0]
+
+
+def test_gcs_default_relay_in_use_still_runs_without_it(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    listen, relay = _free_udp_port(), _free_udp_port()
+    monkeypatch.setattr(gcs_cli, "DEFAULT_RELAY", f"udpin:127.0.0.1:{relay}")
+    with _holding_udp(relay):
+        rc = gcs_cli.main(["--no-view", "--duration", "0.3",
+                           "--listen", f"udpin:127.0.0.1:{listen}"])
+    _, err = capsys.readouterr()
+    assert rc == 0
+    assert f"relay udpin:127.0.0.1:{relay} in use; running without a relay" in err
+
+
+def test_gcs_explicit_relay_in_use_names_its_port(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    listen, relay = _free_udp_port(), _free_udp_port()
+    with _holding_udp(relay):
+        rc = gcs_cli.main(["--no-view", "--duration", "0.3",
+                           "--listen", f"udpin:127.0.0.1:{listen}",
+                           "--relay", f"udpin:127.0.0.1:{relay}"])
+    _, err = capsys.readouterr()
+    lines = _lines(err)
+    assert rc == 1
+    assert len(lines) == 1 and "--relay" in lines[0] and str(relay) in lines[0], lines
