@@ -16,6 +16,7 @@ the tlog.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import selectors
@@ -158,6 +159,7 @@ class GroundStation:
         should_stop: Callable[[], bool] | None = None,
         tick_s: float = 0.05,
     ) -> None:
+        gc.freeze()  # start-up objects out of the collector's reach: no full-collection stalls
         end = None if duration_s is None else self.clock() + duration_s
         while (end is None or self.clock() < end) and not (should_stop and should_stop()):
             wait = tick_s if end is None else max(0.0, min(tick_s, end - self.clock()))

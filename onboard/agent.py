@@ -17,6 +17,7 @@ flag here.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -158,6 +159,10 @@ class OnboardAgent:
         sc = cfg.scenario
         duration = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
         warmup(sc)
+        # the ~140k objects of the imports and the solver never die: out of the collector's
+        # reach, a full collection costs ~0 instead of ~30 ms (at 10x, 0.3 s simulated, in
+        # every agent at about the same moment)
+        gc.freeze()
         radio = RadioModel(sc.formation.d_com_m, cfg.latency_s, cfg.loss, cfg.blackouts,
                            np.random.default_rng([sc.seed if cfg.seed is None else cfg.seed,
                                                   cfg.uav_id, 0xA9]))
@@ -172,7 +177,9 @@ class OnboardAgent:
                 while not stop.is_set():
                     for m in link.recv(0.01):
                         self._on_message(link, m)
-                    if not self.handshake_done:
+                    # take GUIDED only with a command to stream: entering it starts the
+                    # vehicle's setpoint-loss clock, and the first step is the slowest
+                    if not self.handshake_done and self.command is not None:
                         self._handshake(link)
                     t = self.tel.t_s
                     if t is None or self.tel.state is None:
@@ -227,6 +234,7 @@ class OnboardAgent:
                   and m.result == mavlink2.MAV_RESULT_ACCEPTED):
                 self.handshake_done = True
                 log.info("agent %d: vehicle in GUIDED", self.cfg.uav_id)
+                self._send_setpoint(link, self.tel.t_s or 0.0)  # its failsafe clock runs now
                 for msgid in UNUSED_STREAMS:
                     link.send(mavlink2.MAVLink_command_long_message(
                         self.cfg.uav_id, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, -1,
@@ -341,8 +349,8 @@ class OnboardAgent:
             self.stats.deadline_misses += int((t_s - self.next_step_t) // dt)
 
     def _send_setpoint(self, link: VehicleLink, t_s: float) -> None:
-        if self.command is None:
-            return
+        if self.command is None or not self.handshake_done:
+            return  # outside GUIDED the vehicle would only refuse it
         speed, heading = self.command
         link.send(mavlink2.MAVLink_set_position_target_local_ned_message(
             int(t_s * 1000) & 0xFFFFFFFF, self.cfg.uav_id, 1, mavlink2.MAV_FRAME_LOCAL_NED,

@@ -518,6 +518,10 @@ def test_up_paper_has_no_deadline_misses_at_10x(run_paper) -> None:
     misses = {vid: a["deadline_misses"] for vid, a in agents.items()}
     late = {vid: round(a["late_s_max"], 2) for vid, a in agents.items()}
     assert all(m == 0 for m in misses.values()), f"deadline misses {misses}, late_s_max {late}"
+    # and so no vehicle lost its setpoint stream (FS_SP_TIMEOUT 1 s = 0.1 s of wall at 10x)
+    failsafes = {v: c.get("failsafe") for v, c in run_paper.report["vehicle_counters"].items()}
+    assert sorted(map(int, failsafes)) == IDS and all(n == 0 for n in failsafes.values()), \
+        failsafes
 
 
 def test_agents_agree_on_state_and_jammers_within_two_steps(run_paper) -> None:

@@ -10,6 +10,7 @@ due, and sleeps in `select` until the next stream is due or a datagram arrives.
 
 from __future__ import annotations
 
+import gc
 import heapq
 import logging
 import math
@@ -199,6 +200,7 @@ def run(nodes: Sequence[VehicleNode], clock: SimClock, duration_s: float | None 
     Only the nodes that are due are visited, so a host's cost grows with its traffic, not
     with the number of wake-ups times the number of vehicles.
     """
+    gc.freeze()  # start-up objects out of the collector's reach: no full-collection stalls
     aps = [n.autopilot for n in nodes]
     queue = _DueQueue(nodes)
     sel = selectors.DefaultSelector()
