@@ -282,7 +282,8 @@ class Launcher:
                         a.expected_exit = True
                         a.proc.kill()
                         self.deaths.append({"process": a.name, "at_sim_s": t_kill,
-                                            "returncode": None, "killed_by": "--kill-agent"})
+                                            "returncode": -signal.SIGKILL,
+                                            "killed_by": "--kill-agent"})
             for ch in self.children:
                 rc = ch.returncode
                 if rc is not None and ch.name not in reported and not ch.expected_exit:
@@ -344,6 +345,8 @@ class Launcher:
             "agents": _agent_summaries(self.logs, c.scenario.ids),
             # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
             "vehicle_counters": vehicle_summaries(self.logs, c.scenario.ids),
+            # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
+            "interrupted": bool(self.stopping),
         })
         if error is not None:
             report["error"] = error

@@ -225,6 +225,7 @@ def test_normal_end_stops_everything_and_writes_the_report(up: Up) -> None:
     up.assert_nothing_left()
     report = up.report()
     assert report["mode"] == "sitl" and report["vehicles"] == N_UAV
+    assert report["interrupted"] is False
     assert report["deaths"] == [], report["deaths"]
     names = {"gcs", *(f"{k}{i}" for k in ("agent", "vehicle") for i in range(1, N_UAV + 1))}
     assert set(report["processes"]) == names
@@ -264,6 +265,7 @@ def test_interrupt_mid_run_stops_everything(up: Up, how: str) -> None:
     # SIGTERM comes (Python resets its handlers at exit): killed by that SIGTERM, then. Never
     # a crash, never SIGKILL (a child that ignored SIGTERM for 5 s).
     report = up.report()
+    assert report["interrupted"] is True
     assert report["deaths"] == []
     assert len(report["processes"]) == 1 + 2 * N_UAV
     ok = {0, -signal.SIGTERM} if how == "ctrl-c-group" else {0}
