@@ -114,8 +114,10 @@ def formation_timeline(record: RunRecord) -> list[Transition]:
             if chain:
                 break
         if chain:
+            # a self-transition (S5 -I7-> S5: a task seen during a detour, kept for later) does
+            # not change the formation's state: left out, as the tlog's timeline leaves it out
             out.extend(Transition(float(record.t_s[k]), 0, s.from_state, s.to_state, s.event)
-                       for s in chain)
+                       for s in chain if s.from_state != s.to_state)
         else:
             out.append(Transition(float(record.t_s[k]), 0, a, b, 0))
     return out
