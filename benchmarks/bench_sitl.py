@@ -35,7 +35,6 @@ import contextlib
 import json
 import os
 import re
-import socket
 import subprocess
 import sys
 import tempfile
@@ -49,19 +48,10 @@ import zenoh
 
 from formation_core.scenario import load_scenario
 from onboard.payload import PayloadError, decode_plan
-from vehicle_sim.testing import free_port_block
+from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
-
-
-# --------------------------------------------------------------------------- ports
-
-
-def _free(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # --------------------------------------------------------------------------- side subscriber
@@ -137,8 +127,7 @@ def _wait_lines(paths: list[Path], needle: str, proc: subprocess.Popen, timeout_
 
 
 def run_up(scenario: Path, speedup: float, out: Path, ids: list[int]) -> dict[str, Any]:
-    gcs, relay, zport = _free(socket.SOCK_DGRAM), _free(socket.SOCK_DGRAM), \
-        _free(socket.SOCK_STREAM)
+    gcs, relay, zport = free_udp_port(), free_udp_port(), free_tcp_port()
     api = free_port_block(len(ids))
     argv = [sys.executable, "-m", "formation_sitl_cli", "up", str(scenario), "--out", str(out),
             "--speedup", f"{speedup:g}", "--no-figures", "--gcs-port", str(gcs),

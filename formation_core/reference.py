@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from formation_core.geometry import body_to_map
 from formation_core.scenario import NFZ, Scenario
-from formation_core.vehicle import clamp_heading, wrap
+from formation_core.vehicle import clamp_heading, clamp_heading_float, wrap, wrap_float
 
 SUBSTEPS = 5  # leader integration steps per control step (detour guidance)
 HEADING_RESERVE_RAD = math.radians(5.0)  # detours keep this far inside the heading bounds,
@@ -114,21 +114,6 @@ def path_conflict(
         if hit.size and (best is None or hit[0] < best[0]):
             best = (float(hit[0]), z)
     return None if best is None else best[1]
-
-
-def _wrap_f(a: float) -> float:
-    """`vehicle.wrap` on a Python float (same formula, bit for bit; no numpy per call)."""
-    b = math.pi - a
-    return math.pi - (b - 2.0 * math.pi * math.floor(b / (2.0 * math.pi)))
-
-
-def _clamp_heading_f(chi: float, lo: float, hi: float) -> float:
-    """`vehicle.clamp_heading` on Python floats (same formula, bit for bit)."""
-    if math.isnan(lo):
-        return chi
-    half = 0.5 * (hi - lo)
-    off = _wrap_f(chi - 0.5 * (lo + hi))
-    return chi + (min(max(off, -half), half) - off)
 
 
 def _detour(
@@ -224,9 +209,9 @@ def _detour(
             if _segment_hits_circle(north, east, tn, te, cn, ce, radius):
                 desired = tangent_heading(north, east, side)
                 b_lo, b_hi = lo_full, hi_full  # clearing the zone may use the whole range
-            desired = chi + _wrap_f(desired - chi)
-            desired = _clamp_heading_f(desired, b_lo, b_hi)
-            dchi = min(max(_wrap_f(desired - chi), -omega_max * h), omega_max * h)
+            desired = chi + wrap_float(desired - chi)
+            desired = clamp_heading_float(desired, b_lo, b_hi)
+            dchi = min(max(wrap_float(desired - chi), -omega_max * h), omega_max * h)
             chi_next = chi + dchi
             north += 0.5 * v * (math.cos(chi) + math.cos(chi_next)) * h
             east += 0.5 * v * (math.sin(chi) + math.sin(chi_next)) * h

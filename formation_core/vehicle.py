@@ -85,6 +85,13 @@ def wrap(a):  # type: ignore[no-untyped-def]
     return math.pi - (b - TWO_PI * np.floor(b / TWO_PI))
 
 
+def wrap_float(a: float) -> float:
+    """`wrap` for one Python float, bit for bit, without numpy's per-call cost (for scalar
+    loops run from Python, such as the detour guidance)."""
+    b = math.pi - a
+    return math.pi - (b - TWO_PI * math.floor(b / TWO_PI))
+
+
 @register_jitable
 def clamp_heading(chi, lo, hi):  # type: ignore[no-untyped-def]
     """Keep chi inside absolute bounds [lo, hi] (radians, hi - lo < 2 pi); NaN bounds = none.
@@ -98,6 +105,16 @@ def clamp_heading(chi, lo, hi):  # type: ignore[no-untyped-def]
     half = 0.5 * (hi - lo)
     off = wrap(chi - mid)
     return chi + (np.minimum(np.maximum(off, -half), half) - off)
+
+
+def clamp_heading_float(chi: float, lo: float, hi: float) -> float:
+    """`clamp_heading` for Python floats, bit for bit (see `wrap_float`)."""
+    if math.isnan(lo):
+        return chi
+    mid = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo)
+    off = wrap_float(chi - mid)
+    return chi + (min(max(off, -half), half) - off)
 
 
 @register_jitable

@@ -364,17 +364,25 @@ class Launcher:
         return 1 if self.stopping else 0
 
 
+def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
+    """The last JSON line of a child's log holding `marker` (its exit summary), or None."""
+    with contextlib.suppress(OSError):
+        for line in reversed(path.read_text(encoding="utf-8", errors="replace").splitlines()):
+            if line.startswith("{") and marker in line:
+                with contextlib.suppress(json.JSONDecodeError):
+                    value = json.loads(line)
+                    return value if isinstance(value, dict) else None
+                return None
+    return None
+
+
 def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
     """The JSON summary line each agent prints at exit (steps, deadline misses, counters)."""
     out: dict[str, Any] = {}
     for vid in ids:
-        path = logs / f"agent{vid}.log"
-        with contextlib.suppress(OSError):
-            for line in reversed(path.read_text(encoding="utf-8", errors="replace").splitlines()):
-                if line.startswith("{") and '"agent"' in line:
-                    with contextlib.suppress(json.JSONDecodeError):
-                        out[str(vid)] = json.loads(line)
-                    break
+        line = _exit_line(logs / f"agent{vid}.log", '"agent"')
+        if line is not None:
+            out[str(vid)] = line
     return out
 
 
@@ -387,30 +395,22 @@ def vehicle_summaries(logs: Path, ids: Sequence[int]) -> dict[str, dict[str, Any
     out: dict[str, dict[str, Any]] = {}
     for vid in ids:
         key = str(vid)
+        line = _exit_line(logs / f"vehicle{vid}.log", '"vehicle_exit"')
         try:
-            lines = (logs / f"vehicle{vid}.log").read_text(
-                encoding="utf-8", errors="replace").splitlines()
-        except OSError:
+            entry = line["vehicles"][key]  # type: ignore[index]
+            counters = entry["counters"]
+        except (KeyError, TypeError):
             continue
-        for line in reversed(lines):
-            if not (line.startswith("{") and '"vehicle_exit"' in line):
-                continue
-            try:
-                entry = json.loads(line)["vehicles"][key]
-                counters = entry["counters"]
-            except (json.JSONDecodeError, KeyError, TypeError):
-                break
-            if not isinstance(counters, dict):
-                break
-            summary: dict[str, Any] = {}
-            if isinstance(entry.get("mode"), str):
-                summary["mode"] = entry["mode"]
-            for name in VEHICLE_COUNTERS:
-                n = counters.get(name)
-                if isinstance(n, int) and not isinstance(n, bool):
-                    summary[name] = n
-            out[key] = summary
-            break
+        if not isinstance(counters, dict):
+            continue
+        summary: dict[str, Any] = {}
+        if isinstance(entry.get("mode"), str):
+            summary["mode"] = entry["mode"]
+        for name in VEHICLE_COUNTERS:
+            n = counters.get(name)
+            if isinstance(n, int) and not isinstance(n, bool):
+                summary[name] = n
+        out[key] = summary
     return out
 
 

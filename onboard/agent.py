@@ -175,8 +175,7 @@ class OnboardAgent:
                 log.info("agent %d: mesh open, waiting for vehicle on %s", cfg.uav_id,
                          cfg.mavlink_url)
                 while not stop.is_set():
-                    for m in link.recv(0.01):
-                        self._on_message(link, m)
+                    self._read(link, 0.01)
                     # take GUIDED only with a command to stream: entering it starts the
                     # vehicle's setpoint-loss clock, and the first step is the slowest
                     if not self.handshake_done and self.command is not None:
@@ -185,7 +184,7 @@ class OnboardAgent:
                     if t is None or self.tel.state is None:
                         continue
                     if t >= duration:
-                        self._count_skipped(t)
+                        self._skip_past(t)  # steps due before the end that never ran
                         break
                     if self.next_step_t is None:
                         self.next_step_t = math.ceil(t / sc.dt_s - 1e-9) * sc.dt_s
@@ -214,6 +213,11 @@ class OnboardAgent:
         return 0
 
     # ------------------------------------------------------------------ MAVLink in
+
+    def _read(self, link: VehicleLink, timeout_s: float) -> None:
+        """Handle what the vehicle link has, waiting up to `timeout_s` for the first."""
+        for m in link.recv(timeout_s):
+            self._on_message(link, m)
 
     def _on_message(self, link: VehicleLink, m: Any) -> None:
         src, comp = m.get_srcSystem(), m.get_srcComponent()
@@ -311,8 +315,7 @@ class OnboardAgent:
         # deadline = one control period: step k's setpoint must leave before step k+1 is due.
         # The vehicle's clock moved on while this step ran: read what it sent meanwhile, so
         # the lateness is that of the setpoint's departure, solve time included
-        for m in link.recv(0.0):
-            self._on_message(link, m)
+        self._read(link, 0.0)
         late_s = (self.tel.t_s or t_now) - t_step
         if late_s > sc.dt_s:
             self.stats.deadline_misses += 1
@@ -323,13 +326,8 @@ class OnboardAgent:
         self.last_out = out
         self._report(link, out, t_step, solve_ms)
         # next step: the following multiple of dt; skip steps that are already past
-        nxt = t_step + sc.dt_s
-        t_latest = self.tel.t_s or t_now
-        if t_latest >= nxt + sc.dt_s:
-            missed = int((t_latest - nxt) // sc.dt_s)
-            self.stats.deadline_misses += missed
-            nxt += missed * sc.dt_s
-        self.next_step_t = nxt
+        self.next_step_t = t_step + sc.dt_s
+        self._skip_past(self.tel.t_s or t_now)
         if self.jsonl is not None:
             self.jsonl.write(json.dumps({
                 "t_s": t_step, "state": [float(x) for x in state],
@@ -342,11 +340,14 @@ class OnboardAgent:
                        for k, rp in sorted(inbox.plans.items()) if k in inbox.updated},
             }) + "\n")
 
-    def _count_skipped(self, t_s: float) -> None:
-        """At the end of the run: control steps that were due before `t_s` and never ran."""
+    def _skip_past(self, t_s: float) -> None:
+        """Steps due before `t_s` whose own deadline has passed too are skipped and counted
+        as misses; the next step is then the latest one still due."""
         dt = self.cfg.scenario.dt_s
         if self.next_step_t is not None and t_s >= self.next_step_t + dt:
-            self.stats.deadline_misses += int((t_s - self.next_step_t) // dt)
+            missed = int((t_s - self.next_step_t) // dt)
+            self.stats.deadline_misses += missed
+            self.next_step_t += missed * dt
 
     def _send_setpoint(self, link: VehicleLink, t_s: float) -> None:
         if self.command is None or not self.handshake_done:

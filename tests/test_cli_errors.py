@@ -17,6 +17,7 @@ import gcs.cli as gcs_cli
 from formation_core.errors import ConfigError
 from formation_core.scenario import load_scenario
 from launcher import up
+from vehicle_sim.testing import free_udp_port
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
@@ -240,12 +241,6 @@ def test_up_report_without_positions_is_written_with_an_error(
 # ------------------------------------------------------------------ 7: gcs port in use
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _holding_udp(port: int) -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", port))
@@ -254,7 +249,7 @@ def _holding_udp(port: int) -> socket.socket:
 
 def test_gcs_listen_in_use_names_the_port_not_the_relay(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    listen, relay = _free_udp_port(), _free_udp_port()
+    listen, relay = free_udp_port(), free_udp_port()
     monkeypatch.setattr(gcs_cli, "DEFAULT_RELAY", f"udpin:127.0.0.1:{relay}")
     with _holding_udp(listen):
         rc = gcs_cli.main(["--no-view", "--duration", "0.3",
@@ -268,7 +263,7 @@ def test_gcs_listen_in_use_names_the_port_not_the_relay(
 
 def test_gcs_default_relay_in_use_still_runs_without_it(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    listen, relay = _free_udp_port(), _free_udp_port()
+    listen, relay = free_udp_port(), free_udp_port()
     monkeypatch.setattr(gcs_cli, "DEFAULT_RELAY", f"udpin:127.0.0.1:{relay}")
     with _holding_udp(relay):
         rc = gcs_cli.main(["--no-view", "--duration", "0.3",
@@ -280,7 +275,7 @@ def test_gcs_default_relay_in_use_still_runs_without_it(
 
 def test_gcs_explicit_relay_in_use_names_its_port(
         capsys: pytest.CaptureFixture[str]) -> None:
-    listen, relay = _free_udp_port(), _free_udp_port()
+    listen, relay = free_udp_port(), free_udp_port()
     with _holding_udp(relay):
         rc = gcs_cli.main(["--no-view", "--duration", "0.3",
                            "--listen", f"udpin:127.0.0.1:{listen}",

@@ -337,3 +337,14 @@ def test_plant_advance_step_count() -> None:
     for _ in range(3):
         b = plant_step(b, np.array([160.0, 0.0]), p, 0.04)
     assert np.allclose(a, b)
+
+
+def test_float_twins_of_wrap_and_clamp_heading_are_bit_for_bit() -> None:
+    from formation_core.vehicle import clamp_heading, clamp_heading_float, wrap, wrap_float
+
+    angles = np.random.default_rng(3).uniform(-20.0, 20.0, 2000)
+    for a in [*angles.tolist(), math.pi, -math.pi, 0.0, 2 * math.pi]:
+        assert wrap_float(a) == float(wrap(a))
+        for lo, hi in ((math.radians(80), math.radians(110)),
+                       (math.radians(-10), math.radians(20)), (math.nan, math.nan)):
+            assert clamp_heading_float(a, lo, hi) == float(clamp_heading(a, lo, hi))

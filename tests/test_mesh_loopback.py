@@ -143,22 +143,17 @@ def test_bad_payloads_are_counted_and_dropped_while_good_ones_arrive(
         (plan_key(fid, 7), good),  # sender 2 on uav 7's key
         (plan_key(fid + "x", 2), good),  # another formation
     ]
-    # the raw session's route to `a` exists once one of its samples arrives: a probe that
-    # changes no plan state (sender 2 on uav 7's key), repeated until it is counted; on a
-    # loaded machine the first puts of a new session can precede the route and be lost
-    probe = 0
-    while a.counters["dropped_key_mismatch"] == 0:
-        assert probe < 100, "the raw session never reached the mesh"
-        raw_session.put(plan_key(fid, 7), good)
-        probe += 1
-        time.sleep(0.05)
-    time.sleep(0.3)  # probes still in flight land before the baseline
-    base = dict(a.counters)
+    # a new session's puts before its route to `a` exists are lost: publish through
+    # publishers that zenoh reports as matched by a subscriber
+    pubs = {key: raw_session.declare_publisher(key) for key, _ in bad}
+    wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 5.0,
+             "the raw publishers matched")
     for k in range(1, 21):
         b.publish(make_plan(2, k, 0.1 * k))
         if k <= len(bad):
-            raw_session.put(*bad[k - 1])
-    raw_session.delete(plan_key(fid, 2))
+            key, payload = bad[k - 1]
+            pubs[key].put(payload)
+    pubs[plan_key(fid, 2)].delete()
     expect = {"received": 27, "decoded": 21, "dropped_malformed": 3, "dropped_version": 1,
               "dropped_oversize": 1, "dropped_key_mismatch": 1, "dropped_formation": 1}
     seqs: set[int] = set()
@@ -168,7 +163,7 @@ def test_bad_payloads_are_counted_and_dropped_while_good_ones_arrive(
         if 2 in inbox.updated:
             seqs.add(inbox.plans[2].plan.seq)
         counts = a.counters
-        return all(counts[k] - base.get(k, 0) == v for k, v in expect.items())
+        return all(counts[k] == v for k, v in expect.items())
 
     wait_for(all_counted, 5.0, "every sample counted")
     assert a.counters["callback_errors"] == 0

@@ -35,7 +35,7 @@ from formation_core.scenario import load_scenario
 from gcs.runfile import load_record
 from gcs.tlog import iter_tlog
 from launcher.up import port_free
-from vehicle_sim.testing import free_port_block
+from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -68,18 +68,6 @@ FIGURES = ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png", "dista
 # --------------------------------------------------------------------------- ports
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @dataclass(frozen=True)
 class Ports:
     gcs: int
@@ -90,9 +78,9 @@ class Ports:
     @classmethod
     def pick(cls, n: int) -> Ports:
         while True:
-            gcs, relay = _free_udp_port(), _free_udp_port()
+            gcs, relay = free_udp_port(), free_udp_port()
             if gcs != relay:
-                return cls(gcs, relay, free_port_block(n), _free_tcp_port())
+                return cls(gcs, relay, free_port_block(n), free_tcp_port())
 
     def args(self) -> list[str]:
         return ["--gcs-port", str(self.gcs), "--relay-port", str(self.relay),

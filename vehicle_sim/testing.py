@@ -31,6 +31,7 @@ __all__ = [
     "VehicleProcess",
     "arrival_times",
     "free_port_block",
+    "free_tcp_port",
     "free_udp_port",
     "period_stats",
     "write_scenario",
@@ -40,11 +41,20 @@ Addr = tuple[str, int]
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python does not export it
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
+    return _free_port(socket.SOCK_DGRAM)
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
+    return _free_port(socket.SOCK_STREAM)
 
 
 @dataclass(frozen=True)
