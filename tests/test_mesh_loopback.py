@@ -145,27 +145,34 @@ def test_bad_payloads_are_counted_and_dropped_while_good_ones_arrive(
     ]
     # a new session's puts before its route to `a` exists are lost: publish through
     # publishers that zenoh reports as matched by a subscriber
-    pubs = {key: raw_session.declare_publisher(key) for key, _ in bad}
+    block = zenoh.CongestionControl.BLOCK
+    pubs = {key: raw_session.declare_publisher(key, congestion_control=block) for key, _ in bad}
     wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 5.0,
              "the raw publishers matched")
+    sent = 0
+
+    def arrived() -> bool:
+        # one sample in flight at a time: plans are published with congestion control
+        # Drop, and a burst on a loaded 2-core machine can overflow a link queue
+        a.poll(5.0, HERE)
+        return a.counters["received"] >= sent
+
     for k in range(1, 21):
         b.publish(make_plan(2, k, 0.1 * k))
+        sent += 1
+        wait_for(arrived, 10.0, f"plan {k} received")
         if k <= len(bad):
             key, payload = bad[k - 1]
             pubs[key].put(payload)
+            sent += 1
+            wait_for(arrived, 10.0, f"bad sample {k} received")
     pubs[plan_key(fid, 2)].delete()
+    sent += 1
+    wait_for(arrived, 10.0, "the delete received")
     expect = {"received": 27, "decoded": 21, "dropped_malformed": 3, "dropped_version": 1,
               "dropped_oversize": 1, "dropped_key_mismatch": 1, "dropped_formation": 1}
-    seqs: set[int] = set()
-
-    def all_counted() -> bool:
-        inbox = a.poll(5.0, HERE)
-        if 2 in inbox.updated:
-            seqs.add(inbox.plans[2].plan.seq)
-        counts = a.counters
-        return all(counts[k] == v for k, v in expect.items())
-
-    wait_for(all_counted, 5.0, "every sample counted")
+    counts = a.counters
+    assert {k: counts[k] for k in expect} == expect
     assert a.counters["callback_errors"] == 0
     assert a.poll(5.0, HERE).plans[2].plan.seq == 20
     assert a.counters["delivered"] == 20 and a.counters["dropped_old_seq"] == 0
