@@ -33,12 +33,17 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from formation_core import constraints as _constraints
+from formation_core import optimizers as _optimizers
+from formation_core import threats as _threats
+from formation_core import vehicle as _vehicle
 from formation_core.constraints import (
     COMM_ALL_PAIRS,
     COMM_CONNECTED,
     collision_violation,
     comm_violation,
 )
+from formation_core.jitcache import stamp_with_sources
 from formation_core.optimizers import pso, qpso, rqpso
 from formation_core.threats import (
     adr_violation,
@@ -353,6 +358,13 @@ def _solve_pso(params, lo, hi, rng, particles, iterations, init):  # type: ignor
 
 
 _COMPILED = {"rqpso": _solve_rqpso, "qpso": _solve_qpso, "pso": _solve_pso}
+
+# numba's cache stamps each function with this file only; the compiled code also holds
+# the register_jitable functions of these modules (formation_core.jitcache)
+KERNEL_SOURCES = tuple(m.__file__ for m in (_constraints, _optimizers, _threats, _vehicle))
+KERNEL_DISPATCHERS = (_dist, dmpc_cost_kernel, _solve_rqpso, _solve_qpso, _solve_pso)
+for _d in KERNEL_DISPATCHERS:
+    stamp_with_sources(_d, KERNEL_SOURCES)
 
 
 def neighbour_tracking_cost(

@@ -161,6 +161,9 @@ class Launcher:
         self.children: list[Child] = []
         self.deaths: list[dict[str, Any]] = []
         self.stopping = False
+        # the signal that stopped the run (SIGINT for Ctrl-C), for the shell's 128 + N
+        self.stop_signal: int | None = None
+        self.timed_out = False
         self.logs = cfg.out / "logs"
 
     def _plan(self) -> tuple[list[Child], list[Child], Child | None]:
@@ -253,6 +256,8 @@ class Launcher:
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)
             self.stopping = True
+            if self.stop_signal is None:
+                self.stop_signal = signal.SIGINT
         finally:
             # a second Ctrl-C must not cut the stop short: children are still being stopped
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -298,6 +303,7 @@ class Launcher:
                 return
             if now > hard_deadline:
                 print("formation-sitl up: timeout, stopping", file=sys.stderr)
+                self.timed_out = True
                 return
             time.sleep(0.1)
 
@@ -338,6 +344,7 @@ class Launcher:
         report.update({
             "mode": "sitl",
             "speedup": c.speedup,
+            "seed": c.scenario.seed,  # every agent's (up passes none of its own)
             "wall_s": round(wall_s, 2),
             "processes": processes,
             "deaths": self.deaths,
@@ -348,6 +355,8 @@ class Launcher:
             # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
             "interrupted": bool(self.stopping),
         })
+        if error is None and self.timed_out:
+            error = "timeout: a vehicle still ran 60 s of wall time after the scenario's end"
         if error is not None:
             report["error"] = error
         (c.out / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
@@ -361,7 +370,10 @@ class Launcher:
         if error is not None:
             print(f"formation-sitl up: {error}", file=sys.stderr)
             return 1
-        return 1 if self.stopping else 0
+        if self.stopping:
+            # as a shell reports a process ended by that signal: 130 after Ctrl-C
+            return 128 + int(self.stop_signal or signal.SIGINT)
+        return 0
 
 
 def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
@@ -552,10 +564,14 @@ def _run(args: argparse.Namespace, prog: str) -> int:
         return 2
     launcher = Launcher(cfg)
 
-    def on_term(*_: object) -> None:
+    def on_signal(signum: int, _frame: object) -> None:
+        launcher.stop_signal = signum
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, on_term)
+    # SIGINT too, explicitly: a shell's background job starts with SIGINT ignored (so no
+    # KeyboardInterrupt), and `kill -INT` must still stop the run and its children
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
     try:
         return launcher.run()
     except ConfigError as exc:

@@ -119,13 +119,17 @@ class Up:
                 "--gcs-port", str(p["gcs"]), "--relay-port", str(p["relay"]),
                 "--api-base-port", str(p["api"]), "--zenoh-port", str(p["zenoh"]), *extra]
 
-    def start(self, *extra: str) -> subprocess.Popen[bytes]:
+    def start(self, *extra: str, sigint_ignored: bool = False) -> subprocess.Popen[bytes]:
+        def as_background_job() -> None:  # what a non-interactive shell does for `cmd &`
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
         with (self.root / "up.stdout").open("wb") as so, \
                 (self.root / "up.stderr").open("wb") as se:
             # its own session: a "terminal Ctrl-C" can go to its group and nothing else
             self.proc = subprocess.Popen(self.argv(*extra), stdout=so, stderr=se,
                                          stdin=subprocess.DEVNULL, cwd=REPO,
-                                         start_new_session=True)
+                                         start_new_session=True,
+                                         preexec_fn=as_background_job if sigint_ignored else None)
         return self.proc
 
     def run(self, *extra: str, timeout_s: float = 30.0) -> int:
@@ -219,12 +223,16 @@ def _stderr_lines(text: str) -> list[str]:
 
 
 def test_normal_end_stops_everything_and_writes_the_report(up: Up) -> None:
-    _scenario(up.scenario, 20.0)
+    path = _scenario(up.scenario, 20.0)
+    text, n = re.subn(r"(?m)^seed = \d+", "seed = 4242", path.read_text(encoding="utf-8"))
+    assert n == 1
+    path.write_text(text, encoding="utf-8")
     rc = up.run(timeout_s=120.0)
     assert rc == 0, up.stderr
     up.assert_nothing_left()
     report = up.report()
     assert report["mode"] == "sitl" and report["vehicles"] == N_UAV
+    assert report["seed"] == 4242  # the scenario's: the agents' random streams
     assert report["interrupted"] is False
     assert report["deaths"] == [], report["deaths"]
     names = {"gcs", *(f"{k}{i}" for k in ("agent", "vehicle") for i in range(1, N_UAV + 1))}
@@ -241,15 +249,15 @@ def test_normal_end_stops_everything_and_writes_the_report(up: Up) -> None:
         assert c["sp_accepted"] > 0 and c["bad_crc"] == 0 and "failsafe" in c, c
 
 
-@pytest.mark.parametrize("how", ["sigint", "ctrl-c-group", "sigterm"])
+@pytest.mark.parametrize("how", ["sigint", "ctrl-c-group", "sigterm", "sigint-background-job"])
 def test_interrupt_mid_run_stops_everything(up: Up, how: str) -> None:
-    proc = up.start()
+    proc = up.start(sigint_ignored=how == "sigint-background-job")
     up.wait_running()
     running = up.processes()
     # the scan sees the run: up, the ground station, every agent and every vehicle
     assert len(running) >= 1 + 1 + 2 * N_UAV, running
     t0 = time.monotonic()
-    if how == "sigint":
+    if how in ("sigint", "sigint-background-job"):
         proc.send_signal(signal.SIGINT)
     elif how == "ctrl-c-group":  # what a terminal does: SIGINT to the foreground group
         os.killpg(proc.pid, signal.SIGINT)
@@ -257,7 +265,9 @@ def test_interrupt_mid_run_stops_everything(up: Up, how: str) -> None:
         proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=60.0)
     stop_s = time.monotonic() - t0
-    assert rc == 1, up.stderr  # stopped before the scenario's end
+    # stopped before the scenario's end: exit as the shell reports that signal (130, 143)
+    want = 128 + (signal.SIGTERM if how == "sigterm" else signal.SIGINT)
+    assert rc == want, up.stderr
     assert "interrupted, stopping" in up.stderr
     up.assert_nothing_left()
     # every child was stopped and reaped by up: each exited cleanly on its signal; after a
