@@ -25,12 +25,17 @@ USAGE = "usage: formation-sitl {" + ",".join(SUBCOMMANDS) + "} ...\n\n" + "\n".j
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in ("-h", "--help"):
+    if args and args[0] in ("-h", "--help"):
         print(USAGE)
-        return 0 if args else 2
+        return 0
+    if not args:  # a usage error: one line on stderr, as every subcommand's
+        print(f"formation-sitl: a subcommand is required ({', '.join(SUBCOMMANDS)}); "
+              "see formation-sitl --help", file=sys.stderr)
+        return 2
     name, rest = args[0], args[1:]
     if name not in SUBCOMMANDS:
-        print(f"formation-sitl: unknown subcommand {name!r}\n{USAGE}", file=sys.stderr)
+        print(f"formation-sitl: unknown subcommand {name!r} (choose from "
+              f"{', '.join(SUBCOMMANDS)})", file=sys.stderr)
         return 2
     module = importlib.import_module(SUBCOMMANDS[name][0])
     if name == "demo":

@@ -41,6 +41,13 @@ __all__ = [
 ]
 
 EVENT_NAMES = ("form", "dissolve", "leave", "join", "task_start", "task_end")
+# Bounds that keep a run finite and its arrays allocatable (a typo of a few digits must be an
+# error, not a MemoryError half an hour in)
+MAX_DURATION_S = 86400.0  # one simulated day
+MIN_DT_S = 0.01  # control period
+MAX_PARTICLES = 10_000
+MAX_ITERATIONS = 100_000
+MAX_SUBSTEPS = 1000  # plant integration steps per control step
 
 
 @dataclass(frozen=True)
@@ -367,8 +374,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
 
     t = _table(root, "scenario")
     name = t.string("name")
-    duration_s = t.number("duration_s", gt=0)
-    dt_s = t.number("dt_s", gt=0, le=10)
+    duration_s = t.number("duration_s", gt=0, le=MAX_DURATION_S)
+    dt_s = t.number("dt_s", ge=MIN_DT_S, le=10)
+    steps = duration_s / dt_s
+    if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        t.fail("duration_s", f"must be a whole number (>= 1) of dt_s = {dt_s:g} s control "
+                             f"steps (got {duration_s:g})")
     seed = t.integer("seed", 1, ge=0)
     t.done()
 
@@ -551,14 +562,23 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                             f"(got {dmpc.diversity!r})")
     if dmpc.horizon > 60:
         raise ScenarioError(f"{source}: dmpc.horizon: must be <= 60 (got {dmpc.horizon})")
-    if dmpc.particles < 2:
-        raise ScenarioError(f"{source}: dmpc.particles: must be >= 2 (got {dmpc.particles})")
-    if not 0 < dmpc.physics_dt_s <= dt_s:
-        raise ScenarioError(f"{source}: dmpc.physics_dt_s: must be in (0, dt_s] "
+    if not 2 <= dmpc.particles <= MAX_PARTICLES:
+        raise ScenarioError(f"{source}: dmpc.particles: must be in 2..{MAX_PARTICLES} "
+                            f"(got {dmpc.particles})")
+    if dmpc.iterations > MAX_ITERATIONS:
+        raise ScenarioError(f"{source}: dmpc.iterations: must be <= {MAX_ITERATIONS} "
+                            f"(got {dmpc.iterations})")
+    if not dt_s / MAX_SUBSTEPS <= dmpc.physics_dt_s <= dt_s:
+        raise ScenarioError(f"{source}: dmpc.physics_dt_s: must be in [dt_s/{MAX_SUBSTEPS}, "
+                            f"dt_s] = [{dt_s / MAX_SUBSTEPS:g}, {dt_s:g}] "
                             f"(got {dmpc.physics_dt_s:g})")
 
     fsm_r = _optional_table(root, "fsm")
     fsm = FsmConfig() if fsm_r is None else _dataclass_from(fsm_r, FsmConfig, FsmConfig())
+    if fsm.plan_timeout_s < dt_s:
+        # a UAV publishes once per control step: a shorter timeout loses everyone every step
+        raise ScenarioError(f"{source}: fsm.plan_timeout_s: must be >= dt_s = {dt_s:g} "
+                            f"(got {fsm.plan_timeout_s:g})")
 
     net_r = _optional_table(root, "network")
     network = NetworkConfig()

@@ -135,6 +135,9 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
     for f in forwards:
         if f.mode != "udpout":
             raise _UsageError(f"gcs: --forward: must be udpout:HOST:PORT (got {f})")
+    for flag, path in (("--tlog", args.tlog), ("--snapshot", args.snapshot)):
+        if path:
+            _output_file(flag, Path(path))
     return MonitorConfig(
         listen=listen, relay=relay, relay_is_default=args.relay == DEFAULT_RELAY,
         forwards=forwards, scenario=_scenario(args.scenario),
@@ -143,6 +146,15 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
         duration_s=args.duration, view=not args.no_view, sysid=args.sysid,
         log_interval_s=args.log_interval, check=args.check,
     )
+
+
+def _output_file(flag: str, path: Path) -> None:
+    """A file this station will write: refuse it now, not after the links are open."""
+    if path.is_dir():
+        raise _UsageError(f"gcs: {flag} {path}: is a directory")
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise _UsageError(f"gcs: {flag} {path}: no directory {parent}")
 
 
 def _bind_fails(endpoint: Endpoint) -> bool:

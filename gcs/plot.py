@@ -92,6 +92,11 @@ def main(argv: Sequence[str]) -> int:
         print(f"plot: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else base
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"plot: --out {out}: cannot be written: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     paths = render_figures(record, scenario, out, args.uav)
     summary = write_summary(record, scenario, out, source=source, figures=paths, report=report)
     for p in [*paths, summary]:

@@ -20,7 +20,7 @@ import numpy as np
 from formation_core import dmpc
 from formation_core.errors import ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser
+from launcher import OneLineParser, out_problem
 from launcher.sim import run_sim
 
 OPTIMIZERS = ("rqpso", "qpso", "pso")
@@ -139,10 +139,17 @@ def main(argv: Sequence[str]) -> int:
             print(f"formation-sitl bench: --{name.replace('_', '-')}: must be >= 1",
                   file=sys.stderr)
             return 2
+    if args.seed is not None and args.seed < 0:
+        print("formation-sitl bench: --seed: must be >= 0", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         print(f"formation-sitl bench: {exc}", file=sys.stderr)
+        return 2
+    problem = out_problem(args.out.resolve())  # before the benchmark, not after it
+    if problem is not None:
+        print(f"formation-sitl bench: --out {args.out}: {problem}", file=sys.stderr)
         return 2
     bench = run_bench(scenario, instances=args.instances, seeds=args.seeds,
                       baseline_instances=args.baseline_instances, seed=args.seed)

@@ -30,7 +30,7 @@ from formation_core.plan import Plan
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario, load_scenario
 from formation_core.vehicle import VehicleParams, plant_advance
-from launcher import OneLineParser
+from launcher import OneLineParser, out_problem
 from onboard.radio import RadioModel
 
 
@@ -233,6 +233,10 @@ def main(argv: Sequence[str]) -> int:
         return 2
     if args.seed is not None and args.seed < 0:
         print("formation-sitl sim: --seed: must be >= 0", file=sys.stderr)
+        return 2
+    problem = out_problem(args.out.resolve())  # before the run, not after it
+    if problem is not None:
+        print(f"formation-sitl sim: --out {args.out}: {problem}", file=sys.stderr)
         return 2
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()

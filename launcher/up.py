@@ -18,6 +18,7 @@ import ctypes
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -30,7 +31,7 @@ from typing import Any
 
 from formation_core.errors import ConfigError, PayloadError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser
+from launcher import OneLineParser, out_problem
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
@@ -355,6 +356,13 @@ class Launcher:
             # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
             "interrupted": bool(self.stopping),
         })
+        if error is None and c.gcs and not tlog.exists():
+            error = (f"no safety numbers: the ground station recorded no {tlog} "
+                     f"(see {self.logs / 'gcs.log'})")
+        crashed = [d["process"] for d in self.deaths if "killed_by" not in d]
+        if error is None and crashed:
+            error = (f"{len(crashed)} process death(s): {', '.join(crashed)} "
+                     f"(logs in {self.logs})")
         if error is None and self.timed_out:
             error = "timeout: a vehicle still ran 60 s of wall time after the scenario's end"
         if error is not None:
@@ -369,11 +377,10 @@ class Launcher:
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
         if error is not None:
             print(f"formation-sitl up: {error}", file=sys.stderr)
-            return 1
         if self.stopping:
             # as a shell reports a process ended by that signal: 130 after Ctrl-C
             return 128 + int(self.stop_signal or signal.SIGINT)
-        return 0
+        return 0 if error is None else 1
 
 
 def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
@@ -483,6 +490,9 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     return p
 
 
+_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
+
+
 def _port(flag: str, port: int) -> None:
     if not 1 <= port <= 65535:
         raise ConfigError(f"{flag}: must be in 1..65535 (got {port})")
@@ -502,8 +512,18 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         raise ConfigError(f"--loss: must be in [0, 1] (got {args.loss:g})")
     if args.latency_ms is not None and not 0 <= args.latency_ms <= 60000:
         raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {args.latency_ms:g})")
+    from onboard.mesh import formation_id_problem
     from onboard.radio import parse_blackout
     from vehicle_sim.link import parse_url
+
+    # the agents' formation id (their zenoh key chunk) is the scenario's name
+    problem = formation_id_problem(scenario.name)
+    if problem is not None:
+        raise ScenarioError(f"{args.scenario}: scenario.name: {problem}")
+    for endpoint in args.zenoh_connect:
+        if not _ENDPOINT.fullmatch(endpoint):
+            raise ConfigError(f"--zenoh-connect: {endpoint!r} is not a zenoh endpoint "
+                              "PROTOCOL/ADDRESS (e.g. tcp/192.168.1.10:7447)")
 
     ids = list(scenario.ids)
     for b in args.blackout:
@@ -531,8 +551,18 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     if last_api > 65535:
         raise ConfigError(f"--api-base-port: {args.api_base_port} + {max(ids) - 1} (UAV "
                           f"{max(ids)}) = {last_api} is above 65535")
+    api = {args.api_base_port + vid - 1 for vid in ids}
+    if not args.no_gcs:
+        for flag, port in (("--gcs-port", args.gcs_port), ("--relay-port", args.relay_port)):
+            if port in api:
+                raise ConfigError(f"{flag}: {port} is the API port of UAV "
+                                  f"{port - args.api_base_port + 1} (--api-base-port "
+                                  f"{args.api_base_port})")
+        if args.gcs_port == args.relay_port:
+            raise ConfigError(f"--relay-port: {args.relay_port} is also --gcs-port")
+    out = args.out.resolve()  # the children run in the repository, not in this directory
     cfg = UpConfig(
-        scenario_path=args.scenario.resolve(), scenario=scenario, out=args.out,
+        scenario_path=args.scenario.resolve(), scenario=scenario, out=out,
         speedup=args.speedup, loss=args.loss, latency_ms=args.latency_ms,
         blackouts=list(args.blackout), gcs=not args.no_gcs, gcs_port=args.gcs_port,
         relay_port=args.relay_port,
@@ -553,6 +583,9 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:
         raise ConfigError("ports in use: " + ", ".join(busy))
+    problem = out_problem(out)
+    if problem is not None:
+        raise ConfigError(f"--out {args.out}: {problem}")
     return cfg
 
 

@@ -4,22 +4,29 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import signal
 import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+import zenoh
+
 from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import load_scenario
 from onboard.agent import AgentConfig, OnboardAgent
 from onboard.mesh import MeshConfig
 from onboard.radio import parse_blackout
+from vehicle_sim.link import parse_url
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"formation-sitl agent: {message}\n")
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,10 +50,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--optimizer", choices=("rqpso", "qpso", "pso"), default=None)
     p.add_argument("--log-jsonl", type=Path, default=None, help="one JSON line per step")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS,
+                   help="(default %(default)s)")
     p.add_argument("--check", action="store_true",
                    help="validate flags and scenario, then exit 0 without running")
     return p
+
+
+def _zenoh_error(exc: Exception) -> str:
+    """zenoh's multi-line JSON5 error as one line: position and reason, no Rust source path."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    where = next((ln[4:] for ln in lines if ln.startswith("--> ")), None)
+    reason = re.sub(r" at \S+\.rs:\d+\.?$", "", lines[-1] if lines else "cannot be read")
+    reason = reason.removeprefix("= ")
+    return f"line:col {where}: {reason}" if where else reason
 
 
 def config_from_args(args: argparse.Namespace) -> AgentConfig:
@@ -60,12 +77,37 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {latency_ms:g})")
     if not 0 <= loss <= 1:
         raise ConfigError(f"--loss: must be in [0, 1] (got {loss:g})")
-    if not args.setpoint_hz > 0:
-        raise ConfigError(f"--setpoint-hz: must be > 0 (got {args.setpoint_hz:g})")
+    if not 0 < args.setpoint_hz <= 1000:
+        raise ConfigError(f"--setpoint-hz: must be in (0, 1000] (got {args.setpoint_hz:g})")
+    if args.duration is not None and not 0 < args.duration <= 1e6:
+        raise ConfigError(f"--duration: must be in (0, 1e6] simulated s (got {args.duration:g})")
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed: must be >= 0 (got {args.seed})")
     try:
-        blackouts = tuple(net.blackouts) + tuple(parse_blackout(b) for b in args.blackout)
+        parse_url(args.mavlink_url or "udpin:127.0.0.1:14540")
+    except ConfigError as exc:
+        raise ConfigError(f"--mavlink-url: {exc}") from None
+    try:
+        extra = tuple(parse_blackout(b) for b in args.blackout)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    for text, b in zip(args.blackout, extra, strict=True):
+        for what, vid in (("ID", b.id), ("PEER", b.peer)):
+            if vid is not None and vid not in scenario.ids:
+                raise ConfigError(f"--blackout {text!r}: {what}: no vehicle {vid} in "
+                                  f"{args.scenario}")
+    blackouts = tuple(net.blackouts) + extra
+    if args.zenoh_config is not None:
+        try:
+            zenoh.Config.from_file(str(args.zenoh_config))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"--zenoh-config {args.zenoh_config}: {_zenoh_error(exc)}") from None
+    if args.log_jsonl is not None:
+        if args.log_jsonl.is_dir():
+            raise ConfigError(f"--log-jsonl {args.log_jsonl}: is a directory")
+        if not args.log_jsonl.resolve().parent.is_dir():
+            raise ConfigError(f"--log-jsonl {args.log_jsonl}: no directory "
+                              f"{args.log_jsonl.resolve().parent}")
     mesh = MeshConfig(
         formation_id=args.formation_id or scenario.name,
         uav_id=args.id,

@@ -98,6 +98,13 @@ COUNTER_KEYS = (
 )
 
 _BAD_CHUNK = re.compile(r"[/*$?#\s]")
+
+
+def formation_id_problem(formation_id: object) -> str | None:
+    """Why `formation_id` cannot be the <fid> chunk of the mesh's keys, or None."""
+    if not isinstance(formation_id, str) or not formation_id or _BAD_CHUNK.search(formation_id):
+        return f"must be one key chunk without / * $ ? # or spaces (got {formation_id!r})"
+    return None
 _ID_CHUNK = re.compile(r"[1-9][0-9]{0,2}")
 
 
@@ -151,11 +158,9 @@ class MeshConfig:
         # lists are accepted for convenience and stored as tuples
         object.__setattr__(self, "connect", tuple(self.connect))
         object.__setattr__(self, "listen", tuple(self.listen))
-        if not isinstance(self.formation_id, str) or not self.formation_id or _BAD_CHUNK.search(
-            self.formation_id
-        ):
-            raise ConfigError(f"mesh: formation_id must be one key chunk without / * $ ? # or "
-                              f"spaces (got {self.formation_id!r})")
+        problem = formation_id_problem(self.formation_id)
+        if problem is not None:
+            raise ConfigError(f"mesh: formation_id {problem}")
         if isinstance(self.uav_id, bool) or not isinstance(self.uav_id, int) or not (
             1 <= self.uav_id <= MAX_ID
         ):

@@ -14,7 +14,7 @@ import pytest
 
 import formation_sitl_cli
 import gcs.cli as gcs_cli
-from formation_core.errors import ConfigError
+from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import load_scenario
 from launcher import up
 from vehicle_sim.testing import free_udp_port
@@ -131,12 +131,41 @@ def _config(*flags: str) -> up.UpConfig:
     (("--blackout", "1:1:2:9"), "PEER"),
     (("--gcs-url", "bogus"), "--gcs-url"),
     (("--gcs-url", "udpout:127.0.0.1:99999"), "--gcs-url"),
+    (("--gcs-port", "14542"), "--gcs-port"),  # UAV 3's API port
+    (("--relay-port", "14550"), "--relay-port"),  # the GCS port
+    (("--zenoh-connect", "garbage"), "--zenoh-connect"),
+    (("--out", "/proc/nope"), "--out"),
+    (("--out", str(PAPER)), "--out"),  # a file
 ])
 def test_up_refuses_bad_values_at_config_time(flags: tuple[str, ...], key: str) -> None:
     with pytest.raises(ConfigError) as err:
         _config(*flags)
     msg = str(err.value)
     assert key in msg and "\n" not in msg, msg
+
+
+def test_up_refuses_a_scenario_name_that_is_no_zenoh_key_chunk(tmp_path: Path) -> None:
+    # the name is the agents' formation id: sim runs it, up must refuse it before starting
+    bad = tmp_path / "named.toml"
+    bad.write_text(PAPER.read_text(encoding="utf-8").replace('name = "paper"', 'name = "a b"'),
+                   encoding="utf-8")
+    assert load_scenario(bad).name == "a b"
+    with pytest.raises(ScenarioError) as err:
+        up.config_from_args(up.build_parser().parse_args([str(bad)]))
+    assert "scenario.name" in str(err.value) and str(bad) in str(err.value)
+
+
+def test_up_resolves_a_relative_out_and_creates_nothing_at_config_time(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the children run in the repository: a relative --out must not be theirs to resolve
+    monkeypatch.chdir(tmp_path)
+    try:
+        cfg = _config("--out", "rel/run")
+    except ConfigError as exc:  # whatever the ports on this machine
+        assert str(exc).startswith("ports in use"), exc
+    else:
+        assert cfg.out == tmp_path / "rel" / "run"
+    assert not (tmp_path / "rel").exists()
 
 
 @pytest.mark.parametrize("blackout", ["*:1:2", "5:1:2:1"])
@@ -284,3 +313,127 @@ def test_gcs_explicit_relay_in_use_names_its_port(
     lines = _lines(err)
     assert rc == 1
     assert len(lines) == 1 and "--relay" in lines[0] and str(relay) in lines[0], lines
+
+
+def _bare_launcher(tmp_path: Path, gcs: bool) -> up.Launcher:
+    cfg = up.UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
+                      out=tmp_path / "out", figures=False, gcs=gcs)
+    launcher = up.Launcher(cfg)
+    launcher.logs.mkdir(parents=True)
+    return launcher
+
+
+def test_up_with_a_crashed_child_exits_1_naming_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    launcher = _bare_launcher(tmp_path, gcs=False)
+    launcher.deaths.append({"process": "agent2", "returncode": 1, "at_wall_s": 3.0})
+    launcher.deaths.append({"process": "agent4", "at_sim_s": 50.0, "returncode": -9,
+                            "killed_by": "--kill-agent"})
+    assert launcher._finish(1.0) == 1
+    err = _lines(capsys.readouterr().err)
+    assert err[-1].startswith("formation-sitl up: 1 process death(s): agent2"), err
+    report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
+    assert "agent2" in report["error"] and "agent4" not in report["error"]
+
+
+def test_up_with_only_the_requested_kill_exits_0(tmp_path: Path) -> None:
+    launcher = _bare_launcher(tmp_path, gcs=False)
+    launcher.deaths.append({"process": "agent4", "at_sim_s": 50.0, "returncode": -9,
+                            "killed_by": "--kill-agent"})
+    assert launcher._finish(1.0) == 0
+    report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
+    assert "error" not in report
+
+
+def test_up_without_a_tlog_reports_the_missing_numbers(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    launcher = _bare_launcher(tmp_path, gcs=True)
+    assert launcher._finish(1.0) == 1
+    err = _lines(capsys.readouterr().err)
+    assert "no safety numbers" in err[-1] and "run.tlog" in err[-1], err
+    report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
+    assert "no safety numbers" in report["error"]
+
+
+# ------------------------------------------------------------------ review: files and values
+
+
+@pytest.mark.parametrize(("flags", "key"), [
+    (["--log-level", "LOUD"], "--log-level"),
+    (["--zenoh-config", "/nonexistent/z.json5"], "--zenoh-config"),
+    (["--log-jsonl", "/proc/nope/x.jsonl"], "--log-jsonl"),
+    (["--seed", "-1"], "--seed"),
+    (["--mavlink-url", "bogus"], "--mavlink-url"),
+    (["--duration", "-5"], "--duration"),
+    (["--duration", "nan"], "--duration"),
+    (["--setpoint-hz", "inf"], "--setpoint-hz"),
+    (["--blackout", "9:1:2"], "--blackout"),
+])
+def test_agent_check_refuses_what_the_run_would_trip_on(
+        flags: list[str], key: str, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = _cli(["agent", "--id", "1", "--scenario", str(PAPER), *flags, "--check"],
+                        capsys)
+    lines = _lines(err)
+    assert rc == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("formation-sitl agent: ") and key in lines[0], lines
+
+
+def test_agent_zenoh_config_syntax_error_is_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "z.json5"
+    bad.write_text('{mode: "peer", bogus', encoding="utf-8")
+    rc, _, err = _cli(["agent", "--id", "1", "--scenario", str(PAPER), "--zenoh-config",
+                       str(bad), "--check"], capsys)
+    lines = _lines(err)
+    assert rc == 2 and len(lines) == 1 and "line:col 1:" in lines[0], lines
+    assert ".rs:" not in lines[0], lines  # no Rust source path
+    good = tmp_path / "ok.json5"
+    good.write_text('{mode: "peer"}', encoding="utf-8")
+    rc, _, err = _cli(["agent", "--id", "1", "--scenario", str(PAPER), "--zenoh-config",
+                       str(good), "--log-level", "debug", "--check"], capsys)
+    assert rc == 0, err
+
+
+@pytest.mark.parametrize("flag", ["--tlog", "--snapshot"])
+def test_gcs_output_files_are_checked_before_anything_opens(
+        flag: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for path, what in ((tmp_path / "no" / "f", "no directory"), (tmp_path, "is a directory")):
+        rc, _, err = _cli(["gcs", flag, str(path), "--check"], capsys)
+        lines = _lines(err)
+        assert rc == 2 and len(lines) == 1 and flag in lines[0] and what in lines[0], lines
+
+
+@pytest.mark.parametrize("command", ["sim", "bench"])
+def test_an_unusable_out_is_refused_before_the_run(
+        command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for out_dir in (afile, afile / "sub"):
+        rc, out, err = _cli([command, str(PAPER), "--out", str(out_dir)], capsys)
+        lines = _lines(err)
+        assert rc == 2 and len(lines) == 1 and "--out" in lines[0], lines
+        assert out == ""  # refused at once: no run, no progress
+
+
+def test_bench_refuses_a_negative_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = _cli(["bench", str(PAPER), "--seed", "-1"], capsys)
+    assert rc == 2 and _lines(err) == ["formation-sitl bench: --seed: must be >= 0"]
+
+
+def test_plot_unusable_out_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    assert _cli(["sim", str(PAPER), "--out", str(run), "--no-figures"], capsys)[0] == 0
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    rc, _, err = _cli(["plot", str(run), "--out", str(afile)], capsys)
+    lines = _lines(err)
+    assert rc == 2 and len(lines) == 1 and "--out" in lines[0], lines
+
+
+@pytest.mark.parametrize("argv", [[], ["frob"]])
+def test_top_level_usage_errors_are_one_line(
+        argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = _cli(argv, capsys)
+    lines = _lines(err)
+    assert rc == 2 and out == "" and len(lines) == 1, (out, lines)
+    assert lines[0].startswith("formation-sitl: ") and "sim" in lines[0], lines

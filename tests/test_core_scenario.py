@@ -624,3 +624,36 @@ def test_cli_sim_bad_file_exits_2_with_one_line(tmp_path: Path) -> None:
     assert len(lines) == 1, proc.stderr
     assert "badcli.toml" in lines[0] and "limits.v_max_mps" in lines[0], lines[0]
     assert not (out / "report.json").exists()
+
+
+def _in_table(table: str, key: str, value: Any) -> Callable[[dict[str, Any]], None]:
+    def change(d: dict[str, Any]) -> None:
+        d.setdefault(table, {})[key] = value
+
+    return change
+
+
+@pytest.mark.parametrize(("table", "key", "value"), [
+    ("scenario", "duration_s", 1e300),  # np.full of 1e300 steps: an error, not a traceback
+    ("scenario", "duration_s", 0.3),  # under one step of dt_s = 1: a run of nothing
+    ("scenario", "duration_s", 200.6),  # not a whole number of steps: not silently 201 s
+    ("scenario", "dt_s", 1e-300),  # not blamed on dmpc.physics_dt_s
+    ("dmpc", "particles", 100_000_000_000),
+    ("dmpc", "particles", 9223372036854775807),
+    ("dmpc", "iterations", 10_000_000_000_000),
+    ("dmpc", "physics_dt_s", 1e-9),  # a billion plant steps per control step
+    ("fsm", "plan_timeout_s", 0.0),  # everyone leaves every step
+    ("fsm", "plan_timeout_s", 0.5),  # under one publication period (dt_s = 1)
+])
+def test_values_that_cannot_make_a_run_name_their_key(table: str, key: str,
+                                                       value: Any) -> None:
+    assert_key(error_of(_in_table(table, key, value)), f"{table}.{key}")
+
+
+def test_bounds_admit_the_edges() -> None:
+    edges = [("dmpc", "particles", 10_000), ("dmpc", "iterations", 100_000),
+             ("dmpc", "physics_dt_s", 0.001), ("fsm", "plan_timeout_s", 1.0),
+             ("scenario", "duration_s", 1.0)]
+    for table, key, value in edges:
+        sc = parse_scenario(mutated(_in_table(table, key, value)), SRC)
+        assert getattr(sc if table == "scenario" else getattr(sc, table), key) == value
