@@ -325,7 +325,9 @@ def test_an_agent_that_dies_at_start_up_stops_the_others(up: Up) -> None:
     lines = _stderr_lines(up.stderr)
     assert lines and "agent2 did not start" in lines[-1], lines
     assert str(up.out / "logs" / "agent2.log") in lines[-1]
-    assert "IsADirectoryError" in (up.out / "logs" / "agent2.log").read_text()
+    # the agent refuses it at start-up, in one line (no traceback)
+    log = (up.out / "logs" / "agent2.log").read_text()
+    assert "--log-jsonl" in log and "is a directory" in log and "Traceback" not in log, log
     # the ground station and agent 1 had started: they were stopped; no vehicle was started
     assert (up.out / "logs" / "gcs.log").exists()
     assert "mesh open" in (up.out / "logs" / "agent1.log").read_text()
