@@ -165,6 +165,7 @@ class Launcher:
         # the signal that stopped the run (SIGINT for Ctrl-C), for the shell's 128 + N
         self.stop_signal: int | None = None
         self.timed_out = False
+        self.start_error: str | None = None
         self.logs = cfg.out / "logs"
 
     def _plan(self) -> tuple[list[Child], list[Child], Child | None]:
@@ -254,6 +255,8 @@ class Launcher:
             # finish, or the SIGTERM lands in their interpreter's shutdown (handlers reset)
             # and a clean run reports them killed (-15)
             _wait_exit(agents, AGENT_EXIT_GRACE_S)
+        except ConfigError as exc:  # a child did not start: stop the others, still report
+            self.start_error = str(exc)
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)
             self.stopping = True
@@ -356,6 +359,8 @@ class Launcher:
             # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
             "interrupted": bool(self.stopping),
         })
+        if self.start_error is not None:
+            error = self.start_error  # the cause, over what it left out of the tlog
         if error is None and c.gcs and not tlog.exists():
             error = (f"no safety numbers: the ground station recorded no {tlog} "
                      f"(see {self.logs / 'gcs.log'})")

@@ -328,6 +328,10 @@ def test_an_agent_that_dies_at_start_up_stops_the_others(up: Up) -> None:
     # the agent refuses it at start-up, in one line (no traceback)
     log = (up.out / "logs" / "agent2.log").read_text()
     assert "--log-jsonl" in log and "is a directory" in log and "Traceback" not in log, log
+    # and the run still has its report, saying why
+    report = up.report()
+    assert "agent2 did not start" in report["error"], report.get("error")
+    assert report["processes"]["agent2"] == 2, report["processes"]
     # the ground station and agent 1 had started: they were stopped; no vehicle was started
     assert (up.out / "logs" / "gcs.log").exists()
     assert "mesh open" in (up.out / "logs" / "agent1.log").read_text()
