@@ -243,7 +243,7 @@ def test_every_shipped_scenario_loads() -> None:
     files = sorted((REPO / "scenarios").glob("*.toml"))
     assert PAPER in files
     for f in files:
-        assert load_scenario(f).source == f.name
+        assert load_scenario(f).source == str(f)  # as given, as in read errors
 
 
 # --------------------------------------------------------------------------- unknown keys
@@ -576,8 +576,9 @@ def load_error(path: Path) -> str:
 def test_load_validation_error_names_file_and_key(tmp_path: Path) -> None:
     text = PAPER.read_text(encoding="utf-8").replace("d_safe_m = 500.0", "d_safe_m = -500.0")
     assert "d_safe_m = -500.0" in text
-    msg = load_error(write(tmp_path, text, "broken.toml"))
-    assert msg.startswith("broken.toml: formation.d_safe_m: "), msg
+    path = write(tmp_path, text, "broken.toml")
+    msg = load_error(path)
+    assert msg.startswith(f"{path}: formation.d_safe_m: "), msg  # the path as given
 
 
 def test_bad_toml_syntax(tmp_path: Path) -> None:
@@ -606,8 +607,9 @@ def test_non_utf8_file(tmp_path: Path) -> None:
 def test_unknown_key_with_newline_still_one_line(tmp_path: Path) -> None:
     text = PAPER.read_text(encoding="utf-8").replace(
         "[limits]", '[limits]\n"typo\\nsecond" = 1', 1)
-    msg = load_error(write(tmp_path, text, "nl.toml"))
-    assert msg.startswith("nl.toml: limits.")
+    path = write(tmp_path, text, "nl.toml")
+    msg = load_error(path)
+    assert msg.startswith(f"{path}: limits.")
 
 
 def test_cli_sim_bad_file_exits_2_with_one_line(tmp_path: Path) -> None:
