@@ -19,6 +19,18 @@ from formation_core.scenario import Scenario
 from formation_core.threats import adr_violation, ewr_effective_radius
 
 
+def json_ready(obj: Any) -> Any:
+    """`obj` with NaN and infinities as None: strict JSON parsers (jq, JavaScript) reject
+    Python's NaN literal, and "not measured" is what a NaN in a report means."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_ready(v) for v in obj]
+    return obj
+
+
 def _stats(values: list[float] | NDArray[np.float64], keys: tuple[str, ...]) -> dict[str, float]:
     a = np.asarray([v for v in values if math.isfinite(v)], float)
     if a.size == 0:

@@ -25,7 +25,7 @@ import numpy as np
 from formation_core.agent import AgentOutput, FormationAgent, radar_keys
 from formation_core.dmpc import DmpcProblem
 from formation_core.errors import ScenarioError
-from formation_core.metrics import compute_report
+from formation_core.metrics import compute_report, json_ready
 from formation_core.plan import Plan
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario, load_scenario
@@ -213,7 +213,8 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
     out.mkdir(parents=True, exist_ok=True)
     if traces:
         result.record.traces.update(traces)
-    (out / "report.json").write_text(json.dumps(result.report, indent=2) + "\n")
+    (out / "report.json").write_text(
+        json.dumps(json_ready(result.report), indent=2, allow_nan=False) + "\n")
     # timings live in report.json only, so the trajectory file is bit for bit reproducible
     save_record(dataclasses.replace(result.record, solve_ms=[]), out / "trajectories.npz")
     if scenario_path.resolve() != (out / "scenario.toml").resolve():

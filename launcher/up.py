@@ -372,7 +372,10 @@ class Launcher:
             error = "timeout: a vehicle still ran 60 s of wall time after the scenario's end"
         if error is not None:
             report["error"] = error
-        (c.out / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+        from formation_core.metrics import json_ready
+
+        (c.out / "report.json").write_text(
+            json.dumps(json_ready(report), indent=2, default=str, allow_nan=False) + "\n")
         with contextlib.suppress(OSError):
             import shutil
 

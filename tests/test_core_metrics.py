@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from formation_core.metrics import compute_report, detected
+from formation_core.metrics import compute_report, detected, json_ready
 from formation_core.plan import I1, I2, I4, S1, S2, S3, S5
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario, parse_scenario
@@ -274,3 +274,15 @@ def test_fsm_timeline_two_step_chain() -> None:
         {"t_s": 1.0, "from": "S5", "to": "S2", "event": "I4"},
         {"t_s": 1.0, "from": "S2", "to": "S3", "event": "I2"},
     ]
+
+
+def test_json_ready_turns_non_finite_into_null_and_keeps_the_rest() -> None:
+    import json
+
+    rep = {"a": math.nan, "b": [1.5, math.inf, {"c": -math.inf}], "d": (np.float64("nan"), 2),
+           "e": "x", "f": 3, "g": None, "h": True}
+    out = json_ready(rep)
+    assert out == {"a": None, "b": [1.5, None, {"c": None}], "d": [None, 2], "e": "x", "f": 3,
+                   "g": None, "h": True}
+    json.dumps(out, allow_nan=False)  # strict JSON now
+    assert math.isnan(rep["a"])  # the input is left as it was

@@ -41,7 +41,10 @@ def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_paper_safety_and_fsm_timeline(paper_run: Path) -> None:
-    report = json.loads((paper_run / "report.json").read_text())
+    def no_constant(name: str) -> None:
+        raise AssertionError(f"report.json holds {name}: not strict JSON")
+
+    report = json.loads((paper_run / "report.json").read_text(), parse_constant=no_constant)
     assert set(report) >= REPORT_KEYS
     for key in ("separation_violations", "nfz_incursions", "radar_detections",
                 "disconnected_steps", "comm_violations"):
