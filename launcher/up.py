@@ -161,8 +161,7 @@ class Launcher:
         self.cfg = cfg
         self.children: list[Child] = []
         self.deaths: list[dict[str, Any]] = []
-        self.stopping = False
-        # the signal that stopped the run (SIGINT for Ctrl-C), for the shell's 128 + N
+        # the signal that stopped the run early (SIGINT for Ctrl-C), for the shell's 128 + N
         self.stop_signal: int | None = None
         self.timed_out = False
         self.start_error: str | None = None
@@ -259,8 +258,7 @@ class Launcher:
             self.start_error = str(exc)
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)
-            self.stopping = True
-            if self.stop_signal is None:
+            if self.stop_signal is None:  # Python's own handler (run() called directly)
                 self.stop_signal = signal.SIGINT
         finally:
             # a second Ctrl-C must not cut the stop short: children are still being stopped
@@ -357,7 +355,7 @@ class Launcher:
             # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
             "vehicle_counters": vehicle_summaries(self.logs, c.scenario.ids),
             # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
-            "interrupted": bool(self.stopping),
+            "interrupted": self.stop_signal is not None,
         })
         if self.start_error is not None:
             error = self.start_error  # the cause, over what it left out of the tlog
@@ -385,9 +383,9 @@ class Launcher:
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
         if error is not None:
             print(f"formation-sitl up: {error}", file=sys.stderr)
-        if self.stopping:
+        if self.stop_signal is not None:
             # as a shell reports a process ended by that signal: 130 after Ctrl-C
-            return 128 + int(self.stop_signal or signal.SIGINT)
+            return 128 + int(self.stop_signal)
         return 0 if error is None else 1
 
 
@@ -536,13 +534,9 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     ids = list(scenario.ids)
     for b in args.blackout:
         try:
-            blackout = parse_blackout(b)
+            parse_blackout(b, ids)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-        if blackout.id is not None:
-            _vehicle(f"--blackout {b!r}: ID", blackout.id, ids)
-        if blackout.peer is not None:
-            _vehicle(f"--blackout {b!r}: PEER", blackout.peer, ids)
     kills = [_parse_kill(k) for k in args.kill_agent]
     for text, (vid, _) in zip(args.kill_agent, kills, strict=True):
         _vehicle(f"--kill-agent {text!r}: ID", vid, ids)

@@ -83,20 +83,16 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         raise ConfigError(f"--duration: must be in (0, 1e6] simulated s (got {args.duration:g})")
     if args.seed is not None and args.seed < 0:
         raise ConfigError(f"--seed: must be >= 0 (got {args.seed})")
+    if args.mavlink_url is not None:
+        try:
+            parse_url(args.mavlink_url)
+        except ConfigError as exc:
+            raise ConfigError(f"--mavlink-url: {exc}") from None
     try:
-        parse_url(args.mavlink_url or "udpin:127.0.0.1:14540")
-    except ConfigError as exc:
-        raise ConfigError(f"--mavlink-url: {exc}") from None
-    try:
-        extra = tuple(parse_blackout(b) for b in args.blackout)
+        blackouts = tuple(net.blackouts) + tuple(parse_blackout(b, scenario.ids)
+                                                 for b in args.blackout)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    for text, b in zip(args.blackout, extra, strict=True):
-        for what, vid in (("ID", b.id), ("PEER", b.peer)):
-            if vid is not None and vid not in scenario.ids:
-                raise ConfigError(f"--blackout {text!r}: {what}: no vehicle {vid} in "
-                                  f"{args.scenario}")
-    blackouts = tuple(net.blackouts) + extra
     if args.zenoh_config is not None:
         try:
             zenoh.Config.from_file(str(args.zenoh_config))

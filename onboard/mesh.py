@@ -98,6 +98,7 @@ COUNTER_KEYS = (
 )
 
 _BAD_CHUNK = re.compile(r"[/*$?#\s]")
+_ID_CHUNK = re.compile(r"[1-9][0-9]{0,2}")
 
 
 def formation_id_problem(formation_id: object) -> str | None:
@@ -105,7 +106,6 @@ def formation_id_problem(formation_id: object) -> str | None:
     if not isinstance(formation_id, str) or not formation_id or _BAD_CHUNK.search(formation_id):
         return f"must be one key chunk without / * $ ? # or spaces (got {formation_id!r})"
     return None
-_ID_CHUNK = re.compile(r"[1-9][0-9]{0,2}")
 
 
 def plan_key(formation_id: str, uav_id: int) -> str:

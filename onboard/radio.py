@@ -182,12 +182,13 @@ def _time(text: str, what: str, flag: str) -> float:
     return value
 
 
-def parse_blackout(text: str) -> Blackout:
+def parse_blackout(text: str, ids: Sequence[int] | None = None) -> Blackout:
     """``ID:START:END[:PEER]`` -> Blackout; ID ``*`` (or ``all``) means every vehicle.
 
     Examples: ``3:10:20`` (vehicle 3 hears and is heard by nobody for 10 <= t < 20 s),
-    ``3:10:20:4`` (only the link 3 <-> 4), ``*:10:20`` (every link). Raises ValueError with
-    a one-line message naming the flag and the bad part.
+    ``3:10:20:4`` (only the link 3 <-> 4), ``*:10:20`` (every link). With ``ids`` (the
+    scenario's vehicles), ID and PEER must be among them. Raises ValueError with a one-line
+    message naming the flag and the bad part.
     """
     flag = f"--blackout {text!r}"
     parts = text.strip().split(":")
@@ -205,6 +206,10 @@ def parse_blackout(text: str) -> Blackout:
         peer = _vehicle_id(parts[3], "PEER", flag)
         if peer == vid:
             raise ValueError(f"{flag}: PEER must differ from ID")
+    for what, v in (("ID", vid), ("PEER", peer)):
+        if ids is not None and v is not None and v not in ids:
+            raise ValueError(f"{flag}: {what}: {v} is not a vehicle of the scenario "
+                             f"(vehicles {', '.join(map(str, ids))})")
     return Blackout(start_s=start_s, end_s=end_s, id=vid, peer=peer)
 
 
