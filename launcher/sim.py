@@ -1,10 +1,13 @@
 """`formation-sitl sim`: the whole formation in one process, stepped deterministically.
 
-Every agent is a `FormationAgent` solving its own DMPC problem against the plans the
-others published one control step earlier, delivered through the same receiver-side radio
-model as the SITL (range d_com by the two UAVs' own positions, the scenario's latency,
-loss and blackouts); the vehicles fly formation_core's continuous plant. No sockets, no
-clock: a seed fixes the run bit for bit (timings aside).
+The same shells as `up` - each vehicle (autopilot, MAVLink face, plant) and each onboard
+agent (FSM + DMPC, mesh with the receiver-side radio model, clock gate) - joined by memory
+transports instead of UDP and zenoh, and stepped by the lockstep clock's own logic
+(clock/core.py). An agent reads its state from its vehicle's MAVLink telemetry, hears the plans
+the others put in earlier steps through the radio model (range d_com by the two UAVs' own
+positions, the scenario's latency, loss and blackouts), and its setpoint is what the vehicle
+flies. No sockets, no clock: a seed fixes the run bit for bit (timings aside), and lockstep
+`up` with the same seed gives the same run.
 """
 
 from __future__ import annotations
@@ -22,16 +25,22 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_core.agent import AgentOutput, FormationAgent, radar_keys
+from clock.core import LockstepClock
 from formation_core.dmpc import DmpcProblem
 from formation_core.errors import ScenarioError
 from formation_core.metrics import compute_report, json_ready
-from formation_core.plan import Plan
-from formation_core.record import RunRecord, Transition
+from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
-from formation_core.vehicle import VehicleParams, plant_advance
 from launcher import OneLineParser, out_problem
+from onboard.agent import AgentConfig, OnboardAgent, VehicleLink
+from onboard.gate import MemoryGate
+from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig, formation_id_problem
 from onboard.radio import RadioModel
+from vehicle_sim.autopilot import Autopilot, AutopilotConfig
+from vehicle_sim.host import API, VehicleNode
+from vehicle_sim.lockstep import LockstepFleet
+from wire.link import MemoryLink
+from wire.lockstep import Tick
 
 
 @dataclass
@@ -48,6 +57,68 @@ def initial_states(scenario: Scenario) -> np.ndarray:
     ])
 
 
+@dataclass
+class _Uav:
+    """One UAV of `sim`: the vehicle shell and the agent shell, joined in memory."""
+
+    fleet: LockstepFleet
+    node: VehicleNode
+    vehicle_end: MemoryLink
+    agent_end: MemoryLink
+    agent: OnboardAgent
+    gate: MemoryGate
+    steps_seen: int = 0
+
+
+def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed: int,
+               compiled: bool, capture: bool, timer: Callable[[], float]) -> dict[int, _Uav]:
+    """Every UAV as the processes of `up` have it - a VehicleNode under a LockstepFleet and an
+    OnboardAgent with its Mesh and clock gate - over memory transports instead of UDP/zenoh."""
+    net = scenario.network
+    bus = MemoryBus()
+    uavs: dict[int, _Uav] = {}
+    for port, i in enumerate(scenario.ids):
+        vehicle_end, agent_end = MemoryLink.pair(f"vehicle{i}", f"agent{i}", port)
+        gcs = MemoryLink("GCS", ("memory", -1 - port))  # nobody listens: nothing is encoded
+        node = VehicleNode(Autopilot(AutopilotConfig.from_scenario(scenario, i)),
+                           [gcs, vehicle_end])
+        mesh_cfg = MeshConfig(formation_id=scenario.name if not formation_id_problem(
+            scenario.name) else "sim", uav_id=i, plan_timeout_s=scenario.fsm.plan_timeout_s,
+            lockstep=True)
+        cfg = AgentConfig(uav_id=i, scenario=scenario, mavlink_url="memory", mesh=mesh_cfg,
+                          latency_s=net.latency_ms / 1000.0, loss=net.loss,
+                          blackouts=tuple(net.blackouts), seed=seed, optimizer=optimizer,
+                          lockstep=True)
+        radio = RadioModel(scenario.formation.d_com_m, cfg.latency_s, cfg.loss, cfg.blackouts,
+                           seed=seed)
+        gate = MemoryGate(clock.on_agent)
+        mesh = MemoryMesh(mesh_cfg, radio, bus).open()
+        agent = OnboardAgent(cfg, VehicleLink(agent_end, i), mesh, gate, wall=timer,
+                             compiled=compiled, keep_problem=capture)
+        uavs[i] = _Uav(LockstepFleet([node], clock.on_vehicle), node, vehicle_end, agent_end,
+                       agent, gate)
+    return uavs
+
+
+def _exchange(uavs: dict[int, _Uav], acting: list[int]) -> None:
+    """Let vehicles and agents talk until nobody has anything left to say (in id order: the
+    order does not matter, an agent hears only plans put before its step)."""
+    while True:
+        moved = False
+        for i in acting:
+            u = uavs[i]
+            if u.agent_end.pending:
+                u.agent.feed()
+                moved = True
+            u.agent.pump()
+        for u in uavs.values():
+            if u.vehicle_end.pending:
+                u.fleet.on_datagrams(u.node, API, u.vehicle_end.recv_batch(1 << 30))
+                moved = True
+        if not moved:
+            return
+
+
 def run_sim(
     scenario: Scenario,
     *,
@@ -58,113 +129,50 @@ def run_sim(
     on_step: Callable[[int, int], None] | None = None,
     timer: Callable[[], float] = time.perf_counter,
 ) -> SimResult:
-    """Run the scenario; `capture` keeps every DMPC subproblem (for `bench`)."""
+    """Run the scenario; `capture` keeps every DMPC subproblem (for `bench`).
+
+    The same vehicle and agent code as `up`, stepped by the same lockstep clock logic, with
+    memory links instead of UDP and zenoh: lockstep `up` with the same seed gives the same run.
+    """
     opt = optimizer or scenario.dmpc.optimizer
     seed = scenario.seed if seed is None else seed
-    ids = list(scenario.ids)
-    n = len(ids)
-    agents = {i: FormationAgent(scenario, i, optimizer=opt, seed=seed, compiled=compiled,
-                                keep_problem=capture) for i in ids}
-    vp = VehicleParams.from_limits(scenario.limits, scenario.dt_s)
-    radio = RadioModel.from_network(scenario.network, scenario.formation.d_com_m,
-                                    np.random.default_rng([seed, 0xD10]))
-    x = initial_states(scenario)
-    steps = scenario.steps
-    T = steps + 1
-    dt = scenario.dt_s
-    radars = radar_keys(scenario)
-    rec_states = np.full((T, n, 4), np.nan)
-    rec_cmd = np.full((T, n, 2), np.nan)
-    rec_des = np.full((T, n, 4), np.nan)
-    rec_fsm = np.zeros((T, n), dtype=np.int64)
-    rec_jam = np.zeros((T, len(radars)), dtype=np.int64)
-    rec_agree = np.ones(T, dtype=bool)
-    rec_alive = np.ones((T, n), dtype=bool)
-    rec_ref = np.full((T, 4), np.nan)
-    solve_ms: list[float] = []
-    solve_cost: list[float] = []
-    solve_viol: list[float] = []
-    transitions: list[Transition] = []
+    clock = LockstepClock(scenario)
+    uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
+                      capture=capture, timer=timer)
     problems: list[tuple[int, float, DmpcProblem]] = []
-    in_flight: list[tuple[float, int, int, Plan]] = []  # (deliver_t, sender, receiver, plan)
-    latest: dict[int, dict[int, Plan]] = {i: {} for i in ids}
-    published: dict[int, Plan] = {}
-    events = sorted(scenario.events, key=lambda e: e.t_s)
-    ev_i = 0
-
-    for k in range(T):
-        t = k * dt
-        rec_states[k] = x
-        commands: list = []
-        while ev_i < len(events) and events[ev_i].t_s < t + dt / 2:
-            e = events[ev_i]
-            commands.append(e.event if e.id is None or e.event not in ("leave", "join")
-                            else (e.event, e.id))
-            ev_i += 1
-        # deliver what the radio admits: plans published last step, sent now
-        for s_id, plan in published.items():
-            for r_id in ids:
-                if r_id == s_id:
-                    continue
-                r_pos = x[ids.index(r_id), :2]
-                due = radio.admit(t, s_id, r_id, plan.state0[:2], r_pos)
-                if due is not None:
-                    in_flight.append((due, s_id, r_id, plan))
-        keep = []
-        for item in in_flight:
-            due, s_id, r_id, plan = item
-            if due <= t + 1e-9:
-                prev = latest[r_id].get(s_id)
-                if prev is None or plan.seq > prev.seq:
-                    latest[r_id][s_id] = plan
-            else:
-                keep.append(item)
-        in_flight = keep
-        if k == T - 1:
-            break
-        outs: dict[int, AgentOutput] = {}
-        for col, i in enumerate(ids):
-            t0 = timer()
-            out = agents[i].step(t, x[col], latest[i], commands=commands)
-            ms = (timer() - t0) * 1000.0
-            outs[i] = out
-            if out.solved:
-                solve_ms.append(ms)
-                solve_cost.append(out.cost)
-                solve_viol.append(out.violation)
-                if capture and out.problem is not None:
-                    problems.append((i, t, out.problem))
-            for st in out.steps:
-                transitions.append(Transition(t, i, st.from_state, st.to_state, st.event))
-            rec_cmd[k, col] = out.command
-            rec_des[k, col] = out.desired
-            rec_fsm[k, col] = out.view.state
-        published = {i: o.plan for i, o in outs.items()}
-        views = [o.view for o in outs.values()]
-        rec_agree[k] = all(v.agrees_with(views[0]) for v in views)
-        lead = outs[ids[0]].view
-        rec_jam[k] = [lead.jammer_of(r) or 0 for r in radars]
-        rec_ref[k] = agents[ids[0]].reference().at(t)
-        cmd = np.array([outs[i].command for i in ids])
-        x = plant_advance(x, cmd, vp, dt, scenario.dmpc.physics_dt_s)
-        if on_step is not None:
-            on_step(k + 1, steps)
-    # the last sample carries the last command/state labels forward
-    rec_fsm[-1] = rec_fsm[-2] if T > 1 else rec_fsm[-1]
-    rec_jam[-1] = rec_jam[-2] if T > 1 else rec_jam[-1]
-    rec_des[-1] = np.nan
-    record = RunRecord(
-        t_s=np.arange(T) * dt, ids=np.array(ids), states=rec_states, commands=rec_cmd,
-        desired=rec_des, fsm_state=rec_fsm, jammer=rec_jam, agree=rec_agree, alive=rec_alive,
-        solve_ms=solve_ms, solve_cost=solve_cost, solve_violation=solve_viol,
-        transitions=transitions, reference=rec_ref,
-    )
+    tick: Tick | None = clock.tick()
+    while tick is not None:
+        acting = list(tick.alive)
+        for i in acting:
+            uavs[i].gate.add(tick)
+        for u in uavs.values():
+            u.fleet.release(tick)
+        _exchange(uavs, acting)
+        if not clock.complete():
+            raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
+                               f"{clock.waiting_for()}")
+        if capture:
+            for i in acting:
+                u = uavs[i]
+                out = u.agent.last_out
+                if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
+                        and out.problem is not None:
+                    problems.append((i, tick.t_s, out.problem))
+                u.steps_seen = u.agent.stats.steps
+        if on_step is not None and not tick.end:
+            on_step(tick.k + 1, scenario.steps)
+        tick = clock.advance()
+    record = clock.record.build()
+    radio: dict[str, int] = {}
+    for u in uavs.values():
+        for key, n in u.agent.mesh.radio.counters.items():
+            radio[key] = radio.get(key, 0) + n
+    viol = record.solve_violation
     report = compute_report(record, scenario, opt, extra={
         "seed": seed,
-        "radio": dict(radio.counters),
+        "radio": radio,
         "solve_violation": {
-            "feasible_share": float(np.mean(np.asarray(solve_viol) == 0.0)) if solve_viol
-            else math.nan,
+            "feasible_share": float(np.mean(np.asarray(viol) == 0.0)) if viol else math.nan,
         },
     })
     return SimResult(record=record, report=report, problems=problems)
@@ -208,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, out: Path,
                   figures: bool, traces: dict[str, np.ndarray] | None = None) -> None:
-    from gcs.runfile import save_record
+    from wire.runfile import save_record
 
     out.mkdir(parents=True, exist_ok=True)
     if traces:

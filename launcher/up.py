@@ -325,7 +325,7 @@ class Launcher:
         tlog = c.out / "run.tlog"
         if c.gcs and tlog.exists():
             from formation_core.metrics import compute_report
-            from gcs.runfile import save_record
+            from wire.runfile import save_record
             from gcs.tlog import record_from_tlog
 
             try:
@@ -520,7 +520,7 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {args.latency_ms:g})")
     from onboard.mesh import formation_id_problem
     from onboard.radio import parse_blackout
-    from vehicle_sim.link import parse_url
+    from wire.link import parse_url
 
     # the agents' formation id (their zenoh key chunk) is the scenario's name
     problem = formation_id_problem(scenario.name)

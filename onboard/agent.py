@@ -1,18 +1,22 @@
-"""The onboard agent process (companion computer, sysid i / compid 191).
+"""The onboard agent (companion computer, sysid i / compid 191): one loop, two transports.
 
 Protocol duties, each in one place:
-- `VehicleLink`: MAVLink 2 to and from the vehicle's API port (codec: pymavlink).
+- `VehicleLink`: MAVLink 2 to and from the vehicle's API port (codec: pymavlink), over UDP or
+  an in-process :class:`wire.link.MemoryLink` (`sim`).
 - `OnboardAgent._handshake`: take control as a ground station would (DO_SET_MODE GUIDED,
   ARM), retried until acknowledged.
 - `OnboardAgent._on_message`: telemetry -> own state and simulated time; formation commands
   (COMMAND_LONG MAV_CMD_USER_1, docs/WIRE.md) -> acknowledged events.
-- `OnboardAgent._control_step`: every dt of simulated time, poll the mesh (radio model at
-  the receiver), step `formation_core.agent.FormationAgent`, send the setpoint, publish
-  the plan.
+- `OnboardAgent.pump`: what is due at the vehicle's simulated time; in lockstep only once the
+  clock's tick for the step is in and every plan it names has arrived (`onboard.gate`).
+- `OnboardAgent._control_step`: poll the mesh (radio model at the receiver), step
+  `formation_core.agent.FormationAgent`, send the setpoint, publish the plan, report the step
+  to the clock.
 - `OnboardAgent._report`: HEARTBEAT (onboard controller), NAMED_VALUE_INT/FLOAT, STATUSTEXT
   on transitions, so ground stations see the FSM.
 All times are the vehicle's simulated time (from its telemetry), so `--speedup` needs no
-flag here.
+flag here. `run_agent` is the process (UDP + zenoh); `sim` drives the same `OnboardAgent`
+over memory transports (launcher/sim.py).
 """
 
 from __future__ import annotations
@@ -36,9 +40,11 @@ from formation_core import dmpc
 from formation_core.agent import AgentOutput, FormationAgent, radar_keys
 from formation_core.plan import STATE_NAMES
 from formation_core.scenario import Scenario
+from onboard.gate import ClockGate, MemoryGate
 from onboard.mesh import Mesh, MeshConfig
 from onboard.radio import RadioModel
-from vehicle_sim.link import UdpLink, parse_url
+from wire.link import MemoryLink, UdpLink, parse_url
+from wire.lockstep import AgentStep
 
 log = logging.getLogger("onboard.agent")
 
@@ -68,23 +74,35 @@ class AgentConfig:
     seed: int | None = None
     optimizer: str | None = None
     log_jsonl: Path | None = None
+    lockstep: bool = False  # act on a step only when the clock's tick for it is in
+    manifest_grace_s: float = 30.0  # wall: how long to wait for a plan a tick names
 
 
 class VehicleLink:
-    """MAVLink 2 over UDP to the vehicle; malformed bytes are dropped and counted."""
+    """MAVLink 2 to the vehicle over a UDP or memory link; malformed bytes are dropped and
+    counted."""
 
-    def __init__(self, url: str, sysid: int) -> None:
-        self.link = UdpLink(parse_url(url), "vehicle")
+    def __init__(self, link: UdpLink | MemoryLink, sysid: int) -> None:
+        self.link = link
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
         self.mav.robust_parsing = True
         self.vehicle_addr: tuple[str, int] | None = None
         self.sysid = sysid
         self.counters = {"rx": 0, "bad": 0, "tx": 0}
 
-    def recv(self, timeout_s: float) -> list[Any]:
-        r, _, _ = select.select([self.link.sock], [], [], timeout_s)
-        if not r:
-            return []
+    @classmethod
+    def udp(cls, url: str, sysid: int) -> VehicleLink:
+        return cls(UdpLink(parse_url(url), "vehicle"), sysid)
+
+    def fileno(self) -> int:
+        return self.link.sock.fileno()  # type: ignore[union-attr]
+
+    def wait(self, timeout_s: float, *fds: int) -> None:
+        """Block until the link (or one of `fds`) is readable, at most `timeout_s`."""
+        select.select([self.fileno(), *fds], [], [], timeout_s)
+
+    def recv(self) -> list[Any]:
+        """Every message waiting now (none: an empty list)."""
         out = []
         for data, addr in self.link.recv_batch(256):
             try:
@@ -129,15 +147,26 @@ class _Stats:
     solve_ms: list[float] = field(default_factory=list)
     late_s: list[float] = field(default_factory=list)
     commands: int = 0
+    manifest_timeouts: int = 0  # lockstep: a plan a tick named never came (not deterministic)
 
 
 class OnboardAgent:
-    def __init__(self, cfg: AgentConfig, *, wall: Callable[[], float] = time.monotonic) -> None:
+    """One agent over given transports (see the module docstring)."""
+
+    def __init__(self, cfg: AgentConfig, link: VehicleLink, mesh: Mesh,
+                 gate: ClockGate | MemoryGate | None = None, *,
+                 wall: Callable[[], float] = time.monotonic, compiled: bool = True,
+                 keep_problem: bool = False) -> None:
         self.cfg = cfg
         sc = cfg.scenario
-        self.core = FormationAgent(sc, cfg.uav_id, optimizer=cfg.optimizer, seed=cfg.seed)
+        self.core = FormationAgent(sc, cfg.uav_id, optimizer=cfg.optimizer, seed=cfg.seed,
+                                   compiled=compiled, keep_problem=keep_problem)
         self.radars = radar_keys(sc)
+        self.link = link
+        self.mesh = mesh
+        self.gate = gate
         self.wall = wall
+        self.duration_s = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
         self.tel = _Telemetry()
         self.stats = _Stats()
         self.pending_commands: list[str | tuple[str, int]] = []
@@ -146,80 +175,88 @@ class OnboardAgent:
         self.next_step_t: float | None = None
         self.last_setpoint_t = -math.inf
         self.last_heartbeat_t = -math.inf
-        self.command = None  # (speed, heading) being flown
+        self.command: tuple[float, float] | None = None  # (speed, heading) being flown
         self.last_out: AgentOutput | None = None
         self.handshake_done = False
         self.last_handshake_wall = -math.inf
+        self.waiting_since_wall: float | None = None  # lockstep: gate closed since
         self.jsonl: IO[str] | None = None
+        self.done = False
 
-    # ------------------------------------------------------------------ run
+    def feed(self) -> None:
+        """Handle every message the vehicle link has now."""
+        for m in self.link.recv():
+            self._on_message(m)
 
-    def run(self, stop: threading.Event) -> int:
+    def pump(self) -> bool:
+        """Do what is due at the vehicle's simulated time; True once the run is over."""
+        if self.done:
+            return True
         cfg = self.cfg
         sc = cfg.scenario
-        duration = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
-        warmup(sc)
-        # the ~140k objects of the imports and the solver never die: out of the collector's
-        # reach, a full collection costs ~0 instead of ~30 ms (at 10x, 0.3 s simulated, in
-        # every agent at about the same moment)
-        gc.freeze()
-        radio = RadioModel(sc.formation.d_com_m, cfg.latency_s, cfg.loss, cfg.blackouts,
-                           np.random.default_rng([sc.seed if cfg.seed is None else cfg.seed,
-                                                  cfg.uav_id, 0xA9]))
-        link = VehicleLink(cfg.mavlink_url, cfg.uav_id)
-        if cfg.log_jsonl is not None:
-            # line-buffered: a killed agent's log still holds its last step
-            self.jsonl = cfg.log_jsonl.open("w", encoding="utf-8", buffering=1)
-        try:
-            with Mesh(cfg.mesh, radio) as mesh:
-                log.info("agent %d: mesh open, waiting for vehicle on %s", cfg.uav_id,
-                         cfg.mavlink_url)
-                while not stop.is_set():
-                    self._read(link, 0.01)
-                    # take GUIDED only with a command to stream: entering it starts the
-                    # vehicle's setpoint-loss clock, and the first step is the slowest
-                    if not self.handshake_done and self.command is not None:
-                        self._handshake(link)
-                    t = self.tel.t_s
-                    if t is None or self.tel.state is None:
-                        continue
-                    if t >= duration:
-                        self._skip_past(t)  # steps due before the end that never ran
-                        break
-                    if self.next_step_t is None:
-                        self.next_step_t = math.ceil(t / sc.dt_s - 1e-9) * sc.dt_s
-                    if t >= self.next_step_t:
-                        self._control_step(link, mesh, self.next_step_t, t)
-                    since_sp = t - self.last_setpoint_t
-                    if self.command is not None and since_sp >= 1.0 / cfg.setpoint_hz:
-                        self._send_setpoint(link, t)
-                    if t - self.last_heartbeat_t >= 1.0:
-                        self._heartbeat(link, t)
-                summary = {"agent": cfg.uav_id, "steps": self.stats.steps,
-                           "deadline_misses": self.stats.deadline_misses,
-                           "solve_ms_p50": float(np.median(self.stats.solve_ms))
-                           if self.stats.solve_ms else None,
-                           "late_s_p50": float(np.median(self.stats.late_s))
-                           if self.stats.late_s else None,
-                           "late_s_max": float(np.max(self.stats.late_s))
-                           if self.stats.late_s else None,
-                           "mesh": mesh.counters, "link": link.counters,
-                           "radio": radio.counters}
-                print(json.dumps(summary), flush=True)
-        finally:
-            link.close()
-            if self.jsonl is not None:
-                self.jsonl.close()
-        return 0
+        # take GUIDED only with a command to stream: entering it starts the vehicle's
+        # setpoint-loss clock, and the first step is the slowest
+        if not self.handshake_done and self.command is not None:
+            self._handshake()
+        t = self.tel.t_s
+        if t is None or self.tel.state is None:
+            return False
+        if t >= self.duration_s:
+            self._skip_past(t)  # steps due before the end that never ran
+            self.done = True
+            return True
+        if self.next_step_t is None:
+            self.next_step_t = math.ceil(t / sc.dt_s - 1e-9) * sc.dt_s
+        if t >= self.next_step_t and self._gate_open():
+            self._control_step(self.next_step_t, t)
+        if self.gate is None:
+            # free-running: hold the setpoint alive between steps. Never in lockstep, where
+            # simulated time stands still between steps and one setpoint per step is the
+            # step's (the vehicle tells the clock it applied it)
+            since_sp = t - self.last_setpoint_t
+            if self.command is not None and since_sp >= 1.0 / cfg.setpoint_hz:
+                self._send_setpoint(t)
+        if t - self.last_heartbeat_t >= 1.0:
+            self._heartbeat(t)
+        return False
+
+    def _gate_open(self) -> bool:
+        """Lockstep: the tick of this step is in and every plan it names has arrived."""
+        if self.gate is None or self.next_step_t is None:
+            return True
+        k = round(self.next_step_t / self.cfg.scenario.dt_s)
+        tick = self.gate.tick(k)
+        if tick is None:
+            return False
+        missing = self.mesh.missing(tick.plans)
+        if missing:
+            now = self.wall()
+            if self.waiting_since_wall is None:
+                self.waiting_since_wall = now
+            if now - self.waiting_since_wall < self.cfg.manifest_grace_s:
+                return False
+            self.stats.manifest_timeouts += 1
+            log.warning("agent %d: step %d: plans %s never came, going on without them",
+                        self.cfg.uav_id, k, missing)
+        self.waiting_since_wall = None
+        self.mesh.set_alive(tick.alive)
+        return True
+
+    def summary(self) -> dict[str, Any]:
+        s = self.stats
+        out = {"agent": self.cfg.uav_id, "steps": s.steps, "deadline_misses": s.deadline_misses,
+               "solve_ms_p50": float(np.median(s.solve_ms)) if s.solve_ms else None,
+               "late_s_p50": float(np.median(s.late_s)) if s.late_s else None,
+               "late_s_max": float(np.max(s.late_s)) if s.late_s else None,
+               "mesh": self.mesh.counters, "link": self.link.counters,
+               "radio": self.mesh.radio.counters}
+        if self.gate is not None:
+            out["lockstep"] = {**self.gate.counters, "manifest_timeouts": s.manifest_timeouts}
+        return out
 
     # ------------------------------------------------------------------ MAVLink in
 
-    def _read(self, link: VehicleLink, timeout_s: float) -> None:
-        """Handle what the vehicle link has, waiting up to `timeout_s` for the first."""
-        for m in link.recv(timeout_s):
-            self._on_message(link, m)
-
-    def _on_message(self, link: VehicleLink, m: Any) -> None:
+    def _on_message(self, m: Any) -> None:
         src, comp = m.get_srcSystem(), m.get_srcComponent()
         kind = m.get_type()
         if src == self.cfg.uav_id and comp == 1:
@@ -238,56 +275,57 @@ class OnboardAgent:
                   and m.result == mavlink2.MAV_RESULT_ACCEPTED):
                 self.handshake_done = True
                 log.info("agent %d: vehicle in GUIDED", self.cfg.uav_id)
-                self._send_setpoint(link, self.tel.t_s or 0.0)  # its failsafe clock runs now
+                self._send_setpoint(self.tel.t_s or 0.0)  # its failsafe clock runs now
                 for msgid in UNUSED_STREAMS:
-                    link.send(mavlink2.MAVLink_command_long_message(
+                    self.link.send(mavlink2.MAVLink_command_long_message(
                         self.cfg.uav_id, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, -1,
                         0, 0, 0, 0, 0))
         if kind == "COMMAND_LONG" and m.command == MAV_CMD_FORMATION and m.target_system in (
             0, self.cfg.uav_id) and m.target_component in (0, COMPID):
-            self._formation_command(link, m)
+            self._formation_command(m)
 
-    def _formation_command(self, link: VehicleLink, m: Any) -> None:
+    def _formation_command(self, m: Any) -> None:
         event = round(m.param1)
         name = COMMAND_BY_EVENT.get(event)
         result = mavlink2.MAV_RESULT_ACCEPTED
         if name is None:
             result = mavlink2.MAV_RESULT_DENIED
-            self._statustext(link, f"formation command: unknown event {m.param1:g}",
+            self._statustext(f"formation command: unknown event {m.param1:g}",
                              mavlink2.MAV_SEVERITY_WARNING)
         elif name in ("leave", "join"):
             uid = round(m.param2)
             if uid not in self.cfg.scenario.ids:
                 result = mavlink2.MAV_RESULT_DENIED
-                self._statustext(link, f"formation command: no UAV {uid}",
+                self._statustext(f"formation command: no UAV {uid}",
                                  mavlink2.MAV_SEVERITY_WARNING)
             else:
                 self.pending_commands.append((name, uid))
         else:
             self.pending_commands.append(name)
         self.stats.commands += 1
-        link.send(mavlink2.MAVLink_command_ack_message(
+        self.link.send(mavlink2.MAVLink_command_ack_message(
             MAV_CMD_FORMATION, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
 
-    def _handshake(self, link: VehicleLink) -> None:
+    def _handshake(self) -> None:
         now = self.wall()
         if now - self.last_handshake_wall < 0.5 or self.tel.heartbeats == 0:
             return
         self.last_handshake_wall = now
         i = self.cfg.uav_id
-        link.send(mavlink2.MAVLink_command_long_message(
+        self.link.send(mavlink2.MAVLink_command_long_message(
             i, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
-        link.send(mavlink2.MAVLink_command_long_message(
+        self.link.send(mavlink2.MAVLink_command_long_message(
             i, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
             GUIDED, 0, 0, 0, 0, 0))
 
     # ------------------------------------------------------------------ control
 
-    def _control_step(self, link: VehicleLink, mesh: Mesh, t_step: float, t_now: float) -> None:
+    def _control_step(self, t_step: float, t_now: float) -> None:
         sc = self.cfg.scenario
         state = self.tel.state
         if state is None:
             return
+        mesh = self.mesh
         commands = self.pending_commands
         self.pending_commands = []
         events = self.events
@@ -296,26 +334,38 @@ class OnboardAgent:
             commands.append(e.event if e.id is None or e.event not in ("leave", "join")
                             else (e.event, e.id))
             self.next_event += 1
-        # refresh the held setpoint first: the vehicle's setpoint-loss clock must not run
-        # through this step's solve as well as through the wait before it
-        self._send_setpoint(link, t_now)
+        if self.gate is None:
+            # refresh the held setpoint first: the vehicle's setpoint-loss clock must not
+            # run through this step's solve as well as through the wait before it
+            self._send_setpoint(t_now)
         inbox = mesh.poll(t_step, (float(state[0]), float(state[1])))
         plans = {k: rp.plan for k, rp in inbox.plans.items()}
         w0 = self.wall()
         # liveliness gives fast leaves (a dead agent's token goes with its session); the
-        # gossip table keeps members that are alive but beyond radio range
+        # gossip table keeps members that are alive but beyond radio range. In lockstep
+        # `alive` is the clock's (set on the mesh from the tick)
         out = self.core.step(t_step, state, plans, alive=inbox.alive, commands=commands)
         solve_ms = (self.wall() - w0) * 1000.0
         self.command = (float(out.command[0]), float(out.command[1]))
-        self._send_setpoint(link, t_now)
+        self._send_setpoint(t_step if self.gate is not None else t_now)
         # CLOCK_MONOTONIC is one clock for every process of a machine, as is the mesh's
         # rx_monotonic_s: the jsonl's pub_mono_s and rx give publish -> receive latency
         pub_mono_s = time.monotonic()
         mesh.publish(out.plan)
+        ref = self.core.reference(out.view).at(t_step)  # the virtual leader
+        if self.gate is not None:
+            self.gate.report(AgentStep(
+                uav=self.cfg.uav_id, k=round(t_step / sc.dt_s), seq=out.plan.seq, t_s=t_step,
+                command=self.command, desired=tuple(map(float, out.desired)),  # type: ignore[arg-type]
+                fsm=out.view.state, jammers=out.view.jammers,
+                transitions=tuple((s.from_state, s.to_state, s.event) for s in out.steps),
+                solved=out.solved, cost=float(out.cost), violation=float(out.violation),
+                solve_ms=solve_ms, reference=tuple(map(float, ref)),  # type: ignore[arg-type]
+                heard=len(plans)))
         # deadline = one control period: step k's setpoint must leave before step k+1 is due.
         # The vehicle's clock moved on while this step ran: read what it sent meanwhile, so
         # the lateness is that of the setpoint's departure, solve time included
-        self._read(link, 0.0)
+        self.feed()
         late_s = (self.tel.t_s or t_now) - t_step
         if late_s > sc.dt_s:
             self.stats.deadline_misses += 1
@@ -324,7 +374,7 @@ class OnboardAgent:
         if out.solved:
             self.stats.solve_ms.append(solve_ms)
         self.last_out = out
-        self._report(link, out, t_step, solve_ms)
+        self._report(out, t_step, solve_ms, ref)
         # next step: the following multiple of dt; skip steps that are already past
         self.next_step_t = t_step + sc.dt_s
         self._skip_past(self.tel.t_s or t_now)
@@ -349,30 +399,31 @@ class OnboardAgent:
             self.stats.deadline_misses += missed
             self.next_step_t += missed * dt
 
-    def _send_setpoint(self, link: VehicleLink, t_s: float) -> None:
+    def _send_setpoint(self, t_s: float) -> None:
         if self.command is None or not self.handshake_done:
             return  # outside GUIDED the vehicle would only refuse it
         speed, heading = self.command
-        link.send(mavlink2.MAVLink_set_position_target_local_ned_message(
-            int(t_s * 1000) & 0xFFFFFFFF, self.cfg.uav_id, 1, mavlink2.MAV_FRAME_LOCAL_NED,
+        self.link.send(mavlink2.MAVLink_set_position_target_local_ned_message(
+            round(t_s * 1000) & 0xFFFFFFFF, self.cfg.uav_id, 1, mavlink2.MAV_FRAME_LOCAL_NED,
             MASK_VELOCITY_YAW, 0, 0, 0, speed * math.cos(heading), speed * math.sin(heading),
             0, 0, 0, 0, float(math.remainder(heading, 2 * math.pi)), 0))
         self.last_setpoint_t = t_s
 
     # ------------------------------------------------------------------ reporting
 
-    def _heartbeat(self, link: VehicleLink, t_s: float) -> None:
+    def _heartbeat(self, t_s: float) -> None:
         state = self.core.view.state
-        link.send(mavlink2.MAVLink_heartbeat_message(
+        self.link.send(mavlink2.MAVLink_heartbeat_message(
             mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, state,
             mavlink2.MAV_STATE_ACTIVE, 3))
         self.last_heartbeat_t = t_s
 
-    def _statustext(self, link: VehicleLink, text: str, severity: int) -> None:
-        link.send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
+    def _statustext(self, text: str, severity: int) -> None:
+        self.link.send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
 
-    def _report(self, link: VehicleLink, out: AgentOutput, t_s: float, solve_ms: float) -> None:
-        ms = int(t_s * 1000) & 0xFFFFFFFF
+    def _report(self, out: AgentOutput, t_s: float, solve_ms: float, ref: Any) -> None:
+        link = self.link
+        ms = round(t_s * 1000) & 0xFFFFFFFF
         view = out.view
         role = 0
         for k, key in enumerate(self.radars):
@@ -388,7 +439,6 @@ class OnboardAgent:
                             ("DLMISS", self.stats.deadline_misses)):
             link.send(mavlink2.MAVLink_named_value_int_message(ms, name.encode(), int(value)))
         des = out.desired
-        ref = self.core.reference(view).at(t_s)  # the virtual leader, for the map figure
         for name, value in (("SOLVE_MS", solve_ms), ("COST", out.cost), ("VIOL", out.violation),
                             ("VCMD", out.command[0]), ("HDGCMD", math.degrees(out.command[1])),
                             ("DES_N", des[0]), ("DES_E", des[1]),
@@ -396,8 +446,51 @@ class OnboardAgent:
             link.send(mavlink2.MAVLink_named_value_float_message(ms, name.encode(), float(value)))
         for st in out.steps:
             self._statustext(
-                link, f"FSM {STATE_NAMES[st.from_state]}>{STATE_NAMES[st.to_state]} "
+                f"FSM {STATE_NAMES[st.from_state]}>{STATE_NAMES[st.to_state]} "
                 f"I{st.event} t={t_s:.1f}", mavlink2.MAV_SEVERITY_NOTICE)
+
+
+def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
+    """The agent process: UDP to its vehicle, zenoh to the others (and to the clock in
+    lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line."""
+    sc = cfg.scenario
+    warmup(sc)
+    # the ~140k objects of the imports and the solver never die: out of the collector's
+    # reach, a full collection costs ~0 instead of ~30 ms (at 10x, 0.3 s simulated, in
+    # every agent at about the same moment)
+    gc.freeze()
+    radio = RadioModel(sc.formation.d_com_m, cfg.latency_s, cfg.loss, cfg.blackouts,
+                       seed=sc.seed if cfg.seed is None else cfg.seed)
+    link = VehicleLink.udp(cfg.mavlink_url, cfg.uav_id)
+    jsonl = None
+    if cfg.log_jsonl is not None:
+        # line-buffered: a killed agent's log still holds its last step
+        jsonl = cfg.log_jsonl.open("w", encoding="utf-8", buffering=1)
+    gate: ClockGate | None = None
+    try:
+        with Mesh(cfg.mesh, radio) as mesh:
+            if cfg.lockstep:
+                gate = ClockGate(mesh.session, cfg.mesh.formation_id, cfg.uav_id, mesh.wake)
+            agent = OnboardAgent(cfg, link, mesh, gate)
+            agent.jsonl = jsonl
+            log.info("agent %d: mesh open, waiting for vehicle on %s%s", cfg.uav_id,
+                     cfg.mavlink_url, " (lockstep)" if cfg.lockstep else "")
+            # readiness for whoever started us: the token is declared, the link is bound
+            print(json.dumps({"ready": "agent", "id": cfg.uav_id}), flush=True)
+            while not stop.is_set():
+                link.wait(0.05, mesh.wake_fd)
+                mesh.clear_wake()
+                agent.feed()
+                if agent.pump():
+                    break
+            print(json.dumps(agent.summary()), flush=True)
+            if gate is not None:
+                gate.close()
+    finally:
+        link.close()
+        if jsonl is not None:
+            jsonl.close()
+    return 0
 
 
 def warmup(scenario: Scenario) -> None:

@@ -15,10 +15,11 @@ import zenoh
 
 from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import load_scenario
-from onboard.agent import AgentConfig, OnboardAgent
+from onboard.agent import AgentConfig, run_agent
 from onboard.mesh import MeshConfig
 from onboard.radio import parse_blackout
-from vehicle_sim.link import parse_url
+from wire.link import parse_url
+from wire.ports import api_port
 
 
 class _Parser(argparse.ArgumentParser):
@@ -34,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, help="UAV id = the vehicle's sysid")
     p.add_argument("--scenario", type=Path, required=True)
     p.add_argument("--mavlink-url", default=None,
-                   help="link to the vehicle (default udpin:127.0.0.1:<14540+id-1>)")
+                   help="link to the vehicle (default udpin:127.0.0.1:PORT, PORT = 14540+id-1 "
+                        "for ids 1-10, 14600+id-11 from 11 on)")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
@@ -52,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-jsonl", type=Path, default=None, help="one JSON line per step")
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=LOG_LEVELS,
                    help="(default %(default)s)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="act on each control step only when the clock (formation-sitl clock) "
+                        "has released it, and report each step to it (docs/SITL.md)")
     p.add_argument("--check", action="store_true",
                    help="validate flags and scenario, then exit 0 without running")
     return p
@@ -112,13 +117,14 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         listen=tuple(args.zenoh_listen),
         config_file=args.zenoh_config,
         plan_timeout_s=scenario.fsm.plan_timeout_s,
+        lockstep=args.lockstep,
     )
     return AgentConfig(
         uav_id=args.id, scenario=scenario,
-        mavlink_url=args.mavlink_url or f"udpin:127.0.0.1:{14540 + args.id - 1}",
+        mavlink_url=args.mavlink_url or f"udpin:127.0.0.1:{api_port(args.id)}",
         mesh=mesh, latency_s=latency_ms / 1000.0, loss=loss, blackouts=blackouts,
         setpoint_hz=args.setpoint_hz, duration_s=args.duration, seed=args.seed,
-        optimizer=args.optimizer, log_jsonl=args.log_jsonl,
+        optimizer=args.optimizer, log_jsonl=args.log_jsonl, lockstep=args.lockstep,
     )
 
 
@@ -137,7 +143,7 @@ def main(argv: Sequence[str]) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        return OnboardAgent(cfg).run(stop)
+        return run_agent(cfg, stop)
     except ConfigError as exc:
         print(f"formation-sitl agent: {exc}", file=sys.stderr)
         return 2

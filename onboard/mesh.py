@@ -25,6 +25,7 @@ import contextlib
 import heapq
 import json
 import math
+import os
 import re
 import threading
 import time
@@ -47,6 +48,8 @@ __all__ = [
     "PLAN_CONGESTION",
     "PLAN_PRIORITY",
     "PLAN_QUEUE_BATCHES",
+    "MemoryBus",
+    "MemoryMesh",
     "Mesh",
     "MeshConfig",
     "MeshEvent",
@@ -153,6 +156,10 @@ class MeshConfig:
     connect_timeout_s: float = 10.0
     plan_timeout_s: float = 3.0
     count_foreign: bool = True  # hear other formations' plan keys to count them as dropped
+    # lockstep: plans go with congestion control Block (none may vanish in a queue: every
+    # agent waits for the plans its clock tick names), and presence follows the clock's
+    # alive set instead of liveliness samples (which arrive at wall-clock moments)
+    lockstep: bool = False
 
     def __post_init__(self) -> None:
         # lists are accepted for convenience and stored as tuples
@@ -272,7 +279,7 @@ class _SeqState:
 @dataclass(order=True)
 class _Pending:
     delivery_t_s: float
-    order: int
+    order: tuple[int, int]
     plan: Plan = field(compare=False)
     rx_monotonic_s: float = field(compare=False)
 
@@ -304,12 +311,53 @@ class Mesh:
         self._last_seq: dict[int, _SeqState] = {}
         self._peers: dict[int, _Peer] = {}
         self._pending: list[_Pending] = []
-        self._order = 0
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._publisher: zenoh.Publisher | None = None
         self._token: zenoh.LivelinessToken | None = None
         self._closed = threading.Event()
+        self._clock_alive: frozenset[int] | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+
+    # ------------------------------------------------------------------ wake-up
+
+    @property
+    def wake_fd(self) -> int:
+        """Readable when a plan (or anything :meth:`wake` is called for) arrived: the
+        agent's loop waits on it beside its MAVLink socket instead of polling."""
+        return self._wake_r
+
+    def wake(self) -> None:
+        with contextlib.suppress(BlockingIOError, OSError):
+            os.write(self._wake_w, b"x")
+
+    def clear_wake(self) -> None:
+        with contextlib.suppress(BlockingIOError, OSError):
+            while os.read(self._wake_r, 4096):
+                pass
+
+    # ------------------------------------------------------------------ lockstep
+
+    def set_alive(self, ids: Sequence[int]) -> None:
+        """Lockstep: the senders present from the next poll on are the clock's alive set
+        (a tick's), not what liveliness samples said and when they happened to arrive."""
+        new = frozenset(ids) - {self.config.uav_id}
+        old = self._clock_alive or frozenset()
+        self._clock_alive = new
+        with self._lock:
+            for uav in sorted(old - new):
+                self._last_seq.pop(uav, None)
+                self._queue.append(("alive", uav, False, self._clock()))
+            for uav in sorted(new - old):
+                self._queue.append(("alive", uav, True, self._clock()))
+
+    def missing(self, plans: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
+        """Of (sender, seq) pairs, those whose plan (or a newer one) has not arrived yet."""
+        with self._lock:
+            return [(s, q) for s, q in plans if s != self.config.uav_id and (
+                s not in self._last_seq or self._last_seq[s].seq < q)]
 
     # ------------------------------------------------------------------ lifetime
 
@@ -329,7 +377,8 @@ class Mesh:
                 plans, self._on_plan_sample, allowed_origin=zenoh.Locality.REMOTE))
             self._publisher = self._session.declare_publisher(
                 plan_key(fid, cfg.uav_id),
-                congestion_control=PLAN_CONGESTION,
+                congestion_control=zenoh.CongestionControl.BLOCK if cfg.lockstep
+                else PLAN_CONGESTION,
                 priority=PLAN_PRIORITY,
                 express=True,
             )
@@ -352,6 +401,12 @@ class Mesh:
                     entity.undeclare()
         if session is not None:
             session.close()
+
+    def __del__(self) -> None:
+        for fd in (getattr(self, "_wake_r", None), getattr(self, "_wake_w", None)):
+            if fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
 
     def __enter__(self) -> Mesh:
         return self if self.is_open else self.open()
@@ -376,12 +431,14 @@ class Mesh:
         if plan.sender != self.config.uav_id:
             raise ConfigError(f"mesh: plan sender {plan.sender} is not this mesh's uav "
                               f"{self.config.uav_id}")
-        data = encode_plan(plan)
+        self._put(plan_key(self.config.formation_id, plan.sender), encode_plan(plan))
+        self._count("published")
+
+    def _put(self, key: str, data: bytes) -> None:
         publisher = self._publisher
         if publisher is None:
             raise RuntimeError("mesh is not open")
         publisher.put(data)
-        self._count("published")
 
     # ------------------------------------------------------------------ counters
 
@@ -455,6 +512,7 @@ class Mesh:
                         self._counts["dropped_overflow"] += 1
                         break
             self._queue.append(("plan", plan, rx))
+        self.wake()
         return plan
 
     def _check_key(self, key: str) -> str | None:
@@ -487,6 +545,8 @@ class Mesh:
             return None
         with self._lock:
             self._counts["liveliness_put" if put else "liveliness_delete"] += 1
+            if self.config.lockstep:
+                return uav  # counted; presence follows the clock (set_alive)
             if not put:
                 # a sender that comes back starts its sequence afresh
                 self._last_seq.pop(uav, None)
@@ -511,6 +571,11 @@ class Mesh:
         """
         with self._lock:
             items, self._queue = self._queue, []
+            if self.config.lockstep:
+                # a plan of this step or later (a faster agent's) waits for a later poll:
+                # what is heard at t_s is exactly what was put before t_s, whatever the timing
+                self._queue = [it for it in items if it[0] == "plan" and it[1].t0_s >= t_s - 1e-9]
+                items = [it for it in items if it[0] != "plan" or it[1].t0_s < t_s - 1e-9]
         own = self.config.uav_id
         counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
         put_now: dict[int, float] = {}
@@ -537,14 +602,15 @@ class Mesh:
                 sender_pos: Sequence[float] = (float(plan.state0[0]), float(plan.state0[1]))
             else:
                 sender_pos = positions_of(plan.sender, plan)
-            delivery, outcome = self.radio.decide(t_s, plan.sender, own, sender_pos, own_pos_ne)
+            delivery, outcome = self.radio.decide(t_s, plan.sender, own, sender_pos, own_pos_ne,
+                                                  plan.seq)
             if delivery is None:
                 counts[f"dropped_{outcome}"] += 1
                 continue
             if delivery > t_s:
                 counts["delayed"] += 1
-            self._order += 1
-            heapq.heappush(self._pending, _Pending(delivery, self._order, plan, rx))
+            # ordered by delivery time, then sender and seq: never by arrival
+            heapq.heappush(self._pending, _Pending(delivery, (plan.sender, plan.seq), plan, rx))
 
         updated: set[int] = set()
         while self._pending and self._pending[0].delivery_t_s <= t_s:
@@ -602,3 +668,50 @@ class Mesh:
             alive=frozenset(uav for uav, p in self._peers.items() if p.alive),
         )
 
+
+
+# --------------------------------------------------------------------------- in process
+
+
+class MemoryBus:
+    """zenoh's stand-in for `sim`: a put reaches every other mesh on the bus at once, as the
+    same bytes (the plan payload), in order. Lossless: the radio model does the losing."""
+
+    def __init__(self) -> None:
+        self.meshes: list[MemoryMesh] = []
+
+    def put(self, key: str, data: bytes, sender: MemoryMesh) -> None:
+        for mesh in self.meshes:
+            if mesh is not sender:
+                mesh.handle_plan_bytes(key, data)
+
+
+class MemoryMesh(Mesh):
+    """A :class:`Mesh` on a :class:`MemoryBus` instead of a zenoh session; everything past
+    the transport (checks, radio model, presence, counters) is the Mesh's own."""
+
+    def __init__(self, config: MeshConfig, radio: RadioModel | None, bus: MemoryBus) -> None:
+        super().__init__(config, radio, clock=lambda: 0.0)  # no wall clock in sim
+        self.bus = bus
+        self._on_bus = False
+
+    def open(self) -> MemoryMesh:
+        if not self._on_bus:
+            self.bus.meshes.append(self)
+            self._on_bus = True
+        return self
+
+    def close(self) -> None:
+        if self._on_bus:
+            self.bus.meshes.remove(self)
+            self._on_bus = False
+
+    @property
+    def is_open(self) -> bool:
+        return self._on_bus
+
+    def wake(self) -> None:
+        pass  # nobody waits in sim
+
+    def _put(self, key: str, data: bytes) -> None:
+        self.bus.put(key, data, self)

@@ -13,8 +13,6 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import replace
 
-import numpy as np
-
 from formation_core.errors import ConfigError
 from formation_core.scenario import Blackout, NetworkConfig
 
@@ -23,6 +21,7 @@ __all__ = [
     "RadioModel",
     "add_network_arguments",
     "blackout_applies",
+    "link_uniform",
     "merge_network",
     "network_from_args",
     "parse_blackout",
@@ -30,6 +29,26 @@ __all__ = [
 
 MAX_ID = 254
 DROP_REASONS = ("blackout", "range", "loss")
+
+
+_MASK64 = (1 << 64) - 1
+
+
+def _mix64(x: int) -> int:
+    """SplitMix64's finaliser: a fixed, portable 64-bit mixing function."""
+    x = (x + 0x9E3779B97F4A7C15) & _MASK64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return x ^ (x >> 31)
+
+
+def link_uniform(seed: int, sender_id: int, receiver_id: int, seq: int) -> float:
+    """A uniform number in [0, 1) fixed by (seed, sender, receiver, seq): the loss draw of one
+    message on one link, the same on every host and in every arrival order."""
+    h = _mix64(seed & _MASK64)
+    for part in (sender_id, receiver_id, seq):
+        h = _mix64(h ^ (part & _MASK64))
+    return (h >> 11) * 2.0**-53
 
 
 def blackout_applies(blackout: Blackout, t_s: float, a: int, b: int) -> bool:
@@ -60,9 +79,11 @@ class RadioModel:
     ``admit`` checks, in this order: a blackout active at t_s on the link (reason
     ``blackout``), the distance between the two vehicles' own positions against d_com_m
     (``range``; distance exactly d_com_m passes; a non-finite position counts as out of
-    range), then loss (``loss``, probability ``loss``). Exactly one uniform number is drawn
-    from ``rng`` per call whatever the outcome, so a run is reproducible from the seed and the
-    sequence of calls. Delivery time is ``t_s + latency_s``.
+    range), then loss (``loss``, probability ``loss``). The loss draw is a function of
+    (``seed``, sender, receiver, ``seq``) alone (:func:`link_uniform`): the plan's sequence
+    number makes it one draw per link and step, the same whatever order plans arrive in and
+    whichever process draws it, so a lockstep run and `sim` lose the same plans. Without a
+    ``seq`` the model's own call count stands in. Delivery time is ``t_s + latency_s``.
 
     ``counters`` holds ``admitted`` and one count per drop reason.
     """
@@ -73,7 +94,7 @@ class RadioModel:
         latency_s: float = 0.0,
         loss: float = 0.0,
         blackouts: tuple[Blackout, ...] = (),
-        rng: np.random.Generator | None = None,
+        seed: int = 0,
     ) -> None:
         if not d_com_m > 0:
             raise ConfigError(f"radio: d_com_m must be > 0 (got {d_com_m:g})")
@@ -87,12 +108,13 @@ class RadioModel:
         self.latency_s = float(latency_s)
         self.loss = float(loss)
         self.blackouts = tuple(blackouts)
-        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.seed = int(seed)
+        self._calls = 0
         self.counters: dict[str, int] = {"admitted": 0, **dict.fromkeys(DROP_REASONS, 0)}
 
     @classmethod
     def from_network(
-        cls, network: NetworkConfig, d_com_m: float, rng: np.random.Generator | None = None
+        cls, network: NetworkConfig, d_com_m: float, seed: int = 0
     ) -> RadioModel:
         """The model of a scenario's ``[network]`` table (latency in ms) and d_com_m."""
         return cls(
@@ -100,7 +122,7 @@ class RadioModel:
             latency_s=network.latency_ms / 1000.0,
             loss=network.loss,
             blackouts=network.blackouts,
-            rng=rng,
+            seed=seed,
         )
 
     def link_blacked_out(self, t_s: float, a: int, b: int) -> bool:
@@ -113,8 +135,12 @@ class RadioModel:
         receiver_id: int,
         sender_pos_ne: Sequence[float],
         receiver_pos_ne: Sequence[float],
+        seq: int | None,
     ) -> str | None:
-        u = self.rng.random()  # drawn on every call: the stream never depends on the outcome
+        if seq is None:
+            seq = self._calls
+        self._calls += 1
+        u = link_uniform(self.seed, sender_id, receiver_id, seq)
         if self.link_blacked_out(t_s, sender_id, receiver_id):
             return "blackout"
         try:
@@ -137,9 +163,11 @@ class RadioModel:
         receiver_id: int,
         sender_pos_ne: Sequence[float],
         receiver_pos_ne: Sequence[float],
+        seq: int | None = None,
     ) -> tuple[float | None, str]:
         """(delivery time or None, outcome) where outcome is "admitted" or a drop reason."""
-        reason = self._drop_reason(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne)
+        reason = self._drop_reason(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne,
+                                   seq)
         if reason is not None:
             self.counters[reason] += 1
             return None, reason
@@ -153,9 +181,10 @@ class RadioModel:
         receiver_id: int,
         sender_pos_ne: Sequence[float],
         receiver_pos_ne: Sequence[float],
+        seq: int | None = None,
     ) -> float | None:
         """Delivery time (t_s + latency_s) of a message arriving at t_s, or None if dropped."""
-        return self.decide(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne)[0]
+        return self.decide(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne, seq)[0]
 
 
 # --------------------------------------------------------------------------- flags

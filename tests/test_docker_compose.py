@@ -183,7 +183,7 @@ def test_each_service_command_is_a_valid_command_of_this_project(compose, role, 
             pytest.fail(f"{role} rejects {cmd}: {exc}")
         assert Path(ns.scenario).exists()
         if role == "vehicle":
-            link = importlib.import_module("vehicle_sim.link")
+            link = importlib.import_module("wire.link")
             for url in (*ns.gcs_url, ns.api_url):  # parsed only: nothing is opened
                 link.parse_url(url)
 

@@ -14,7 +14,7 @@ from formation_core.record import RunRecord, Transition
 from formation_core.scenario import load_scenario
 from gcs import plot
 from gcs.figures import follow_deg, render_figures, unwrap_deg
-from gcs.runfile import save_record
+from wire.runfile import save_record
 from gcs.summary import key_numbers, summary_markdown
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"

@@ -244,10 +244,10 @@ def send_and_wait(sender: Mesh, receiver: Mesh, plan: object) -> None:
 
 def test_latency_and_loss_end_to_end_match_the_model(meshes: MeshFactory) -> None:
     latency_s, loss, dt = 0.5, 0.3, 0.1
-    a = meshes(1, RadioModel(latency_s=latency_s, loss=loss, rng=np.random.default_rng(11)))
+    a = meshes(1, RadioModel(latency_s=latency_s, loss=loss, seed=11))
     b = meshes(2)
     wait_members(a, {2})
-    replay = RadioModel(latency_s=latency_s, loss=loss, rng=np.random.default_rng(11))
+    replay = RadioModel(latency_s=latency_s, loss=loss, seed=11)
     admitted_at: dict[int, float] = {}
     visible: list[tuple[float, int | None]] = []
     ages: list[float] = []

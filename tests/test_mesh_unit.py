@@ -226,7 +226,7 @@ def test_range_from_plan_state0_or_positions_of() -> None:
 
 def test_loss_is_reproducible_from_the_seed() -> None:
     def run(seed: int) -> list[int]:
-        m = mesh(radio=RadioModel(loss=0.5, rng=np.random.default_rng(seed)))
+        m = mesh(radio=RadioModel(loss=0.5, seed=seed))
         join(m, 2)
         got = []
         for k in range(100):

@@ -40,7 +40,7 @@ def test_range_uses_both_positions_and_is_inclusive() -> None:
 
 
 def test_loss_rate_matches_probability_and_extremes() -> None:
-    radio = RadioModel(loss=0.3, rng=np.random.default_rng(5))
+    radio = RadioModel(loss=0.3, seed=5)
     kept = sum(radio.admit(0.0, 2, 1, HERE, HERE) is not None for _ in range(20000))
     assert abs(1 - kept / 20000 - 0.3) < 0.02
     assert radio.counters["loss"] == 20000 - kept
@@ -52,7 +52,7 @@ def test_loss_rate_matches_probability_and_extremes() -> None:
 
 def test_loss_is_deterministic_by_seed_and_independent_of_other_reasons() -> None:
     def outcomes(seed: int, far_every: int) -> list[bool | None]:
-        radio = RadioModel(d_com_m=100.0, loss=0.5, rng=np.random.default_rng(seed))
+        radio = RadioModel(d_com_m=100.0, loss=0.5, seed=seed)
         out: list[bool | None] = []
         for k in range(200):
             far = far_every and k % far_every == 0
@@ -105,7 +105,7 @@ def test_blackout_applies_function() -> None:
 
 def test_from_network_and_validation() -> None:
     net = NetworkConfig(latency_ms=150.0, loss=0.1, blackouts=(Blackout(1, 2, id=1),))
-    radio = RadioModel.from_network(net, d_com_m=2000.0, rng=np.random.default_rng(0))
+    radio = RadioModel.from_network(net, d_com_m=2000.0, seed=0)
     assert (radio.latency_s, radio.loss, radio.d_com_m) == (0.15, 0.1, 2000.0)
     assert radio.blackouts == net.blackouts
     for kwargs in ({"d_com_m": 0.0}, {"d_com_m": math.nan}, {"latency_s": -1.0},

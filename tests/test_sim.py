@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from formation_core.scenario import load_scenario
-from gcs.runfile import load_record
+from wire.runfile import load_record
 from launcher.sim import run_sim
 
 REPO = Path(__file__).resolve().parents[1]

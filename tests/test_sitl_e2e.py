@@ -32,7 +32,7 @@ import pytest
 from pymavlink import mavutil
 
 from formation_core.scenario import load_scenario
-from gcs.runfile import load_record
+from wire.runfile import load_record
 from gcs.tlog import iter_tlog
 from launcher.up import port_free
 from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port

@@ -155,6 +155,7 @@ class Autopilot:
         self.k = 0  # physics steps done; plant time = k * h_s
         self.turn_rate_rps = 0.0
         self.last_setpoint_s = 0.0
+        self.setpoint_stamp_ms: int | None = None  # time_boot_ms of the last setpoint applied
         self.params = ParamTable(cfg.vehicle, cfg.sysid, cfg.physics_dt_s, cfg.fs_timeout_s)
         self.streams = [StreamSchedule(cfg.physics_dt_s, cfg.stream_phase_s)
                         for _ in range(cfg.n_links)]
@@ -333,7 +334,9 @@ class Autopilot:
             heading: float | None = yaw
         else:
             heading = math.atan2(vy, vx) if speed > 1e-6 else None
-        self._apply_setpoint(speed, heading, t_s)
+        if self._apply_setpoint(speed, heading, t_s) is not None:
+            # lockstep: the step a setpoint was computed for, as its sender stamped it
+            self.setpoint_stamp_ms = int(msg.time_boot_ms)
 
     def _apply_setpoint(self, speed: float | None, heading: float | None, t_s: float,
                         ) -> bool | None:

@@ -25,16 +25,16 @@ from formation_core.scenario import load_scenario
 from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.clock import SimClock
 from vehicle_sim.host import VehicleNode, run
-from vehicle_sim.link import LinkUrl, UdpLink, parse_url
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
 from vehicle_sim.signing import load_key
+from wire.link import LinkUrl, UdpLink, parse_url
+from wire.ports import api_port
 
 __all__ = ["main"]
 
 log = logging.getLogger("vehicle_sim")
 
 DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
-API_BASE_PORT = 14540  # vehicle i: 14540 + i - 1
 STREAM_SPREAD_S = 0.1  # --count: vehicle k's streams start at 0.1 * k / K simulated s
 
 
@@ -72,7 +72,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"ground-station link (default {DEFAULT_GCS_URL}; shared by --count); "
                         "repeat for more ground stations (e.g. QGroundControl beside a recorder)")
     p.add_argument("--api-url", default=None,
-                   help="onboard-agent link (default udpout:127.0.0.1:<14540+id-1>); with "
+                   help="onboard-agent link (default udpout:127.0.0.1:PORT, PORT = 14540+id-1 for "
+                        "ids 1-10, 14600+id-11 from 11 on: wire/ports.py); with "
                         "--count the port is the first vehicle's, +1 per vehicle")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated s per wall s")
     p.add_argument("--signing-key", default=None,
@@ -84,6 +85,15 @@ def _parser() -> argparse.ArgumentParser:
                         "of a run the same epoch so their clocks agree (default: now). "
                         "next:N = the next multiple of N wall seconds at least 2 s away, for "
                         "vehicles started separately within N s of each other (containers)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance only the steps the lockstep clock (formation-sitl clock) "
+                        "releases, over zenoh (docs/SITL.md); --speedup/--epoch do not apply")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="with --lockstep: zenoh router(s) to reach the clock "
+                        "(default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", default=None, help="with --lockstep: zenoh JSON5 file")
+    p.add_argument("--formation-id", default=None,
+                   help="with --lockstep: zenoh key chunk (default: the scenario's name)")
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
@@ -93,7 +103,7 @@ def _links_for(k: int, vid: int, gcs: LinkUrl, api: LinkUrl | None) -> list[Link
     """GCS link: a udpout remote is shared, a udpin port is +k; API link: port +k."""
     g = gcs.with_port_offset(k) if gcs.mode == "udpin" else gcs
     a = (api.with_port_offset(k) if api is not None
-         else LinkUrl("udpout", "127.0.0.1", API_BASE_PORT + vid - 1))
+         else LinkUrl("udpout", "127.0.0.1", api_port(vid)))
     for url in (g, a):
         if not 0 < url.port < 65536:
             raise _UsageError(f"vehicle {vid}: link port {url.port} out of range")
@@ -126,6 +136,11 @@ def main(argv: list[str]) -> int:
         if missing:
             raise _UsageError(f"{scenario.source}: vehicles: no [[vehicles]] entry with id "
                               f"{missing[0]} (has {', '.join(map(str, scenario.ids))})")
+        if args.lockstep and (args.epoch is not None or args.speedup != 1.0):
+            raise _UsageError("--lockstep: the clock paces the run; drop --speedup/--epoch")
+        if not args.lockstep and (args.zenoh_connect or args.zenoh_config
+                                  or args.formation_id):
+            raise _UsageError("--zenoh-connect/--zenoh-config/--formation-id need --lockstep")
         key = load_key(args.signing_key) if args.signing_key else None
         urls = [_links_for(k, vid, gcs, api) for k, vid in enumerate(ids)]
     except (_UsageError, FormationError) as exc:
@@ -155,12 +170,18 @@ def main(argv: list[str]) -> int:
             n.close()
         print(f"formation-sitl vehicle: {exc}", file=sys.stderr)
         return 2
-    return _serve(nodes, args.speedup, args.duration, ids, urls, key is not None, args.epoch)
+    lockstep = None
+    if args.lockstep:
+        lockstep = (args.zenoh_connect or ["tcp/127.0.0.1:7447"], args.formation_id
+                    or scenario.name, args.zenoh_config)
+    return _serve(nodes, args.speedup, args.duration, ids, urls, key is not None, args.epoch,
+                  lockstep)
 
 
 def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
            ids: Sequence[int], urls: Sequence[Sequence[LinkUrl]], signing: bool,
-           epoch: float | None = None) -> int:
+           epoch: float | None = None,
+           lockstep: tuple[list[str], str, str | None] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -173,7 +194,19 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
     log.info("vehicle %s: GCS %s (local %s:%d), API %s, speedup %g, signing %s",
              first if first == last else f"{first}..{last}", urls[0][0],
              *nodes[0].links[0].local_addr, urls[0][1], speedup, "on" if signing else "off")
-    if epoch is not None:  # shared start: wait for it, then anchor t = 0 at the epoch
+    clock_link = None
+    if lockstep is not None:
+        from vehicle_sim.lockstep import ClockLink
+
+        try:
+            clock_link = ClockLink(lockstep[0], lockstep[1], ids, lockstep[2])
+        except Exception as exc:  # zenoh's errors: bad endpoint, no router
+            for node in nodes:
+                node.close()
+            print(f"formation-sitl vehicle: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
+            return 2
+        print(json.dumps({"ready": "vehicle", "ids": list(ids)}), flush=True)
+    elif epoch is not None:  # shared start: wait for it, then anchor t = 0 at the epoch
         while not stop.is_set() and time.time() < epoch:
             time.sleep(min(0.05, max(0.0, epoch - time.time())))
     clock = SimClock(speedup)
@@ -181,8 +214,15 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
         clock.anchor_wall(epoch, time.time())
     wall0 = time.monotonic()
     try:
-        t_end = run(nodes, clock, duration, should_stop=stop.is_set)
+        if clock_link is not None:
+            from vehicle_sim.lockstep import run_lockstep
+
+            t_end = run_lockstep(nodes, clock_link, should_stop=stop.is_set)
+        else:
+            t_end = run(nodes, clock, duration, should_stop=stop.is_set)
     finally:
+        if clock_link is not None:
+            clock_link.close()
         for node in nodes:
             c = node.autopilot.counters
             node.autopilot.say(mavlink.MAV_SEVERITY_INFO,

@@ -20,12 +20,12 @@ from collections.abc import Callable, Sequence
 
 from vehicle_sim.autopilot import Autopilot, advance_fleet
 from vehicle_sim.clock import SimClock
-from vehicle_sim.link import Addr, UdpLink
 from vehicle_sim.messages import Encoder, decode_frame, mavlink, scan_datagram, target_of
 from vehicle_sim.router import Router
 from vehicle_sim.signing import SigningVerifier, signing_timestamp
+from wire.link import Addr, UdpLink
 
-__all__ = ["API", "GCS", "VehicleNode", "run"]
+__all__ = ["API", "GCS", "DueQueue", "VehicleNode", "catch_up", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +66,15 @@ class VehicleNode:
             else:
                 c.tx_errors += 1
 
+    def send_on(self, li: int, msg: mavlink.MAVLink_message) -> None:
+        """Encode `msg` for link `li` and send it to every destination of that link."""
+        dests = self.links[li].destinations(self._wall())
+        if dests:
+            self._send(li, self._encode(li, msg), dests)
+
     def broadcast(self, msg: mavlink.MAVLink_message) -> None:
-        now = self._wall()
-        for li, link in enumerate(self.links):
-            dests = link.destinations(now)
-            if dests:
-                self._send(li, self._encode(li, msg), dests)
+        for li in range(len(self.links)):
+            self.send_on(li, msg)
 
     def flush_announcements(self) -> None:
         for msg in self.autopilot.take_announcements():
@@ -156,7 +159,7 @@ class VehicleNode:
             link.close()
 
 
-class _DueQueue:
+class DueQueue:
     """Nodes ordered by their next due stream time (a heap with lazy invalidation)."""
 
     def __init__(self, nodes: Sequence[VehicleNode]) -> None:
@@ -190,6 +193,25 @@ class _DueQueue:
         return out
 
 
+def catch_up(nodes: Sequence[VehicleNode], queue: DueQueue, t_s: float) -> None:
+    """Send every stream sample due up to `t_s`, each with the state at its own due time
+    (far behind, at most MAX_CATCHUP_S of them), then integrate every plant up to `t_s`."""
+    aps = [n.autopilot for n in nodes]
+    while (due := queue.peek()) <= t_s:
+        due = max(due, t_s - MAX_CATCHUP_S)
+        batch = queue.pop_due(due)
+        advance_fleet(aps, due)
+        for i in batch:  # fast streams first: they set the jitter
+            nodes[i].pump(due, fast=True)
+        for i in batch:
+            nodes[i].pump(due, fast=False)
+            queue.update(i)
+    advance_fleet(aps, t_s)
+    for node in nodes:
+        if node.autopilot.has_announcements:
+            node.flush_announcements()
+
+
 def run(nodes: Sequence[VehicleNode], clock: SimClock, duration_s: float | None = None,
         should_stop: Callable[[], bool] = lambda: False) -> float:
     """Serve `nodes` until `should_stop()` or simulated `duration_s`; returns the final time.
@@ -202,7 +224,7 @@ def run(nodes: Sequence[VehicleNode], clock: SimClock, duration_s: float | None 
     """
     gc.freeze()  # start-up objects out of the collector's reach: no full-collection stalls
     aps = [n.autopilot for n in nodes]
-    queue = _DueQueue(nodes)
+    queue = DueQueue(nodes)
     sel = selectors.DefaultSelector()
     for i, node in enumerate(nodes):
         for li, link in enumerate(node.links):
@@ -212,19 +234,7 @@ def run(nodes: Sequence[VehicleNode], clock: SimClock, duration_s: float | None 
     try:
         while not should_stop():
             t = min(clock.now_s(), end)
-            while (due := queue.peek()) <= t:
-                due = max(due, t - MAX_CATCHUP_S)
-                batch = queue.pop_due(due)
-                advance_fleet(aps, due)
-                for i in batch:  # fast streams first: they set the jitter
-                    nodes[i].pump(due, fast=True)
-                for i in batch:
-                    nodes[i].pump(due, fast=False)
-                    queue.update(i)
-            advance_fleet(aps, t)
-            for node in nodes:
-                if node.autopilot.has_announcements:
-                    node.flush_announcements()
+            catch_up(nodes, queue, t)
             if t >= end:
                 break
             timeout = min(max(clock.wall_until(min(queue.peek(), end)), 0.0), MAX_SLEEP_S)

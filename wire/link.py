@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import ipaddress
 import socket
+from collections import deque
 from dataclasses import dataclass, replace
 
 from formation_core.errors import ConfigError
 
-__all__ = ["LinkUrl", "UdpLink", "parse_url"]
+__all__ = ["LinkUrl", "MemoryLink", "UdpLink", "parse_url"]
 
 MAX_PEERS = 8
 PEER_TIMEOUT_S = 30.0  # wall seconds
@@ -126,3 +127,57 @@ class UdpLink:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class MemoryLink:
+    """One end of an in-process datagram pipe, with :class:`UdpLink`'s interface.
+
+    `sim` joins each vehicle to its agent with a pair of these, so both shells run their own
+    MAVLink code on the same bytes as over UDP, without a socket. Lossless and in order.
+    """
+
+    def __init__(self, name: str, local_addr: Addr) -> None:
+        self.name = name
+        self.remote: Addr | None = None
+        self.peer: MemoryLink | None = None
+        self.tx_errors = 0
+        self._local = local_addr
+        self._inbox: deque[tuple[bytes, Addr]] = deque()
+
+    @classmethod
+    def pair(cls, a: str, b: str, port: int) -> tuple[MemoryLink, MemoryLink]:
+        """Two joined ends; `port` only tells pairs apart in addresses."""
+        end_a, end_b = cls(a, ("memory", 2 * port)), cls(b, ("memory", 2 * port + 1))
+        end_a.peer, end_b.peer = end_b, end_a
+        end_a.remote, end_b.remote = end_b.local_addr, end_a.local_addr
+        return end_a, end_b
+
+    @property
+    def local_addr(self) -> Addr:
+        return self._local
+
+    @property
+    def pending(self) -> int:
+        return len(self._inbox)
+
+    def learn(self, addr: Addr, now_wall_s: float) -> None:
+        pass  # one fixed peer
+
+    def destinations(self, now_wall_s: float) -> list[Addr]:
+        return [] if self.remote is None else [self.remote]
+
+    def send_to(self, buf: bytes, addr: Addr) -> bool:
+        if self.peer is None or addr != self.peer.local_addr:
+            self.tx_errors += 1
+            return False
+        self.peer._inbox.append((bytes(buf), self._local))
+        return True
+
+    def recv_batch(self, max_n: int) -> list[tuple[bytes, Addr]]:
+        out = []
+        while self._inbox and len(out) < max_n:
+            out.append(self._inbox.popleft())
+        return out
+
+    def close(self) -> None:
+        self._inbox.clear()

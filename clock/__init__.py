@@ -1,0 +1,1 @@
+"""The lockstep clock: `formation-sitl clock` (cli) and its logic (core)."""

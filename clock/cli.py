@@ -1,0 +1,260 @@
+"""`formation-sitl clock`: the lockstep clock authority, over zenoh.
+
+    formation-sitl clock --scenario FILE [--zenoh-connect EP] [--speedup X] [--out DIR]
+
+Waits until every vehicle and agent of the scenario is on the mesh (their liveliness tokens),
+then releases the control steps one by one (wire/lockstep.py, docs/SITL.md): step k+1 only
+when every live UAV has acted on step k. A process that dies is seen from its liveliness token
+(at once, whatever the load); one that hangs is given up after --hang-grace-s of wall time
+without progress. Either way it counts as gone, the run goes on and the summary says so.
+--speedup caps the pace (never faster than X times real time); by default the run goes as
+fast as the CPU allows. With --out it writes DIR/lockstep.npz (the run record: exact plant
+states, commands, FSM states, as `sim` records them) and DIR/clock.json (its summary, also
+printed as the last line of stdout). Exit status: 0 at the scenario's end, 1 when the
+participants never all came or the run did not finish, 2 for bad flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from clock.core import LockstepClock
+from formation_core.errors import FormationError
+from formation_core.scenario import load_scenario
+from wire.lockstep import (
+    LockstepPayloadError,
+    clock_alive_key,
+    decode_agent_step,
+    decode_vehicle_step,
+    encode,
+    tick_key,
+)
+from wire.runfile import save_record
+from wire.session import client_config
+
+__all__ = ["main"]
+
+REPUT_S = 0.5  # wall: a tick nobody answered yet is put again (a subscriber still coming up)
+POLL_S = 0.05
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"formation-sitl clock: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="formation-sitl clock", description=__doc__.split("\n")[0])
+    p.add_argument("--scenario", type=Path, required=True)
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh router(s) (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config file")
+    p.add_argument("--formation-id", default=None, help="zenoh key chunk (default: scenario name)")
+    p.add_argument("--speedup", type=float, default=math.inf,
+                   help="at most X simulated s per wall s (default: as fast as the CPU allows)")
+    p.add_argument("--out", type=Path, default=None, help="write lockstep.npz and clock.json")
+    p.add_argument("--startup-timeout-s", type=float, default=180.0,
+                   help="wall s to wait for every vehicle and agent (default %(default)g)")
+    p.add_argument("--hang-grace-s", type=float, default=60.0,
+                   help="wall s without progress before a participant counts as hung "
+                        "(default %(default)g)")
+    return p
+
+
+class _Inbox:
+    """What zenoh's callbacks bring, for the clock's loop (one lock, one condition)."""
+
+    def __init__(self, fid: str, ids: Sequence[int]) -> None:
+        self.fid = fid
+        self.ids = set(ids)
+        self.cond = threading.Condition()
+        self.items: list[tuple[str, Any]] = []
+        self.agents: set[int] = set()
+        self.vehicles: set[int] = set()
+        self.dropped = 0
+
+    def _uav(self, key: str, tail: str) -> int | None:
+        prefix = f"formation/{self.fid}/uav/"
+        if not key.startswith(prefix) or not key.endswith(tail):
+            return None
+        chunk = key[len(prefix):len(key) - len(tail)]
+        return int(chunk) if chunk.isdigit() and int(chunk) in self.ids else None
+
+    def _push(self, kind: str, value: Any) -> None:
+        with self.cond:
+            self.items.append((kind, value))
+            self.cond.notify()
+
+    def on_vehicle(self, sample: zenoh.Sample) -> None:
+        try:
+            self._push("vehicle", decode_vehicle_step(sample.payload.to_bytes()))
+        except (LockstepPayloadError, Exception):
+            with self.cond:
+                self.dropped += 1
+
+    def on_agent(self, sample: zenoh.Sample) -> None:
+        try:
+            self._push("agent", decode_agent_step(sample.payload.to_bytes()))
+        except (LockstepPayloadError, Exception):
+            with self.cond:
+                self.dropped += 1
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        put = sample.kind == zenoh.SampleKind.PUT
+        for kind, tail, live in (("vehicle", "/vehicle/alive", self.vehicles),
+                                 ("agent", "/alive", self.agents)):
+            uav = self._uav(key, tail)
+            if uav is None:
+                continue
+            with self.cond:
+                (live.add if put else live.discard)(uav)
+            if not put:
+                self._push("dead", (kind, uav))
+            with self.cond:
+                self.cond.notify()
+            return
+
+    def take(self, timeout_s: float) -> list[tuple[str, Any]]:
+        with self.cond:
+            if not self.items:
+                self.cond.wait(timeout_s)
+            items, self.items = self.items, []
+        return items
+
+
+def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: float,
+              startup_timeout_s: float, hang_grace_s: float, stop: threading.Event,
+              ) -> dict[str, Any]:
+    inbox = _Inbox(fid, clock.ids)
+    ents: list[Any] = [
+        session.declare_subscriber(f"formation/{fid}/uav/*/vehicle/step", inbox.on_vehicle),
+        session.declare_subscriber(f"formation/{fid}/uav/*/step", inbox.on_agent),
+        session.liveliness().declare_subscriber(f"formation/{fid}/uav/**", inbox.on_alive,
+                                                history=True),
+    ]
+    pub = session.declare_publisher(tick_key(fid), congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+    ents.append(pub)
+    ents.append(session.liveliness().declare_token(clock_alive_key(fid)))
+    out: dict[str, Any] = {"clock": True}
+    step_wall: list[float] = []
+    try:
+        deadline = time.monotonic() + startup_timeout_s
+        want = set(clock.ids)
+        while not stop.is_set():
+            with inbox.cond:
+                missing_v, missing_a = want - inbox.vehicles, want - inbox.agents
+            if not missing_v and not missing_a:
+                break
+            if time.monotonic() > deadline:
+                out["error"] = (f"startup: after {startup_timeout_s:g} s still no "
+                                + ", ".join([f"vehicle {i}" for i in sorted(missing_v)]
+                                            + [f"agent {i}" for i in sorted(missing_a)]))
+                return out
+            inbox.take(POLL_S)
+        inbox.take(0.0)  # liveliness history: everyone is here, nobody died yet
+        wall0 = time.monotonic()
+        tick = clock.tick()
+        while tick is not None and not stop.is_set():
+            if math.isfinite(speedup):  # the pace cap: never before t_k / speedup
+                with contextlib.suppress(ValueError):
+                    time.sleep(max(0.0, wall0 + tick.t_s / speedup - time.monotonic()))
+            t_put = time.monotonic()
+            pub.put(encode(tick))
+            last_put = progress = t_put
+            while not clock.complete() and not stop.is_set():
+                for kind, value in inbox.take(POLL_S):
+                    progress = time.monotonic()
+                    if kind == "vehicle":
+                        clock.on_vehicle(value)
+                    elif kind == "agent":
+                        clock.on_agent(value)
+                    else:
+                        clock.mark_dead(value[1], value[0], "liveliness")
+                now = time.monotonic()
+                if clock.complete():
+                    break
+                if now - progress > hang_grace_s:
+                    for what, uav in clock.waiting_for():
+                        clock.mark_dead(uav, "vehicle" if what == "vehicle" else "agent", "hang")
+                    progress = now
+                elif now - last_put > REPUT_S:
+                    pub.put(encode(clock.tick()))  # the same step: receivers keep it once
+                    last_put = now
+            if stop.is_set():
+                break
+            step_wall.append(time.monotonic() - t_put)
+            tick = clock.advance()
+        out["wall_s"] = round(time.monotonic() - wall0, 3)
+    finally:
+        for e in reversed(ents):
+            with contextlib.suppress(zenoh.ZError):
+                e.undeclare()
+    out.update(clock.summary())
+    out["dropped_payloads"] = inbox.dropped
+    if step_wall:
+        w = np.asarray(step_wall) * 1000.0
+        out["step_wall_ms"] = {"p50": float(np.percentile(w, 50)),
+                               "p95": float(np.percentile(w, 95)), "max": float(w.max())}
+    if not clock.done and "error" not in out:
+        out["error"] = f"stopped at step {clock.k} of {clock.last_k}"
+    return out
+
+
+def main(argv: Sequence[str]) -> int:
+    args = build_parser().parse_args(list(argv))
+    try:
+        scenario = load_scenario(args.scenario)
+    except FormationError as exc:
+        print(f"formation-sitl clock: {exc}", file=sys.stderr)
+        return 2
+    if not args.speedup > 0:
+        print(f"formation-sitl clock: --speedup: must be > 0 (got {args.speedup:g})",
+              file=sys.stderr)
+        return 2
+    for flag, v in (("--startup-timeout-s", args.startup_timeout_s),
+                    ("--hang-grace-s", args.hang_grace_s)):
+        if not (math.isfinite(v) and v > 0):
+            print(f"formation-sitl clock: {flag}: must be > 0 (got {v:g})", file=sys.stderr)
+            return 2
+    fid = args.formation_id or scenario.name
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(client_config(args.zenoh_connect or ["tcp/127.0.0.1:7447"],
+                                           args.zenoh_config))
+    except Exception as exc:
+        print(f"formation-sitl clock: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    clock = LockstepClock(scenario)
+    print(json.dumps({"ready": "clock", "formation": fid, "steps": scenario.steps}), flush=True)
+    try:
+        summary = run_clock(clock, session, fid, args.speedup, args.startup_timeout_s,
+                            args.hang_grace_s, stop)
+    finally:
+        session.close()
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        if len(clock.record):
+            save_record(clock.record.build(), args.out / "lockstep.npz")
+        (args.out / "clock.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary), flush=True)
+    if "error" in summary:
+        print(f"formation-sitl clock: {summary['error']}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,219 @@
+"""The lockstep clock's logic (pure): who is waited for, when a step is complete, the record.
+
+:class:`LockstepClock` is fed the participants' messages (wire/lockstep.py) and deaths and
+says which tick to publish. The `formation-sitl clock` process runs it over zenoh; `sim` runs
+it in memory, so both release steps, count the living and build the run record alike.
+
+Step k is complete when, for every UAV whose vehicle is alive, the vehicle reported t_k and,
+if its agent is alive too (and k is not the last sample), the agent reported step k and the
+vehicle applied the setpoint the agent stamped with t_k. A dead agent is not waited for; its
+vehicle flies on (its setpoint-loss failsafe runs in simulated time). A dead vehicle takes
+its UAV out: its agent cannot act any more.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from formation_core.agent import radar_keys
+from formation_core.record import RunRecord, Transition
+from formation_core.scenario import Scenario
+from wire.lockstep import AgentStep, Tick, VehicleStep
+
+__all__ = ["Death", "LockstepClock", "RecordBuilder"]
+
+
+@dataclass(frozen=True)
+class Death:
+    uav: int
+    kind: str  # "agent" | "vehicle"
+    k: int  # the step it was seen in
+    t_s: float
+    reason: str  # "liveliness" | "hang" | "exit" | "agent_crash" (a scenario event)
+
+    def as_dict(self) -> dict[str, object]:
+        return {"uav": self.uav, "process": f"{self.kind}{self.uav}", "k": self.k,
+                "at_sim_s": self.t_s, "reason": self.reason}
+
+
+@dataclass
+class RecordBuilder:
+    """Fills a :class:`RunRecord` step by step from vehicle states and agent reports."""
+
+    scenario: Scenario
+    _rows: list[tuple[dict[int, Sequence[float]], dict[int, AgentStep]]] = field(
+        default_factory=list)
+
+    def add(self, states: Mapping[int, Sequence[float]], agents: Mapping[int, AgentStep]) -> None:
+        self._rows.append((dict(states), dict(agents)))
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def build(self) -> RunRecord:
+        sc = self.scenario
+        ids = list(sc.ids)
+        col = {i: c for c, i in enumerate(ids)}
+        radars = radar_keys(sc)
+        T, n = len(self._rows), len(ids)
+        states = np.full((T, n, 4), np.nan)
+        commands = np.full((T, n, 2), np.nan)
+        desired = np.full((T, n, 4), np.nan)
+        fsm = np.zeros((T, n), dtype=np.int64)
+        jam = np.zeros((T, len(radars)), dtype=np.int64)
+        agree = np.ones(T, dtype=bool)
+        alive = np.zeros((T, n), dtype=bool)
+        reference = np.full((T, 4), np.nan)
+        solve_ms: list[float] = []
+        solve_cost: list[float] = []
+        solve_viol: list[float] = []
+        transitions: list[Transition] = []
+        for k, (st, ag) in enumerate(self._rows):
+            for i, x in st.items():
+                states[k, col[i]] = x
+            last = k == T - 1 and not ag
+            if last:  # the last sample: states only, labels carried forward
+                if k > 0:
+                    fsm[k], jam[k], alive[k] = fsm[k - 1], jam[k - 1], alive[k - 1]
+                continue
+            for i in ids:
+                a = ag.get(i)
+                if a is None:
+                    continue
+                c = col[i]
+                alive[k, c] = True
+                commands[k, c] = a.command
+                desired[k, c] = a.desired
+                fsm[k, c] = a.fsm
+                if a.solved:
+                    solve_ms.append(a.solve_ms)
+                    solve_cost.append(a.cost)
+                    solve_viol.append(a.violation)
+                for f, to, ev in a.transitions:
+                    transitions.append(Transition(a.t_s, i, f, to, ev))
+            live = [ag[i] for i in ids if i in ag]
+            if live:
+                lead = live[0]
+                roles = dict(lead.jammers)
+                jam[k] = [roles.get(r, 0) for r in radars]
+                reference[k] = lead.reference
+                agree[k] = all(a.fsm == lead.fsm and dict(a.jammers) == roles for a in live)
+        return RunRecord(
+            t_s=np.arange(T) * sc.dt_s, ids=np.array(ids), states=states, commands=commands,
+            desired=desired, fsm_state=fsm, jammer=jam, agree=agree, alive=alive,
+            solve_ms=solve_ms, solve_cost=solve_cost, solve_violation=solve_viol,
+            transitions=transitions, reference=reference,
+        )
+
+
+class LockstepClock:
+    """Releases steps 0..steps (the last one is a sample only: no agent acts on it)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.ids = list(scenario.ids)
+        self.dt_s = scenario.dt_s
+        self.last_k = scenario.steps
+        self.k = 0
+        self.deaths: list[Death] = []
+        self.dead_agents: set[int] = set()
+        self.dead_vehicles: set[int] = set()
+        self._vehicle: dict[int, VehicleStep] = {}
+        self._agent: dict[int, AgentStep] = {}
+        self._manifest: tuple[tuple[int, int], ...] = ()
+        self._view: tuple[tuple[int, int, int], ...] = ()
+        self.record = RecordBuilder(scenario)
+        self.counters = {"stale": 0, "unknown": 0, "late_dead": 0}
+        self.done = False
+
+    @property
+    def t_s(self) -> float:
+        return self.k * self.dt_s
+
+    def alive_agents(self) -> tuple[int, ...]:
+        return tuple(i for i in self.ids if i not in self.dead_agents)
+
+    def tick(self) -> Tick:
+        """The tick releasing the current step."""
+        return Tick(k=self.k, t_s=self.t_s, alive=self.alive_agents(), plans=self._manifest,
+                    end=self.k >= self.last_k, view=self._view)
+
+    # ------------------------------------------------------------------ input
+
+    def on_vehicle(self, vs: VehicleStep) -> None:
+        if vs.uav not in self.ids:
+            self.counters["unknown"] += 1
+        elif vs.k != self.k or vs.uav in self.dead_vehicles:
+            self.counters["stale"] += 1
+        else:
+            self._vehicle[vs.uav] = vs
+
+    def on_agent(self, a: AgentStep) -> None:
+        if a.uav not in self.ids:
+            self.counters["unknown"] += 1
+        elif a.k != self.k or a.uav in self.dead_agents:
+            self.counters["stale"] += 1
+        else:
+            self._agent[a.uav] = a
+
+    def mark_dead(self, uav: int, kind: str, reason: str) -> None:
+        """An agent or a vehicle is gone (seen in the current step). A vehicle takes its
+        agent with it."""
+        if uav not in self.ids or self.done:
+            return
+        if self.k >= self.last_k and (kind == "agent" or uav in self._vehicle):
+            return  # the run's end: agents stop on the last sample, vehicles after it
+        kinds = ("agent",) if kind == "agent" else ("vehicle", "agent")
+        for what in kinds:
+            dead = self.dead_agents if what == "agent" else self.dead_vehicles
+            if uav in dead:
+                continue
+            dead.add(uav)
+            self.deaths.append(Death(uav, what, self.k, self.t_s, reason))
+
+    # ------------------------------------------------------------------ progress
+
+    def waiting_for(self) -> list[tuple[str, int]]:
+        """What the current step still waits for: ("vehicle"|"agent"|"setpoint", uav)."""
+        out: list[tuple[str, int]] = []
+        acting = self.k < self.last_k
+        for i in self.ids:
+            if i in self.dead_vehicles:
+                continue
+            vs = self._vehicle.get(i)
+            if vs is None:
+                out.append(("vehicle", i))
+                continue
+            if not acting or i in self.dead_agents:
+                continue
+            if i not in self._agent:
+                out.append(("agent", i))
+            elif vs.applied < self.k:
+                out.append(("setpoint", i))
+        return out
+
+    def complete(self) -> bool:
+        return not self.done and not self.waiting_for()
+
+    def advance(self) -> Tick | None:
+        """Record the completed step and move to the next; its tick, or None at the end."""
+        states = {i: v.state for i, v in self._vehicle.items()}
+        agents = {i: a for i, a in self._agent.items() if i not in self.dead_agents}
+        self.record.add(states, agents)
+        self._manifest = tuple(sorted((i, a.seq) for i, a in agents.items()))
+        self._view = tuple((i, a.fsm, a.heard) for i, a in sorted(agents.items()))
+        self._vehicle, self._agent = {}, {}
+        if self.k >= self.last_k:
+            self.done = True
+            return None
+        self.k += 1
+        return self.tick()
+
+    def summary(self) -> dict[str, object]:
+        return {"steps": self.k, "last_k": self.last_k, "done": self.done,
+                "deaths": [d.as_dict() for d in self.deaths], "counters": dict(self.counters),
+                "t_s": self.t_s if not math.isnan(self.t_s) else None}

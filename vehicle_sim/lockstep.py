@@ -1,0 +1,165 @@
+"""Vehicles under the lockstep clock (wire/lockstep.py, docs/SITL.md "Lockstep").
+
+A vehicle integrates exactly the steps it is released for: on tick k it sends every stream
+sample due up to t_k (each with the state at its own time), integrates to t_k, sends its
+agent the step sample (LOCAL_POSITION_NED at t_k) and tells the clock it is there; once it
+has applied the setpoint its agent stamped with t_k it tells the clock again. Its MAVLink face
+is unchanged; `time_boot_ms` is simulated time. :class:`LockstepFleet` is that logic for the
+vehicles of one process (pure: the clock messages go to a callback); :func:`run_lockstep` is
+the process loop over UDP and zenoh; `sim` drives a LockstepFleet in memory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import os
+import selectors
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from vehicle_sim.host import API, DueQueue, VehicleNode, catch_up
+from vehicle_sim.messages import mavlink, telemetry
+from wire.lockstep import (
+    Tick,
+    TickBox,
+    VehicleStep,
+    encode,
+    tick_key,
+    vehicle_alive_key,
+    vehicle_step_key,
+)
+from wire.session import client_config
+
+__all__ = ["ClockLink", "LockstepFleet", "run_lockstep"]
+
+MAX_BATCH = 64
+STEP_SAMPLE = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+class LockstepFleet:
+    """The vehicles of one process, released one control step at a time."""
+
+    def __init__(self, nodes: Sequence[VehicleNode],
+                 publish: Callable[[VehicleStep], None]) -> None:
+        self.nodes = list(nodes)
+        self.queue = DueQueue(self.nodes)
+        self.publish = publish
+        self.k = -1
+        self.t_s = 0.0
+        self.applied = {n.sysid: -1 for n in self.nodes}
+        self.ended = False
+
+    def release(self, tick: Tick) -> None:
+        """Step `tick.k`: streams and plants up to t_k, the step sample, the status."""
+        self.k, self.t_s = tick.k, tick.t_s
+        catch_up(self.nodes, self.queue, tick.t_s)
+        for node in self.nodes:
+            ap = node.autopilot
+            if len(node.links) > API:
+                node.send_on(API, telemetry(STEP_SAMPLE, ap.snapshot()))
+            self._status(node)
+        self.ended = tick.end
+
+    def on_datagrams(self, node: VehicleNode, li: int,
+                     datagrams: Sequence[tuple[bytes, tuple[str, int]]]) -> None:
+        for data, addr in datagrams:
+            node.on_datagram(li, data, addr, self.t_s)
+        self.queue.update(self.nodes.index(node))
+        ap = node.autopilot
+        if (self.k >= 0 and self.applied[node.sysid] < self.k
+                and ap.setpoint_stamp_ms == round(self.t_s * 1000)):
+            self.applied[node.sysid] = self.k
+            self._status(node)
+
+    def _status(self, node: VehicleNode) -> None:
+        ap = node.autopilot
+        self.publish(VehicleStep(uav=node.sysid, k=self.k,
+                                 state=tuple(map(float, ap.state)),  # type: ignore[arg-type]
+                                 applied=self.applied[node.sysid], mode=ap.mode))
+
+
+class ClockLink:
+    """The vehicles' zenoh session: ticks in, VehicleStep out, a liveliness token each."""
+
+    def __init__(self, connect: Sequence[str], formation_id: str, ids: Sequence[int],
+                 config_file: str | None = None) -> None:
+        self.ticks = TickBox()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self.session = zenoh.open(client_config(connect, config_file))
+        self._entities: list[Any] = []
+        try:
+            self._entities.append(self.session.declare_subscriber(
+                tick_key(formation_id), self._on_tick))
+            self._pubs = {i: self.session.declare_publisher(
+                vehicle_step_key(formation_id, i),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_HIGH, express=True) for i in ids}
+            self._entities.extend(self._pubs.values())
+            live = self.session.liveliness()
+            self._entities.extend(live.declare_token(vehicle_alive_key(formation_id, i))
+                                  for i in ids)
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def wake_fd(self) -> int:
+        return self._wake_r
+
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(Exception):  # a bad payload never takes the vehicle down
+            self.ticks.add_bytes(sample.payload.to_bytes())
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
+
+    def clear_wake(self) -> None:
+        with contextlib.suppress(OSError):
+            while os.read(self._wake_r, 4096):
+                pass
+
+    def publish(self, step: VehicleStep) -> None:
+        self._pubs[step.uav].put(encode(step))
+        self.ticks.counters["reports"] += 1
+
+    def close(self) -> None:
+        for entity in reversed(self._entities):
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+        self._entities = []
+        self.session.close()
+        for fd in (self._wake_r, self._wake_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def run_lockstep(nodes: Sequence[VehicleNode], clock: ClockLink,
+                 should_stop: Callable[[], bool] = lambda: False) -> float:
+    """Serve `nodes` tick by tick until the clock's last tick or `should_stop()`; returns the
+    final simulated time. Between ticks only datagrams are handled, at the step's time."""
+    gc.freeze()
+    fleet = LockstepFleet(nodes, clock.publish)
+    sel = selectors.DefaultSelector()
+    sel.register(clock.wake_fd, selectors.EVENT_READ, None)
+    for node in nodes:
+        for li, link in enumerate(node.links):
+            sel.register(link.sock, selectors.EVENT_READ, (node, li))
+    try:
+        while not should_stop() and not fleet.ended:
+            tick = clock.ticks.tick(fleet.k + 1)
+            if tick is not None:
+                fleet.release(tick)
+                continue
+            for key, _ in sel.select(0.2):
+                if key.data is None:
+                    clock.clear_wake()
+                    continue
+                node, li = key.data
+                fleet.on_datagrams(node, li, node.links[li].recv_batch(MAX_BATCH))
+    finally:
+        sel.close()
+    return fleet.t_s

@@ -1,0 +1,270 @@
+"""The lockstep clock protocol: zenoh keys and payloads (docs/SITL.md, "Lockstep").
+
+One clock authority releases simulated time one control step at a time; vehicles integrate
+exactly the steps they are released for, agents act on each, and the clock releases the
+next step only when every live UAV has acted. Three messages, all JSON on zenoh:
+
+- :class:`Tick` on ``formation/<fid>/clock/tick``: step ``k`` (t_s = k * dt) is released.
+  It names the agents the clock counts as alive and the plans they published in step k-1
+  (sender -> seq), so that every agent knows which plans to wait for before it polls.
+- :class:`VehicleStep` on ``formation/<fid>/uav/<id>/vehicle/step``: the vehicle reached t_s
+  (its exact plant state), and later in the same step that it applied the agent's setpoint
+  stamped with that step.
+- :class:`AgentStep` on ``formation/<fid>/uav/<id>/step``: the agent acted on step k (its
+  setpoint left, its plan was put before this message) and what it decided, for the record.
+
+Liveliness tokens: the agent's ``formation/<fid>/uav/<id>/alive`` (the mesh's own),
+the vehicle's ``formation/<fid>/uav/<id>/vehicle/alive`` and the clock's
+``formation/<fid>/clock/alive``. Payloads that fail a check raise
+:class:`LockstepPayloadError`; receivers count and drop them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+from formation_core.errors import PayloadError
+
+__all__ = [
+    "VERSION",
+    "AgentStep",
+    "LockstepPayloadError",
+    "Tick",
+    "TickBox",
+    "VehicleStep",
+    "agent_step_key",
+    "clock_alive_key",
+    "decode_agent_step",
+    "decode_tick",
+    "decode_vehicle_step",
+    "encode",
+    "tick_key",
+    "vehicle_alive_key",
+    "vehicle_step_key",
+]
+
+VERSION = 1
+MAX_ID = 254
+MAX_BYTES = 65536
+
+
+class LockstepPayloadError(PayloadError):
+    """A lockstep message failed a check (the receiver drops and counts it)."""
+
+
+def tick_key(fid: str) -> str:
+    return f"formation/{fid}/clock/tick"
+
+
+def clock_alive_key(fid: str) -> str:
+    return f"formation/{fid}/clock/alive"
+
+
+def vehicle_step_key(fid: str, uav: int | str) -> str:
+    return f"formation/{fid}/uav/{uav}/vehicle/step"
+
+
+def vehicle_alive_key(fid: str, uav: int | str) -> str:
+    return f"formation/{fid}/uav/{uav}/vehicle/alive"
+
+
+def agent_step_key(fid: str, uav: int | str) -> str:
+    return f"formation/{fid}/uav/{uav}/step"
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Step `k` is released (simulated time `t_s`); `end`: the run's last sample, no step."""
+
+    k: int
+    t_s: float
+    alive: tuple[int, ...]  # agents counted alive for this step
+    plans: tuple[tuple[int, int], ...] = ()  # (sender, seq) put in step k-1
+    end: bool = False
+    # what the clock's view shows (step k-1): (id, fsm state, plans heard)
+    view: tuple[tuple[int, int, int], ...] = ()
+
+
+@dataclass(frozen=True)
+class VehicleStep:
+    """Vehicle `uav` is at step `k` (exact plant state); `applied`: the step whose setpoint it
+    applied last (-1: none yet); `mode` its custom_mode."""
+
+    uav: int
+    k: int
+    state: tuple[float, float, float, float]  # north_m, east_m, speed_mps, heading_rad
+    applied: int = -1
+    mode: int = 0
+
+
+@dataclass(frozen=True)
+class AgentStep:
+    """Agent `uav` acted on step `k`: the outputs that go into the run record."""
+
+    uav: int
+    k: int
+    seq: int  # of the plan it put in this step
+    t_s: float
+    command: tuple[float, float]  # speed_mps, heading_rad sent as the setpoint
+    desired: tuple[float, float, float, float]  # slot state (NaN when not in formation)
+    fsm: int
+    jammers: tuple[tuple[str, int], ...]
+    transitions: tuple[tuple[int, int, int], ...]  # (from, to, event) made in this step
+    solved: bool
+    cost: float
+    violation: float
+    solve_ms: float  # wall: measured, never compared
+    reference: tuple[float, float, float, float]  # the virtual leader at t_s
+    heard: int = 0  # plans it used in this step
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+
+
+def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
+    if isinstance(msg, Tick):
+        body: dict[str, Any] = {"k": msg.k, "t": msg.t_s, "alive": list(msg.alive),
+                                "plans": [list(p) for p in msg.plans], "end": msg.end,
+                                "view": [list(v) for v in msg.view]}
+    elif isinstance(msg, VehicleStep):
+        body = {"id": msg.uav, "k": msg.k, "x": list(msg.state), "applied": msg.applied,
+                "mode": msg.mode}
+    else:
+        body = {"id": msg.uav, "k": msg.k, "seq": msg.seq, "t": msg.t_s,
+                "cmd": list(msg.command), "des": list(msg.desired), "fsm": msg.fsm,
+                "jam": [list(j) for j in msg.jammers], "tr": [list(t) for t in msg.transitions],
+                "solved": msg.solved, "cost": msg.cost, "viol": msg.violation,
+                "ms": msg.solve_ms, "ref": list(msg.reference), "heard": msg.heard}
+    # Python's float repr round-trips exactly: the record gets the sender's bits
+    return json.dumps({"v": VERSION, **body}, separators=(",", ":")).encode()
+
+
+def _load(data: bytes) -> dict[str, Any]:
+    if not isinstance(data, bytes | bytearray | memoryview) or len(data) > MAX_BYTES:
+        raise LockstepPayloadError("not a payload of at most 64 KiB")
+    try:
+        obj = json.loads(bytes(data))
+    except (ValueError, UnicodeDecodeError):
+        raise LockstepPayloadError("not JSON") from None
+    if not isinstance(obj, dict) or obj.get("v") != VERSION:
+        raise LockstepPayloadError(f"not a version-{VERSION} object")
+    return obj
+
+
+def _int(obj: dict[str, Any], key: str, lo: int, hi: int) -> int:
+    v = obj.get(key)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise LockstepPayloadError(f"{key}: want an integer in {lo}..{hi}")
+    return v
+
+
+def _float(v: Any, key: str, finite: bool = True) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise LockstepPayloadError(f"{key}: want a number")
+    if finite and not math.isfinite(v):
+        raise LockstepPayloadError(f"{key}: want a finite number")
+    return float(v)
+
+
+def _floats(obj: dict[str, Any], key: str, n: int, finite: bool = True) -> tuple[float, ...]:
+    v = obj.get(key)
+    if not isinstance(v, list) or len(v) != n:
+        raise LockstepPayloadError(f"{key}: want {n} numbers")
+    return tuple(_float(x, key, finite) for x in v)
+
+
+def _ids(v: Any, key: str) -> tuple[int, ...]:
+    if not isinstance(v, list) or not all(
+            isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= MAX_ID for i in v):
+        raise LockstepPayloadError(f"{key}: want UAV ids")
+    return tuple(v)
+
+
+def _rows(v: Any, key: str, width: int) -> tuple[tuple[int, ...], ...]:
+    if not isinstance(v, list):
+        raise LockstepPayloadError(f"{key}: want a list")
+    out = []
+    for row in v:
+        if not isinstance(row, list) or len(row) != width or not all(
+                isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2**32 for x in row):
+            raise LockstepPayloadError(f"{key}: want rows of {width} integers")
+        out.append(tuple(row))
+    return tuple(out)
+
+
+def decode_tick(data: bytes) -> Tick:
+    obj = _load(data)
+    end = obj.get("end")
+    if not isinstance(end, bool):
+        raise LockstepPayloadError("end: want true or false")
+    return Tick(k=_int(obj, "k", 0, 2**31), t_s=_float(obj.get("t"), "t"),
+                alive=_ids(obj.get("alive"), "alive"),
+                plans=_rows(obj.get("plans"), "plans", 2),  # type: ignore[arg-type]
+                end=end, view=_rows(obj.get("view", []), "view", 3))  # type: ignore[arg-type]
+
+
+def decode_vehicle_step(data: bytes) -> VehicleStep:
+    obj = _load(data)
+    return VehicleStep(uav=_int(obj, "id", 1, MAX_ID), k=_int(obj, "k", 0, 2**31),
+                       state=_floats(obj, "x", 4, finite=False),  # type: ignore[arg-type]
+                       applied=_int(obj, "applied", -1, 2**31), mode=_int(obj, "mode", 0, 255))
+
+
+def decode_agent_step(data: bytes) -> AgentStep:
+    obj = _load(data)
+    jam = obj.get("jam")
+    if not isinstance(jam, list) or not all(
+            isinstance(j, list) and len(j) == 2 and isinstance(j[0], str)
+            and isinstance(j[1], int) and not isinstance(j[1], bool) for j in jam):
+        raise LockstepPayloadError("jam: want [radar, id] pairs")
+    for name in ("solved",):
+        if not isinstance(obj.get(name), bool):
+            raise LockstepPayloadError(f"{name}: want true or false")
+    return AgentStep(
+        uav=_int(obj, "id", 1, MAX_ID), k=_int(obj, "k", 0, 2**31),
+        seq=_int(obj, "seq", 0, 2**32 - 1), t_s=_float(obj.get("t"), "t"),
+        command=_floats(obj, "cmd", 2, finite=False),  # type: ignore[arg-type]
+        desired=_floats(obj, "des", 4, finite=False),  # type: ignore[arg-type]
+        fsm=_int(obj, "fsm", 0, 255),
+        jammers=tuple((str(j[0]), int(j[1])) for j in jam),
+        transitions=_rows(obj.get("tr"), "tr", 3),  # type: ignore[arg-type]
+        solved=obj["solved"], cost=_float(obj.get("cost"), "cost", finite=False),
+        violation=_float(obj.get("viol"), "viol", finite=False),
+        solve_ms=_float(obj.get("ms"), "ms", finite=False),
+        reference=_floats(obj, "ref", 4, finite=False),  # type: ignore[arg-type]
+        heard=_int(obj, "heard", 0, 2**31),
+    )
+
+
+class TickBox:
+    """The ticks a participant has received, by step (thread-safe: zenoh's callbacks add,
+    the participant's loop takes). Only the last `keep` steps are kept."""
+
+    def __init__(self, keep: int = 8) -> None:
+        self._lock = threading.Lock()
+        self._ticks: dict[int, Tick] = {}
+        self._keep = keep
+        self.counters = {"ticks": 0, "dropped_tick": 0, "reports": 0}
+
+    def add(self, tick: Tick) -> None:
+        with self._lock:
+            self._ticks[tick.k] = tick
+            self.counters["ticks"] += 1
+            for k in [k for k in self._ticks if k < tick.k - self._keep]:
+                del self._ticks[k]
+
+    def add_bytes(self, data: bytes) -> None:
+        """Decode and add; a bad payload is counted and dropped."""
+        try:
+            tick = decode_tick(data)
+        except LockstepPayloadError:
+            with self._lock:
+                self.counters["dropped_tick"] += 1
+            return
+        self.add(tick)
+
+    def tick(self, k: int) -> Tick | None:
+        with self._lock:
+            return self._ticks.get(k)

@@ -1,0 +1,34 @@
+"""A zenoh session for the lockstep participants that are not agents (vehicles, the clock).
+
+Client of the given routers (the embedded one of `up`, or `zenohd`), multicast scouting off,
+a short lease so that a dead process's tokens go within ~2 s even when its TCP connection
+lingers, and reconnects while the router is away. Agents build their own (onboard.mesh).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import zenoh
+
+__all__ = ["LEASE_MS", "client_config"]
+
+LEASE_MS = 2000
+
+
+def client_config(connect: Sequence[str], config_file: str | None = None) -> zenoh.Config:
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    for key, value in (
+        ("mode", "client"),
+        ("scouting/multicast/enabled", False),
+        ("transport/link/tx/lease", LEASE_MS),
+        ("transport/link/tx/keep_alive", 4),
+        ("connect/timeout_ms", 10000),
+        ("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000,
+                           "period_increase_factor": 2}),
+    ):
+        conf.insert_json5(key, json.dumps(value))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
