@@ -35,3 +35,26 @@ def out_problem(out: Path) -> str | None:
             with contextlib.suppress(OSError):
                 d.rmdir()
     return None
+
+
+# the report's safety counts: any of them non-zero makes `sim`, `up` and `mc` exit 4
+SAFETY_KEYS = ("separation_violations", "nfz_incursions", "radar_detections",
+               "comm_violations", "disconnected_steps")
+EXIT_SAFETY = 4
+
+
+def exit_status(report: dict) -> int:
+    """0 for a clean run, 4 when any safety count is non-zero (INTERFACES: exit statuses)."""
+    return EXIT_SAFETY if any(report.get(k) for k in SAFETY_KEYS) else 0
+
+
+def summary_line(name: str, r: dict, out: Path) -> str:
+    """The one-line safety summary `sim` and `up` end with."""
+    flag = "" if not exit_status(r) else "  [SAFETY VIOLATIONS: exit 4]"
+    return (f"{name}: {r['vehicles']} UAVs, {r['duration_s']:.0f} s, {r['optimizer']}; "
+            f"min separation {r['min_separation_m']:.0f} m, separation violations "
+            f"{r['separation_violations']}, NFZ {r['nfz_incursions']}, radar "
+            f"{r['radar_detections']}, comm {r['comm_violations']}, disconnected "
+            f"{r['disconnected_steps']}; solve p50 {r['solve_ms']['p50']:.1f} ms"
+            + (f"; wall {r['wall_s']:.1f} s" if "wall_s" in r else "")
+            + f" -> {out}/report.json{flag}")

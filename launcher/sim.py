@@ -31,7 +31,7 @@ from formation_core.errors import ScenarioError
 from formation_core.metrics import compute_report, json_ready
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, out_problem
+from launcher import OneLineParser, exit_status, out_problem, summary_line
 from onboard.agent import AgentConfig, OnboardAgent, VehicleLink
 from onboard.gate import MemoryGate
 from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig, formation_id_problem
@@ -265,13 +265,5 @@ def main(argv: Sequence[str]) -> int:
         traces = convergence_traces(result.problems, scenario, seed)
     result.report["wall_s"] = round(time.perf_counter() - wall0, 3)
     write_outputs(result, scenario, args.scenario, args.out, not args.no_figures, traces)
-    r = result.report
-    print(
-        f"{scenario.name}: {r['vehicles']} UAVs, {r['duration_s']:.0f} s, {r['optimizer']}; "
-        f"min separation {r['min_separation_m']:.0f} m, separation violations "
-        f"{r['separation_violations']}, NFZ {r['nfz_incursions']}, radar "
-        f"{r['radar_detections']}, comm {r['comm_violations']}, disconnected "
-        f"{r['disconnected_steps']}; solve p50 {r['solve_ms']['p50']:.1f} ms; "
-        f"wall {r['wall_s']:.1f} s -> {args.out}/report.json"
-    )
-    return 0
+    print(summary_line(scenario.name, result.report, args.out))
+    return exit_status(result.report)

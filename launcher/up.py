@@ -1,13 +1,16 @@
 """`formation-sitl up`: the real SITL on one machine, and `formation-sitl demo`.
 
 Starts an embedded zenoh router (a zenoh session in router mode, in this process), the
-recording ground station, one agent process and one vehicle process per UAV — each as the
-same `formation-sitl ...` command a user would type — and supervises them: a child that
-dies is reported, not hidden; everything is stopped on the scenario's end, on Ctrl-C, on
-SIGTERM, on error and on timeout (children also get SIGTERM if this process dies, via
-PR_SET_PDEATHSIG). Afterwards it writes DIR/report.json (same keys as `sim`, computed from
-the ground station's tlog), DIR/run.tlog, DIR/trajectories.npz, per-process logs in
-DIR/logs/, and the figures.
+recording ground station, the lockstep clock, one agent process and one vehicle process per
+UAV — each as the same `formation-sitl ...` command a user would type — and supervises them: a
+child that dies is reported, not hidden; everything is stopped on the scenario's end, on
+Ctrl-C, on SIGTERM, on error and on timeout (children also get SIGTERM if this process dies,
+via PR_SET_PDEATHSIG). Lockstep (the default): simulated time advances one control step at a
+time when every live UAV has acted (clock/, docs/SITL.md), so the run is the same on any
+host and at any load, and the same as `sim`. `--realtime`: the free-running SITL paced by the
+wall clock, which measures its own lateness. Afterwards it writes DIR/report.json (same keys
+as `sim`; from the clock's record in lockstep, from the ground station's tlog in real time),
+DIR/run.tlog, DIR/trajectories.npz, per-process logs in DIR/logs/, and the figures.
 """
 
 from __future__ import annotations
@@ -31,7 +34,10 @@ from typing import Any
 
 from formation_core.errors import ConfigError, PayloadError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, out_problem
+from launcher import OneLineParser, exit_status, out_problem, summary_line
+from launcher.live import LiveView
+from wire.ports import MAX_UAVS, api_port
+from wire.runfile import load_record, save_record
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
@@ -106,20 +112,31 @@ class UpConfig:
     scenario_path: Path
     scenario: Scenario
     out: Path
-    speedup: float = 1.0
+    speedup: float | None = None  # lockstep: a cap (None: as fast as the CPU allows)
+    realtime: bool = False  # wall-clock paced at `speedup` (default 1), the old free run
+    allow_late: bool = False
     loss: float | None = None
     latency_ms: float | None = None
     blackouts: list[str] = field(default_factory=list)
     gcs: bool = True
     gcs_port: int = 14550
     relay_port: int = 14551  # the recording GCS's MAVLink relay: `gcs send` goes through it
-    api_base_port: int = 14540
+    api_base_port: int | None = None  # None: wire.ports' layout (PX4's for UAVs 1-10)
     zenoh_port: int = 7447
     zenoh_connect: list[str] = field(default_factory=list)
     kill_agent: list[tuple[int, float]] = field(default_factory=list)
     figures: bool = True
     startup_timeout_s: float = 120.0
     extra_gcs_url: list[str] = field(default_factory=list)
+    hang_grace_s: float = 60.0
+    live: bool = False  # a live view in the terminal
+
+    @property
+    def pace(self) -> float:
+        """Simulated s per wall s the run is paced at (lockstep: at most)."""
+        if self.speedup is not None:
+            return self.speedup
+        return 1.0 if self.realtime else math.inf
 
 
 def cli_argv(*args: str) -> list[str]:
@@ -167,21 +184,23 @@ class Launcher:
         self.start_error: str | None = None
         self.logs = cfg.out / "logs"
 
-    def _plan(self) -> tuple[list[Child], list[Child], Child | None]:
+    def _plan(self) -> tuple[list[Child], list[Child], Child | None, Child | None]:
         c = self.cfg
         sc = c.scenario
         scen = str(c.scenario_path)
         duration = f"{sc.duration_s:g}"
-        zenoh = c.zenoh_connect or [f"tcp/127.0.0.1:{c.zenoh_port}"]
+        zenoh = self.zenoh_endpoints
         agents, vehicles = [], []
         for vid in sc.ids:
-            api = c.api_base_port + vid - 1
+            api = api_port(vid, c.api_base_port)
             argv = ["agent", "--id", str(vid), "--scenario", scen,
                     "--mavlink-url", f"udpin:127.0.0.1:{api}", "--duration", duration,
                     "--log-jsonl", str(self.logs / f"agent{vid}.jsonl")]
             for ep in zenoh:
                 argv += ["--zenoh-connect", ep]
             argv += ["--zenoh-mode", "client"]
+            if not c.realtime:
+                argv += ["--lockstep"]
             if c.loss is not None:
                 argv += ["--loss", f"{c.loss:g}"]
             if c.latency_ms is not None:
@@ -191,9 +210,13 @@ class Launcher:
             agents.append(Child(f"agent{vid}", cli_argv(*argv), self.logs / f"agent{vid}.log"))
             vargv = ["vehicle", "--id", str(vid), "--scenario", scen,
                      "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}",
-                     "--api-url", f"udpout:127.0.0.1:{api}",
-                     "--speedup", f"{c.speedup:g}", "--duration", duration,
-                     "--epoch", "{epoch}"]
+                     "--api-url", f"udpout:127.0.0.1:{api}", "--duration", duration]
+            if c.realtime:
+                vargv += ["--speedup", f"{c.pace:g}", "--epoch", "{epoch}"]
+            else:
+                vargv += ["--lockstep"]
+                for ep in zenoh:
+                    vargv += ["--zenoh-connect", ep]
             for url in c.extra_gcs_url:
                 vargv += ["--gcs-url", url]
             vehicles.append(
@@ -206,7 +229,20 @@ class Launcher:
                 "--relay", f"udpin:127.0.0.1:{c.relay_port}",
                 "--snapshot", str(c.out / "gcs_snapshot.json")),
                 self.logs / "gcs.log", background=True)
-        return agents, vehicles, gcs
+        clock = None
+        if not c.realtime:
+            cargv = ["clock", "--scenario", scen, "--out", str(c.out),
+                     "--hang-grace-s", f"{c.hang_grace_s:g}"]
+            if math.isfinite(c.pace):
+                cargv += ["--speedup", f"{c.pace:g}"]
+            for ep in zenoh:
+                cargv += ["--zenoh-connect", ep]
+            clock = Child("clock", cli_argv(*cargv), self.logs / "clock.log")
+        return agents, vehicles, gcs, clock
+
+    @property
+    def zenoh_endpoints(self) -> list[str]:
+        return self.cfg.zenoh_connect or [f"tcp/127.0.0.1:{self.cfg.zenoh_port}"]
 
     def run(self) -> int:
         c = self.cfg
@@ -214,8 +250,9 @@ class Launcher:
         self.logs.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        agents, vehicles, gcs = self._plan()
+        agents, vehicles, gcs, clock = self._plan()
         router = None
+        view = None
         wall0 = time.monotonic()
         try:
             # compile the solver once here (numba caches it on disk), so the agents load it
@@ -230,17 +267,27 @@ class Launcher:
                 router.__enter__()
             if gcs is not None:
                 self._start(gcs, env)
-            for a in agents:
-                self._start(a, env)
             deadline = time.monotonic() + c.startup_timeout_s
-            for a in agents:
-                if not _wait_for_line(a.log_path, "mesh open", deadline, a):
-                    raise ConfigError(f"{a.name} did not start (see {a.log_path})")
             # the recording ground station must be listening before the first vehicle
-            # packet, or the tlog (and so report.json) loses the start of the run
+            # packet, or the tlog loses the start of the run
             if gcs is not None and not _wait_for_line(
                     gcs.log_path, "formation-sitl gcs  listen", deadline, gcs):
                 raise ConfigError(f"gcs did not start (see {gcs.log_path})")
+            if clock is not None:
+                # lockstep: nothing moves before the clock has seen every vehicle and agent
+                # on the mesh, so they start all at once and in any order
+                view = LiveView(c.scenario, self.zenoh_endpoints, live=c.live)
+                self._start(clock, env)
+                for ch in (*agents, *vehicles):
+                    self._start(ch, env)
+                self._supervise_lockstep(clock, vehicles, agents, view)
+                _wait_exit([*agents, *vehicles], AGENT_EXIT_GRACE_S)
+                return self._finish_after_stop(router, view, wall0)
+            for a in agents:
+                self._start(a, env)
+            for a in agents:
+                if not _wait_for_line(a.log_path, '"ready": "agent"', deadline, a):
+                    raise ConfigError(f"{a.name} did not start (see {a.log_path})")
             # one epoch for all vehicles: their simulated clocks (and so the agents') agree.
             # Every vehicle must be up before it (~0.7 s of CPU to start one, all at once on
             # a small machine): a vehicle that starts late begins at t > 0 without its agent
@@ -261,46 +308,65 @@ class Launcher:
             if self.stop_signal is None:  # Python's own handler (run() called directly)
                 self.stop_signal = signal.SIGINT
         finally:
-            # a second Ctrl-C must not cut the stop short: children are still being stopped
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, signal.SIG_IGN)
-            self._stop_all()
-            if router is not None:
-                router.__exit__(None, None, None)
-        wall = time.monotonic() - wall0
-        return self._finish(wall)
+            if not self._stopped:
+                self._stop(router, view)
+        return self._finish(time.monotonic() - wall0)
+
+    _stopped = False
+
+    def _stop(self, router: Any, view: LiveView | None) -> None:
+        # a second Ctrl-C must not cut the stop short: children are still being stopped
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        self._stopped = True
+        if view is not None:
+            view.close()
+        self._stop_all()
+        if router is not None:
+            router.__exit__(None, None, None)
+
+    def _finish_after_stop(self, router: Any, view: LiveView | None, wall0: float) -> int:
+        self._stop(router, view)
+        return self._finish(time.monotonic() - wall0)
 
     def _start(self, child: Child, env: dict[str, str]) -> None:
         child.start(env)
         self.children.append(child)
 
+    def _kill(self, agents: list[Child], vid: int, t_kill: float) -> None:
+        for a in agents:
+            if a.name == f"agent{vid}" and a.proc is not None:
+                a.expected_exit = True
+                a.proc.kill()
+                self.deaths.append({"process": a.name, "at_sim_s": t_kill,
+                                    "returncode": -signal.SIGKILL, "killed_by": "--kill-agent"})
+
+    def _check_children(self, vehicles: list[Child], agents: list[Child], t0: float,
+                        reported: set[str]) -> None:
+        now = time.monotonic()
+        for ch in self.children:
+            rc = ch.returncode
+            if rc is not None and ch.name not in reported and not ch.expected_exit:
+                done = ch in vehicles or ch in agents or ch.name == "clock"
+                if rc != 0 or not done:
+                    self.deaths.append({"process": ch.name, "returncode": rc,
+                                        "at_wall_s": round(now - t0, 2)})
+                    print(f"formation-sitl up: {ch.name} exited with {rc} "
+                          f"(log: {ch.log_path})", file=sys.stderr)
+                reported.add(ch.name)
+
     def _supervise(self, vehicles: list[Child], agents: list[Child], t0: float) -> None:
+        """Free-running (--realtime): the vehicles' clocks run from t0 at the pace."""
         c = self.cfg
-        duration_wall = c.scenario.duration_s / c.speedup
+        duration_wall = c.scenario.duration_s / c.pace
         hard_deadline = t0 + duration_wall + 60.0
         kills = sorted(c.kill_agent, key=lambda k: k[1])
         reported: set[str] = set()
         while True:
             now = time.monotonic()
-            while kills and now - t0 >= kills[0][1] / c.speedup:
-                vid, t_kill = kills.pop(0)
-                for a in agents:
-                    if a.name == f"agent{vid}" and a.proc is not None:
-                        a.expected_exit = True
-                        a.proc.kill()
-                        self.deaths.append({"process": a.name, "at_sim_s": t_kill,
-                                            "returncode": -signal.SIGKILL,
-                                            "killed_by": "--kill-agent"})
-            for ch in self.children:
-                rc = ch.returncode
-                if rc is not None and ch.name not in reported and not ch.expected_exit:
-                    done = ch in vehicles or ch in agents
-                    if rc != 0 or not done:
-                        self.deaths.append({"process": ch.name, "returncode": rc,
-                                            "at_wall_s": round(now - t0, 2)})
-                        print(f"formation-sitl up: {ch.name} exited with {rc} "
-                              f"(log: {ch.log_path})", file=sys.stderr)
-                    reported.add(ch.name)
+            while kills and now - t0 >= kills[0][1] / c.pace:
+                self._kill(agents, *kills.pop(0))
+            self._check_children(vehicles, agents, t0, reported)
             if all(v.returncode is not None for v in vehicles):
                 return
             if now > hard_deadline:
@@ -308,6 +374,35 @@ class Launcher:
                 self.timed_out = True
                 return
             time.sleep(0.1)
+
+    def _supervise_lockstep(self, clock: Child, vehicles: list[Child], agents: list[Child],
+                            view: LiveView) -> None:
+        """Lockstep: until the clock is done. Kills happen at simulated times (the ticks);
+        with no new tick for longer than the clock's own start-up and hang limits, stop."""
+        c = self.cfg
+        t0 = time.monotonic()
+        kills = sorted(c.kill_agent, key=lambda k: k[1])
+        reported: set[str] = set()
+        stall_s = c.startup_timeout_s + c.hang_grace_s + 60.0
+        last_k, last_change = -1, t0
+        while True:
+            now = time.monotonic()
+            tick = view.latest
+            if tick is not None:
+                while kills and tick.t_s >= kills[0][1]:
+                    self._kill(agents, *kills.pop(0))
+                if tick.k != last_k:
+                    last_k, last_change = tick.k, now
+            self._check_children(vehicles, agents, t0, reported)
+            view.refresh()
+            if clock.returncode is not None:
+                return
+            if now - last_change > stall_s:
+                print("formation-sitl up: no step for "
+                      f"{stall_s:g} s, stopping", file=sys.stderr)
+                self.timed_out = True
+                return
+            time.sleep(0.05)
 
     def _stop_all(self) -> None:
         # agents and vehicles first; the ground station last so its tlog holds everything
@@ -318,48 +413,69 @@ class Launcher:
             ch.stop()
 
     def _finish(self, wall_s: float) -> int:
+        from formation_core.metrics import compute_report, json_ready
+
         c = self.cfg
+        lockstep = not c.realtime
         processes = {ch.name: ch.returncode for ch in self.children}
         report: dict[str, Any] = {}
         error: str | None = None
         tlog = c.out / "run.tlog"
-        if c.gcs and tlog.exists():
-            from formation_core.metrics import compute_report
-            from wire.runfile import save_record
+        record = None
+        clock_summary: dict[str, Any] | None = None
+        if lockstep:
+            clock_summary = _read_json(c.out / "clock.json")
+            try:
+                record = load_record(c.out / "lockstep.npz")
+            except PayloadError:
+                error = (f"no safety numbers: the clock recorded no run (see "
+                         f"{self.logs / 'clock.log'})")
+        elif c.gcs and tlog.exists():
             from gcs.tlog import record_from_tlog
 
             try:
                 record = record_from_tlog(tlog, c.scenario)
             except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
-                record = None
                 error = f"no safety numbers: {exc}"
-            if record is not None:
-                report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer)
-                save_record(record, c.out / "trajectories.npz")
-            if record is not None and c.figures:
+        if record is not None:
+            report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer)
+            save_record(record, c.out / "trajectories.npz")
+            if c.figures:
                 from gcs.figures import render_figures
 
                 try:
                     render_figures(record, c.scenario, c.out)
                 except Exception as exc:  # figures must never lose the report
                     print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
+        agents = _agent_summaries(self.logs, c.scenario.ids)
+        if clock_summary is not None:
+            _merge_clock_deaths(self.deaths, clock_summary.get("deaths", []))
         report.update({
             "mode": "sitl",
+            "lockstep": lockstep,
             "speedup": c.speedup,
             "seed": c.scenario.seed,  # every agent's (up passes none of its own)
             "wall_s": round(wall_s, 2),
             "processes": processes,
             "deaths": self.deaths,
             "network": {"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
-            "agents": _agent_summaries(self.logs, c.scenario.ids),
+            "agents": agents,
             # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
             "vehicle_counters": vehicle_summaries(self.logs, c.scenario.ids),
             # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
             "interrupted": self.stop_signal is not None,
         })
+        late = None
+        if lockstep:
+            report["clock"] = clock_summary
+        else:
+            late = _lateness(agents, c.scenario, c.pace)
+            report["realtime_valid"] = late is None
+            if late is not None:
+                report["realtime_late"] = late
         if self.start_error is not None:
-            error = self.start_error  # the cause, over what it left out of the tlog
-        if error is None and c.gcs and not tlog.exists():
+            error = self.start_error  # the cause, over what it left out of the record
+        if error is None and not lockstep and c.gcs and not tlog.exists():
             error = (f"no safety numbers: the ground station recorded no {tlog} "
                      f"(see {self.logs / 'gcs.log'})")
         crashed = [d["process"] for d in self.deaths if "killed_by" not in d]
@@ -367,26 +483,73 @@ class Launcher:
             error = (f"{len(crashed)} process death(s): {', '.join(crashed)} "
                      f"(logs in {self.logs})")
         if error is None and self.timed_out:
-            error = "timeout: a vehicle still ran 60 s of wall time after the scenario's end"
+            error = ("timeout: the run made no progress" if lockstep else
+                     "timeout: a vehicle still ran 60 s of wall time after the scenario's end")
+        if error is None and clock_summary is not None and "error" in clock_summary:
+            error = f"clock: {clock_summary['error']}"
         if error is not None:
             report["error"] = error
-        from formation_core.metrics import json_ready
-
         (c.out / "report.json").write_text(
             json.dumps(json_ready(report), indent=2, default=str, allow_nan=False) + "\n")
         with contextlib.suppress(OSError):
             import shutil
 
             shutil.copyfile(c.scenario_path, c.out / "scenario.toml")
-        print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall; "
-              f"report {c.out / 'report.json'}"
+        if "min_separation_m" in report:
+            print(summary_line(c.scenario.name, report, c.out))
+        print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall "
+              f"({'lockstep' if lockstep else f'real time x{c.pace:g}'}); report "
+              f"{c.out / 'report.json'}"
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
+        if late is not None:
+            print(f"formation-sitl up: REAL-TIME RUN INVALID: {late['deadline_misses']} missed "
+                  f"deadline(s), lateness up to {late['late_s_max']:.2f} simulated s of the "
+                  f"{c.scenario.dt_s:g} s period; the highest speed-up that held is about "
+                  f"{late['speedup_that_held']:g}x (lockstep, the default, never is late)",
+                  file=sys.stderr)
         if error is not None:
             print(f"formation-sitl up: {error}", file=sys.stderr)
         if self.stop_signal is not None:
             # as a shell reports a process ended by that signal: 130 after Ctrl-C
             return 128 + int(self.stop_signal)
-        return 0 if error is None else 1
+        if error is not None:
+            return 1
+        if late is not None and not c.allow_late:
+            return 3
+        return exit_status(report)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    with contextlib.suppress(OSError, json.JSONDecodeError):
+        value = json.loads(path.read_text(encoding="utf-8"))
+        return value if isinstance(value, dict) else None
+    return None
+
+
+def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]]) -> None:
+    """The clock's view of each death (step, simulated time, how it was seen) joins up's
+    (return code); a hang the clock gave up on is a death of its own."""
+    by_name = {d["process"]: d for d in deaths}
+    for d in seen:
+        name = d.get("process")
+        if name in by_name:
+            by_name[name].setdefault("at_sim_s", d.get("at_sim_s"))
+            by_name[name]["seen_by_clock"] = d.get("reason")
+        elif d.get("reason") == "hang" or str(name).startswith("vehicle"):
+            deaths.append({"process": name, "at_sim_s": d.get("at_sim_s"),
+                           "seen_by_clock": d.get("reason")})
+
+
+def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float) -> dict[str, Any] | None:
+    """None when every agent met every deadline; else the worst lateness seen."""
+    misses = sum(int(a.get("deadline_misses") or 0) for a in agents.values())
+    missing = [i for i in scenario.ids if str(i) not in agents]
+    if not misses and not missing:
+        return None
+    late_max = max((float(a.get("late_s_max") or 0.0) for a in agents.values()), default=0.0)
+    held = pace * scenario.dt_s / late_max if late_max > scenario.dt_s else pace
+    return {"deadline_misses": misses, "late_s_max": late_max,
+            "agents_without_summary": missing, "speedup_that_held": round(held, 1)}
 
 
 def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
@@ -464,8 +627,19 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     p.add_argument("--out", type=Path, default=DEMO_OUT if demo else Path("out/up"),
                    help="run directory: report.json, run.tlog, logs/, figures "
                         "(default %(default)s)")
-    p.add_argument("--speedup", type=float, default=DEMO_SPEEDUP if demo else 1.0,
-                   help="simulated seconds per wall second, in (0, 100] (default %(default)g)")
+    p.add_argument("--speedup", type=float, default=DEMO_SPEEDUP if demo else None,
+                   help="lockstep: at most X simulated seconds per wall second (default: "
+                        + (f"{DEMO_SPEEDUP:g}" if demo else "as fast as the CPU allows")
+                        + "); with --realtime: the pace, in (0, 100] (default 1)")
+    p.add_argument("--realtime", action="store_true",
+                   help="free-running instead of lockstep: vehicles paced by the wall clock, "
+                        "agents keep up or miss deadlines; a late run is marked "
+                        "realtime_valid: false and exits 3")
+    p.add_argument("--allow-late", action="store_true",
+                   help="with --realtime: exit 0/4 even when deadlines were missed")
+    p.add_argument("--hang-grace-s", type=float, default=60.0,
+                   help="lockstep: wall seconds without progress before a process counts as "
+                        "hung (default %(default)g; deaths are seen at once)")
     p.add_argument("--loss", type=float, default=None, help="plan loss probability, every link")
     p.add_argument("--latency-ms", type=float, default=None, help="plan latency, every link")
     p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]",
@@ -483,9 +657,9 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
                    help="extra GCS link for every vehicle, repeatable; for QGC (listening on "
                         "14550) move the recording GCS away: --gcs-port 14560 "
                         "--gcs-url udpout:127.0.0.1:14550")
-    p.add_argument("--api-base-port", type=int, default=14540,
-                   help="vehicle I and its agent talk MAVLink on UDP port BASE+I-1 "
-                        "(default %(default)s)")
+    p.add_argument("--api-base-port", type=int, default=None,
+                   help="vehicle I and its agent talk MAVLink on UDP port BASE+I-1 (default: "
+                        "14540+I-1 for UAVs 1-10, 14600+I-11 from 11 on, up to 250 UAVs)")
     p.add_argument("--zenoh-port", type=int, default=7447,
                    help="TCP port of the embedded zenoh router (default %(default)s)")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
@@ -512,8 +686,15 @@ def _vehicle(flag: str, vid: int, ids: Sequence[int]) -> None:
 
 def config_from_args(args: argparse.Namespace) -> UpConfig:
     scenario = load_scenario(args.scenario)
-    if not args.speedup > 0 or args.speedup > 100:
-        raise ConfigError(f"--speedup: must be in (0, 100] (got {args.speedup:g})")
+    if args.speedup is not None and not 0 < args.speedup <= (100 if args.realtime else 10000):
+        raise ConfigError(f"--speedup: must be in (0, {100 if args.realtime else 10000}] "
+                          f"(got {args.speedup:g})")
+    if args.allow_late and not args.realtime:
+        raise ConfigError("--allow-late: only with --realtime (lockstep is never late)")
+    if not (math.isfinite(args.hang_grace_s) and args.hang_grace_s > 0):
+        raise ConfigError(f"--hang-grace-s: must be > 0 (got {args.hang_grace_s:g})")
+    if len(scenario.ids) > MAX_UAVS or max(scenario.ids) > MAX_UAVS:
+        raise ConfigError(f"{args.scenario}: up runs UAV ids 1..{MAX_UAVS}")
     if args.loss is not None and not 0 <= args.loss <= 1:
         raise ConfigError(f"--loss: must be in [0, 1] (got {args.loss:g})")
     if args.latency_ms is not None and not 0 <= args.latency_ms <= 60000:
@@ -546,20 +727,21 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         except ConfigError as exc:
             raise ConfigError(f"--gcs-url: {exc}") from None
     for flag, port in (("--gcs-port", args.gcs_port), ("--relay-port", args.relay_port),
-                       ("--api-base-port", args.api_base_port),
                        ("--zenoh-port", args.zenoh_port)):
         _port(flag, port)
-    last_api = args.api_base_port + max(ids) - 1
-    if last_api > 65535:
-        raise ConfigError(f"--api-base-port: {args.api_base_port} + {max(ids) - 1} (UAV "
-                          f"{max(ids)}) = {last_api} is above 65535")
-    api = {args.api_base_port + vid - 1 for vid in ids}
+    if args.api_base_port is not None:
+        _port("--api-base-port", args.api_base_port)
+        last_api = args.api_base_port + max(ids) - 1
+        if last_api > 65535:
+            raise ConfigError(f"--api-base-port: {args.api_base_port} + {max(ids) - 1} (UAV "
+                              f"{max(ids)}) = {last_api} is above 65535")
+    api = {api_port(vid, args.api_base_port): vid for vid in ids}
     if not args.no_gcs:
         for flag, port in (("--gcs-port", args.gcs_port), ("--relay-port", args.relay_port)):
             if port in api:
-                raise ConfigError(f"{flag}: {port} is the API port of UAV "
-                                  f"{port - args.api_base_port + 1} (--api-base-port "
-                                  f"{args.api_base_port})")
+                raise ConfigError(f"{flag}: {port} is the API port of UAV {api[port]}"
+                                  + (f" (--api-base-port {args.api_base_port})"
+                                     if args.api_base_port is not None else ""))
         if args.gcs_port == args.relay_port:
             raise ConfigError(f"--relay-port: {args.relay_port} is also --gcs-port")
     out = args.out.resolve()  # the children run in the repository, not in this directory
@@ -571,7 +753,8 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         api_base_port=args.api_base_port, zenoh_port=args.zenoh_port,
         zenoh_connect=list(args.zenoh_connect),
         kill_agent=kills, figures=not args.no_figures,
-        extra_gcs_url=list(args.gcs_url),
+        extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
+        hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(),
     )
     busy = []
     if cfg.gcs and not port_free(cfg.gcs_port):
@@ -579,8 +762,8 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     if cfg.gcs and not port_free(cfg.relay_port):
         busy.append(f"--relay-port {cfg.relay_port} (UDP)")
     for vid in scenario.ids:
-        if not port_free(cfg.api_base_port + vid - 1):
-            busy.append(f"--api-base-port: {cfg.api_base_port + vid - 1} (UDP)")
+        if not port_free(api_port(vid, cfg.api_base_port)):
+            busy.append(f"API port of UAV {vid}: {api_port(vid, cfg.api_base_port)} (UDP)")
     if not cfg.zenoh_connect and not port_free(cfg.zenoh_port, socket.SOCK_STREAM):
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:

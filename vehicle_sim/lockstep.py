@@ -26,6 +26,7 @@ from wire.lockstep import (
     Tick,
     TickBox,
     VehicleStep,
+    clock_alive_key,
     encode,
     tick_key,
     vehicle_alive_key,
@@ -87,6 +88,7 @@ class ClockLink:
     def __init__(self, connect: Sequence[str], formation_id: str, ids: Sequence[int],
                  config_file: str | None = None) -> None:
         self.ticks = TickBox()
+        self.clock_seen = self.clock_gone = False
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -101,6 +103,8 @@ class ClockLink:
                 priority=zenoh.Priority.INTERACTIVE_HIGH, express=True) for i in ids}
             self._entities.extend(self._pubs.values())
             live = self.session.liveliness()
+            self._entities.append(live.declare_subscriber(
+                clock_alive_key(formation_id), self._on_clock, history=True))
             self._entities.extend(live.declare_token(vehicle_alive_key(formation_id, i))
                                   for i in ids)
         except BaseException:
@@ -110,6 +114,12 @@ class ClockLink:
     @property
     def wake_fd(self) -> int:
         return self._wake_r
+
+    def _on_clock(self, sample: zenoh.Sample) -> None:
+        self.clock_seen = True
+        self.clock_gone = sample.kind != zenoh.SampleKind.PUT
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(Exception):  # a bad payload never takes the vehicle down
@@ -149,7 +159,9 @@ def run_lockstep(nodes: Sequence[VehicleNode], clock: ClockLink,
         for li, link in enumerate(node.links):
             sel.register(link.sock, selectors.EVENT_READ, (node, li))
     try:
-        while not should_stop() and not fleet.ended:
+        # after the last tick the vehicles stay (MAVLink up, state final) until the clock is
+        # gone: it has their last states then, whatever order zenoh delivers things in
+        while not should_stop() and not (fleet.ended and clock.clock_gone):
             tick = clock.ticks.tick(fleet.k + 1)
             if tick is not None:
                 fleet.release(tick)
