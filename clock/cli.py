@@ -210,7 +210,9 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
         w = np.asarray(step_wall) * 1000.0
         out["step_wall_ms"] = {"p50": float(np.percentile(w, 50)),
                                "p95": float(np.percentile(w, 95)), "max": float(w.max())}
-    if not clock.done and "error" not in out:
+    if stop.is_set():
+        out["interrupted"] = True  # asked to stop (SIGINT/SIGTERM): not an error
+    elif not clock.done and "error" not in out:
         out["error"] = f"stopped at step {clock.k} of {clock.last_k}"
     return out
 

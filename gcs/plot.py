@@ -19,9 +19,9 @@ from formation_core.errors import FormationError
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
 from gcs.figures import render_figures
-from wire.runfile import load_record
 from gcs.summary import write_summary
 from gcs.tlog import record_from_tlog
+from wire.runfile import load_record
 
 RUN_FILE = "trajectories.npz"
 

@@ -163,19 +163,21 @@ def run_sim(
             on_step(tick.k + 1, scenario.steps)
         tick = clock.advance()
     record = clock.record.build()
+    report = compute_report(record, scenario, opt, extra=report_extras(
+        record, seed, [u.agent.mesh.radio.counters for u in uavs.values()]))
+    return SimResult(record=record, report=report, problems=problems)
+
+
+def report_extras(record: RunRecord, seed: int, radios: Sequence[dict[str, int]]) -> dict:
+    """What `sim` and lockstep `up` add to compute_report's keys: the seed, the radio
+    model's counters summed over the receivers, the share of feasible solves."""
     radio: dict[str, int] = {}
-    for u in uavs.values():
-        for key, n in u.agent.mesh.radio.counters.items():
+    for counters in radios:
+        for key, n in counters.items():
             radio[key] = radio.get(key, 0) + n
     viol = record.solve_violation
-    report = compute_report(record, scenario, opt, extra={
-        "seed": seed,
-        "radio": radio,
-        "solve_violation": {
-            "feasible_share": float(np.mean(np.asarray(viol) == 0.0)) if viol else math.nan,
-        },
-    })
-    return SimResult(record=record, report=report, problems=problems)
+    return {"seed": seed, "radio": radio, "solve_violation": {
+        "feasible_share": float(np.mean(np.asarray(viol) == 0.0)) if viol else math.nan}}
 
 
 def convergence_traces(

@@ -275,11 +275,18 @@ class Launcher:
                 raise ConfigError(f"gcs did not start (see {gcs.log_path})")
             if clock is not None:
                 # lockstep: nothing moves before the clock has seen every vehicle and agent
-                # on the mesh, so they start all at once and in any order
+                # on the mesh; the vehicles start once every agent said it is ready, so an
+                # agent that cannot start stops the run before any vehicle exists
                 view = LiveView(c.scenario, self.zenoh_endpoints, live=c.live)
                 self._start(clock, env)
-                for ch in (*agents, *vehicles):
-                    self._start(ch, env)
+                for a in agents:
+                    self._start(a, env)
+                for ch, needle in ((clock, '"ready": "clock"'),
+                                   *((a, '"ready": "agent"') for a in agents)):
+                    if not _wait_for_line(ch.log_path, needle, deadline, ch):
+                        raise ConfigError(f"{ch.name} did not start (see {ch.log_path})")
+                for v in vehicles:
+                    self._start(v, env)
                 self._supervise_lockstep(clock, vehicles, agents, view)
                 _wait_exit([*agents, *vehicles], AGENT_EXIT_GRACE_S)
                 return self._finish_after_stop(router, view, wall0)
@@ -437,8 +444,13 @@ class Launcher:
                 record = record_from_tlog(tlog, c.scenario)
             except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
                 error = f"no safety numbers: {exc}"
+        agents = _agent_summaries(self.logs, c.scenario.ids)
         if record is not None:
-            report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer)
+            from launcher.sim import report_extras
+
+            report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer,
+                                    extra=report_extras(record, c.scenario.seed, [
+                                        a["radio"] for a in agents.values() if "radio" in a]))
             save_record(record, c.out / "trajectories.npz")
             if c.figures:
                 from gcs.figures import render_figures
@@ -447,14 +459,12 @@ class Launcher:
                     render_figures(record, c.scenario, c.out)
                 except Exception as exc:  # figures must never lose the report
                     print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
-        agents = _agent_summaries(self.logs, c.scenario.ids)
         if clock_summary is not None:
             _merge_clock_deaths(self.deaths, clock_summary.get("deaths", []))
         report.update({
             "mode": "sitl",
             "lockstep": lockstep,
             "speedup": c.speedup,
-            "seed": c.scenario.seed,  # every agent's (up passes none of its own)
             "wall_s": round(wall_s, 2),
             "processes": processes,
             "deaths": self.deaths,
@@ -465,11 +475,14 @@ class Launcher:
             # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
             "interrupted": self.stop_signal is not None,
         })
+        report.setdefault("seed", c.scenario.seed)  # every agent's (up passes none)
         late = None
         if lockstep:
             report["clock"] = clock_summary
         else:
-            late = _lateness(agents, c.scenario, c.pace)
+            killed = {int(d["process"][5:]) for d in self.deaths
+                      if d.get("killed_by") and str(d.get("process", "")).startswith("agent")}
+            late = _lateness(agents, c.scenario, c.pace, killed)
             report["realtime_valid"] = late is None
             if late is not None:
                 report["realtime_late"] = late
@@ -501,12 +514,14 @@ class Launcher:
               f"({'lockstep' if lockstep else f'real time x{c.pace:g}'}); report "
               f"{c.out / 'report.json'}"
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
-        if late is not None:
-            print(f"formation-sitl up: REAL-TIME RUN INVALID: {late['deadline_misses']} missed "
-                  f"deadline(s), lateness up to {late['late_s_max']:.2f} simulated s of the "
-                  f"{c.scenario.dt_s:g} s period; the highest speed-up that held is about "
-                  f"{late['speedup_that_held']:g}x (lockstep, the default, never is late)",
-                  file=sys.stderr)
+        if late is not None and error is None:
+            why = [f"{late['deadline_misses']} missed deadline(s), lateness up to "
+                   f"{late['late_s_max']:.2f} simulated s of the {c.scenario.dt_s:g} s period; "
+                   f"the highest speed-up that held is about {late['speedup_that_held']:g}x"]
+            if late["agents_without_summary"]:
+                why.append(f"no exit summary from agent(s) {late['agents_without_summary']}")
+            print(f"formation-sitl up: REAL-TIME RUN INVALID: {'; '.join(why)} (lockstep, the "
+                  "default, is never late)", file=sys.stderr)
         if error is not None:
             print(f"formation-sitl up: {error}", file=sys.stderr)
         if self.stop_signal is not None:
@@ -540,10 +555,12 @@ def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]]
                            "seen_by_clock": d.get("reason")})
 
 
-def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float) -> dict[str, Any] | None:
-    """None when every agent met every deadline; else the worst lateness seen."""
+def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float,
+              killed: set[int]) -> dict[str, Any] | None:
+    """None when every agent met every deadline (a killed one: until it was killed); else
+    the worst lateness seen."""
     misses = sum(int(a.get("deadline_misses") or 0) for a in agents.values())
-    missing = [i for i in scenario.ids if str(i) not in agents]
+    missing = [i for i in scenario.ids if str(i) not in agents and i not in killed]
     if not misses and not missing:
         return None
     late_max = max((float(a.get("late_s_max") or 0.0) for a in agents.values()), default=0.0)
@@ -628,9 +645,10 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
                    help="run directory: report.json, run.tlog, logs/, figures "
                         "(default %(default)s)")
     p.add_argument("--speedup", type=float, default=DEMO_SPEEDUP if demo else None,
-                   help="lockstep: at most X simulated seconds per wall second (default: "
-                        + (f"{DEMO_SPEEDUP:g}" if demo else "as fast as the CPU allows")
-                        + "); with --realtime: the pace, in (0, 100] (default 1)")
+                   help="lockstep: at most X simulated seconds per wall second "
+                        + (f"(default {DEMO_SPEEDUP:g})" if demo
+                           else "(default: as fast as the CPU allows)")
+                        + "; with --realtime: the pace, in (0, 100] (default 1)")
     p.add_argument("--realtime", action="store_true",
                    help="free-running instead of lockstep: vehicles paced by the wall clock, "
                         "agents keep up or miss deadlines; a late run is marked "
@@ -639,7 +657,7 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
                    help="with --realtime: exit 0/4 even when deadlines were missed")
     p.add_argument("--hang-grace-s", type=float, default=60.0,
                    help="lockstep: wall seconds without progress before a process counts as "
-                        "hung (default %(default)g; deaths are seen at once)")
+                        "hung; deaths are seen at once (default %(default)g)")
     p.add_argument("--loss", type=float, default=None, help="plan loss probability, every link")
     p.add_argument("--latency-ms", type=float, default=None, help="plan latency, every link")
     p.add_argument("--blackout", action="append", default=[], metavar="ID:START:END[:PEER]",
@@ -763,7 +781,8 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         busy.append(f"--relay-port {cfg.relay_port} (UDP)")
     for vid in scenario.ids:
         if not port_free(api_port(vid, cfg.api_base_port)):
-            busy.append(f"API port of UAV {vid}: {api_port(vid, cfg.api_base_port)} (UDP)")
+            busy.append(f"--api-base-port: UAV {vid}'s API port "
+                        f"{api_port(vid, cfg.api_base_port)} (UDP)")
     if not cfg.zenoh_connect and not port_free(cfg.zenoh_port, socket.SOCK_STREAM):
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:

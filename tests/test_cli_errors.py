@@ -105,10 +105,13 @@ def test_up_help_qgc_recipe_and_defaults(capsys: pytest.CaptureFixture[str]) -> 
     assert rc == 0
     assert "14551 for QGC" not in text
     assert "--gcs-port 14560 --gcs-url udpout:127.0.0.1:14550" in text
-    for flag, default in (("--out", "out/up"), ("--speedup", "1"), ("--gcs-port", "14550"),
-                          ("--relay-port", "14551"), ("--api-base-port", "14540"),
-                          ("--zenoh-port", "7447")):
-        assert f"(default {default})" in _flag_help(out, flag), (flag, out)
+    for flag, default in (("--out", "out/up"), ("--speedup", ": as fast as the CPU allows"),
+                          ("--gcs-port", "14550"), ("--relay-port", "14551"),
+                          ("--zenoh-port", "7447"), ("--hang-grace-s", "60")):
+        assert f"(default{default if default.startswith(':') else ' ' + default})" in \
+            _flag_help(out, flag), (flag, out)
+    assert "with --realtime: the pace, in (0, 100] (default 1)" in text
+    assert "14540+I-1 for UAVs 1-10, 14600+I-11 from 11 on" in _flag_help(out, "--api-base-port")
     assert "START <= t < END" in _flag_help(out, "--blackout"), out
 
 
@@ -240,7 +243,7 @@ def test_vehicle_summaries_from_exit_lines(tmp_path: Path) -> None:
 def launcher_without_positions(tmp_path: Path) -> Iterator[up.Launcher]:
     """A Launcher whose run produced a tlog without any vehicle position."""
     cfg = up.UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
-                      out=tmp_path / "out", figures=False)
+                      out=tmp_path / "out", figures=False, realtime=True)
     launcher = up.Launcher(cfg)
     launcher.logs.mkdir(parents=True)
     (cfg.out / "run.tlog").write_bytes(b"")
@@ -315,11 +318,15 @@ def test_gcs_explicit_relay_in_use_names_its_port(
     assert len(lines) == 1 and "--relay" in lines[0] and str(relay) in lines[0], lines
 
 
-def _bare_launcher(tmp_path: Path, gcs: bool) -> up.Launcher:
+def _bare_launcher(tmp_path: Path, gcs: bool, realtime: bool = True,
+                   agents: tuple[int, ...] = ()) -> up.Launcher:
     cfg = up.UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
-                      out=tmp_path / "out", figures=False, gcs=gcs)
+                      out=tmp_path / "out", figures=False, gcs=gcs, realtime=realtime)
     launcher = up.Launcher(cfg)
     launcher.logs.mkdir(parents=True)
+    for vid in agents:  # the exit summaries of agents that ran to the end in real time
+        (launcher.logs / f"agent{vid}.log").write_text(json.dumps(
+            {"agent": vid, "steps": 60, "deadline_misses": 0, "late_s_max": 0.2}) + "\n")
     return launcher
 
 
@@ -337,12 +344,37 @@ def test_up_with_a_crashed_child_exits_1_naming_it(
 
 
 def test_up_with_only_the_requested_kill_exits_0(tmp_path: Path) -> None:
-    launcher = _bare_launcher(tmp_path, gcs=False)
+    launcher = _bare_launcher(tmp_path, gcs=False, agents=(1, 2, 3, 5))
     launcher.deaths.append({"process": "agent4", "at_sim_s": 50.0, "returncode": -9,
                             "killed_by": "--kill-agent"})
     assert launcher._finish(1.0) == 0
     report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
     assert "error" not in report
+
+
+def test_realtime_up_whose_agents_were_late_exits_3_unless_allowed(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    launcher = _bare_launcher(tmp_path, gcs=False, agents=(1, 2, 3, 4, 5))
+    (launcher.logs / "agent3.log").write_text(json.dumps(
+        {"agent": 3, "steps": 60, "deadline_misses": 4, "late_s_max": 2.5}) + "\n")
+    assert launcher._finish(1.0) == 3
+    err = capsys.readouterr().err
+    assert "REAL-TIME RUN INVALID: 4 missed deadline(s)" in err and "2.50" in err, err
+    report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
+    assert report["realtime_valid"] is False and report["realtime_late"]["deadline_misses"] == 4
+    launcher.cfg.allow_late = True
+    assert launcher._finish(1.0) == 0
+    ok = _bare_launcher(tmp_path / "ok", gcs=False, agents=(1, 2, 3, 4, 5))
+    assert ok._finish(1.0) == 0
+    assert json.loads((ok.cfg.out / "report.json").read_text())["realtime_valid"] is True
+
+
+def test_lockstep_up_without_the_clocks_record_names_its_log(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    launcher = _bare_launcher(tmp_path, gcs=True, realtime=False)
+    assert launcher._finish(1.0) == 1
+    err = _lines(capsys.readouterr().err)
+    assert "the clock recorded no run" in err[-1] and "clock.log" in err[-1], err
 
 
 def test_up_without_a_tlog_reports_the_missing_numbers(

@@ -14,8 +14,8 @@ from formation_core.record import RunRecord, Transition
 from formation_core.scenario import load_scenario
 from gcs import plot
 from gcs.figures import follow_deg, render_figures, unwrap_deg
-from wire.runfile import save_record
 from gcs.summary import key_numbers, summary_markdown
+from wire.runfile import save_record
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

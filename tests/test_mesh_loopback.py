@@ -12,7 +12,6 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 
-import numpy as np
 import pytest
 import zenoh
 from mesh_support import (
@@ -255,7 +254,7 @@ def test_latency_and_loss_end_to_end_match_the_model(meshes: MeshFactory) -> Non
         t = round(k * dt, 6)
         send_and_wait(b, a, make_plan(2, k + 1, t))
         inbox = a.poll(t, HERE)
-        delivery = replay.admit(t, 2, 1, HERE, HERE)
+        delivery = replay.admit(t, 2, 1, HERE, HERE, seq=k + 1)  # the plan's seq
         if delivery is not None:
             admitted_at[k + 1] = delivery
         visible.append((t, inbox.plans[2].plan.seq if 2 in inbox.plans else None))

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from formation_core.scenario import load_scenario
-from wire.runfile import load_record
 from launcher.sim import run_sim
+from wire.runfile import load_record
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "scenarios"

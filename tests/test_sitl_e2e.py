@@ -1,13 +1,16 @@
-"""End to end: `formation-sitl up` (the real SITL: zenoh router, ground station, one agent and
-one vehicle process per UAV) against `formation-sitl sim` and the bars of issues 4 and 5.
+"""End to end: `formation-sitl up` (the real SITL: zenoh router, ground station, lockstep
+clock, one agent and one vehicle process per UAV) against `formation-sitl sim` and the bars
+of issues 4, 5 and 8.
 
-Each `up` runs once per module (module-scoped fixtures) and its outputs are shared by the
-tests below: the paper scenario at 10x; the same with 30 % loss and 100 ms latency on every
-link; one with UAV 3 blacked out for 10 s and agent 5 killed later; and a short threat-free
-copy of the paper scenario driven by `gcs send dissolve` / `gcs send form` during the run.
-One SITL at a time (the machine has 2 cores). Every run gets free ports chosen at test time,
-is waited for by polling its files and its process (never by sleeping a fixed time), and is
-checked for processes or ports left behind. See docs/SITL.md for the measured numbers.
+Lockstep `up` (the default) must give `sim`'s run bit for bit: the same report (wall-clock
+measurements aside) and the same trajectories, also with two busy loops loading both cores,
+and with loss and latency given in the scenario's [network] table. The runs: the paper
+scenario (twice, once loaded); the lossy paper scenario (and its `sim`); UAV 3 blacked out
+for 10 s and agent 5 killed by `--kill-agent`; agent 2 killed with SIGKILL from outside;
+the real-time mode at 100x (late: exit 3); and a short threat-free copy driven by `gcs send
+dissolve` / `gcs send form` at a capped pace. One SITL at a time (the machine has 2 cores).
+Every run gets free ports chosen at test time, is waited for by polling its files and its
+process (never by sleeping a fixed time), and is checked for processes or ports left behind.
 """
 
 from __future__ import annotations
@@ -32,10 +35,10 @@ import pytest
 from pymavlink import mavutil
 
 from formation_core.scenario import load_scenario
-from wire.runfile import load_record
 from gcs.tlog import iter_tlog
 from launcher.up import port_free
 from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
+from wire.runfile import load_record
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -43,26 +46,18 @@ SCENARIO = load_scenario(PAPER)
 IDS = list(SCENARIO.ids)
 DT = SCENARIO.dt_s
 PLAN_TIMEOUT_S = SCENARIO.fsm.plan_timeout_s  # 5 s: silent this long = gone (I6)
-SPEEDUP = 10.0
+COMMANDS_SPEEDUP = 10.0  # the dissolve/form run is paced so that a test can follow it
 STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
-
-# Tracks of `up` vs `sim` (same scenario, same seed; both sampled at the control rate).
-# The SITL is not bit-identical to sim (real clocks: plans arrive within the step or one step
-# late, setpoints are sample-and-hold at 5 Hz, the tlog is sampled at 10 Hz), so the tracks
-# drift apart by tens of metres. Measured on the 2-core dev machine at 10x, position
-# difference per UAV and control step over 200 s, 5 UAVs (see docs/SITL.md):
-#   median 8.7 / 9.3 / 9.5 / 9.0 m, max 201 / 76 / 105 / 123 m
-# (one run with a 0.2 s stall of every process at t = 178 s gave the 201 m).
-# Tolerance, with margin for a loaded CI machine:
-TRACK_MEDIAN_TOL_M = 100.0
-TRACK_MAX_TOL_M = 600.0
+# report fields that measure the host (wall time, solver time, process bookkeeping)
+WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
+                   "deaths", "mode", "lockstep", "speedup", "network", "interrupted"}
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
+SIGKILL_ID, SIGKILL_AT_S = 2, 80.0
 GUIDED, FAILSAFE = 15, 9  # vehicle custom_mode (docs/WIRE.md)
 AGENT_COMPID = 191
 FSM_TEXT = re.compile(r"FSM (S[1-5])>(S[1-5]) I(\d) t=([0-9.]+)")
-FIGURES = ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png", "distances.png")
 
 
 # --------------------------------------------------------------------------- ports
@@ -276,7 +271,7 @@ def start_up(scenario: Path, out: Path, *extra: str, n: int = len(IDS)) -> SitlR
         err = (out.parent / f"{out.name}.stderr").open("w")
         proc = subprocess.Popen(
             [sys.executable, "-m", "formation_sitl_cli", "up", str(scenario), "--out", str(out),
-             "--speedup", f"{SPEEDUP:g}", "--no-figures", *ports.args(), *extra],
+             "--no-figures", *ports.args(), *extra],
             cwd=ROOT, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT,
             start_new_session=True)
         err.close()
@@ -288,13 +283,47 @@ def start_up(scenario: Path, out: Path, *extra: str, n: int = len(IDS)) -> SitlR
     raise AssertionError(f"`up` kept finding its ports taken: {run.stderr()}")
 
 
-def run_to_end(scenario: Path, out: Path, *extra: str, duration_s: float) -> SitlRun:
+# lockstep runs as fast as the host allows: the limits are for a host many times slower
+RUN_TIMEOUT_S = 1500.0
+pytestmark = pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+
+
+def run_to_end(scenario: Path, out: Path, *extra: str) -> SitlRun:
     run = start_up(scenario, out, *extra)
     try:
-        run.finish(timeout_s=duration_s / SPEEDUP + 150.0)
+        run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
         run.kill()
     return run
+
+
+@contextlib.contextmanager
+def busy_loops(n: int = 2) -> Iterator[None]:
+    """`n` processes spinning on the CPU (the machine has 2 cores): a loaded host."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def lossy_scenario(path: Path) -> Path:
+    """The paper scenario with 30 % loss and 100 ms latency on every link ([network])."""
+    path.write_text(PAPER.read_text() + "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n")
+    sc = load_scenario(path)
+    assert sc.network.loss == 0.3 and sc.network.latency_ms == 100.0
+    return path
+
+
+def run_sim(scenario: Path, out: Path) -> dict[str, Any]:
+    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(scenario),
+                        "--out", str(out), "--no-figures"], cwd=ROOT, timeout=RUN_TIMEOUT_S,
+                       stdout=subprocess.DEVNULL)
+    assert p.returncode in (0, 4), p.returncode
+    return {"report": json.loads((out / "report.json").read_text()),
+            "record": load_record(out / "trajectories.npz"), "returncode": p.returncode}
 
 
 # --------------------------------------------------------------------------- fixtures
@@ -302,24 +331,25 @@ def run_to_end(scenario: Path, out: Path, *extra: str, duration_s: float) -> Sit
 
 @pytest.fixture(scope="module")
 def sim_paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    out = tmp_path_factory.mktemp("sim_paper")
-    subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(PAPER), "--out",
-                    str(out), "--no-figures"], cwd=ROOT, check=True, timeout=240,
-                   stdout=subprocess.DEVNULL)
-    return {"report": json.loads((out / "report.json").read_text()),
-            "record": load_record(out / "trajectories.npz")}
+    return run_sim(PAPER, tmp_path_factory.mktemp("sim_paper"))
 
 
 @pytest.fixture(scope="module")
 def run_paper(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
-    return run_to_end(PAPER, tmp_path_factory.mktemp("up_paper") / "run",
-                      duration_s=SCENARIO.duration_s)
+    return run_to_end(PAPER, tmp_path_factory.mktemp("up_paper") / "run")
 
 
 @pytest.fixture(scope="module")
-def run_lossy(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
-    return run_to_end(PAPER, tmp_path_factory.mktemp("up_lossy") / "run",
-                      "--loss", "0.3", "--latency-ms", "100", duration_s=SCENARIO.duration_s)
+def run_paper_loaded(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    with busy_loops(2):
+        return run_to_end(PAPER, tmp_path_factory.mktemp("up_paper_loaded") / "run")
+
+
+@pytest.fixture(scope="module")
+def lossy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    base = tmp_path_factory.mktemp("lossy")
+    scenario = lossy_scenario(base / "lossy.toml")
+    return {"sim": run_sim(scenario, base / "sim"), "up": run_to_end(scenario, base / "up")}
 
 
 @pytest.fixture(scope="module")
@@ -327,7 +357,38 @@ def run_dropout(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     return run_to_end(
         PAPER, tmp_path_factory.mktemp("up_dropout") / "run",
         "--blackout", f"{BLACKOUT_ID}:{BLACKOUT_START_S:g}:{BLACKOUT_END_S:g}",
-        "--kill-agent", f"{KILL_ID}@{KILL_AT_S:g}", duration_s=SCENARIO.duration_s)
+        "--kill-agent", f"{KILL_ID}@{KILL_AT_S:g}")
+
+
+def _agent_pid(run: SitlRun, vid: int) -> int:
+    for pid in run.children:
+        cmd = _proc_cmdline(pid)
+        if " agent " in f" {cmd} " and f"--id {vid} " in f"{cmd} ":
+            return pid
+    raise AssertionError(f"no agent {vid} among up's children")
+
+
+@pytest.fixture(scope="module")
+def run_sigkill(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    """Agent 2 killed with SIGKILL from outside (not by `up`) once it has acted at 80 s."""
+    run = start_up(PAPER, tmp_path_factory.mktemp("up_sigkill") / "run")
+    try:
+        def at_kill_time() -> bool:
+            rows = run.jsonl(SIGKILL_ID)
+            return bool(rows) and rows[-1]["t_s"] >= SIGKILL_AT_S
+        run.wait_for(at_kill_time, RUN_TIMEOUT_S, f"agent {SIGKILL_ID} at {SIGKILL_AT_S} s")
+        os.kill(_agent_pid(run, SIGKILL_ID), signal.SIGKILL)
+        run.notes["killed_after_t_s"] = run.jsonl(SIGKILL_ID)[-1]["t_s"]
+        run.finish(timeout_s=RUN_TIMEOUT_S)
+    finally:
+        run.kill()
+    return run
+
+
+@pytest.fixture(scope="module")
+def run_realtime_late(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    return run_to_end(PAPER, tmp_path_factory.mktemp("up_realtime") / "run", "--realtime",
+                      "--speedup", "100")
 
 
 def calm_scenario(path: Path, duration_s: float) -> Path:
@@ -362,10 +423,12 @@ def gcs_send(action: str, relay: int) -> tuple[int, str, float]:
 
 @pytest.fixture(scope="module")
 def run_commands(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
-    """dissolve once the formation holds S3, form once every agent is back in S1."""
+    """dissolve once the formation holds S3, form once every agent is back in S1 (lockstep
+    capped at 10x: a person's or a script's pace)."""
     base = tmp_path_factory.mktemp("up_commands")
     duration = 110.0
-    run = start_up(calm_scenario(base / "calm.toml", duration), base / "run")
+    run = start_up(calm_scenario(base / "calm.toml", duration), base / "run",
+                   "--speedup", f"{COMMANDS_SPEEDUP:g}")
     try:
         def everyone_in(state: int) -> bool:
             return all(s == state for s in run.fsm_now().values())
@@ -373,47 +436,21 @@ def run_commands(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
         def latest_t() -> float:
             return max((r[-1]["t_s"] for r in map(run.jsonl, IDS) if r), default=-1.0)
 
-        run.wait_for(lambda: everyone_in(3), 90, "every agent in S3")
+        run.wait_for(lambda: everyone_in(3), RUN_TIMEOUT_S, "every agent in S3")
         # each agent's step that was seen in S3 (an agent may adopt S3 a step after another)
         run.notes["seen_in_s3_t_s"] = {vid: run.jsonl(vid)[-1]["t_s"] for vid in IDS}
         run.notes["dissolve_sent_t_s"] = latest_t()
         run.notes["dissolve"] = gcs_send("dissolve", run.ports.relay)
-        run.wait_for(lambda: everyone_in(1), 30, "every agent in S1 after dissolve")
+        run.wait_for(lambda: everyone_in(1), RUN_TIMEOUT_S, "every agent in S1 after dissolve")
         run.notes["form_sent_t_s"] = latest_t()
         run.notes["form"] = gcs_send("form", run.ports.relay)
-        run.finish(timeout_s=duration / SPEEDUP + 120.0)
+        run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
         run.kill()
     return run
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def timeline_pairs(report: dict[str, Any]) -> list[tuple[str, str]]:
-    return [(tr["from"], tr["to"]) for tr in report["fsm_timeline"]]
-
-
-def state_sequence(report: dict[str, Any], min_hold_s: float) -> list[str]:
-    """States visited (from S1), dropping states held for less than min_hold_s.
-
-    In the paper scenario the formation becomes ready (I2) at ~25 s, one control step
-    before the no-fly-zone detour (I3) at 26 s: `sim` goes S2 -I2-> S3 -I3-> S5, while
-    the SITL, whose tracks differ by metres, may reach the tolerance one step later and go
-    S2 -I3-> S5 directly. Measured: both orders occur in `up` on an idle machine. A state
-    held for a single step is that race, not a different behaviour.
-    """
-    tl = report["fsm_timeline"]
-    seq, current = ["S1"], "S1"
-    for k, tr in enumerate(tl):
-        assert tr["from"] == current, f"timeline is not a chain at {tr}"
-        current = tr["to"]
-        t_next = tl[k + 1]["t_s"] if k + 1 < len(tl) else math.inf
-        if t_next - tr["t_s"] < min_hold_s:
-            continue  # transient: the next transition leaves it again at once
-        if current != seq[-1]:
-            seq.append(current)
-    return seq
 
 
 def sim_times(tlog: Path) -> Iterator[tuple[float | None, Any]]:
@@ -427,129 +464,143 @@ def sim_times(tlog: Path) -> Iterator[tuple[float | None, Any]]:
         yield t_of.get(sysid), m
 
 
-# --------------------------------------------------------------------------- issue 4
+def same_run(a: dict[str, Any], b: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """The report fields (host measurements aside) in which two runs differ."""
+    keys = (set(a) | set(b)) - WALL_CLOCK_KEYS
+    return {k: (a.get(k), b.get(k)) for k in sorted(keys) if a.get(k) != b.get(k)}
 
 
-def test_up_paper_completes_with_the_safety_results_of_sim(run_paper, sim_paper) -> None:
+def assert_same_record(a_path: Path, b: Any) -> None:
+    a = load_record(a_path)
+    for name in ("t_s", "ids", "states", "commands", "desired", "fsm_state", "jammer",
+                 "agree", "alive", "reference"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape and np.array_equal(x, y, equal_nan=True), \
+            f"{name}: max difference {np.nanmax(np.abs(x.astype(float) - y)):g}"
+    assert a.transitions == b.transitions
+    assert a.solve_cost == b.solve_cost and a.solve_violation == b.solve_violation
+
+
+# --------------------------------------------------------------------------- issue 8
+
+
+def test_lockstep_up_is_sim_bit_for_bit(run_paper, sim_paper) -> None:
     assert run_paper.returncode == 0, run_paper.stderr()
     rep, sim = run_paper.report, sim_paper["report"]
-    assert rep["mode"] == "sitl" and rep["speedup"] == SPEEDUP
-    assert rep["deaths"] == []
-    assert rep["duration_s"] == pytest.approx(SCENARIO.duration_s, abs=1.0), \
-        "the tlog must cover the whole run"
-    # same keys as sim, but sim's own extras (its seed, its in-memory radio counters and the
-    # feasible share of its solves: `up` has per-agent radio counters in "agents" instead)
-    assert set(rep) >= set(sim) - {"seed", "radio", "solve_violation"}, set(sim) - set(rep)
+    assert rep["mode"] == "sitl" and rep["lockstep"] is True and rep["deaths"] == []
+    assert same_run(rep, sim) == {}
+    assert_same_record(run_paper.out / "trajectories.npz", sim_paper["record"])
     for key in ("separation_violations", "nfz_incursions", "radar_detections",
                 "disconnected_steps", "comm_violations"):
-        assert sim[key] == 0, f"sim: {key}"
-        assert rep[key] == 0, f"up: {key} = {rep[key]} (sim {sim[key]})"
+        assert rep[key] == 0, key
+    # the mission happened: form, detour around the no-fly zone, re-form, jam the radars
+    pairs = [(tr["from"], tr["to"]) for tr in rep["fsm_timeline"]]
+    assert ("S3", "S4") in pairs and ("S5", "S2") in pairs, pairs
+    first = rep["fsm_timeline"][0]
+    assert (first["t_s"], first["from"], first["to"], first["event"]) == (0.0, "S1", "S2", "I1")
 
 
-def test_up_paper_visits_the_fsm_states_of_sim(run_paper, sim_paper) -> None:
-    up, sim = run_paper.report, sim_paper["report"]
-    sim_pairs, up_pairs = timeline_pairs(sim), timeline_pairs(up)
-    # the paper's mission: form, detour around the no-fly zone, re-form, jam the radars
-    assert ("S3", "S4") in sim_pairs and ("S5", "S2") in sim_pairs, sim_pairs
-    if up_pairs != sim_pairs:  # only the one-step I2/I3 race (state_sequence) may differ
-        assert state_sequence(up, 1.5 * DT) == state_sequence(sim, 1.5 * DT), \
-            f"up {up['fsm_timeline']}\nsim {sim['fsm_timeline']}"
-    t_up = {(tr["from"], tr["to"], tr["event"]): tr["t_s"] for tr in up["fsm_timeline"]}
-    for tr in sim["fsm_timeline"]:  # the landmark events at about the same times
-        key = (tr["from"], tr["to"], tr["event"])
-        if key in (("S5", "S2", "I4"), ("S3", "S4", "I7")):
-            assert key in t_up, (key, up["fsm_timeline"])
-            assert abs(t_up[key] - tr["t_s"]) <= 3 * DT, (key, t_up[key], tr["t_s"])
+def test_lockstep_up_gives_the_same_run_on_a_loaded_host(run_paper, run_paper_loaded) -> None:
+    assert run_paper_loaded.returncode == 0, run_paper_loaded.stderr()
+    a, b = run_paper.report, run_paper_loaded.report
+    assert same_run(a, b) == {}
+    assert_same_record(run_paper_loaded.out / "trajectories.npz",
+                       load_record(run_paper.out / "trajectories.npz"))
+    # wall time is what the load changed; the run did not
+    print(f"up wall: idle {a['wall_s']} s, two busy loops {b['wall_s']} s; clock step "
+          f"p50 {a['clock']['step_wall_ms']['p50']:.0f} / "
+          f"{b['clock']['step_wall_ms']['p50']:.0f} ms")
 
 
-def test_up_paper_tracks_stay_within_tolerance_of_sim(run_paper, sim_paper) -> None:
-    up = load_record(run_paper.out / "trajectories.npz")
-    sim = sim_paper["record"]
-    assert up.ids.tolist() == sim.ids.tolist() == IDS
-    t_up, t_sim = np.round(up.t_s, 6), np.round(sim.t_s, 6)
-    common = np.intersect1d(t_up, t_sim)
-    assert len(common) >= 0.95 * len(t_sim), "up's record must cover sim's control times"
-    iu, isim = np.searchsorted(t_up, common), np.searchsorted(t_sim, common)
-    d = np.hypot(up.states[iu, :, 0] - sim.states[isim, :, 0],
-                 up.states[iu, :, 1] - sim.states[isim, :, 1])
-    ok = up.alive[iu] & sim.alive[isim] & np.isfinite(d)
-    assert ok.mean() > 0.98
-    median, worst = float(np.median(d[ok])), float(d[ok].max())
-    print(f"up vs sim track difference: median {median:.1f} m, p95 "
-          f"{np.percentile(d[ok], 95):.1f} m, max {worst:.1f} m")
-    assert median < TRACK_MEDIAN_TOL_M
-    assert worst < TRACK_MAX_TOL_M
+def test_lockstep_up_with_loss_and_latency_is_sim_bit_for_bit(lossy) -> None:
+    up, sim = lossy["up"], lossy["sim"]
+    rep = up.report
+    assert up.returncode == sim["returncode"], up.stderr()
+    assert same_run(rep, sim["report"]) == {}
+    assert_same_record(up.out / "trajectories.npz", sim["record"])
+    radio = [a["radio"] for a in rep["agents"].values()]
+    got = sum(r["admitted"] + r["loss"] for r in radio)
+    assert 0.2 < sum(r["loss"] for r in radio) / got < 0.4, "the loss was applied"
+    assert all(a["mesh"]["delayed"] > 0 for a in rep["agents"].values()), "latency applied"
+    assert rep["radio"] == sim["report"]["radio"]  # the same plans lost, link by link
+    print("loss 0.3, latency 100 ms:", {k: rep[k] for k in (
+        "separation_violations", "nfz_incursions", "min_separation_m", "agreement")})
+    assert rep["separation_violations"] == 0 and rep["nfz_incursions"] == 0
 
 
-def test_up_record_carries_the_reference_path_of_sim(run_paper, sim_paper) -> None:
-    # the agents report the virtual leader (REF_N/REF_E), so a SITL map has sim's dashed line
-    up, sim = load_record(run_paper.out / "trajectories.npz"), sim_paper["record"]
-    assert up.reference is not None and sim.reference is not None
-    t_up, t_sim = np.round(up.t_s, 6), np.round(sim.t_s, 6)
-    common = np.intersect1d(t_up, t_sim)
-    iu, isim = np.searchsorted(t_up, common), np.searchsorted(t_sim, common)
-    d = np.hypot(up.reference[iu, 0] - sim.reference[isim, 0],
-                 up.reference[iu, 1] - sim.reference[isim, 1])
-    ok = np.isfinite(d)
-    assert ok.mean() > 0.95
-    # the same path: detours start on the same control step or one apart (152 m per step)
-    print(f"up vs sim reference: median {np.median(d[ok]):.1f} m, max {d[ok].max():.1f} m")
-    assert np.median(d[ok]) < 1.0 and d[ok].max() < 400.0
-
-
-def test_up_paper_has_no_deadline_misses_at_10x(run_paper) -> None:
+def test_lockstep_agents_never_miss_a_step_and_vehicles_never_fail_safe(run_paper) -> None:
     agents = run_paper.report["agents"]
     assert sorted(map(int, agents)) == IDS, "every agent's exit summary"
-    steps = int(SCENARIO.duration_s / DT)
-    for vid, summary in agents.items():
-        assert summary["steps"] >= steps - 1, (vid, summary["steps"])
-    misses = {vid: a["deadline_misses"] for vid, a in agents.items()}
-    late = {vid: round(a["late_s_max"], 2) for vid, a in agents.items()}
-    assert all(m == 0 for m in misses.values()), f"deadline misses {misses}, late_s_max {late}"
-    # and so no vehicle lost its setpoint stream (FS_SP_TIMEOUT 1 s = 0.1 s of wall at 10x)
+    for vid, a in agents.items():
+        assert a["steps"] == SCENARIO.steps, (vid, a["steps"])
+        assert a["deadline_misses"] == 0 and a["late_s_max"] == 0.0, (vid, a)
+        assert a["lockstep"]["manifest_timeouts"] == 0
     failsafes = {v: c.get("failsafe") for v, c in run_paper.report["vehicle_counters"].items()}
     assert sorted(map(int, failsafes)) == IDS and all(n == 0 for n in failsafes.values()), \
         failsafes
+
+
+def test_up_shows_progress_and_ends_with_the_safety_summary(run_paper) -> None:
+    out = run_paper.stderr()  # stdout and stderr of `up`
+    progress = re.findall(r"t = (\d+)/200 s  ((?:UAV\d S\d ?)+)", out)
+    assert len(progress) >= 5, out[-2000:]
+    assert len({t for t, _ in progress}) == len(progress) and \
+        len({states for _, states in progress}) >= 2, progress
+    assert re.search(r"paper: 5 UAVs, 200 s, rqpso; min separation \d+ m, separation "
+                     r"violations 0, NFZ 0, radar 0, comm 0, disconnected 0", out), out[-1500:]
+
+
+def test_sigkilled_agent_is_a_death_and_the_run_goes_on(run_sigkill) -> None:
+    run = run_sigkill
+    rep = run.report
+    assert run.returncode == 1, run.stderr()
+    assert rep["duration_s"] == SCENARIO.duration_s
+    deaths = [d for d in rep["deaths"] if d["process"] == f"agent{SIGKILL_ID}"]
+    assert deaths and deaths[0]["returncode"] == -signal.SIGKILL, rep["deaths"]
+    assert deaths[0]["seen_by_clock"] == "liveliness"
+    assert SIGKILL_AT_S <= deaths[0]["at_sim_s"] <= run.notes["killed_after_t_s"] + 2 * DT
+    assert f"agent{SIGKILL_ID}" in rep["error"]
+    assert rep["clock"]["done"] is True and rep["clock"]["steps"] == SCENARIO.steps
+    # the others see it leave (I6), unless the leave falls inside a detour (S5)
+    assert any(tr["event"] == "I6" and tr["t_s"] >= SIGKILL_AT_S for tr in rep["fsm_timeline"])
+    for vid in (i for i in IDS if i != SIGKILL_ID):
+        assert rep["agents"][str(vid)]["steps"] == SCENARIO.steps
+    # its vehicle: GUIDED, then FAILSAFE within the 1 s timeout (simulated) until the end
+    modes = [(t, m.custom_mode) for t, m in sim_times(run.out / "run.tlog")
+             if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == SIGKILL_ID
+             and m.get_srcComponent() == 1 and t is not None]
+    fs = [t for t, m in modes if m == FAILSAFE]
+    assert fs and SIGKILL_AT_S < fs[0] <= deaths[0]["at_sim_s"] + 2.0, fs[:3]
+    assert all(m == FAILSAFE for t, m in modes if t >= fs[0])
+    assert rep["vehicle_counters"][str(SIGKILL_ID)]["failsafe"] == 1
+
+
+def test_realtime_at_100x_is_late_and_says_so(run_realtime_late) -> None:
+    run = run_realtime_late
+    rep = run.report
+    assert run.returncode == 3, run.stderr()
+    assert rep["lockstep"] is False and rep["realtime_valid"] is False
+    assert rep["realtime_late"]["deadline_misses"] > 0
+    err = run.stderr()
+    assert "REAL-TIME RUN INVALID" in err and "missed deadline" in err, err[-1500:]
+    misses = sum(a["deadline_misses"] for a in rep["agents"].values())
+    assert misses == rep["realtime_late"]["deadline_misses"]
 
 
 def test_agents_agree_on_state_and_jammers_within_two_steps(run_paper) -> None:
     assert run_paper.report["agreement"]["max_disagreement_steps"] <= 2
     logs = {vid: {r["t_s"]: r for r in run_paper.jsonl(vid)} for vid in IDS}
     times = sorted(set.intersection(*(set(rows) for rows in logs.values())))
-    assert len(times) >= 0.95 * SCENARIO.duration_s / DT
+    assert len(times) == SCENARIO.steps
     longest = run = 0
-    runs = []
     for t in times:
         views = {(logs[v][t]["fsm"], tuple(map(tuple, logs[v][t]["jammers"]))) for v in IDS}
-        if len(views) > 1:
-            run += 1
-            longest = max(longest, run)
-        else:
-            if run:
-                runs.append((t - run * DT, run))
-            run = 0
-    print(f"disagreement runs (start t_s, steps): {runs}")
-    assert longest <= 2, runs
+        run = run + 1 if len(views) > 1 else 0
+        longest = max(longest, run)
+    assert longest <= 2
     # agreement is about something: the roles were assigned and the state changed
     assert any(logs[IDS[0]][t]["jammers"] for t in times)
     assert len({logs[IDS[0]][t]["fsm"] for t in times}) >= 3
-
-
-def test_up_with_loss_and_latency_stays_safe(run_lossy) -> None:
-    assert run_lossy.returncode == 0, run_lossy.stderr()
-    rep = run_lossy.report
-    assert rep["network"] == {"loss": 0.3, "latency_ms": 100.0, "blackouts": []}
-    print("loss 0.3, latency 100 ms:", {k: rep[k] for k in (
-        "separation_violations", "nfz_incursions", "radar_detections", "disconnected_steps",
-        "comm_violations", "min_separation_m", "agreement")},
-        [(tr["t_s"], tr["from"], tr["to"], tr["event"]) for tr in rep["fsm_timeline"]],
-        {v: a["deadline_misses"] for v, a in rep["agents"].items()})
-    radio = [a["radio"] for a in rep["agents"].values()]
-    got = sum(r["admitted"] + r["loss"] for r in radio)
-    assert 0.2 < sum(r["loss"] for r in radio) / got < 0.4, "the loss was applied"
-    assert all(a["mesh"]["delayed"] > 0 for a in rep["agents"].values()), "latency applied"
-    assert rep["separation_violations"] == 0
-    assert rep["nfz_incursions"] == 0
 
 
 def _members_over_time(rows: list[dict[str, Any]]) -> list[tuple[float, list[int]]]:
@@ -578,11 +629,9 @@ def test_blacked_out_agent_leaves_and_rejoins_the_others(run_dropout) -> None:
         assert BLACKOUT_END_S <= back["t_s"] <= BLACKOUT_END_S + 3 * DT, (vid, back["t_s"])
         assert any(ev == 5 for _, _, ev in back["steps"]), (vid, back)
         assert back["epoch"] > gone["epoch"]
-        # members 5 -> fewer -> 5 (UAV 3 also relayed UAV 5's state to some of them)
         counts = [len(m) for t, m in _members_over_time(rows)
                   if BLACKOUT_START_S - 5 <= t <= BLACKOUT_END_S + 5]
         assert counts[0] == len(IDS) and min(counts) < len(IDS) and counts[-1] == len(IDS)
-    # the blacked-out agent sees every other one leave, and return
     rows3 = run_dropout.jsonl(BLACKOUT_ID)
     alone = [r for r in rows3 if BLACKOUT_START_S < r["t_s"] < BLACKOUT_END_S
              and r["members"] == [BLACKOUT_ID]]
@@ -592,16 +641,14 @@ def test_blacked_out_agent_leaves_and_rejoins_the_others(run_dropout) -> None:
 
 def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> None:
     rep = run_dropout.report
-    assert run_dropout.returncode == 0
+    assert run_dropout.returncode == 0, run_dropout.stderr()  # asked for: not a crash
     deaths = [d for d in rep["deaths"] if d["process"] == f"agent{KILL_ID}"]
     assert deaths and deaths[0]["at_sim_s"] == KILL_AT_S, rep["deaths"]
     assert [d["process"] for d in rep["deaths"]] == [f"agent{KILL_ID}"], "no other death"
     assert rep["processes"][f"agent{KILL_ID}"] == -signal.SIGKILL
     assert rep["processes"][f"vehicle{KILL_ID}"] == 0
     assert str(KILL_ID) not in rep["agents"], "a killed agent prints no exit summary"
-    # the report is whole: computed over the full run from the tlog
-    assert rep["duration_s"] == pytest.approx(SCENARIO.duration_s, abs=1.0)
-    # the vehicle of agent 5: GUIDED until the setpoints stop, then FAILSAFE (1 s timeout)
+    assert rep["duration_s"] == SCENARIO.duration_s
     modes = [(t, m.custom_mode) for t, m in sim_times(run_dropout.out / "run.tlog")
              if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == KILL_ID
              and m.get_srcComponent() == 1 and t is not None]
@@ -610,11 +657,10 @@ def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> Non
     assert fs, "vehicle 5 never reported FAILSAFE after its agent died"
     assert fs[0] <= KILL_AT_S + 4.0, fs[0]
     assert all(m == FAILSAFE for t, m in modes if t >= fs[0]), "FAILSAFE until the end"
-    # the others: I6 after 140 s, and members without 5 from then on
     for vid in (i for i in IDS if i != KILL_ID):
         rows = [r for r in run_dropout.jsonl(vid) if r["t_s"] > KILL_AT_S]
         gone = next(r for r in rows if KILL_ID not in r["members"])
-        assert gone["t_s"] <= KILL_AT_S + PLAN_TIMEOUT_S + 3 * DT, (vid, gone["t_s"])
+        assert gone["t_s"] <= KILL_AT_S + 3 * DT, (vid, gone["t_s"])  # liveliness: at once
         assert any(ev == 6 for _, _, ev in gone["steps"]), (vid, gone)
         assert all(KILL_ID not in r["members"] for r in rows if r["t_s"] >= gone["t_s"])
         assert sorted(gone["members"]) == [i for i in IDS if i != KILL_ID]
@@ -623,16 +669,15 @@ def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> Non
 # --------------------------------------------------------------------------- issue 5
 
 
-def test_live_view_lists_every_uav_with_its_fsm_state(run_paper) -> None:
-    live = run_paper.live_snapshots
+def test_live_view_lists_every_uav_with_its_fsm_state(run_commands) -> None:
+    live = run_commands.live_snapshots
     assert live, "no ground-station snapshot was written during the run"
     full = [s for s in live if sorted(u["id"] for u in s["uavs"]) == IDS
             and all(u["fsm_state"] in range(1, 6) for u in s["uavs"])]
     assert full, f"no live snapshot with FSM states for UAVs {IDS}: {live[-1]}"
-    # the live view follows the run: S3 (in formation) is shown while it is flown
     assert any(all(u["fsm_state"] == 3 and u["link"] == "OK" for u in s["uavs"])
                for s in full)
-    final = read_snapshot(run_paper.out / "gcs_snapshot.json")
+    final = read_snapshot(run_commands.out / "gcs_snapshot.json")
     assert final is not None and sorted(u["id"] for u in final["uavs"]) == IDS
     assert all(u["fsm"] in STATE for u in final["uavs"])
 
@@ -659,23 +704,23 @@ def test_tlog_holds_heartbeats_positions_and_fsm_transitions(run_paper) -> None:
         conn.close()
     assert sorted(heartbeats) == IDS
     assert sorted(positions) == IDS
-    # GLOBAL_POSITION_INT at 10 Hz simulated, for the 200 s
+    # GLOBAL_POSITION_INT at 10 Hz simulated, for the 200 s (lockstep sends every sample)
     assert all(n >= 0.9 * 10 * SCENARIO.duration_s for n in positions.values()), positions
     fsm = [(s, *FSM_TEXT.match(t).groups()) for s, t in texts if FSM_TEXT.match(t)]
     assert {s for s, *_ in fsm} == set(IDS), "every agent reports its transitions"
     pairs = {(a, b, f"I{e}") for _, a, b, e, _ in fsm}
     for tr in run_paper.report["fsm_timeline"]:
         assert (tr["from"], tr["to"], tr["event"]) in pairs, tr
-    assert ("S2", "S3", "I2") in pairs or ("S4", "S3", "I2") in pairs
 
 
 def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -> None:
     p = subprocess.run(
         [sys.executable, "-m", "formation_sitl_cli", "plot", str(run_paper.out / "run.tlog"),
          "--scenario", str(PAPER), "--out", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=180)
+        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
-    for name in FIGURES:
+    for name in ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png",
+                 "distances.png"):
         data = (tmp_path / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
     summary = (tmp_path / "summary.md").read_text()
@@ -700,18 +745,20 @@ def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
     assert formed and formed[0] >= t_form, tl
     again = [t for t, a, b, e in tl if (a, b, e) == ("S2", "S3", "I2") and t > formed[0]]
     assert again, f"the formation did not re-form after `form`: {tl}"
-    # and every agent made the same trip (its own command, or the view it adopted first)
     for vid in IDS:
         t_seen = notes["seen_in_s3_t_s"][vid]
         states = [r["fsm"] for r in run_commands.jsonl(vid) if r["t_s"] >= t_seen]
         trip = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
         assert trip == [3, 1, 2, 3], (vid, trip)
+    # capped at 10x: the run took at least its simulated time / 10 of wall
+    assert run_commands.report["wall_s"] >= 110.0 / COMMANDS_SPEEDUP
 
 
 # --------------------------------------------------------------------------- hygiene
 
 
-@pytest.mark.parametrize("name", ["run_paper", "run_lossy", "run_dropout", "run_commands"])
+@pytest.mark.parametrize("name", ["run_paper", "run_paper_loaded", "run_dropout",
+                                  "run_sigkill", "run_realtime_late", "run_commands"])
 def test_up_leaves_no_process_or_port_behind(name, request) -> None:
     run: SitlRun = request.getfixturevalue(name)
     assert run.returncode is not None
