@@ -1,4 +1,5 @@
-"""`formation-sitl up` on the paper scenario at increasing --speedup: mesh latency, deadlines.
+"""`formation-sitl up --realtime` on the paper scenario at increasing --speedup: mesh latency,
+deadlines (the free-running mode; lockstep, the default, has none to miss).
 
 For each speedup, one real `formation-sitl up` (embedded router, ground station, 5 agents,
 5 vehicles; free ports; --no-figures), then from its outputs:
@@ -130,7 +131,8 @@ def run_up(scenario: Path, speedup: float, out: Path, ids: list[int]) -> dict[st
     gcs, relay, zport = free_udp_port(), free_udp_port(), free_tcp_port()
     api = free_port_block(len(ids))
     argv = [sys.executable, "-m", "formation_sitl_cli", "up", str(scenario), "--out", str(out),
-            "--speedup", f"{speedup:g}", "--no-figures", "--gcs-port", str(gcs),
+            "--realtime", "--allow-late", "--speedup", f"{speedup:g}", "--no-figures",
+            "--gcs-port", str(gcs),
             "--relay-port", str(relay), "--api-base-port", str(api), "--zenoh-port",
             str(zport)]
     duration = load_scenario(scenario).duration_s

@@ -1,4 +1,4 @@
-# formation-sitl: one image for every role (vehicle, agent, gcs, sim, plot).
+# formation-sitl: one image for every role (vehicle, agent, clock, gcs, sim, plot).
 #   docker build -f docker/Dockerfile -t formation-sitl:latest .
 #   docker run --rm formation-sitl:latest sim /app/scenarios/paper.toml --out /tmp/run
 # Built from the repository root (docker-compose.yml sets context: ..).
@@ -12,6 +12,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 COPY pyproject.toml formation_sitl_cli.py ./
 COPY formation_core ./formation_core
+COPY wire ./wire
+COPY clock ./clock
 COPY vehicle_sim ./vehicle_sim
 COPY onboard ./onboard
 COPY gcs ./gcs

@@ -41,6 +41,27 @@ services:
     ports: ["14551:14551/udp"]
     extra_hosts: ["host.docker.internal:host-gateway"]
     volumes: ["../runs/docker:/data"]
+  clock:
+    image: "formation-sitl:latest"
+    build:
+      context: ".."
+      dockerfile: "docker/Dockerfile"
+    pull_policy: "build"
+    command:
+      - "clock"
+      - "--scenario"
+      - "/app/scenarios/paper.toml"
+      - "--zenoh-connect"
+      - "tcp/zenoh:7447"
+      - "--speedup"
+      - "1"
+      - "--out"
+      - "/data"
+    networks:
+      formation:
+        ipv4_address: "172.28.0.4"
+    depends_on: ["zenoh"]
+    volumes: ["../runs/docker:/data"]
   agent1:
     image: "formation-sitl:latest"
     build:
@@ -57,6 +78,7 @@ services:
       - "udpin:0.0.0.0:14540"
       - "--zenoh-connect"
       - "tcp/zenoh:7447"
+      - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.1"
@@ -77,10 +99,9 @@ services:
       - "udpout:172.28.0.2:14550"
       - "--api-url"
       - "udpout:172.28.2.1:14540"
-      - "--speedup"
-      - "1"
-      - "--epoch"
-      - "next:20"
+      - "--lockstep"
+      - "--zenoh-connect"
+      - "tcp/zenoh:7447"
     networks:
       formation:
         ipv4_address: "172.28.1.1"
@@ -101,6 +122,7 @@ services:
       - "udpin:0.0.0.0:14541"
       - "--zenoh-connect"
       - "tcp/zenoh:7447"
+      - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.2"
@@ -121,10 +143,9 @@ services:
       - "udpout:172.28.0.2:14550"
       - "--api-url"
       - "udpout:172.28.2.2:14541"
-      - "--speedup"
-      - "1"
-      - "--epoch"
-      - "next:20"
+      - "--lockstep"
+      - "--zenoh-connect"
+      - "tcp/zenoh:7447"
     networks:
       formation:
         ipv4_address: "172.28.1.2"
@@ -145,6 +166,7 @@ services:
       - "udpin:0.0.0.0:14542"
       - "--zenoh-connect"
       - "tcp/zenoh:7447"
+      - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.3"
@@ -165,10 +187,9 @@ services:
       - "udpout:172.28.0.2:14550"
       - "--api-url"
       - "udpout:172.28.2.3:14542"
-      - "--speedup"
-      - "1"
-      - "--epoch"
-      - "next:20"
+      - "--lockstep"
+      - "--zenoh-connect"
+      - "tcp/zenoh:7447"
     networks:
       formation:
         ipv4_address: "172.28.1.3"
@@ -189,6 +210,7 @@ services:
       - "udpin:0.0.0.0:14543"
       - "--zenoh-connect"
       - "tcp/zenoh:7447"
+      - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.4"
@@ -209,10 +231,9 @@ services:
       - "udpout:172.28.0.2:14550"
       - "--api-url"
       - "udpout:172.28.2.4:14543"
-      - "--speedup"
-      - "1"
-      - "--epoch"
-      - "next:20"
+      - "--lockstep"
+      - "--zenoh-connect"
+      - "tcp/zenoh:7447"
     networks:
       formation:
         ipv4_address: "172.28.1.4"
@@ -233,6 +254,7 @@ services:
       - "udpin:0.0.0.0:14544"
       - "--zenoh-connect"
       - "tcp/zenoh:7447"
+      - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.5"
@@ -253,10 +275,9 @@ services:
       - "udpout:172.28.0.2:14550"
       - "--api-url"
       - "udpout:172.28.2.5:14544"
-      - "--speedup"
-      - "1"
-      - "--epoch"
-      - "next:20"
+      - "--lockstep"
+      - "--zenoh-connect"
+      - "tcp/zenoh:7447"
     networks:
       formation:
         ipv4_address: "172.28.1.5"

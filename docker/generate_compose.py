@@ -1,15 +1,21 @@
-"""Generate docker/docker-compose.yml from a scenario: a zenoh router, one vehicle and one
-agent service per UAV, and the ground station.
+"""Generate docker/docker-compose.yml from a scenario: a zenoh router, the lockstep clock,
+one vehicle and one agent service per UAV, and the ground station.
 
     python docker/generate_compose.py [--scenario scenarios/paper.toml]
-        [--out docker/docker-compose.yml] [--speedup X] [--subnet 172.28.0.0/16] [--check]
+        [--out docker/docker-compose.yml] [--speedup X] [--realtime] [--subnet 172.28.0.0/16]
+        [--check]
+
+Lockstep (the default, as `formation-sitl up`): the clock service releases the control steps
+over zenoh once every vehicle and agent container is on the mesh, at most --speedup times
+real time (1 by default, so that QGroundControl shows the flight as it happens). --realtime
+gives the free-running variant: vehicles paced by their own clocks from a shared epoch.
 
 The committed docker/docker-compose.yml is this script's output for the paper scenario
 (tests/test_docker_compose.py checks that). Addressing on the compose network:
 
 - the vehicles' links take IPv4 addresses (vehicle_sim's URL parser accepts no host names),
   so every service has a fixed address on its own bridge subnet: gcs .0.2, zenoh .0.3,
-  vehicle i .1.i, agent i .2.i;
+  clock .0.4, vehicle i .1.i, agent i .2.i;
 - zenoh endpoints are resolved by zenoh, so the agents connect to ``tcp/zenoh:7447``.
 
 QGroundControl on the host: the gcs service forwards every vehicle packet to
@@ -33,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from formation_core.errors import ScenarioError  # noqa: E402
 from formation_core.scenario import Scenario, load_scenario  # noqa: E402
+from wire.ports import api_port  # noqa: E402  (vehicle i -> agent i)
 
 ZENOH_IMAGE = "eclipse/zenoh:1.10.1"  # the official router image; 1.x matches eclipse-zenoh
 PROJECT_IMAGE = "formation-sitl:latest"
@@ -40,7 +47,6 @@ NETWORK = "formation"
 DEFAULT_SUBNET = "172.28.0.0/16"
 GCS_PORT = 14550  # vehicles -> gcs (PX4 convention)
 RELAY_PORT = 14551  # MAVLink clients <-> gcs
-API_BASE_PORT = 14540  # vehicle i -> agent i on 14540 + i - 1
 ZENOH_PORT = 7447
 CONTAINER_ROOT = "/app"
 DATA_DIR = "/data"
@@ -57,7 +63,8 @@ def addresses(subnet: str, ids: tuple[int, ...]) -> dict[str, str]:
         raise ValueError(f"--subnet: need an IPv4 /16 or larger (got {subnet})")
     base = int(net.network_address)
     out = {"gcs": str(ipaddress.IPv4Address(base + 2)),
-           "zenoh": str(ipaddress.IPv4Address(base + 3))}
+           "zenoh": str(ipaddress.IPv4Address(base + 3)),
+           "clock": str(ipaddress.IPv4Address(base + 4))}
     for i in ids:
         out[f"vehicle{i}"] = str(ipaddress.IPv4Address(base + 256 + i))
         out[f"agent{i}"] = str(ipaddress.IPv4Address(base + 512 + i))
@@ -77,7 +84,7 @@ def _project_service(command: list[str], ip: str, **extra: Any) -> dict[str, Any
 
 
 def build_compose(scenario: Scenario, scenario_rel: str, *, speedup: float = 1.0,
-                  subnet: str = DEFAULT_SUBNET) -> dict[str, Any]:
+                  subnet: str = DEFAULT_SUBNET, realtime: bool = False) -> dict[str, Any]:
     """The compose document as plain data (dicts keep their order in the YAML)."""
     scen = f"{CONTAINER_ROOT}/{scenario_rel}"
     ip = addresses(subnet, scenario.ids)
@@ -102,20 +109,29 @@ def build_compose(scenario: Scenario, scenario_rel: str, *, speedup: float = 1.0
             volumes=[f"../runs/docker:{DATA_DIR}"],
         ),
     }
+    zenoh = f"tcp/zenoh:{ZENOH_PORT}"
+    if not realtime:
+        # the clock authority: a service of its own, on the mesh like everyone else
+        services["clock"] = _project_service(
+            ["clock", "--scenario", scen, "--zenoh-connect", zenoh, "--speedup", sp,
+             "--out", DATA_DIR],
+            ip["clock"], depends_on=["zenoh"], volumes=[f"../runs/docker:{DATA_DIR}"],
+        )
     for i in scenario.ids:
-        api_port = API_BASE_PORT + i - 1
+        port = api_port(i)
         services[f"agent{i}"] = _project_service(
             ["agent", "--id", str(i), "--scenario", scen,
-             "--mavlink-url", f"udpin:0.0.0.0:{api_port}",
-             "--zenoh-connect", f"tcp/zenoh:{ZENOH_PORT}"],  # follows its vehicle's clock
+             "--mavlink-url", f"udpin:0.0.0.0:{port}", "--zenoh-connect", zenoh]
+            + ([] if realtime else ["--lockstep"]),  # else: follows its vehicle's clock
             ip[f"agent{i}"],
             depends_on=["zenoh"],
         )
+        clocking = (["--speedup", sp, "--epoch", "next:20"] if realtime
+                    else ["--lockstep", "--zenoh-connect", zenoh])
         services[f"vehicle{i}"] = _project_service(
             ["vehicle", "--id", str(i), "--scenario", scen,
              "--gcs-url", f"udpout:{ip['gcs']}:{GCS_PORT}",
-             "--api-url", f"udpout:{ip[f'agent{i}']}:{api_port}", "--speedup", sp,
-             "--epoch", "next:20"],
+             "--api-url", f"udpout:{ip[f'agent{i}']}:{port}", *clocking],
             ip[f"vehicle{i}"],
             depends_on=["gcs", f"agent{i}"],
         )
@@ -171,7 +187,8 @@ def render(data: dict[str, Any], scenario_rel: str) -> str:
     return HEADER.format(scenario=scenario_rel) + "\n".join(_block(data, 0)) + "\n"
 
 
-def generate(scenario_path: Path, *, speedup: float = 1.0, subnet: str = DEFAULT_SUBNET) -> str:
+def generate(scenario_path: Path, *, speedup: float = 1.0, subnet: str = DEFAULT_SUBNET,
+             realtime: bool = False) -> str:
     scenario_path = Path(scenario_path).resolve()
     try:
         rel = scenario_path.relative_to(ROOT).as_posix()
@@ -179,14 +196,17 @@ def generate(scenario_path: Path, *, speedup: float = 1.0, subnet: str = DEFAULT
         raise ValueError(f"{scenario_path}: the scenario must be inside the repository "
                          "(the image holds only the repository's files)") from None
     scenario = load_scenario(scenario_path)
-    return render(build_compose(scenario, rel, speedup=speedup, subnet=subnet), rel)
+    return render(build_compose(scenario, rel, speedup=speedup, subnet=subnet,
+                                realtime=realtime), rel)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="generate_compose.py", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "paper.toml")
     p.add_argument("--out", type=Path, default=ROOT / "docker" / "docker-compose.yml")
-    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--speedup", type=float, default=1.0,
+                   help="lockstep: the clock's pace cap; --realtime: the vehicles' pace")
+    p.add_argument("--realtime", action="store_true", help="free-running, no clock service")
     p.add_argument("--subnet", default=DEFAULT_SUBNET)
     p.add_argument("--check", action="store_true",
                    help="exit 1 if --out differs from what would be generated")
@@ -195,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         print("generate_compose.py: --speedup: must be > 0", file=sys.stderr)
         return 2
     try:
-        text = generate(args.scenario, speedup=args.speedup, subnet=args.subnet)
+        text = generate(args.scenario, speedup=args.speedup, subnet=args.subnet,
+                        realtime=args.realtime)
     except (ScenarioError, ValueError) as exc:
         print(f"generate_compose.py: {exc}", file=sys.stderr)
         return 2

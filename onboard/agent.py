@@ -353,7 +353,15 @@ class OnboardAgent:
         pub_mono_s = time.monotonic()
         mesh.publish(out.plan)
         ref = self.core.reference(out.view).at(t_step)  # the virtual leader
+        # deadline = one control period: step k's setpoint must leave before step k+1 is due.
+        # The vehicle's clock moved on while this step ran: read what it sent meanwhile, so
+        # the lateness is that of the setpoint's departure, solve time included
+        self.feed()
+        late_s = (self.tel.t_s or t_now) - t_step
+        if late_s > sc.dt_s:
+            self.stats.deadline_misses += 1
         if self.gate is not None:
+            # last: once the clock has it, the vehicle may move on to the next step
             self.gate.report(AgentStep(
                 uav=self.cfg.uav_id, k=round(t_step / sc.dt_s), seq=out.plan.seq, t_s=t_step,
                 command=self.command, desired=tuple(map(float, out.desired)),  # type: ignore[arg-type]
@@ -362,13 +370,6 @@ class OnboardAgent:
                 solved=out.solved, cost=float(out.cost), violation=float(out.violation),
                 solve_ms=solve_ms, reference=tuple(map(float, ref)),  # type: ignore[arg-type]
                 heard=len(plans)))
-        # deadline = one control period: step k's setpoint must leave before step k+1 is due.
-        # The vehicle's clock moved on while this step ran: read what it sent meanwhile, so
-        # the lateness is that of the setpoint's departure, solve time included
-        self.feed()
-        late_s = (self.tel.t_s or t_now) - t_step
-        if late_s > sc.dt_s:
-            self.stats.deadline_misses += 1
         self.stats.late_s.append(late_s)
         self.stats.steps += 1
         if out.solved:

@@ -57,9 +57,18 @@ def test_generator_scales_with_the_scenario(tmp_path) -> None:
     data = yaml.safe_load(gen.render(gen.build_compose(scenario, "scenarios/paper.toml",
                                                        speedup=4.0), "x"))
     assert data == gen.build_compose(scenario, "scenarios/paper.toml", speedup=4.0)
-    cmd = data["services"]["vehicle3"]["command"]
+    # lockstep: the clock service paces the run, the vehicles follow its ticks over zenoh
+    cmd = data["services"]["clock"]["command"]
     assert cmd[cmd.index("--speedup") + 1] == "4"
-    # separately started containers share simulated time through an aligned epoch
+    assert cmd[cmd.index("--zenoh-connect") + 1] == "tcp/zenoh:7447"
+    vehicle = data["services"]["vehicle3"]["command"]
+    assert "--lockstep" in vehicle and "--speedup" not in vehicle
+    assert "--lockstep" in data["services"]["agent3"]["command"]
+    # --realtime: no clock; separately started containers share time through an epoch
+    free = gen.build_compose(scenario, "scenarios/paper.toml", speedup=4.0, realtime=True)
+    assert "clock" not in free["services"]
+    cmd = free["services"]["vehicle3"]["command"]
+    assert cmd[cmd.index("--speedup") + 1] == "4"
     assert cmd[cmd.index("--epoch") + 1].startswith("next:")
     with pytest.raises(ValueError, match="subnet"):
         gen.addresses("10.1.2.0/24", (1, 2))
@@ -68,7 +77,7 @@ def test_generator_scales_with_the_scenario(tmp_path) -> None:
 def test_services_images_ports_networks(compose) -> None:
     ids = load_scenario(PAPER).ids
     services = compose["services"]
-    want = {"zenoh", "gcs"} | {f"vehicle{i}" for i in ids} | {f"agent{i}" for i in ids}
+    want = {"zenoh", "gcs", "clock"} | {f"vehicle{i}" for i in ids} | {f"agent{i}" for i in ids}
     assert set(services) == want
     # the network: one user-defined bridge with a subnet every fixed address lies in
     (net_name,) = compose["networks"]
@@ -127,8 +136,9 @@ def test_links_meet(compose) -> None:
             assert agent_port == str(14540 + int(i) - 1)  # PX4's API port convention
             assert flag(cmd, "--api-url") == f"udpout:{ip(f'agent{i}')}:{agent_port}"
             assert set(svc["depends_on"]) == {"gcs", f"agent{i}"}
-        elif cmd[0] == "agent":
+        if cmd[0] in ("vehicle", "agent", "clock"):  # the lockstep participants
             assert flag(cmd, "--zenoh-connect") == "tcp/zenoh:" + zenoh_listen.rsplit(":", 1)[1]
+        if cmd[0] in ("agent", "clock"):
             assert svc["depends_on"] == ["zenoh"]
     zcmd = services["zenoh"]["command"]
     assert {a for a in zcmd if a.startswith("-")} <= ZENOHD_FLAGS
@@ -148,7 +158,7 @@ def _local_args(args: list[str], tmp_path: Path) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("role", ["gcs", "vehicle", "agent"])
+@pytest.mark.parametrize("role", ["gcs", "vehicle", "agent", "clock"])
 def test_each_service_command_is_a_valid_command_of_this_project(compose, role, tmp_path
                                                                  ) -> None:
     cmds = [svc["command"] for svc in compose["services"].values()
@@ -199,6 +209,7 @@ def test_dockerfile() -> None:
             for src in ln.split()[1:-1]:
                 assert (ROOT / src).exists(), f"Dockerfile copies a missing {src}"
     copied = {p for ln in lines if ln.startswith("COPY ") for p in ln.split()[1:-1]}
-    for pkg in ("formation_core", "vehicle_sim", "onboard", "gcs", "launcher", "scenarios",
+    for pkg in ("formation_core", "wire", "clock", "vehicle_sim", "onboard", "gcs", "launcher",
+                "scenarios",
                 "pyproject.toml", "formation_sitl_cli.py"):
         assert pkg in copied, pkg
