@@ -585,7 +585,7 @@ def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
     """The JSON summary line each agent prints at exit (steps, deadline misses, counters)."""
     out: dict[str, Any] = {}
     for vid in ids:
-        line = _exit_line(logs / f"agent{vid}.log", '"agent"')
+        line = _exit_line(logs / f"agent{vid}.log", '{"agent": ')  # not the ready line
         if line is not None:
             out[str(vid)] = line
     return out
