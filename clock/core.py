@@ -66,7 +66,8 @@ class RecordBuilder:
         fsm = np.zeros((T, n), dtype=np.int64)
         jam = np.zeros((T, len(radars)), dtype=np.int64)
         agree = np.ones(T, dtype=bool)
-        alive = np.zeros((T, n), dtype=bool)
+        alive = np.zeros((T, n), dtype=bool)  # in the air: the vehicle reported its state
+        acting = np.zeros((T, n), dtype=bool)  # its agent acted: a member
         reference = np.full((T, 4), np.nan)
         solve_ms: list[float] = []
         solve_cost: list[float] = []
@@ -75,17 +76,18 @@ class RecordBuilder:
         for k, (st, ag) in enumerate(self._rows):
             for i, x in st.items():
                 states[k, col[i]] = x
+                alive[k, col[i]] = True
             last = k == T - 1 and not ag
             if last:  # the last sample: states only, labels carried forward
                 if k > 0:
-                    fsm[k], jam[k], alive[k] = fsm[k - 1], jam[k - 1], alive[k - 1]
+                    fsm[k], jam[k], acting[k] = fsm[k - 1], jam[k - 1], acting[k - 1]
                 continue
             for i in ids:
                 a = ag.get(i)
                 if a is None:
                     continue
                 c = col[i]
-                alive[k, c] = True
+                acting[k, c] = True
                 commands[k, c] = a.command
                 desired[k, c] = a.desired
                 fsm[k, c] = a.fsm
@@ -106,7 +108,7 @@ class RecordBuilder:
             t_s=np.arange(T) * sc.dt_s, ids=np.array(ids), states=states, commands=commands,
             desired=desired, fsm_state=fsm, jammer=jam, agree=agree, alive=alive,
             solve_ms=solve_ms, solve_cost=solve_cost, solve_violation=solve_viol,
-            transitions=transitions, reference=reference,
+            transitions=transitions, reference=reference, acting=acting,
         )
 
 
@@ -125,6 +127,7 @@ class LockstepClock:
         self._vehicle: dict[int, VehicleStep] = {}
         self._agent: dict[int, AgentStep] = {}
         self._manifest: tuple[tuple[int, int], ...] = ()
+        self._broadcast: tuple[int, ...] = ()
         self._view: tuple[tuple[int, int, int], ...] = ()
         self.record = RecordBuilder(scenario)
         self.counters = {"stale": 0, "unknown": 0, "late_dead": 0}
@@ -140,7 +143,7 @@ class LockstepClock:
     def tick(self) -> Tick:
         """The tick releasing the current step."""
         return Tick(k=self.k, t_s=self.t_s, alive=self.alive_agents(), plans=self._manifest,
-                    end=self.k >= self.last_k, view=self._view)
+                    end=self.k >= self.last_k, view=self._view, vehicles=self._broadcast)
 
     # ------------------------------------------------------------------ input
 
@@ -205,6 +208,7 @@ class LockstepClock:
         agents = {i: a for i, a in self._agent.items() if i not in self.dead_agents}
         self.record.add(states, agents)
         self._manifest = tuple(sorted((i, a.seq) for i, a in agents.items()))
+        self._broadcast = tuple(sorted(states))  # vehicles that said where they were
         self._view = tuple((i, a.fsm, a.heard) for i, a in sorted(agents.items()))
         self._vehicle, self._agent = {}, {}
         if self.k >= self.last_k:

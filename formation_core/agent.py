@@ -20,7 +20,7 @@ one step after a transition, two at most when transitions race.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -56,10 +56,19 @@ from formation_core.reference import (
     slot_positions,
 )
 from formation_core.scenario import Scenario
-from formation_core.vehicle import VehicleParams, predict, wrap
+from formation_core.vehicle import (
+    VehicleParams,
+    loiter_radius_m,
+    loiter_track,
+    predict,
+    wrap,
+)
 
 S5_POSITION_WEIGHT = 0.2  # S5 relaxes slot tracking (MODEL.md §7); collision/comm/NFZ stay hard
 TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
+# a vehicle whose agent went silent holds its last command this long, then loiters: the
+# vehicles' setpoint-loss timeout (FS_SP_TIMEOUT, 1 s by default, PX4's COM_OF_LOSS_T)
+FAILSAFE_ASSUMED_S = 1.0
 
 
 def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
@@ -80,6 +89,15 @@ def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
         if t_s - p.t0_s <= timeout_s + eps:
             out.update(e[0] for e in p.view.known if p.t0_s - e[1] <= timeout_s + eps)
     return out
+
+
+def _straight(x0: Sequence[float], t0: float, times: NDArray[np.float64]
+              ) -> NDArray[np.float64]:
+    """State `x0` at `t0` extrapolated at constant speed and heading to `times`, (n, 4)."""
+    pn, pe, v, chi = (float(x) for x in x0)
+    dt = times - t0
+    return np.stack([pn + v * np.cos(chi) * dt, pe + v * np.sin(chi) * dt,
+                     np.full(len(times), v), np.full(len(times), chi)], axis=1)
 
 
 def radar_keys(scenario: Scenario) -> list[str]:
@@ -139,6 +157,10 @@ class FormationAgent:
         self.view = FormationView(state=S1, members=frozenset({uav_id}))
         self.known: dict[int, tuple[float, float, float, float, float]] = {}
         self.removed: set[int] = set()
+        # position broadcasts heard (ADS-B-like, cooperative or not): id -> (t_s, state,
+        # loiter centre north, east, radius or None)
+        self.traffic: dict[int, tuple[float, tuple[float, ...], tuple[float, ...] | None]] = {}
+        self.alive_ids: frozenset[int] | None = None  # the transport's alive set, if any
         self.seq = 0
         self.prev_u: NDArray[np.float64] | None = None
         self.radars = radar_keys(scenario)
@@ -299,10 +321,21 @@ class FormationAgent:
         *,
         alive: Iterable[int] | None = None,
         commands: Iterable[str | tuple[str, int]] = (),
+        traffic: Mapping[int, tuple[float, Sequence[float], Sequence[float] | None]]
+        | None = None,
     ) -> AgentOutput:
-        """One control step at simulated time `t_s` (see the module docstring)."""
+        """One control step at simulated time `t_s` (see the module docstring).
+
+        `traffic` are position broadcasts heard: id -> (t_s, state, loiter or None), where
+        loiter is (centre north_m, east_m, radius_m) of a vehicle in its failsafe loiter.
+        """
         own = np.asarray(own_state, float)
         sc = self.scenario
+        for uid, (tb, xb, loiter) in (traffic or {}).items():
+            if uid != self.id and (uid not in self.traffic or tb > self.traffic[uid][0]):
+                self.traffic[uid] = (float(tb), tuple(map(float, xb)),
+                                     None if loiter is None else tuple(map(float, loiter)))
+        self.alive_ids = None if alive is None else frozenset(alive)
         # age-aware use of what was heard: a plan older than plan_timeout_s is ignored
         plans = {k: p for k, p in plans.items()
                  if k != self.id and t_s - p.t0_s <= sc.fsm.plan_timeout_s + 1e-9}
@@ -404,6 +437,61 @@ class FormationAgent:
         return AgentOutput(t_s=t_s, command=np.array([u[0], u[n]]), plan=plan, view=view,
                            steps=steps, desired=desired_now, **out_kw)
 
+    def _alive(self, uid: int) -> bool:
+        """Its agent is alive as far as the transport tells (no alive set: assumed)."""
+        return self.alive_ids is None or uid in self.alive_ids
+
+    def _news_t(self, uid: int) -> float:
+        """When this agent last had news of `uid`: its plans or relays, or its broadcast."""
+        return max(self.known[uid][0] if uid in self.known else -math.inf,
+                   self.traffic[uid][0] if uid in self.traffic else -math.inf)
+
+    def _neighbour_track(self, uid: int, t_s: float, times: NDArray[np.float64],
+                         plans: Mapping[int, Plan]) -> NDArray[np.float64]:
+        """(n, 4) predicted states of another vehicle at `times`, from the best news of it:
+
+        1. its own fresh plan;
+        2. else, if its broadcast is the newest news: the loiter it says it flies, or its
+           state extrapolated at constant speed and heading;
+        3. else, while its agent is alive: the newest known state, extrapolated;
+        4. else (its agent is gone and it is silent): the failsafe it must be flying - its
+           last speed and heading for the setpoint-loss timeout, then the loiter about that
+           point (`formation_core.vehicle.loiter_track`), predicted from the last news on.
+        """
+        sc = self.scenario
+        n = len(times)
+        if uid in plans and uid in self.known and plans[uid].t0_s >= self.known[uid][0] - 1e-9:
+            return plans[uid].shifted(t_s, n)
+        kn = self.known.get(uid)
+        tr = self.traffic.get(uid)
+        if tr is not None and (kn is None or tr[0] >= kn[0]):
+            t0, x0, loiter = tr
+            if loiter is not None:
+                return self._loiter_at(np.array(x0), t0, loiter[:2], loiter[2], x0[2], times)
+            if self._alive(uid) or t_s - t0 <= sc.fsm.plan_timeout_s + 1e-9:
+                return _straight(x0, t0, times)
+        elif kn is not None and self._alive(uid):
+            return _straight(kn[1:], kn[0], times)
+        t0, x0 = (tr[0], tr[1]) if tr is not None and (kn is None or tr[0] >= kn[0]) \
+            else (kn[0], kn[1:])  # type: ignore[index]
+        t_fs = t0 + FAILSAFE_ASSUMED_S
+        entry = _straight(x0, t0, np.array([t_fs]))[0]
+        radius = loiter_radius_m(self.vehicle, float(x0[2]))
+        return self._loiter_at(entry, t_fs, (float(entry[0]), float(entry[1])), radius,
+                               float(x0[2]), times)
+
+    def _loiter_at(self, x0: NDArray[np.float64], t0: float, center: Sequence[float],
+                   radius: float, speed: float, times: NDArray[np.float64]
+                   ) -> NDArray[np.float64]:
+        """The loiter from state `x0` at `t0`, sampled at `times` (on t0's control grid)."""
+        dt = self.scenario.dt_s
+        ahead = max(0, round((float(times[-1]) - t0) / dt))
+        track = loiter_track(x0, (float(center[0]), float(center[1])), radius, speed,
+                             self.vehicle, ahead)
+        full = np.vstack([np.asarray(x0, float)[None, :], track])
+        idx = np.clip(np.round((times - t0) / dt).astype(int), 0, len(full) - 1)
+        return full[idx]
+
     def _problem(
         self, t_s: float, own: NDArray[np.float64], desired: NDArray[np.float64],
         plans: Mapping[int, Plan],
@@ -413,21 +501,16 @@ class FormationAgent:
         n = cfg.horizon
         view = self.view
         times = t_s + sc.dt_s * np.arange(1, n + 1)
-        # collision avoidance also covers UAVs that left (a dead agent's vehicle holds speed
-        # and heading in failsafe): their last state is extrapolated for track_memory_s
+        # collision avoidance covers every vehicle this agent has news of, member or not
+        # (`_neighbour_track`): a live one whose news stopped is extrapolated for
+        # track_memory_s; one whose agent is gone is flying its failsafe loiter, for good
         memory = max(sc.fsm.track_memory_s, sc.fsm.plan_timeout_s)
-        others = sorted(i for i, k in self.known.items()
-                        if i != self.id and t_s - k[0] <= memory + 1e-9)
-        heard_ids = {i for i in others if t_s - self.known[i][0] <= sc.fsm.plan_timeout_s + 1e-9}
-        trajs = []
-        for i in others:
-            if i in plans and plans[i].t0_s >= self.known[i][0] - 1e-9:
-                trajs.append(plans[i].shifted(t_s, n))
-            else:  # relayed state only: constant speed and heading (age-aware extrapolation)
-                tk, pn, pe, v, chi = self.known[i]
-                dt = times - tk
-                trajs.append(np.stack([pn + v * np.cos(chi) * dt, pe + v * np.sin(chi) * dt,
-                                       np.full(n, v), np.full(n, chi)], axis=1))
+        others = sorted(
+            i for i in set(self.known) | set(self.traffic) if i != self.id and (
+                not self._alive(i) or t_s - self._news_t(i) <= memory + 1e-9))
+        heard_ids = {i for i in others if i in self.known
+                     and t_s - self.known[i][0] <= sc.fsm.plan_timeout_s + 1e-9}
+        trajs = [self._neighbour_track(i, t_s, times, plans) for i in others]
         nb = np.array(trajs).reshape(len(others), n, 4)
         comp = np.full((len(others), n), -1, dtype=np.int64)
         mem = [k for k, i in enumerate(others) if i in view.members and i in heard_ids]

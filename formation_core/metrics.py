@@ -100,7 +100,7 @@ def formation_timeline(record: RunRecord) -> list[Transition]:
     T = len(record.t_s)
     fs = []
     for k in range(T):
-        states = record.fsm_state[k][record.alive[k]]
+        states = record.fsm_state[k][record.members[k]]
         if states.size == 0:
             fs.append(0)
             continue
@@ -144,7 +144,8 @@ def compute_report(
     pos = record.states[:, :, :2]
     min_sep = math.inf
     max_pair = 0.0
-    sep_viol = comm_viol = disconnected = nfz_in = radar_det = 0
+    sep_viol = sep_nonmember = comm_viol = disconnected = nfz_in = radar_det = 0
+    members_all = record.members
     timeline = formation_timeline(record)
     first_s3 = next((tr.t_s for tr in timeline if tr.to_state == S3), math.inf)
     track = []
@@ -152,13 +153,20 @@ def compute_report(
         alive = record.alive[k]
         p = pos[k][alive]
         m = len(p)
-        if m >= 2:
+        if m >= 2:  # separation: every vehicle in the air, member of the formation or not
             d = pairwise_distances(p[:, 0], p[:, 1])
             iu = np.triu_indices(m, 1)
             pd = d[iu]
             min_sep = min(min_sep, float(pd.min()))
-            max_pair = max(max_pair, float(pd.max()))
             sep_viol += int((pd < f.d_safe_m).sum())
+            member = members_all[k][alive]
+            both = member[iu[0]] & member[iu[1]]
+            sep_nonmember += int(((pd < f.d_safe_m) & ~both).sum())
+        pm = pos[k][members_all[k]]
+        if len(pm) >= 2:  # links: among the members (a vehicle whose agent died left)
+            d = pairwise_distances(pm[:, 0], pm[:, 1])
+            pd = d[np.triu_indices(len(pm), 1)]
+            max_pair = max(max_pair, float(pd.max()))
             connected = is_connected(d <= f.d_com_m)
             disconnected += int(not connected)
             if record.t_s[k] >= first_s3:
@@ -171,7 +179,7 @@ def compute_report(
         if scenario.ewr or scenario.adr:
             radar_det += int(detected(scenario, p, record.ids[alive], record.jammer[k]).sum())
         des = record.desired[k]
-        ok = np.isfinite(des[:, 0]) & alive
+        ok = np.isfinite(des[:, 0]) & members_all[k]
         if ok.any():
             track.extend(np.hypot(pos[k][ok, 0] - des[ok, 0], pos[k][ok, 1] - des[ok, 1]))
     agree = np.asarray(record.agree, bool)
@@ -186,6 +194,7 @@ def compute_report(
         "optimizer": optimizer,
         "min_separation_m": min_sep if math.isfinite(min_sep) else None,
         "separation_violations": sep_viol,
+        "separation_violations_nonmember": sep_nonmember,  # of which with a non-member
         "max_pair_distance_m": max_pair,
         "comm_violations": comm_viol,
         "disconnected_steps": disconnected,

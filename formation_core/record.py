@@ -33,7 +33,9 @@ class RunRecord:
     - `fsm_state` (T, n) int: each agent's FSM state
     - `jammer` (T, n_radars) int: jammer id per radar (0 = none); radar order EWRs then ADRs
     - `agree` (T,) bool: all live agents' views agree on state and jammer roles
-    - `alive` (T, n) bool
+    - `alive` (T, n) bool: the vehicle is in the air (its state is known)
+    - `acting` (T, n) bool or None: its agent acted in that step (a formation member);
+      None means the same as `alive` (a record from a tlog)
     - `solve_ms` list of per-solve times (ms), `solve_cost` list of final costs
     - `transitions` every agent's transitions; `timeline` the formation-level one
     - `traces` optional {optimizer: (iterations,) best-cost trace} for Fig. 14
@@ -55,3 +57,9 @@ class RunRecord:
     timeline: list[Transition] = field(default_factory=list)
     traces: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     reference: NDArray[np.float64] | None = None  # (T, 4) virtual leader state
+    acting: NDArray[np.bool_] | None = None
+
+    @property
+    def members(self) -> NDArray[np.bool_]:
+        """(T, n): in the air and with an agent that acts (alive where `acting` is None)."""
+        return self.alive if self.acting is None else self.alive & self.acting

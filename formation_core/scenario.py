@@ -40,7 +40,10 @@ __all__ = [
     "parse_scenario",
 ]
 
-EVENT_NAMES = ("form", "dissolve", "leave", "join", "task_start", "task_end")
+EVENT_NAMES = ("form", "dissolve", "leave", "join", "task_start", "task_end", "agent_crash")
+# faults of the run, not formation commands: `agent_crash` kills agent `id` at t_s (its
+# vehicle flies on into its failsafe); `sim` and `up` enact it, agents never see it
+FAULT_EVENTS = frozenset({"agent_crash"})
 # Bounds that keep a run finite and its arrays allocatable (a typo of a few digits must be an
 # error, not a MemoryError half an hour in)
 MAX_DURATION_S = 86400.0  # one simulated day
@@ -545,7 +548,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             event=e.string("event", choices=EVENT_NAMES),
             id=e.integer("id", None, ge=1),
         )
-        if ev.event in ("leave", "join") and ev.id is None:
+        if ev.event in ("leave", "join", "agent_crash") and ev.id is None:
             e.fail("id", f"event {ev.event!r} needs the vehicle id")
         if ev.id is not None and ev.id not in seen:
             e.fail("id", f"no vehicle with id {ev.id}")

@@ -222,3 +222,63 @@ def plant_advance(
 def turn_rate_rps(chi_prev: float, chi_next: float, h_s: float) -> float:
     """Heading rate over a step, wrapped (for roll = atan(v * rate / g))."""
     return float(wrap(chi_next - chi_prev)) / h_s
+
+
+# --------------------------------------------------------------------------- failsafe loiter
+
+LOITER_GAIN = 1.0  # the vector field's convergence: atan(gain * radial error / radius)
+LOITER_TURN_MARGIN = 1.5  # loiter radius = 1.5 x the tightest turn at the held speed
+
+
+def loiter_radius_m(params: VehicleParams, speed_mps: float, min_radius_m: float = 0.0) -> float:
+    """The failsafe loiter's radius (m): 1.5 times the tightest turn the vehicle can fly at
+    `speed_mps` (v / dchi_max), or `min_radius_m` if larger (the FS_LOIT_RAD parameter)."""
+    _, _, _, dchi_max = plant_derivative_limits(params)
+    return max(float(min_radius_m), LOITER_TURN_MARGIN * float(speed_mps) / dchi_max)
+
+
+def loiter_lead_rad(params: VehicleParams, speed_mps: float, radius_m: float) -> float:
+    """The heading lead (rad) that makes a first-order heading lag turn at the circle's own
+    rate v / R: the error that drives dchi/dt = err / T_chi, i.e. (v / R) T_chi."""
+    t_chi = params.alpha_heading * params.dt_s
+    return float(speed_mps) / float(radius_m) * t_chi
+
+
+def loiter_heading(north_m: float, east_m: float, center_north_m: float, center_east_m: float,
+                   radius_m: float, heading_rad: float, lead_rad: float = 0.0) -> float:
+    """Heading command (rad) of a clockwise loiter about the centre (a vector field).
+
+        theta = bearing from the centre to the vehicle (its own heading at the centre)
+        chi_c = theta + pi/2 + atan(k (d - R) / R) + lead
+
+    On the circle it is the tangent (clockwise seen from above, north up) plus the lead the
+    heading lag needs to turn at v / R (`loiter_lead_rad`); outside it turns in, inside out,
+    so every start converges to the circle.
+    """
+    dn, de = north_m - center_north_m, east_m - center_east_m
+    d = math.hypot(dn, de)
+    theta = math.atan2(de, dn) if d > 1e-6 else heading_rad
+    return wrap_float(theta + 0.5 * math.pi
+                      + math.atan(LOITER_GAIN * (d - radius_m) / radius_m) + lead_rad)
+
+
+def loiter_params(params: VehicleParams) -> VehicleParams:
+    """The vehicle as it flies its failsafe loiter: the scenario's absolute heading bounds
+    (a course corridor of the mission, e.g. the paper's 80-110 deg) no longer apply, or it
+    could not turn around; its speed, rate and lag limits do."""
+    return params.with_changes(heading_min_rad=math.nan, heading_max_rad=math.nan)
+
+
+def loiter_track(state: NDArray[np.float64], center_ne: tuple[float, float], radius_m: float,
+                 speed_mps: float, params: VehicleParams, n_steps: int) -> NDArray[np.float64]:
+    """The predictor (`discrete_step`, one control step each) flying the loiter from `state`:
+    (n_steps, 4) states at dt, 2 dt, ... - how an agent predicts a vehicle in failsafe."""
+    p = loiter_params(params).as_array()
+    lead = loiter_lead_rad(params, speed_mps, radius_m)
+    n, e, v, chi = (float(x) for x in state)
+    out = np.empty((n_steps, 4))
+    for s in range(n_steps):
+        chi_c = loiter_heading(n, e, center_ne[0], center_ne[1], radius_m, chi, lead)
+        n, e, v, chi = (float(x) for x in discrete_step(n, e, v, chi, speed_mps, chi_c, p))
+        out[s] = (n, e, v, chi)
+    return out

@@ -40,7 +40,7 @@ from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.host import API, VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
 from wire.link import MemoryLink
-from wire.lockstep import Tick
+from wire.lockstep import VehicleStep, encode, vehicle_step_key
 
 
 @dataclass
@@ -77,14 +77,19 @@ def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed
     net = scenario.network
     bus = MemoryBus()
     uavs: dict[int, _Uav] = {}
+    fid = scenario.name if not formation_id_problem(scenario.name) else "sim"
+
+    def vehicle_said(vs: VehicleStep) -> None:  # to the clock, and as the position broadcast
+        clock.on_vehicle(vs)
+        bus.broadcast(vehicle_step_key(fid, vs.uav), encode(vs))
+
     for port, i in enumerate(scenario.ids):
         vehicle_end, agent_end = MemoryLink.pair(f"vehicle{i}", f"agent{i}", port)
         gcs = MemoryLink("GCS", ("memory", -1 - port))  # nobody listens: nothing is encoded
         node = VehicleNode(Autopilot(AutopilotConfig.from_scenario(scenario, i)),
                            [gcs, vehicle_end])
-        mesh_cfg = MeshConfig(formation_id=scenario.name if not formation_id_problem(
-            scenario.name) else "sim", uav_id=i, plan_timeout_s=scenario.fsm.plan_timeout_s,
-            lockstep=True)
+        mesh_cfg = MeshConfig(formation_id=fid, uav_id=i,
+                              plan_timeout_s=scenario.fsm.plan_timeout_s, lockstep=True)
         cfg = AgentConfig(uav_id=i, scenario=scenario, mavlink_url="memory", mesh=mesh_cfg,
                           latency_s=net.latency_ms / 1000.0, loss=net.loss,
                           blackouts=tuple(net.blackouts), seed=seed, optimizer=optimizer,
@@ -95,7 +100,7 @@ def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed
         mesh = MemoryMesh(mesh_cfg, radio, bus).open()
         agent = OnboardAgent(cfg, VehicleLink(agent_end, i), mesh, gate, wall=timer,
                              compiled=compiled, keep_problem=capture)
-        uavs[i] = _Uav(LockstepFleet([node], clock.on_vehicle), node, vehicle_end, agent_end,
+        uavs[i] = _Uav(LockstepFleet([node], vehicle_said), node, vehicle_end, agent_end,
                        agent, gate)
     return uavs
 
@@ -140,8 +145,13 @@ def run_sim(
     uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
                       capture=capture, timer=timer)
     problems: list[tuple[int, float, DmpcProblem]] = []
-    tick: Tick | None = clock.tick()
-    while tick is not None:
+    crashes = sorted((e.t_s, e.id) for e in scenario.events if e.event == "agent_crash")
+    while not clock.done:
+        # a scenario's agent_crash: the agent is gone from this step on (the rule of the
+        # agents' own events: due at t <= t_step), its vehicle flies on into its failsafe
+        while crashes and crashes[0][0] <= clock.t_s + 1e-9:
+            clock.mark_dead(int(crashes.pop(0)[1]), "agent", "agent_crash")
+        tick = clock.tick()
         acting = list(tick.alive)
         for i in acting:
             uavs[i].gate.add(tick)
@@ -161,10 +171,11 @@ def run_sim(
                 u.steps_seen = u.agent.stats.steps
         if on_step is not None and not tick.end:
             on_step(tick.k + 1, scenario.steps)
-        tick = clock.advance()
+        clock.advance()
     record = clock.record.build()
     report = compute_report(record, scenario, opt, extra=report_extras(
         record, seed, [u.agent.mesh.radio.counters for u in uavs.values()]))
+    report["deaths"] = [d.as_dict() for d in clock.deaths]
     return SimResult(record=record, report=report, problems=problems)
 
 

@@ -739,6 +739,9 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     kills = [_parse_kill(k) for k in args.kill_agent]
     for text, (vid, _) in zip(args.kill_agent, kills, strict=True):
         _vehicle(f"--kill-agent {text!r}: ID", vid, ids)
+    # the scenario's agent_crash events are kills too (`sim` enacts them the same way)
+    kills += [(int(e.id), e.t_s) for e in scenario.events
+              if e.event == "agent_crash" and e.id is not None]
     for url in args.gcs_url:
         try:
             parse_url(url)

@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from formation_core import dmpc
 from formation_core.agent import AgentOutput, FormationAgent, radar_keys
 from formation_core.plan import STATE_NAMES
-from formation_core.scenario import Scenario
+from formation_core.scenario import FAULT_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
 from onboard.mesh import Mesh, MeshConfig
 from onboard.radio import RadioModel
@@ -170,7 +170,9 @@ class OnboardAgent:
         self.tel = _Telemetry()
         self.stats = _Stats()
         self.pending_commands: list[str | tuple[str, int]] = []
-        self.events = sorted(sc.events, key=lambda e: e.t_s)
+        # formation commands only: a fault (agent_crash) is done to the agent, not by it
+        self.events = sorted((e for e in sc.events if e.event not in FAULT_EVENTS),
+                             key=lambda e: e.t_s)
         self.next_event = 0
         self.next_step_t: float | None = None
         self.last_setpoint_t = -math.inf
@@ -228,7 +230,9 @@ class OnboardAgent:
         tick = self.gate.tick(k)
         if tick is None:
             return False
-        missing = self.mesh.missing(tick.plans)
+        missing: list[Any] = list(self.mesh.missing(tick.plans))
+        if k > 0:  # and every vehicle's position broadcast of the step before
+            missing += [("broadcast", v) for v in self.mesh.missing_traffic(tick.vehicles, k - 1)]
         if missing:
             now = self.wall()
             if self.waiting_since_wall is None:
@@ -344,7 +348,9 @@ class OnboardAgent:
         # liveliness gives fast leaves (a dead agent's token goes with its session); the
         # gossip table keeps members that are alive but beyond radio range. In lockstep
         # `alive` is the clock's (set on the mesh from the tick)
-        out = self.core.step(t_step, state, plans, alive=inbox.alive, commands=commands)
+        traffic = {u: (vs.t_s, vs.state, vs.loiter) for u, vs in inbox.traffic.items()}
+        out = self.core.step(t_step, state, plans, alive=inbox.alive, commands=commands,
+                             traffic=traffic)
         solve_ms = (self.wall() - w0) * 1000.0
         self.command = (float(out.command[0]), float(out.command[1]))
         self._send_setpoint(t_step if self.gate is not None else t_now)

@@ -36,10 +36,11 @@ from typing import Any
 
 import zenoh
 
-from formation_core.errors import ConfigError
+from formation_core.errors import ConfigError, PayloadError
 from formation_core.plan import Plan
 from onboard.payload import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
 from onboard.radio import RadioModel
+from wire.lockstep import VehicleStep, decode_vehicle_step
 
 __all__ = [
     "COUNTER_KEYS",
@@ -98,7 +99,12 @@ COUNTER_KEYS = (
     "restarts",  # sender seq went back with a newer t0_s: taken as a restarted sender
     "dropped_overflow",  # more than MAX_QUEUED samples waiting for a poll
     "callback_errors",  # unexpected exceptions inside a zenoh callback (should stay 0)
+    "traffic_received",  # position broadcasts of vehicles (lockstep: their step messages)
+    "traffic_dropped_malformed",  # not a valid broadcast, or not its key's vehicle
+    "traffic_dropped_radio",  # the radio model: blackout, range or loss
+    "traffic_delivered",
 )
+TRAFFIC_STREAM = 1  # the radio model's loss draws for broadcasts, apart from the plans' draws
 
 _BAD_CHUNK = re.compile(r"[/*$?#\s]")
 _ID_CHUNK = re.compile(r"[1-9][0-9]{0,2}")
@@ -257,6 +263,8 @@ class MeshInbox:
     members: frozenset[int]  # senders present now (never this mesh's own id)
     updated: frozenset[int] = frozenset()  # senders with a plan delivered in this poll
     alive: frozenset[int] = frozenset()  # senders whose liveliness token is alive now
+    # newest position broadcast heard of each vehicle (lockstep), member or not
+    traffic: dict[int, VehicleStep] = field(default_factory=dict)
 
 
 @dataclass
@@ -282,6 +290,15 @@ class _Pending:
     order: tuple[int, int]
     plan: Plan = field(compare=False)
     rx_monotonic_s: float = field(compare=False)
+
+
+def _sent_at(item: tuple[Any, ...]) -> float:
+    """Simulated time a queued plan or broadcast was sent (-inf for liveliness changes)."""
+    if item[0] == "plan":
+        return item[1].t0_s
+    if item[0] == "traffic":
+        return item[1].t_s
+    return -math.inf
 
 
 # --------------------------------------------------------------------------- mesh
@@ -317,6 +334,9 @@ class Mesh:
         self._token: zenoh.LivelinessToken | None = None
         self._closed = threading.Event()
         self._clock_alive: frozenset[int] | None = None
+        self._traffic_k: dict[int, int] = {}  # newest broadcast step received per vehicle
+        self._traffic_pending: list[tuple[float, int, int, VehicleStep]] = []
+        self._traffic: dict[int, VehicleStep] = {}  # newest delivered per vehicle
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -353,6 +373,35 @@ class Mesh:
             for uav in sorted(new - old):
                 self._queue.append(("alive", uav, True, self._clock()))
 
+    def missing_traffic(self, vehicles: Sequence[int], k: int) -> list[int]:
+        """Of the vehicles, those whose broadcast of step `k` (or later) has not arrived."""
+        with self._lock:
+            return [v for v in vehicles if v != self.config.uav_id
+                    and self._traffic_k.get(v, -1) < k]
+
+    def handle_traffic_bytes(self, key: str, data: bytes) -> VehicleStep | None:
+        """A vehicle's position broadcast (its lockstep step message): checked, queued."""
+        self._count("traffic_received")
+        parts = key.split("/")
+        try:
+            vs = decode_vehicle_step(data)
+        except PayloadError:
+            self._count("traffic_dropped_malformed")
+            return None
+        if (len(parts) != 6 or parts[1] != self.config.formation_id
+                or parts[3] != str(vs.uav) or parts[4:] != ["vehicle", "step"]):
+            self._count("traffic_dropped_malformed")
+            return None
+        if vs.uav == self.config.uav_id:
+            return None  # its own vehicle: it has that over MAVLink
+        with self._lock:
+            if vs.k <= self._traffic_k.get(vs.uav, -1):
+                return None  # the same step again (reached, then applied): one broadcast
+            self._traffic_k[vs.uav] = vs.k
+            self._queue.append(("traffic", vs, self._clock()))
+        self.wake()
+        return vs
+
     def missing(self, plans: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
         """Of (sender, seq) pairs, those whose plan (or a newer one) has not arrived yet."""
         with self._lock:
@@ -375,6 +424,9 @@ class Mesh:
             plans = "formation/*/uav/*/plan" if cfg.count_foreign else f"formation/{fid}/uav/*/plan"
             self._entities.append(self._session.declare_subscriber(
                 plans, self._on_plan_sample, allowed_origin=zenoh.Locality.REMOTE))
+            if cfg.lockstep:  # the vehicles' position broadcasts are their step messages
+                self._entities.append(self._session.declare_subscriber(
+                    f"formation/{fid}/uav/*/vehicle/step", self._on_traffic_sample))
             self._publisher = self._session.declare_publisher(
                 plan_key(fid, cfg.uav_id),
                 congestion_control=zenoh.CongestionControl.BLOCK if cfg.lockstep
@@ -523,6 +575,14 @@ class Mesh:
             return "dropped_key_mismatch"
         return None
 
+    def _on_traffic_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            self.handle_traffic_bytes(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:
+            self._count("callback_errors")
+
     def _on_alive_sample(self, sample: zenoh.Sample) -> None:
         if self._closed.is_set():
             return
@@ -574,13 +634,23 @@ class Mesh:
             if self.config.lockstep:
                 # a plan of this step or later (a faster agent's) waits for a later poll:
                 # what is heard at t_s is exactly what was put before t_s, whatever the timing
-                self._queue = [it for it in items if it[0] == "plan" and it[1].t0_s >= t_s - 1e-9]
-                items = [it for it in items if it[0] != "plan" or it[1].t0_s < t_s - 1e-9]
+                later = [it for it in items if _sent_at(it) >= t_s - 1e-9]
+                self._queue = later
+                items = [it for it in items if _sent_at(it) < t_s - 1e-9]
         own = self.config.uav_id
         counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
         put_now: dict[int, float] = {}
         bounced: dict[int, float] = {}
         for item in items:
+            if item[0] == "traffic":
+                _, vs, _rx = item
+                delivery, outcome = self.radio.decide(
+                    t_s, vs.uav, own, vs.state[:2], own_pos_ne, vs.k, TRAFFIC_STREAM)
+                if delivery is None:
+                    counts["traffic_dropped_radio"] += 1
+                else:
+                    self._traffic_pending.append((delivery, vs.uav, vs.k, vs))
+                continue
             if item[0] == "alive":
                 _, uav, put, rx = item
                 peer = self._peers.setdefault(uav, _Peer())
@@ -621,6 +691,14 @@ class Mesh:
             peer.rx_monotonic_s = p.rx_monotonic_s
             updated.add(p.plan.sender)
             counts["delivered"] += 1
+
+        due = [p for p in self._traffic_pending if p[0] <= t_s]
+        self._traffic_pending = [p for p in self._traffic_pending if p[0] > t_s]
+        for _, uav, k, vs in sorted(due, key=lambda p: (p[1], p[2])):
+            old = self._traffic.get(uav)
+            if old is None or k > old.k:
+                self._traffic[uav] = vs
+                counts["traffic_delivered"] += 1
 
         timeout = self.config.plan_timeout_s
         events: list[MeshEvent] = []
@@ -666,6 +744,7 @@ class Mesh:
             members=frozenset(uav for uav, p in self._peers.items() if p.present),
             updated=frozenset(updated & set(plans)),
             alive=frozenset(uav for uav, p in self._peers.items() if p.alive),
+            traffic=dict(self._traffic),
         )
 
 
@@ -684,6 +763,11 @@ class MemoryBus:
         for mesh in self.meshes:
             if mesh is not sender:
                 mesh.handle_plan_bytes(key, data)
+
+    def broadcast(self, key: str, data: bytes) -> None:
+        """A vehicle's position broadcast (its step message), to every agent's mesh."""
+        for mesh in self.meshes:
+            mesh.handle_traffic_bytes(key, data)
 
 
 class MemoryMesh(Mesh):

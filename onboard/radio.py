@@ -42,11 +42,14 @@ def _mix64(x: int) -> int:
     return x ^ (x >> 31)
 
 
-def link_uniform(seed: int, sender_id: int, receiver_id: int, seq: int) -> float:
+def link_uniform(seed: int, sender_id: int, receiver_id: int, seq: int, stream: int = 0
+                 ) -> float:
     """A uniform number in [0, 1) fixed by (seed, sender, receiver, seq): the loss draw of one
-    message on one link, the same on every host and in every arrival order."""
+    message on one link, the same on every host and in every arrival order. `stream` keeps
+    the draws of other kinds of message (1: position broadcasts) apart from the plans'."""
     h = _mix64(seed & _MASK64)
-    for part in (sender_id, receiver_id, seq):
+    parts = (sender_id, receiver_id, seq) if not stream else (stream, sender_id, receiver_id, seq)
+    for part in parts:
         h = _mix64(h ^ (part & _MASK64))
     return (h >> 11) * 2.0**-53
 
@@ -136,11 +139,12 @@ class RadioModel:
         sender_pos_ne: Sequence[float],
         receiver_pos_ne: Sequence[float],
         seq: int | None,
+        stream: int = 0,
     ) -> str | None:
         if seq is None:
             seq = self._calls
         self._calls += 1
-        u = link_uniform(self.seed, sender_id, receiver_id, seq)
+        u = link_uniform(self.seed, sender_id, receiver_id, seq, stream)
         if self.link_blacked_out(t_s, sender_id, receiver_id):
             return "blackout"
         try:
@@ -164,10 +168,11 @@ class RadioModel:
         sender_pos_ne: Sequence[float],
         receiver_pos_ne: Sequence[float],
         seq: int | None = None,
+        stream: int = 0,
     ) -> tuple[float | None, str]:
         """(delivery time or None, outcome) where outcome is "admitted" or a drop reason."""
         reason = self._drop_reason(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne,
-                                   seq)
+                                   seq, stream)
         if reason is not None:
             self.counters[reason] += 1
             return None, reason

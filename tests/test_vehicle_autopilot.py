@@ -185,7 +185,7 @@ def test_setpoints_are_refused_outside_guided() -> None:
 # --------------------------------------------------------------------------- failsafe
 
 
-def test_failsafe_after_timeout_holds_and_resumes() -> None:
+def test_failsafe_after_timeout_loiters_and_resumes() -> None:
     ap = make()
     guided(ap)
     sp_local(ap, 180.0, 108.0, t=0.0)
@@ -195,11 +195,13 @@ def test_failsafe_after_timeout_holds_and_resumes() -> None:
     assert ap.mode == GUIDED  # the step that starts at 1.0 s checks it
     ap.advance_to(1.05)
     assert ap.mode == FAILSAFE and ap.counters.failsafe == 1
-    held = ap.cmd.copy()
-    assert held[1] < math.radians(108.0) - 0.05  # frozen mid-turn, not at the command
-    assert any("FAILSAFE" in s for s in texts(ap))
+    assert ap.loiter is not None
+    cn, ce, _, speed = ap.loiter  # about where the setpoints stopped, at the speed then
+    assert math.hypot(ap.state[0] - cn, ap.state[1] - ce) < speed * 0.06
+    assert speed < 180.0 and ap.cmd[0] == speed
+    assert any("FAILSAFE" in s and "loiter" in s for s in texts(ap))
     ap.advance_to(5.0)
-    assert ap.state[HEADING] == pytest.approx(held[1], abs=1e-3)  # stopped following
+    assert ap.state[HEADING] > math.radians(108.0)  # turning into the loiter (clockwise)
     sp_local(ap, 150.0, 95.0, t=5.0)
     assert ap.mode == GUIDED and any("resumed" in s for s in texts(ap))
 

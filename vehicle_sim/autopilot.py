@@ -4,8 +4,9 @@ Fed with decoded MAVLink messages and the simulated time; returns message object
 no clock. The plant is formation_core's continuous model (`plant_step`), integrated in fixed
 steps of `physics_dt_s` on the grid k * physics_dt_s; a command takes effect from the step in
 progress when it arrives. Modes (docs/WIRE.md): HOLD (start-up; hold speed and heading),
-GUIDED (follow setpoints), FAILSAFE (GUIDED without a setpoint for FS_SP_TIMEOUT: hold the
-speed and heading flown at that moment; the next setpoint resumes GUIDED).
+GUIDED (follow setpoints), FAILSAFE (GUIDED without a setpoint for FS_SP_TIMEOUT: loiter
+about the point where the setpoints stopped at the speed flown then; the next setpoint
+resumes GUIDED).
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ from formation_core.vehicle import (
     SPEED,
     VehicleParams,
     clamp_heading,
+    loiter_heading,
+    loiter_lead_rad,
+    loiter_params,
+    loiter_radius_m,
     plant_step,
     turn_rate_rps,
     wrap,
@@ -156,6 +161,8 @@ class Autopilot:
         self.turn_rate_rps = 0.0
         self.last_setpoint_s = 0.0
         self.setpoint_stamp_ms: int | None = None  # time_boot_ms of the last setpoint applied
+        # FAILSAFE's loiter: centre north/east (m), radius (m), speed (m/s)
+        self.loiter: tuple[float, float, float, float] | None = None
         self.params = ParamTable(cfg.vehicle, cfg.sysid, cfg.physics_dt_s, cfg.fs_timeout_s)
         self.streams = [StreamSchedule(cfg.physics_dt_s, cfg.stream_phase_s)
                         for _ in range(cfg.n_links)]
@@ -189,16 +196,36 @@ class Autopilot:
         return max(0, math.floor(t_s / self.h_s + EPS) - self.k)
 
     def begin_step(self) -> NDArray[np.float64]:
-        """Checks the failsafe at the start of a step and returns the command for it."""
+        """Checks the failsafe at the start of a step and returns the command for it.
+
+        FAILSAFE loiters (PX4's Hold on a fixed-wing): clockwise about the point where the
+        setpoints stopped, at the speed flown then, with radius `loiter_radius_m` (1.5 x the
+        tightest turn at that speed, at least FS_LOIT_RAD); the heading command comes from
+        `formation_core.vehicle.loiter_heading` at every physics step.
+        """
         timeout = self.params.fs_timeout_s
         if (self.mode == GUIDED and timeout > 0
                 and self.t_s - self.last_setpoint_s >= timeout - EPS):
             self.mode = FAILSAFE
-            self.cmd = np.array([self.state[SPEED], self.state[HEADING]])
+            speed = float(self.state[SPEED])
+            radius = loiter_radius_m(self.params.vehicle, speed, self.params.fs_loiter_radius_m)
+            self.loiter = (float(self.state[0]), float(self.state[1]), radius, speed)
             self.counters.failsafe += 1
             self._say(M.MAV_SEVERITY_CRITICAL,
-                      f"FAILSAFE: no setpoint for {timeout:g}s, holding")
+                      f"FAILSAFE: no setpoint for {timeout:g}s, loiter r={radius:.0f}m")
+        if self.mode == FAILSAFE and self.loiter is not None:
+            cn, ce, radius, speed = self.loiter
+            self.cmd = np.array([speed, loiter_heading(
+                float(self.state[0]), float(self.state[1]), cn, ce, radius,
+                float(self.state[HEADING]),
+                loiter_lead_rad(self.params.vehicle, speed, radius))])
         return self.cmd
+
+    @property
+    def plant_params(self) -> VehicleParams:
+        """The limits the plant flies with: in FAILSAFE's loiter without the heading bounds."""
+        vp = self.params.vehicle
+        return loiter_params(vp) if self.mode == FAILSAFE else vp
 
     def end_step(self, new_state: NDArray[np.float64]) -> None:
         self.turn_rate_rps = turn_rate_rps(float(self.state[HEADING]), float(new_state[HEADING]),
@@ -372,6 +399,7 @@ class Autopilot:
         self.last_setpoint_s = t_s
         if self.mode == FAILSAFE:
             self.mode = GUIDED
+            self.loiter = None
             self._say(M.MAV_SEVERITY_NOTICE, "setpoints resumed: GUIDED")
         return clamped
 
@@ -602,7 +630,7 @@ def advance_fleet(autopilots: Iterable[Autopilot], t_s: float) -> None:
         groups: dict[tuple[int, float, VehicleParams], list[Autopilot]] = defaultdict(list)
         for a in aps:
             if a.steps_due(t_s) > 0:
-                groups[(a.k, a.h_s, a.params.vehicle)].append(a)
+                groups[(a.k, a.h_s, a.plant_params)].append(a)
         if not groups:
             return
         for (_, h_s, vp), members in groups.items():

@@ -21,7 +21,7 @@ from typing import Any
 import zenoh
 
 from vehicle_sim.host import API, DueQueue, VehicleNode, catch_up
-from vehicle_sim.messages import mavlink, telemetry
+from vehicle_sim.messages import FAILSAFE, mavlink, telemetry
 from wire.lockstep import (
     Tick,
     TickBox,
@@ -77,9 +77,13 @@ class LockstepFleet:
 
     def _status(self, node: VehicleNode) -> None:
         ap = node.autopilot
+        loiter = None
+        if ap.mode == FAILSAFE and ap.loiter is not None:
+            loiter = ap.loiter[:3]
         self.publish(VehicleStep(uav=node.sysid, k=self.k,
                                  state=tuple(map(float, ap.state)),  # type: ignore[arg-type]
-                                 applied=self.applied[node.sysid], mode=ap.mode))
+                                 applied=self.applied[node.sysid], mode=ap.mode,
+                                 t_s=self.t_s, loiter=loiter))
 
 
 class ClockLink:

@@ -48,6 +48,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("LAG_STEP_S", REAL32, 0.001, 1000, "s", "control step of the lags (scenario)",
               True),
     ParamSpec("FS_SP_TIMEOUT", REAL32, 0, 600, "s", "setpoint-loss failsafe, 0 = off"),
+    ParamSpec("FS_LOIT_RAD", REAL32, 0, 100000, "m",
+              "failsafe loiter radius at least (else 1.5 x the tightest turn)"),
     ParamSpec("SIM_PHYS_DT", REAL32, 0.0001, 10, "s", "physics step (scenario)", True),
 )
 _BY_NAME = {p.name: i for i, p in enumerate(PARAMS)}
@@ -73,6 +75,7 @@ class ParamTable:
             "LAG_ALPHA_HDG": vehicle.alpha_heading,
             "LAG_STEP_S": vehicle.dt_s,
             "FS_SP_TIMEOUT": fs_timeout_s,
+            "FS_LOIT_RAD": 0.0,
             "SIM_PHYS_DT": physics_dt_s,
         }
         self.vehicle = vehicle
@@ -83,6 +86,10 @@ class ParamTable:
     @property
     def fs_timeout_s(self) -> float:
         return self._values["FS_SP_TIMEOUT"]
+
+    @property
+    def fs_loiter_radius_m(self) -> float:
+        return self._values["FS_LOIT_RAD"]
 
     def index(self, name: str) -> int | None:
         return _BY_NAME.get(name)

@@ -8,8 +8,10 @@ next step only when every live UAV has acted. Three messages, all JSON on zenoh:
   It names the agents the clock counts as alive and the plans they published in step k-1
   (sender -> seq), so that every agent knows which plans to wait for before it polls.
 - :class:`VehicleStep` on ``formation/<fid>/uav/<id>/vehicle/step``: the vehicle reached t_s
-  (its exact plant state), and later in the same step that it applied the agent's setpoint
-  stamped with that step.
+  (its exact plant state, its mode and, in FAILSAFE, the loiter it flies), and later in the
+  same step that it applied the agent's setpoint stamped with that step. It is also the
+  vehicle's own position broadcast (as ADS-B is): agents hear it through the radio model
+  and avoid every vehicle they have news of, member or not.
 - :class:`AgentStep` on ``formation/<fid>/uav/<id>/step``: the agent acted on step k (its
   setpoint left, its plan was put before this message) and what it decided, for the record.
 
@@ -87,6 +89,7 @@ class Tick:
     end: bool = False
     # what the clock's view shows (step k-1): (id, fsm state, plans heard)
     view: tuple[tuple[int, int, int], ...] = ()
+    vehicles: tuple[int, ...] = ()  # vehicles in the air: each broadcast its step k-1
 
 
 @dataclass(frozen=True)
@@ -99,6 +102,9 @@ class VehicleStep:
     state: tuple[float, float, float, float]  # north_m, east_m, speed_mps, heading_rad
     applied: int = -1
     mode: int = 0
+    t_s: float = 0.0  # simulated time of step k
+    # FAILSAFE: the loiter it flies, centre north_m, east_m and radius_m
+    loiter: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -127,10 +133,12 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
     if isinstance(msg, Tick):
         body: dict[str, Any] = {"k": msg.k, "t": msg.t_s, "alive": list(msg.alive),
                                 "plans": [list(p) for p in msg.plans], "end": msg.end,
-                                "view": [list(v) for v in msg.view]}
+                                "view": [list(v) for v in msg.view],
+                                "vehicles": list(msg.vehicles)}
     elif isinstance(msg, VehicleStep):
         body = {"id": msg.uav, "k": msg.k, "x": list(msg.state), "applied": msg.applied,
-                "mode": msg.mode}
+                "mode": msg.mode, "t": msg.t_s,
+                "loiter": None if msg.loiter is None else list(msg.loiter)}
     else:
         body = {"id": msg.uav, "k": msg.k, "seq": msg.seq, "t": msg.t_s,
                 "cmd": list(msg.command), "des": list(msg.desired), "fsm": msg.fsm,
@@ -202,14 +210,17 @@ def decode_tick(data: bytes) -> Tick:
     return Tick(k=_int(obj, "k", 0, 2**31), t_s=_float(obj.get("t"), "t"),
                 alive=_ids(obj.get("alive"), "alive"),
                 plans=_rows(obj.get("plans"), "plans", 2),  # type: ignore[arg-type]
-                end=end, view=_rows(obj.get("view", []), "view", 3))  # type: ignore[arg-type]
+                end=end, view=_rows(obj.get("view", []), "view", 3),  # type: ignore[arg-type]
+                vehicles=_ids(obj.get("vehicles", []), "vehicles"))
 
 
 def decode_vehicle_step(data: bytes) -> VehicleStep:
     obj = _load(data)
+    loiter = None if obj.get("loiter") is None else _floats(obj, "loiter", 3)
     return VehicleStep(uav=_int(obj, "id", 1, MAX_ID), k=_int(obj, "k", 0, 2**31),
                        state=_floats(obj, "x", 4, finite=False),  # type: ignore[arg-type]
-                       applied=_int(obj, "applied", -1, 2**31), mode=_int(obj, "mode", 0, 255))
+                       applied=_int(obj, "applied", -1, 2**31), mode=_int(obj, "mode", 0, 255),
+                       t_s=_float(obj.get("t", 0.0), "t"), loiter=loiter)  # type: ignore[arg-type]
 
 
 def decode_agent_step(data: bytes) -> AgentStep:

@@ -12,6 +12,7 @@ One ``numpy.savez_compressed`` archive, no pickles, format version 1:
 | ``trace_names`` | (m,) str | keys of `traces` |
 | ``trace_<i>`` | (iterations,) float64 | ``traces[trace_names[i]]`` |
 | ``reference`` | (T, 4) float64, only when present | `reference` |
+| ``acting`` | (T, n) bool, only when present | `acting` |
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ def save_record(record: RunRecord, path: str | Path) -> Path:
         data[f"trace_{i}"] = np.asarray(record.traces[name], dtype=float)
     if record.reference is not None:
         data["reference"] = np.asarray(record.reference, dtype=float)
+    if record.acting is not None:
+        data["acting"] = np.asarray(record.acting, dtype=bool)
     np.savez_compressed(p, **data)
     return p
 
@@ -84,6 +87,7 @@ def load_record(path: str | Path) -> RunRecord:
             names = [str(s) for s in z["trace_names"]] if "trace_names" in files else []
             traces = {name: np.asarray(z[f"trace_{i}"], float) for i, name in enumerate(names)}
             reference = np.asarray(z["reference"], float) if "reference" in files else None
+            acting = np.asarray(z["acting"], bool) if "acting" in files else None
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         if isinstance(exc, PayloadError):
             raise
@@ -98,6 +102,8 @@ def load_record(path: str | Path) -> RunRecord:
         raise PayloadError(f"{p}: jammer: shape {arrays['jammer'].shape}, expected ({T}, r)")
     if reference is not None and reference.shape != (T, 4):
         raise PayloadError(f"{p}: reference: shape {reference.shape}, expected ({T}, 4)")
+    if acting is not None and acting.shape != (T, n):
+        raise PayloadError(f"{p}: acting: shape {acting.shape}, expected ({T}, {n})")
     return RunRecord(
         t_s=arrays["t_s"].astype(float),
         ids=arrays["ids"].astype(np.int64),
@@ -115,4 +121,5 @@ def load_record(path: str | Path) -> RunRecord:
         timeline=timeline,
         traces=traces,
         reference=reference,
+        acting=acting,
     )

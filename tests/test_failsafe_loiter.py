@@ -1,0 +1,201 @@
+"""Issue 14: a UAV whose agent dies stays safe - its vehicle loiters, its position stays
+known, and the others never forget it.
+
+Pure parts against analytic references (the loiter guidance converges to its circle; the
+agents' prediction of it stays close to the plant's flight), the autopilot's failsafe as
+bytes in/out free logic, the agent's neighbour prediction, and `sim` runs with the scenario
+fault `agent_crash` (the same code as lockstep `up`, see tests/test_sitl_e2e.py).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation_core.agent import FAILSAFE_ASSUMED_S, FormationAgent
+from formation_core.scenario import load_scenario
+from formation_core.vehicle import (
+    VehicleParams,
+    loiter_heading,
+    loiter_lead_rad,
+    loiter_params,
+    loiter_radius_m,
+    loiter_track,
+    plant_step,
+)
+from vehicle_sim.autopilot import Autopilot, AutopilotConfig
+from vehicle_sim.messages import FAILSAFE, GUIDED, Encoder, mavlink, split_datagram
+from wire.lockstep import VehicleStep, decode_vehicle_step, encode
+from wire.runfile import load_record
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+SC = load_scenario(PAPER)
+VP = VehicleParams.from_limits(SC.limits, SC.dt_s)
+H = SC.dmpc.physics_dt_s
+
+
+def fly_loiter(x0: np.ndarray, center: tuple[float, float], radius: float, speed: float,
+               seconds: float) -> np.ndarray:
+    """The plant under the loiter guidance, sampled every control step."""
+    x = np.array(x0, float)
+    out = []
+    steps = round(SC.dt_s / H)
+    vp = loiter_params(VP)  # the paper's 80-110 deg corridor does not bind a failsafe
+    lead = loiter_lead_rad(VP, speed, radius)
+    for _ in range(round(seconds / SC.dt_s)):
+        for _ in range(steps):
+            cmd = np.array([speed, loiter_heading(x[0], x[1], *center, radius, x[3], lead)])
+            x = plant_step(x, cmd, vp, H)
+        out.append(x.copy())
+    return np.array(out)
+
+
+def test_loiter_radius_is_wider_than_the_tightest_turn() -> None:
+    tightest = 150.0 / VP.dheading_max_rps  # v / chi_dot_max, 1719 m at 5 deg/s
+    assert loiter_radius_m(VP, 150.0) == pytest.approx(1.5 * tightest)
+    assert loiter_radius_m(VP, 150.0, min_radius_m=9000.0) == 9000.0
+
+
+def test_loiter_guidance_points_along_the_clockwise_tangent_on_the_circle() -> None:
+    # on the circle due north of the centre, clockwise (seen from above) is due east
+    assert loiter_heading(1000.0, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi / 2)
+    assert loiter_heading(0.0, 1000.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi)
+    # far outside it points inward (towards the centre), inside outward
+    chi_far = loiter_heading(1e6, 0.0, 0.0, 0.0, 1000.0, 0.0)
+    assert abs(abs(chi_far) - math.pi) < 0.01
+    assert loiter_heading(1.0, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi / 4, abs=1e-3)
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 90.0, 200.0])
+def test_the_plant_settles_on_the_loiter_circle_from_its_centre(heading_deg: float) -> None:
+    speed = 150.0
+    radius = loiter_radius_m(VP, speed)
+    x0 = np.array([0.0, 0.0, speed, math.radians(heading_deg)])
+    track = fly_loiter(x0, (0.0, 0.0), radius, speed, 300.0)
+    d = np.hypot(track[:, 0], track[:, 1])
+    settled = d[120:]
+    assert np.abs(settled - radius).max() < 0.05 * radius, (settled.min(), settled.max())
+    assert d.max() < 1.4 * radius  # getting there it overshoots, by a third at most (measured)
+    np.testing.assert_allclose(track[:, 2], speed, atol=1e-6)  # at the speed flown
+
+
+def test_the_agents_prediction_of_a_loiter_stays_close_to_the_flight() -> None:
+    speed = 150.0
+    radius = loiter_radius_m(VP, speed)
+    x0 = np.array([500.0, -300.0, speed, 0.3])
+    flown = fly_loiter(x0, (500.0, -300.0), radius, speed, 120.0)
+    predicted = loiter_track(x0, (500.0, -300.0), radius, speed, VP, 120)
+    err = np.hypot(*(flown[:, :2] - predicted[:, :2]).T)
+    print(f"loiter: predictor vs plant over 120 s: max {err.max():.0f} m, "
+          f"at 30 s {err[29]:.0f} m (d_safe {SC.formation.d_safe_m:g} m)")
+    assert err[:30].max() < 0.5 * SC.formation.d_safe_m
+    assert err.max() < SC.formation.d_safe_m
+
+
+def test_autopilot_failsafe_loiters_about_where_the_setpoints_stopped() -> None:
+    ap = Autopilot(AutopilotConfig.from_scenario(SC, 1))
+    mode = mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                                mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                GUIDED, 0, 0, 0, 0, 0)
+    (frame,) = split_datagram(Encoder(255, 190).encode(mode), mavlink.MAVLink(None))
+    ap.handle(frame.msg, 0, 0.0)  # as bytes from a ground station, decoded by the vehicle
+    assert ap.mode == GUIDED
+    ap.advance_to(0.9)
+    assert ap.mode == GUIDED
+    ap.advance_to(1.05)  # FS_SP_TIMEOUT 1 s without a setpoint
+    assert ap.mode == FAILSAFE and ap.loiter is not None
+    cn, ce, radius, speed = ap.loiter
+    assert (cn, ce) == pytest.approx(tuple(ap.state[:2]), abs=speed * 0.06)
+    assert radius == pytest.approx(loiter_radius_m(VP, speed))
+    texts = [m.text for m in ap.take_announcements() if m.get_type() == "STATUSTEXT"]
+    assert any(f"loiter r={radius:.0f}m" in t for t in texts), texts
+    ap.advance_to(301.0)
+    d = math.hypot(ap.state[0] - cn, ap.state[1] - ce)
+    assert abs(d - radius) < 0.05 * radius
+
+
+def test_a_broadcast_carries_the_loiter() -> None:
+    vs = VehicleStep(uav=2, k=90, state=(1.0, 2.0, 150.0, 0.5), applied=79, mode=FAILSAFE,
+                     t_s=90.0, loiter=(10.0, 20.0, 2578.1))
+    assert decode_vehicle_step(encode(vs)) == vs
+    plain = VehicleStep(uav=2, k=1, state=(1.0, 2.0, 150.0, 0.5), t_s=1.0)
+    assert decode_vehicle_step(encode(plain)).loiter is None
+
+
+def test_an_agent_never_forgets_a_silent_vehicle_whose_agent_is_gone() -> None:
+    agent = FormationAgent(SC, 1)
+    sc = SC
+    x2 = (5000.0, 0.0, 150.0, 0.0)  # last news of UAV 2, at t = 10 s
+    agent.known[2] = (10.0, *x2)
+    agent.alive_ids = frozenset({3, 4, 5})  # its agent is gone
+    times = 200.0 + sc.dt_s * np.arange(1, sc.dmpc.horizon + 1)
+    track = agent._neighbour_track(2, 200.0, times, {})
+    entry_n = x2[0] + x2[2] * FAILSAFE_ASSUMED_S  # it held its heading for the timeout
+    radius = loiter_radius_m(VP, x2[2])
+    d = np.hypot(track[:, 0] - entry_n, track[:, 1] - x2[1])
+    assert np.all(np.abs(d - radius) < 0.1 * radius), d  # on its loiter, 190 s later
+    # while its agent is alive, a silent UAV is extrapolated, then forgotten after the memory
+    agent.alive_ids = frozenset({2, 3, 4, 5})
+    straight = agent._neighbour_track(2, 12.0, 12.0 + np.arange(1, 3.0), {})
+    assert straight[0, 0] == pytest.approx(x2[0] + 150.0 * 3.0)
+    # and a broadcast newer than the relayed news wins, with the loiter it announces
+    agent.traffic[2] = (30.0, (100.0, 100.0, 150.0, 1.0), (0.0, 0.0, 2578.0))
+    agent.alive_ids = frozenset({3, 4, 5})
+    flown = agent._neighbour_track(2, 30.0, 30.0 + np.arange(1, 9.0), {})
+    expect = loiter_track(np.array([100.0, 100.0, 150.0, 1.0]), (0.0, 0.0), 2578.0, 150.0,
+                          VP, 8)
+    np.testing.assert_allclose(flown, expect)
+
+
+# --------------------------------------------------------------------------- sim
+
+
+def crash_scenario(tmp: Path, t_s: float, extra: str = "") -> Path:
+    path = tmp / f"crash{t_s:g}.toml"
+    path.write_text(PAPER.read_text() + f'\n[[events]]\nt_s = {t_s:.1f}\nevent = "agent_crash"\n'
+                    f"id = 2\n" + extra)
+    return path
+
+
+@pytest.mark.parametrize(("t_s", "extra"), [
+    (80.0, ""),
+    # the broadcast blacked out too: the others predict its failsafe loiter
+    (80.0, "\n[network]\n[[network.blackouts]]\nstart_s = 80.0\nend_s = 200.0\nid = 2\n"),
+    (30.0, "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n"),
+])
+def test_sim_agent_crash_keeps_everyone_apart(tmp_path: Path, t_s: float, extra: str) -> None:
+    scenario = crash_scenario(tmp_path, t_s, extra)
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(scenario),
+                        "--out", str(out), "--no-figures"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=900)
+    assert p.returncode in (0, 4), p.stderr
+    rep = json.loads((out / "report.json").read_text())
+    print(f"agent 2 crashes at {t_s:g} s {extra.strip()[:40]!r}:",
+          {k: rep[k] for k in ("separation_violations", "separation_violations_nonmember",
+                               "min_separation_m", "nfz_incursions", "comm_violations")})
+    assert rep["deaths"] == [{"uav": 2, "process": "agent2", "k": round(t_s), "at_sim_s": t_s,
+                              "reason": "agent_crash"}]
+    assert rep["separation_violations"] == 0 and rep["nfz_incursions"] == 0
+    assert rep["min_separation_m"] > SC.formation.d_safe_m
+    rec = load_record(out / "trajectories.npz")
+    col = list(rec.ids).index(2)
+    k0 = round(t_s / SC.dt_s)
+    assert rec.alive[:, col].all(), "its vehicle is in the air, and counted, to the end"
+    assert rec.acting[:k0, col].all() and not rec.acting[k0:, col].any()
+    # its vehicle loiters: after the failsafe it stays within its loiter's reach
+    x = rec.states[k0, col]
+    radius = loiter_radius_m(VP, float(x[2]))
+    later = rec.states[k0 + 2:, col, :2]
+    d = np.hypot(later[:, 0] - x[0], later[:, 1] - x[1])
+    assert d.max() < 2.2 * radius, d.max()
+    # the others saw it leave: I6, or (inside a detour) a leave without a transition
+    leaves = [tr for tr in rep["fsm_timeline"] if tr["event"] == "I6" and tr["t_s"] >= t_s]
+    assert leaves or any(tr["to"] == "S5" and tr["t_s"] <= t_s for tr in rep["fsm_timeline"])
