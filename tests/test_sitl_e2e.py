@@ -565,6 +565,11 @@ def test_sigkilled_agent_is_a_death_and_the_run_goes_on(run_sigkill) -> None:
     assert any(tr["event"] == "I6" and tr["t_s"] >= SIGKILL_AT_S for tr in rep["fsm_timeline"])
     for vid in (i for i in IDS if i != SIGKILL_ID):
         assert rep["agents"][str(vid)]["steps"] == SCENARIO.steps
+    # issue 14: nobody comes near it, member or not; its vehicle is counted to the end
+    assert rep["separation_violations"] == 0 and rep["nfz_incursions"] == 0
+    rec = load_record(run.out / "trajectories.npz")
+    col = IDS.index(SIGKILL_ID)
+    assert rec.alive[:, col].all() and not rec.acting[-2, col]
     # its vehicle: GUIDED, then FAILSAFE within the 1 s timeout (simulated) until the end
     modes = [(t, m.custom_mode) for t, m in sim_times(run.out / "run.tlog")
              if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == SIGKILL_ID
