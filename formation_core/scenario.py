@@ -192,6 +192,9 @@ class NetworkConfig:
     latency_ms: float = 0.0
     loss: float = 0.0
     blackouts: tuple[Blackout, ...] = ()
+    # simulated time from the state an agent acts on to its setpoint taking effect in the
+    # vehicle: a compute latency, without wall-clock noise (0 <= it < dt_s)
+    compute_delay_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -607,7 +610,11 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             latency_ms=net_r.number("latency_ms", 0.0, ge=0, le=60000),
             loss=net_r.number("loss", 0.0, ge=0, le=1),
             blackouts=tuple(blackouts),
+            compute_delay_ms=net_r.number("compute_delay_ms", 0.0, ge=0, le=60000),
         )
+        if network.compute_delay_ms >= dt_s * 1000.0:
+            net_r.fail("compute_delay_ms", f"must be < dt_s = {dt_s * 1000.0:g} ms "
+                       f"(got {network.compute_delay_ms:g})")
         net_r.done()
 
     root.done()

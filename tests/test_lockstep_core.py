@@ -229,3 +229,46 @@ def test_lockstep_mesh_hears_at_t_only_what_was_put_before_t() -> None:
     assert one.poll(7.0, (0.0, 0.0)).members == frozenset()
     one.close()
     two.close()
+
+
+# --------------------------------------------------------------------------- compute delay
+
+
+def test_compute_delay_applies_a_setpoint_that_long_after_its_stamp() -> None:
+    from dataclasses import replace
+
+    from vehicle_sim.autopilot import Autopilot, AutopilotConfig
+    from vehicle_sim.messages import GUIDED, Encoder, mavlink, split_datagram
+
+    def wire(msg: object, src: tuple[int, int]) -> object:
+        (fr,) = split_datagram(Encoder(*src).encode(msg), mavlink.MAVLink(None))
+        return fr.msg
+
+    cfg = replace(AutopilotConfig.from_scenario(SCENARIO, 1), compute_delay_s=0.3)
+    ap = Autopilot(cfg)
+    ap.handle(wire(mavlink.MAVLink_command_long_message(
+        1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, GUIDED, 0, 0, 0, 0, 0), (255, 190)), 0, 0.0)
+    held = ap.cmd.copy()
+    h = math.radians(100.0)
+    sp = mavlink.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 2503, 0, 0, 0, 180 * math.cos(h),
+        180 * math.sin(h), 0, 0, 0, 0, h, 0)  # stamped t = 0
+    ap.handle(wire(sp, (1, 191)), 1, 0.0)
+    ap.advance_to(0.25)
+    assert np.array_equal(ap.cmd, held)  # the state it was computed from is 0.3 s old then
+    ap.advance_to(0.35)
+    assert ap.cmd[0] == pytest.approx(180.0, abs=1e-3) and ap.cmd[1] == pytest.approx(h)
+    assert ap.setpoint_stamp_ms == 0 and ap.mode == GUIDED
+
+
+def test_compute_delay_is_a_scenario_key_below_one_step(tmp_path: Path) -> None:
+    from formation_core.errors import ScenarioError
+
+    text = (ROOT / "scenarios" / "paper.toml").read_text()
+    ok = tmp_path / "ok.toml"
+    ok.write_text(text + "\n[network]\ncompute_delay_ms = 250.0\n")
+    assert load_scenario(ok).network.compute_delay_ms == 250.0
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text + "\n[network]\ncompute_delay_ms = 1000.0\n")
+    with pytest.raises(ScenarioError, match=r"network\.compute_delay_ms"):
+        load_scenario(bad)

@@ -46,7 +46,7 @@ SCENARIO = load_scenario(PAPER)
 IDS = list(SCENARIO.ids)
 DT = SCENARIO.dt_s
 PLAN_TIMEOUT_S = SCENARIO.fsm.plan_timeout_s  # 5 s: silent this long = gone (I6)
-COMMANDS_SPEEDUP = 10.0  # the dissolve/form run is paced so that a test can follow it
+COMMANDS_SPEEDUP = 5.0  # the dissolve/form run is paced so that a test can follow it
 STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
 # report fields that measure the host (wall time, solver time, process bookkeeping)
 WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
@@ -424,7 +424,7 @@ def gcs_send(action: str, relay: int) -> tuple[int, str, float]:
 @pytest.fixture(scope="module")
 def run_commands(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     """dissolve once the formation holds S3, form once every agent is back in S1 (lockstep
-    capped at 10x: a person's or a script's pace)."""
+    capped at 5x: a script's pace; each `gcs send` takes ~1.5 s of wall, 7 s simulated)."""
     base = tmp_path_factory.mktemp("up_commands")
     duration = 110.0
     run = start_up(calm_scenario(base / "calm.toml", duration), base / "run",
@@ -761,7 +761,7 @@ def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
         states = [r["fsm"] for r in run_commands.jsonl(vid) if r["t_s"] >= t_seen]
         trip = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
         assert trip == [3, 1, 2, 3], (vid, trip)
-    # capped at 10x: the run took at least its simulated time / 10 of wall
+    # capped: the run took at least its simulated time / the cap of wall
     assert run_commands.report["wall_s"] >= 110.0 / COMMANDS_SPEEDUP
 
 

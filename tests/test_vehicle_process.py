@@ -292,15 +292,15 @@ def test_velocity_yaw_setpoint_turns_at_model_rates_then_failsafe(rig: Rig) -> N
     _, last_sp = stream(rig, setpoint(120.0, 81.0), 0.6, keep)
     stream(rig, None, 3.0, keep)
     samples = [lpn_state(r) for r in keep if r.type == "LOCAL_POSITION_NED"]
-    moving = [t for (t, a), (_, b) in itertools.pairwise(samples)
-              if abs(b[3] - a[3]) > 1e-6]
-    t_freeze = max(moving)
+    # turning left towards 81 deg until the failsafe, then right into the clockwise loiter
+    right = [t for (t, a), (_, b) in itertools.pairwise(samples) if b[3] - a[3] > 1e-6]
+    t_loiter = min(t for t in right if t > last_sp)
     # not before the 1 s timeout (step and sample quantisation: 0.2 s); the client's view of
     # the vehicle clock can only lag, so the upper bound is loose
-    assert 0.8 <= t_freeze - last_sp <= 1.8, (t_freeze, last_sp)
-    frozen = [x for t, x in samples if t > t_freeze + 0.1]
-    assert frozen and max(abs(x[3] - frozen[0][3]) for x in frozen) < 1e-6
-    assert math.degrees(frozen[0][3]) > 90.0  # stopped well short of 81 deg
+    assert 0.8 <= t_loiter - last_sp <= 1.8, (t_loiter, last_sp)
+    after = [x for t, x in samples if t > t_loiter + 0.1]
+    assert after and all(b[3] >= a[3] - 1e-9 for a, b in itertools.pairwise(after))
+    assert math.degrees(min(x[3] for _, x in samples)) > 90.0  # well short of 81 deg
     hb = rig.gcs.wait(lambda r: r.type == "HEARTBEAT" and r.sysid == 3, keep=keep)
     assert hb.msg.custom_mode == FAILSAFE and hb.msg.system_status == M.MAV_STATE_CRITICAL
     assert any(r.type == "STATUSTEXT" and "FAILSAFE" in r.msg.text for r in keep)
@@ -318,9 +318,14 @@ def test_velocity_yaw_setpoint_turns_at_model_rates_then_failsafe(rig: Rig) -> N
     _, last_sp = stream(rig, setpoint(150.0, 108.0), 0.4, keep)
     stream(rig, None, 3.5, keep)
     samples = [lpn_state(r) for r in keep if r.type == "LOCAL_POSITION_NED"]
-    moving = [t for (t, a), (_, b) in itertools.pairwise(samples)
-              if abs(b[3] - a[3]) > 1e-6]
-    assert 1.8 <= max(moving) - last_sp <= 2.8, (max(moving), last_sp)
+    # what it flies to (POSITION_TARGET_LOCAL_NED, 2 Hz): the setpoint's 108 deg until the
+    # failsafe, 2 s after the last setpoint, then its loiter's heading command
+    targets = [(r.msg.time_boot_ms / 1000.0, math.degrees(r.msg.yaw)) for r in keep
+               if r.type == "POSITION_TARGET_LOCAL_NED" and r.sysid == 3]
+    t_fs = min(t for t, yaw in targets if t > last_sp and abs(yaw - 108.0) > 0.5)
+    assert 1.8 <= t_fs - last_sp <= 2.8 + 0.5, (t_fs, last_sp, targets)
+    assert any(r.type == "STATUSTEXT" and "FAILSAFE: no setpoint for 2s" in r.msg.text
+               for r in keep)
     result = rig.proc.stop()
     assert result is not None
     c = result["vehicles"]["3"]["counters"]

@@ -75,6 +75,9 @@ class AutopilotConfig:
     n_links: int = 2
     fs_timeout_s: float = DEFAULT_FS_TIMEOUT_S
     stream_phase_s: float = 0.0  # offset of every stream's grid (spreads hosted vehicles)
+    # a position-target setpoint takes effect this long after the time it is stamped with
+    # (the state it was computed from): the scenario's [network] compute_delay_ms
+    compute_delay_s: float = 0.0
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, vid: int, n_links: int = 2,
@@ -88,6 +91,7 @@ class AutopilotConfig:
             vehicle=VehicleParams.from_limits(scenario.limits, scenario.dt_s),
             physics_dt_s=scenario.dmpc.physics_dt_s, n_links=n_links,
             stream_phase_s=stream_phase_s,
+            compute_delay_s=scenario.network.compute_delay_ms / 1000.0,
         )
 
 
@@ -161,6 +165,7 @@ class Autopilot:
         self.turn_rate_rps = 0.0
         self.last_setpoint_s = 0.0
         self.setpoint_stamp_ms: int | None = None  # time_boot_ms of the last setpoint applied
+        self._delayed: list[tuple[float, NDArray[np.float64]]] = []  # (apply at s, command)
         # FAILSAFE's loiter: centre north/east (m), radius (m), speed (m/s)
         self.loiter: tuple[float, float, float, float] | None = None
         self.params = ParamTable(cfg.vehicle, cfg.sysid, cfg.physics_dt_s, cfg.fs_timeout_s)
@@ -213,6 +218,8 @@ class Autopilot:
             self.counters.failsafe += 1
             self._say(M.MAV_SEVERITY_CRITICAL,
                       f"FAILSAFE: no setpoint for {timeout:g}s, loiter r={radius:.0f}m")
+        while self._delayed and self._delayed[0][0] <= self.t_s + EPS:
+            self.cmd = self._delayed.pop(0)[1]  # a delayed setpoint's time has come
         if self.mode == FAILSAFE and self.loiter is not None:
             cn, ce, radius, speed = self.loiter
             self.cmd = np.array([speed, loiter_heading(
@@ -361,13 +368,16 @@ class Autopilot:
             heading: float | None = yaw
         else:
             heading = math.atan2(vy, vx) if speed > 1e-6 else None
-        if self._apply_setpoint(speed, heading, t_s) is not None:
+        delay = self.cfg.compute_delay_s
+        at = None if delay <= 0 else max(t_s, msg.time_boot_ms / 1000.0 + delay)
+        if self._apply_setpoint(speed, heading, t_s, at) is not None:
             # lockstep: the step a setpoint was computed for, as its sender stamped it
             self.setpoint_stamp_ms = int(msg.time_boot_ms)
 
     def _apply_setpoint(self, speed: float | None, heading: float | None, t_s: float,
-                        ) -> bool | None:
-        """Clamp and apply a speed and/or heading command.
+                        at_s: float | None = None) -> bool | None:
+        """Clamp and apply a speed and/or heading command (from the physics step that starts
+        at or after `at_s`, if given: the simulated compute delay).
 
         None if refused (not GUIDED/FAILSAFE or disarmed), else whether anything was clamped.
         """
@@ -378,13 +388,14 @@ class Autopilot:
             return None
         vp = self.params.vehicle
         clamped = False
+        new = self.cmd.copy()
         if speed is not None:
             v = min(max(speed, vp.v_min_mps), vp.v_max_mps)
             if abs(v - speed) > SPEED_WIRE_TOL_MPS:
                 clamped = True
                 self._say(M.MAV_SEVERITY_WARNING, f"speed {speed:.1f} clamped to {v:.1f} m/s",
                           key="clamp_v")
-            self.cmd[0] = v
+            new[0] = v
         if heading is not None:
             chi = float(wrap(heading))
             chi_c = float(clamp_heading(chi, vp.heading_min_rad, vp.heading_max_rad))
@@ -393,7 +404,11 @@ class Autopilot:
                 self._say(M.MAV_SEVERITY_WARNING,
                           f"heading {math.degrees(chi):.1f} clamped to "
                           f"{math.degrees(chi_c):.1f} deg", key="clamp_hdg")
-            self.cmd[1] = chi_c
+            new[1] = chi_c
+        if at_s is None:
+            self.cmd = new
+        else:
+            self._delayed.append((at_s, new))
         c.sp_accepted += 1
         c.sp_clamped += clamped
         self.last_setpoint_s = t_s

@@ -91,13 +91,14 @@ class VehicleNode:
             if not due:
                 continue
             dests = link.destinations(now)
+            if not dests:
+                continue  # nobody to send to (yet): the schedule moved on, nothing is built
             for mid in due:
                 msg = built.get(mid)
                 if msg is None:
                     snap = snap or ap.snapshot()
                     msg = built[mid] = ap.build(mid, snap)
-                if dests:
-                    self._send(li, self._encode(li, msg), dests)
+                self._send(li, self._encode(li, msg), dests)
         self.flush_announcements()
 
     def next_due_s(self) -> float:
