@@ -35,7 +35,6 @@ from clock.core import LockstepClock
 from formation_core.errors import FormationError
 from formation_core.scenario import load_scenario
 from wire.lockstep import (
-    LockstepPayloadError,
     clock_alive_key,
     decode_agent_step,
     decode_vehicle_step,
@@ -99,16 +98,15 @@ class _Inbox:
             self.cond.notify()
 
     def on_vehicle(self, sample: zenoh.Sample) -> None:
-        try:
-            self._push("vehicle", decode_vehicle_step(sample.payload.to_bytes()))
-        except (LockstepPayloadError, Exception):
-            with self.cond:
-                self.dropped += 1
+        self._decode("vehicle", decode_vehicle_step, sample)
 
     def on_agent(self, sample: zenoh.Sample) -> None:
+        self._decode("agent", decode_agent_step, sample)
+
+    def _decode(self, kind: str, decode: Any, sample: zenoh.Sample) -> None:
         try:
-            self._push("agent", decode_agent_step(sample.payload.to_bytes()))
-        except (LockstepPayloadError, Exception):
+            self._push(kind, decode(sample.payload.to_bytes()))
+        except Exception:  # LockstepPayloadError, or anything odd: counted, never raised
             with self.cond:
                 self.dropped += 1
 

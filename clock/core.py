@@ -148,20 +148,19 @@ class LockstepClock:
     # ------------------------------------------------------------------ input
 
     def on_vehicle(self, vs: VehicleStep) -> None:
-        if vs.uav not in self.ids:
-            self.counters["unknown"] += 1
-        elif vs.k != self.k or vs.uav in self.dead_vehicles:
-            self.counters["stale"] += 1
-        else:
-            self._vehicle[vs.uav] = vs
+        self._take(vs, self.dead_vehicles, self._vehicle)
 
     def on_agent(self, a: AgentStep) -> None:
-        if a.uav not in self.ids:
+        self._take(a, self.dead_agents, self._agent)
+
+    def _take(self, msg: VehicleStep | AgentStep, dead: set[int], into: dict) -> None:
+        """Keep a report of the current step from a live participant; count the others."""
+        if msg.uav not in self.ids:
             self.counters["unknown"] += 1
-        elif a.k != self.k or a.uav in self.dead_agents:
+        elif msg.k != self.k or msg.uav in dead:
             self.counters["stale"] += 1
         else:
-            self._agent[a.uav] = a
+            into[msg.uav] = msg
 
     def mark_dead(self, uav: int, kind: str, reason: str) -> None:
         """An agent or a vehicle is gone (seen in the current step). A vehicle takes its

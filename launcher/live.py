@@ -71,7 +71,7 @@ class LiveView:
         k = tick.k if tick is not None else 0
         table = Table(title=f"{self.scenario.name}: t = {k * self.scenario.dt_s:.0f} / "
                             f"{self.scenario.duration_s:.0f} s simulated "
-                            f"({100 * k / max(self.steps, 1):.0f} %)  lockstep")
+                            f"({100 * k / max(self.steps, 1):.0f} %)  lockstep", min_width=64)
         for col in ("UAV", "FSM", "link", "plans heard"):
             table.add_column(col)
         view = {i: (fsm, heard) for i, fsm, heard in (tick.view if tick else ())}

@@ -550,6 +550,44 @@ def test_up_shows_progress_and_ends_with_the_safety_summary(run_paper) -> None:
                      r"violations 0, NFZ 0, radar 0, comm 0, disconnected 0", out), out[-1500:]
 
 
+def test_up_in_a_terminal_shows_a_live_table_of_time_and_fsm_states(tmp_path: Path) -> None:
+    """What a person sees: `up` on a terminal (a pty) redraws a table - simulated time and
+    every UAV's FSM state - as the run goes, then prints the safety summary."""
+    import pty
+
+    scenario = calm_scenario(tmp_path / "calm.toml", 40.0)
+    ports = Ports.pick(len(IDS))
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formation_sitl_cli", "up", str(scenario), "--out",
+         str(tmp_path / "run"), "--no-figures", "--speedup", "10", *ports.args()],
+        cwd=ROOT, stdin=subprocess.DEVNULL, stdout=slave, stderr=slave,
+        start_new_session=True, env={**os.environ, "COLUMNS": "120"})
+    os.close(slave)
+    chunks = []
+    try:
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # the pty closes with the last writer
+                break
+            if not data:
+                break
+            chunks.append(data)
+        proc.wait(RUN_TIMEOUT_S)
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    text = b"".join(chunks).decode(errors="replace")
+    assert proc.returncode == 0, text[-2000:]
+    times = [int(t) for t in re.findall(r"t = (\d+) / 40 s simulated", text)]
+    assert len(set(times)) >= 3 and times == sorted(times), times
+    assert re.search(r"UAV1 .*S2", text) and re.search(r"UAV5 .*S3", text), text[-3000:]
+    assert "calm: 5 UAVs, 40 s" in text or ": 5 UAVs, 40 s, rqpso; min separation" in text
+
+
 def test_sigkilled_agent_is_a_death_and_the_run_goes_on(run_sigkill) -> None:
     run = run_sigkill
     rep = run.report
