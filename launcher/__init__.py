@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
+import platform
+import subprocess
+import sys
 import tempfile
+from importlib import metadata, resources
 from pathlib import Path
 
 
@@ -58,3 +63,47 @@ def summary_line(name: str, r: dict, out: Path) -> str:
             f"{r['disconnected_steps']}; solve p50 {r['solve_ms']['p50']:.1f} ms"
             + (f"; wall {r['wall_s']:.1f} s" if "wall_s" in r else "")
             + f" -> {out}/report.json{flag}")
+
+
+SHIPPED = resources.files("scenarios")
+
+
+def shipped_scenario(name: str) -> Path:
+    """The shipped scenario `name` (paper, turns, swarm, grid20) as a file path."""
+    return Path(str(SHIPPED / f"{name}.toml"))
+
+
+def resolve_scenario(arg: Path) -> Path:
+    """A scenario argument: a file path as given, or the name of a shipped scenario
+    (`paper` = scenarios/paper.toml, installed with the package)."""
+    if arg.exists() or arg.suffix or len(arg.parts) > 1:
+        return arg
+    shipped = shipped_scenario(str(arg))
+    return shipped if shipped.is_file() else arg
+
+
+def provenance(argv: list[str]) -> dict:
+    """What made a run: the command line, the project's version (and git revision from a
+    checkout), Python and the versions of the libraries that decide its numbers."""
+    def version(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    root = Path(__file__).resolve().parents[1]
+    rev = None
+    if (root / ".git").exists():
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
+            out = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"],
+                                 capture_output=True, text=True, timeout=5)
+            rev = out.stdout.strip() or None
+    return {"argv": ["formation-sitl", *argv], "formation_sitl": version("formation-sitl"),
+            "git": rev, "python": platform.python_version(), "machine": platform.machine(),
+            "numpy": version("numpy"), "numba": version("numba"),
+            "pymavlink": version("pymavlink"), "eclipse_zenoh": version("eclipse-zenoh"),
+            "executable": sys.executable}
+
+
+def write_provenance(out: Path, argv: list[str]) -> None:
+    (out / "provenance.json").write_text(json.dumps(provenance(argv), indent=2) + "\n")

@@ -20,7 +20,7 @@ import numpy as np
 from formation_core import dmpc
 from formation_core.errors import ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, out_problem
+from launcher import OneLineParser, out_problem, resolve_scenario
 from launcher.sim import run_sim
 
 OPTIMIZERS = ("rqpso", "qpso", "pso")
@@ -118,7 +118,8 @@ def render_bench_figure(bench: dict[str, Any], path: Path) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="formation-sitl bench", description=__doc__.split("\n")[0])
-    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("scenario", type=Path,
+                   help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
     p.add_argument("--out", type=Path, default=Path("out/bench"),
                    help="output directory (default %(default)s)")
     p.add_argument("--instances", type=int, default=40,
@@ -134,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(list(argv))
+    args.scenario = resolve_scenario(args.scenario)
     for name in ("instances", "seeds", "baseline_instances"):
         if getattr(args, name) < 1:
             print(f"formation-sitl bench: --{name.replace('_', '-')}: must be >= 1",

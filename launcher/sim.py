@@ -31,7 +31,14 @@ from formation_core.errors import ScenarioError
 from formation_core.metrics import compute_report, json_ready
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, exit_status, out_problem, summary_line
+from launcher import (
+    OneLineParser,
+    exit_status,
+    out_problem,
+    resolve_scenario,
+    summary_line,
+    write_provenance,
+)
 from onboard.agent import AgentConfig, OnboardAgent, VehicleLink
 from onboard.gate import MemoryGate
 from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig, formation_id_problem
@@ -217,7 +224,8 @@ def convergence_traces(
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="formation-sitl sim", description=__doc__.split("\n")[0])
-    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("scenario", type=Path,
+                   help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
     p.add_argument("--out", type=Path, default=Path("out/sim"),
                    help="output directory (default %(default)s)")
     p.add_argument("--optimizer", choices=("rqpso", "qpso", "pso"), default=None,
@@ -248,6 +256,7 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
 
 def main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(list(argv))
+    args.scenario = resolve_scenario(args.scenario)
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
@@ -278,5 +287,6 @@ def main(argv: Sequence[str]) -> int:
         traces = convergence_traces(result.problems, scenario, seed)
     result.report["wall_s"] = round(time.perf_counter() - wall0, 3)
     write_outputs(result, scenario, args.scenario, args.out, not args.no_figures, traces)
+    write_provenance(args.out, ["sim", *argv])
     print(summary_line(scenario.name, result.report, args.out))
     return exit_status(result.report)

@@ -34,13 +34,21 @@ from typing import Any
 
 from formation_core.errors import ConfigError, PayloadError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, exit_status, out_problem, summary_line
+from launcher import (
+    OneLineParser,
+    exit_status,
+    out_problem,
+    resolve_scenario,
+    shipped_scenario,
+    summary_line,
+    write_provenance,
+)
 from launcher.live import LiveView
 from wire.ports import MAX_UAVS, api_port
 from wire.runfile import load_record, save_record
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER = REPO / "scenarios" / "paper.toml"
+PAPER = shipped_scenario("paper")
 _PR_SET_PDEATHSIG = 1
 AGENT_EXIT_GRACE_S = 3.0  # wall: agents stop themselves at the scenario's end
 DEMO_SPEEDUP = 10.0
@@ -130,6 +138,7 @@ class UpConfig:
     extra_gcs_url: list[str] = field(default_factory=list)
     hang_grace_s: float = 60.0
     live: bool = False  # a live view in the terminal
+    argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
 
     @property
     def pace(self) -> float:
@@ -508,6 +517,7 @@ class Launcher:
             import shutil
 
             shutil.copyfile(c.scenario_path, c.out / "scenario.toml")
+            write_provenance(c.out, c.argv)
         if "min_separation_m" in report:
             print(summary_line(c.scenario.name, report, c.out))
         print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall "
@@ -635,12 +645,13 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     """`up`'s flags; with `demo`, `demo`'s: no scenario, other defaults for --out/--speedup."""
     if demo:
         p: argparse.ArgumentParser = OneLineParser(prog=prog, description=(
-            f"`formation-sitl up` on the paper's scenario ({PAPER.relative_to(REPO)}), "
+            "`formation-sitl up` on the paper's scenario (the shipped scenarios/paper.toml), "
             f"by default at --speedup {DEMO_SPEEDUP:g} with its output in {DEMO_OUT}/. "
             "Takes no scenario; every other flag of `up` is accepted."))
     else:
         p = OneLineParser(prog=prog, description=__doc__.split("\n")[0])
-        p.add_argument("scenario", type=Path, help="scenario TOML file")
+        p.add_argument("scenario", type=Path,
+                       help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
     p.add_argument("--out", type=Path, default=DEMO_OUT if demo else Path("out/up"),
                    help="run directory: report.json, run.tlog, logs/, figures "
                         "(default %(default)s)")
@@ -703,6 +714,7 @@ def _vehicle(flag: str, vid: int, ids: Sequence[int]) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> UpConfig:
+    args.scenario = resolve_scenario(args.scenario)
     scenario = load_scenario(args.scenario)
     if args.speedup is not None and not 0 < args.speedup <= (100 if args.realtime else 10000):
         raise ConfigError(f"--speedup: must be in (0, {100 if args.realtime else 10000}] "
@@ -796,12 +808,13 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     return cfg
 
 
-def _run(args: argparse.Namespace, prog: str) -> int:
+def _run(args: argparse.Namespace, prog: str, argv: list[str]) -> int:
     try:
         cfg = config_from_args(args)
     except (ScenarioError, ConfigError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    cfg.argv = argv
     launcher = Launcher(cfg)
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -821,7 +834,7 @@ def _run(args: argparse.Namespace, prog: str) -> int:
 
 def main(argv: Sequence[str]) -> int:
     prog = "formation-sitl up"
-    return _run(build_parser(prog).parse_args(list(argv)), prog)
+    return _run(build_parser(prog).parse_args(list(argv)), prog, ["up", *argv])
 
 
 def demo_main(argv: Sequence[str]) -> int:
@@ -829,4 +842,4 @@ def demo_main(argv: Sequence[str]) -> int:
     prog = "formation-sitl demo"
     args = build_parser(prog, demo=True).parse_args(list(argv))
     args.scenario = PAPER
-    return _run(args, prog)
+    return _run(args, prog, ["demo", *argv])
