@@ -789,6 +789,9 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
         hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(),
     )
+    problem = out_problem(out)  # bad input first; then whether the ports are free now
+    if problem is not None:
+        raise ConfigError(f"--out {args.out}: {problem}")
     busy = []
     if cfg.gcs and not port_free(cfg.gcs_port):
         busy.append(f"--gcs-port {cfg.gcs_port} (UDP)")
@@ -802,9 +805,6 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:
         raise ConfigError("ports in use: " + ", ".join(busy))
-    problem = out_problem(out)
-    if problem is not None:
-        raise ConfigError(f"--out {args.out}: {problem}")
     return cfg
 
 
