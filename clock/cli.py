@@ -8,9 +8,10 @@ when every live UAV has acted on step k. A process that dies is seen from its li
 (at once, whatever the load); one that hangs is given up after --hang-grace-s of wall time
 without progress. Either way it counts as gone, the run goes on and the summary says so.
 --speedup caps the pace (never faster than X times real time); by default the run goes as
-fast as the CPU allows. With --out it writes DIR/lockstep.npz (the run record: exact plant
-states, commands, FSM states, as `sim` records them) and DIR/clock.json (its summary, also
-printed as the last line of stdout). Exit status: 0 at the scenario's end, 1 when the
+fast as the CPU allows. With --out it writes the run directory as `sim` does: DIR/report.json,
+DIR/trajectories.npz (the run record: exact plant states, commands, FSM states), a copy of
+the scenario, and DIR/clock.json (its summary, also printed as the last line of stdout);
+`formation-sitl plot DIR` then works on it. Exit status: 0 at the scenario's end, 1 when the
 participants never all came or the run did not finish, 2 for bad flags.
 """
 
@@ -18,8 +19,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
+import shutil
 import signal
 import sys
 import threading
@@ -33,7 +36,8 @@ import zenoh
 
 from clock.core import LockstepClock
 from formation_core.errors import FormationError
-from formation_core.scenario import load_scenario
+from formation_core.metrics import compute_report, json_ready
+from formation_core.scenario import Scenario, load_scenario
 from wire.lockstep import (
     clock_alive_key,
     decode_agent_step,
@@ -64,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--formation-id", default=None, help="zenoh key chunk (default: scenario name)")
     p.add_argument("--speedup", type=float, default=math.inf,
                    help="at most X simulated s per wall s (default: as fast as the CPU allows)")
-    p.add_argument("--out", type=Path, default=None, help="write lockstep.npz and clock.json")
+    p.add_argument("--out", type=Path, default=None,
+                   help="write report.json, trajectories.npz, scenario.toml and clock.json")
     p.add_argument("--startup-timeout-s", type=float, default=180.0,
                    help="wall s to wait for every vehicle and agent (default %(default)g)")
     p.add_argument("--hang-grace-s", type=float, default=60.0,
@@ -215,6 +220,24 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
     return out
 
 
+def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: LockstepClock,
+              summary: dict[str, Any]) -> None:
+    """The run directory of a clock run: what `sim` writes (timings left out of the record,
+    so that the file is the same for the same run)."""
+    out.mkdir(parents=True, exist_ok=True)
+    if len(clock.record):
+        record = clock.record.build()
+        save_record(dataclasses.replace(record, solve_ms=[]), out / "trajectories.npz")
+        report = compute_report(record, scenario, scenario.dmpc.optimizer,
+                                extra={"seed": scenario.seed, "lockstep": True,
+                                       "deaths": summary.get("deaths", [])})
+        (out / "report.json").write_text(
+            json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n")
+    with contextlib.suppress(shutil.SameFileError, OSError):
+        shutil.copyfile(scenario_path, out / "scenario.toml")
+    (out / "clock.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
 def main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(list(argv))
     try:
@@ -249,10 +272,7 @@ def main(argv: Sequence[str]) -> int:
     finally:
         session.close()
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        if len(clock.record):
-            save_record(clock.record.build(), args.out / "lockstep.npz")
-        (args.out / "clock.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_run(args.out, args.scenario, scenario, clock, summary)
     print(json.dumps(summary), flush=True)
     if "error" in summary:
         print(f"formation-sitl clock: {summary['error']}", file=sys.stderr)

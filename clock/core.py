@@ -132,6 +132,16 @@ class LockstepClock:
         self.record = RecordBuilder(scenario)
         self.counters = {"stale": 0, "unknown": 0, "late_dead": 0}
         self.done = False
+        # the scenario's agent_crash events, enacted here so that `sim` and lockstep `up`
+        # lose the agent at the same step: gone from the tick of the first step at or after
+        # t_s (the rule of the agents' own events); the agent stops when it sees that tick
+        self._crashes = sorted((e.t_s, int(e.id)) for e in scenario.events
+                               if e.event == "agent_crash" and e.id is not None)
+        self._enact_crashes()
+
+    def _enact_crashes(self) -> None:
+        while self._crashes and self._crashes[0][0] <= self.t_s + 1e-9:
+            self.mark_dead(self._crashes.pop(0)[1], "agent", "agent_crash")
 
     @property
     def t_s(self) -> float:
@@ -214,6 +224,7 @@ class LockstepClock:
             self.done = True
             return None
         self.k += 1
+        self._enact_crashes()
         return self.tick()
 
     def summary(self) -> dict[str, object]:

@@ -450,30 +450,30 @@ class FormationAgent:
                          plans: Mapping[int, Plan]) -> NDArray[np.float64]:
         """(n, 4) predicted states of another vehicle at `times`, from the best news of it:
 
+        While its agent is alive:
         1. its own fresh plan;
-        2. else, if its broadcast is the newest news: the loiter it says it flies, or its
-           state extrapolated at constant speed and heading;
-        3. else, while its agent is alive: the newest known state, extrapolated;
-        4. else (its agent is gone and it is silent): the failsafe it must be flying - its
-           last speed and heading for the setpoint-loss timeout, then the loiter about that
-           point (`formation_core.vehicle.loiter_track`), predicted from the last news on.
+        2. else its broadcast, if that is the newest news, or its newest known state,
+           extrapolated at constant speed and heading.
+        Once its agent is gone (its plans say what a dead agent meant to do, not what its
+        vehicle does):
+        3. the loiter its broadcast says it flies;
+        4. else the failsafe it must be flying - its last speed and heading for the
+           setpoint-loss timeout, then the loiter about that point
+           (`formation_core.vehicle.loiter_track`), predicted from the newest news on.
         """
-        sc = self.scenario
-        n = len(times)
-        if uid in plans and uid in self.known and plans[uid].t0_s >= self.known[uid][0] - 1e-9:
-            return plans[uid].shifted(t_s, n)
         kn = self.known.get(uid)
         tr = self.traffic.get(uid)
-        if tr is not None and (kn is None or tr[0] >= kn[0]):
-            t0, x0, loiter = tr
-            if loiter is not None:
-                return self._loiter_at(np.array(x0), t0, loiter[:2], loiter[2], x0[2], times)
-            if self._alive(uid) or t_s - t0 <= sc.fsm.plan_timeout_s + 1e-9:
-                return _straight(x0, t0, times)
-        elif kn is not None and self._alive(uid):
-            return _straight(kn[1:], kn[0], times)
-        t0, x0 = (tr[0], tr[1]) if tr is not None and (kn is None or tr[0] >= kn[0]) \
-            else (kn[0], kn[1:])  # type: ignore[index]
+        newest_is_broadcast = tr is not None and (kn is None or tr[0] >= kn[0])
+        if self._alive(uid):
+            if uid in plans and kn is not None and plans[uid].t0_s >= kn[0] - 1e-9:
+                return plans[uid].shifted(t_s, len(times))
+            if newest_is_broadcast:
+                return _straight(tr[1], tr[0], times)  # type: ignore[index]
+            return _straight(kn[1:], kn[0], times)  # type: ignore[index]
+        if newest_is_broadcast and tr[2] is not None:  # type: ignore[index]
+            t0, x0, loiter = tr  # type: ignore[misc]
+            return self._loiter_at(np.array(x0), t0, loiter[:2], loiter[2], x0[2], times)
+        t0, x0 = (tr[0], tr[1]) if newest_is_broadcast else (kn[0], kn[1:])  # type: ignore
         t_fs = t0 + FAILSAFE_ASSUMED_S
         entry = _straight(x0, t0, np.array([t_fs]))[0]
         radius = loiter_radius_m(self.vehicle, float(x0[2]))

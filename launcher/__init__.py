@@ -55,7 +55,7 @@ def exit_status(report: dict) -> int:
 
 def summary_line(name: str, r: dict, out: Path) -> str:
     """The one-line safety summary `sim` and `up` end with."""
-    flag = "" if not exit_status(r) else "  [SAFETY VIOLATIONS: exit 4]"
+    flag = "" if not exit_status(r) else "  [SAFETY VIOLATIONS]"
     return (f"{name}: {r['vehicles']} UAVs, {r['duration_s']:.0f} s, {r['optimizer']}; "
             f"min separation {r['min_separation_m']:.0f} m, separation violations "
             f"{r['separation_violations']}, NFZ {r['nfz_incursions']}, radar "

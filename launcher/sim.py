@@ -152,13 +152,8 @@ def run_sim(
     uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
                       capture=capture, timer=timer)
     problems: list[tuple[int, float, DmpcProblem]] = []
-    crashes = sorted((e.t_s, e.id) for e in scenario.events if e.event == "agent_crash")
     while not clock.done:
-        # a scenario's agent_crash: the agent is gone from this step on (the rule of the
-        # agents' own events: due at t <= t_step), its vehicle flies on into its failsafe
-        while crashes and crashes[0][0] <= clock.t_s + 1e-9:
-            clock.mark_dead(int(crashes.pop(0)[1]), "agent", "agent_crash")
-        tick = clock.tick()
+        tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
         acting = list(tick.alive)
         for i in acting:
             uavs[i].gate.add(tick)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import dataclasses
 import json
 import math
 import os
@@ -354,7 +355,7 @@ class Launcher:
             if a.name == f"agent{vid}" and a.proc is not None:
                 a.expected_exit = True
                 a.proc.kill()
-                self.deaths.append({"process": a.name, "at_sim_s": t_kill,
+                self.deaths.append({"process": a.name, "uav": vid, "at_sim_s": t_kill,
                                     "returncode": -signal.SIGKILL, "killed_by": "--kill-agent"})
 
     def _check_children(self, vehicles: list[Child], agents: list[Child], t0: float,
@@ -442,10 +443,13 @@ class Launcher:
         if lockstep:
             clock_summary = _read_json(c.out / "clock.json")
             try:
-                record = load_record(c.out / "lockstep.npz")
+                record = load_record(c.out / "trajectories.npz")  # the clock's record
             except PayloadError:
-                error = (f"no safety numbers: the clock recorded no run (see "
-                         f"{self.logs / 'clock.log'})")
+                log = self.logs / "clock.log"
+                error = ("no safety numbers: the clock recorded no run"
+                         + (f" (see {log})" if log.exists() else
+                            " (it never started)" if self.stop_signal is None else
+                            ": interrupted before it started"))
         elif c.gcs and tlog.exists():
             from gcs.tlog import record_from_tlog
 
@@ -460,7 +464,8 @@ class Launcher:
             report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer,
                                     extra=report_extras(record, c.scenario.seed, [
                                         a["radio"] for a in agents.values() if "radio" in a]))
-            save_record(record, c.out / "trajectories.npz")
+            if not lockstep:  # lockstep: the clock wrote it; timings live in report.json only
+                save_record(dataclasses.replace(record, solve_ms=[]), c.out / "trajectories.npz")
             if c.figures:
                 from gcs.figures import render_figures
 
@@ -492,6 +497,12 @@ class Launcher:
             killed = {int(d["process"][5:]) for d in self.deaths
                       if d.get("killed_by") and str(d.get("process", "")).startswith("agent")}
             late = _lateness(agents, c.scenario, c.pace, killed)
+            covered = float(record.t_s[-1]) if record is not None and len(record.t_s) else 0.0
+            if record is not None and covered < c.scenario.duration_s - 2 * c.scenario.dt_s:
+                # the ground station's record ends early (it lost packets): not a whole run
+                late = late or {"deadline_misses": 0, "late_s_max": 0.0,
+                                "agents_without_summary": [], "speedup_that_held": None}
+                late["record_covers_s"] = covered
             report["realtime_valid"] = late is None
             if late is not None:
                 report["realtime_late"] = late
@@ -525,11 +536,19 @@ class Launcher:
               f"{c.out / 'report.json'}"
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
         if late is not None and error is None:
-            why = [f"{late['deadline_misses']} missed deadline(s), lateness up to "
-                   f"{late['late_s_max']:.2f} simulated s of the {c.scenario.dt_s:g} s period; "
-                   f"the highest speed-up that held is about {late['speedup_that_held']:g}x"]
+            why = []
+            if late["deadline_misses"]:
+                why.append(f"{late['deadline_misses']} missed deadline(s), lateness up to "
+                           f"{late['late_s_max']:.2f} simulated s of the {c.scenario.dt_s:g} s "
+                           f"period")
+            if late.get("speedup_that_held"):
+                why.append(f"this host holds about {late['speedup_that_held']:g}x (the period "
+                           "over the agents' p95 control-step wall time)")
             if late["agents_without_summary"]:
                 why.append(f"no exit summary from agent(s) {late['agents_without_summary']}")
+            if "record_covers_s" in late:
+                why.append(f"the ground station's record covers only "
+                           f"{late['record_covers_s']:.0f} of {c.scenario.duration_s:g} s")
             print(f"formation-sitl up: REAL-TIME RUN INVALID: {'; '.join(why)} (lockstep, the "
                   "default, is never late)", file=sys.stderr)
         if error is not None:
@@ -560,8 +579,11 @@ def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]]
         if name in by_name:
             by_name[name].setdefault("at_sim_s", d.get("at_sim_s"))
             by_name[name]["seen_by_clock"] = d.get("reason")
+        elif d.get("reason") == "agent_crash":  # asked for by the scenario: not a crash
+            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
+                           "killed_by": "scenario agent_crash", "seen_by_clock": "agent_crash"})
         elif d.get("reason") == "hang" or str(name).startswith("vehicle"):
-            deaths.append({"process": name, "at_sim_s": d.get("at_sim_s"),
+            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
                            "seen_by_clock": d.get("reason")})
 
 
@@ -574,9 +596,12 @@ def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float,
     if not misses and not missing:
         return None
     late_max = max((float(a.get("late_s_max") or 0.0) for a in agents.values()), default=0.0)
-    held = pace * scenario.dt_s / late_max if late_max > scenario.dt_s else pace
+    # what this host sustains: one period of simulated time over the slowest agent's p95
+    # control-step wall time (contention included); a rough guide, bench_sitl measures it
+    step_ms = max((float(a.get("solve_ms_p95") or 0.0) for a in agents.values()), default=0.0)
+    held = round(1000.0 * scenario.dt_s / step_ms, 1) if step_ms > 0 else None
     return {"deadline_misses": misses, "late_s_max": late_max,
-            "agents_without_summary": missing, "speedup_that_held": round(held, 1)}
+            "agents_without_summary": missing, "speedup_that_held": held}
 
 
 def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
@@ -749,11 +774,14 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     kills = [_parse_kill(k) for k in args.kill_agent]
-    for text, (vid, _) in zip(args.kill_agent, kills, strict=True):
+    for text, (vid, t_kill) in zip(args.kill_agent, kills, strict=True):
         _vehicle(f"--kill-agent {text!r}: ID", vid, ids)
-    # the scenario's agent_crash events are kills too (`sim` enacts them the same way)
-    kills += [(int(e.id), e.t_s) for e in scenario.events
-              if e.event == "agent_crash" and e.id is not None]
+        if t_kill >= scenario.duration_s:
+            raise ConfigError(f"--kill-agent {text!r}: {t_kill:g} s is not before the "
+                              f"scenario's end ({scenario.duration_s:g} s)")
+    if args.realtime:  # lockstep: the clock enacts the scenario's agent_crash, as in `sim`
+        kills += [(int(e.id), e.t_s) for e in scenario.events
+                  if e.event == "agent_crash" and e.id is not None]
     for url in args.gcs_url:
         try:
             parse_url(url)

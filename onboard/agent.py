@@ -184,6 +184,7 @@ class OnboardAgent:
         self.waiting_since_wall: float | None = None  # lockstep: gate closed since
         self.jsonl: IO[str] | None = None
         self.done = False
+        self.stopped_by_clock: int | None = None  # the step the clock counted it gone from
 
     def feed(self) -> None:
         """Handle every message the vehicle link has now."""
@@ -230,6 +231,14 @@ class OnboardAgent:
         tick = self.gate.tick(k)
         if tick is None:
             return False
+        if self.cfg.uav_id not in tick.alive:
+            # the clock counts this agent gone (the scenario's agent_crash, or a hang it gave
+            # up on): it stops, as a crashed companion computer would; its vehicle flies on
+            log.warning("agent %d: the clock counts me gone from step %d: stopping",
+                        self.cfg.uav_id, k)
+            self.stopped_by_clock = k
+            self.done = True
+            return False
         missing: list[Any] = list(self.mesh.missing(tick.plans))
         if k > 0:  # and every vehicle's position broadcast of the step before
             missing += [("broadcast", v) for v in self.mesh.missing_traffic(tick.vehicles, k - 1)]
@@ -250,12 +259,14 @@ class OnboardAgent:
         s = self.stats
         out = {"agent": self.cfg.uav_id, "steps": s.steps, "deadline_misses": s.deadline_misses,
                "solve_ms_p50": float(np.median(s.solve_ms)) if s.solve_ms else None,
+               "solve_ms_p95": float(np.percentile(s.solve_ms, 95)) if s.solve_ms else None,
                "late_s_p50": float(np.median(s.late_s)) if s.late_s else None,
                "late_s_max": float(np.max(s.late_s)) if s.late_s else None,
                "mesh": self.mesh.counters, "link": self.link.counters,
                "radio": self.mesh.radio.counters}
         if self.gate is not None:
-            out["lockstep"] = {**self.gate.counters, "manifest_timeouts": s.manifest_timeouts}
+            out["lockstep"] = {**self.gate.counters, "manifest_timeouts": s.manifest_timeouts,
+                               "stopped_by_clock_at_step": self.stopped_by_clock}
         return out
 
     # ------------------------------------------------------------------ MAVLink in

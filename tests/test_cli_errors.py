@@ -374,6 +374,10 @@ def test_lockstep_up_without_the_clocks_record_names_its_log(
     launcher = _bare_launcher(tmp_path, gcs=True, realtime=False)
     assert launcher._finish(1.0) == 1
     err = _lines(capsys.readouterr().err)
+    assert "the clock recorded no run (it never started)" in err[-1], err
+    (launcher.logs / "clock.log").write_text("formation-sitl clock: zenoh: refused\n")
+    assert launcher._finish(1.0) == 1
+    err = _lines(capsys.readouterr().err)
     assert "the clock recorded no run" in err[-1] and "clock.log" in err[-1], err
 
 

@@ -272,3 +272,18 @@ def test_compute_delay_is_a_scenario_key_below_one_step(tmp_path: Path) -> None:
     bad.write_text(text + "\n[network]\ncompute_delay_ms = 1000.0\n")
     with pytest.raises(ScenarioError, match=r"network\.compute_delay_ms"):
         load_scenario(bad)
+
+
+def test_the_clock_enacts_a_scenarios_agent_crash_at_its_step(tmp_path: Path) -> None:
+    path = tmp_path / "crash.toml"
+    path.write_text((ROOT / "scenarios" / "paper.toml").read_text()
+                    + '\n[[events]]\nt_s = 2.5\nevent = "agent_crash"\nid = 4\n')
+    clock = LockstepClock(load_scenario(path))
+    for k in range(3):
+        assert 4 in clock.tick().alive, k
+        complete_step(clock, k, IDS)
+        clock.advance()
+    tick = clock.tick()  # step 3: the first at or after 2.5 s
+    assert tick.k == 3 and 4 not in tick.alive
+    assert [(d.uav, d.kind, d.k, d.reason) for d in clock.deaths] == [(4, "agent", 3,
+                                                                        "agent_crash")]

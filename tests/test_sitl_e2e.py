@@ -309,9 +309,14 @@ def busy_loops(n: int = 2) -> Iterator[None]:
             p.wait()
 
 
+CRASH_ID, CRASH_AT_S = 5, 140.0  # the lossy run's scenario fault (agent_crash)
+
+
 def lossy_scenario(path: Path) -> Path:
-    """The paper scenario with 30 % loss and 100 ms latency on every link ([network])."""
-    path.write_text(PAPER.read_text() + "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n")
+    """The paper scenario with 30 % loss and 100 ms latency on every link ([network]), and
+    agent 5 crashing at 140 s (a scenario event: the clock enacts it, as `sim` does)."""
+    path.write_text(PAPER.read_text() + "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n"
+                    f'\n[[events]]\nt_s = {CRASH_AT_S}\nevent = "agent_crash"\nid = {CRASH_ID}\n')
     sc = load_scenario(path)
     assert sc.network.loss == 0.3 and sc.network.latency_ms == 100.0
     return path
@@ -426,7 +431,8 @@ def run_commands(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     """dissolve once the formation holds S3, form once every agent is back in S1 (lockstep
     capped at 5x: a script's pace; each `gcs send` takes ~1.5 s of wall, 7 s simulated)."""
     base = tmp_path_factory.mktemp("up_commands")
-    duration = 110.0
+    # long enough for two commands sent at a script's (wall-clock) moments on a loaded host
+    duration = 170.0
     run = start_up(calm_scenario(base / "calm.toml", duration), base / "run",
                    "--speedup", f"{COMMANDS_SPEEDUP:g}")
     try:
@@ -522,7 +528,16 @@ def test_lockstep_up_with_loss_and_latency_is_sim_bit_for_bit(lossy) -> None:
     got = sum(r["admitted"] + r["loss"] for r in radio)
     assert 0.2 < sum(r["loss"] for r in radio) / got < 0.4, "the loss was applied"
     assert all(a["mesh"]["delayed"] > 0 for a in rep["agents"].values()), "latency applied"
+    assert rep["separation_violations_nonmember"] == 0
     assert rep["radio"] == sim["report"]["radio"]  # the same plans lost, link by link
+    # the scenario's agent_crash: the same step in both, asked for (not a crash of the run)
+    assert sim["report"]["deaths"] == [{"uav": CRASH_ID, "process": f"agent{CRASH_ID}",
+                                        "k": round(CRASH_AT_S), "at_sim_s": CRASH_AT_S,
+                                        "reason": "agent_crash"}]
+    (death,) = rep["deaths"]
+    assert death["process"] == f"agent{CRASH_ID}" and death["at_sim_s"] == CRASH_AT_S
+    assert death["killed_by"] == "scenario agent_crash" and "error" not in rep
+    assert rep["agents"][str(CRASH_ID)]["lockstep"]["stopped_by_clock_at_step"] == CRASH_AT_S
     print("loss 0.3, latency 100 ms:", {k: rep[k] for k in (
         "separation_violations", "nfz_incursions", "min_separation_m", "agreement")})
     assert rep["separation_violations"] == 0 and rep["nfz_incursions"] == 0
@@ -712,15 +727,15 @@ def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> Non
 # --------------------------------------------------------------------------- issue 5
 
 
-def test_live_view_lists_every_uav_with_its_fsm_state(run_commands) -> None:
-    live = run_commands.live_snapshots
+def test_live_view_lists_every_uav_with_its_fsm_state(run_paper) -> None:
+    live = run_paper.live_snapshots
     assert live, "no ground-station snapshot was written during the run"
     full = [s for s in live if sorted(u["id"] for u in s["uavs"]) == IDS
             and all(u["fsm_state"] in range(1, 6) for u in s["uavs"])]
     assert full, f"no live snapshot with FSM states for UAVs {IDS}: {live[-1]}"
     assert any(all(u["fsm_state"] == 3 and u["link"] == "OK" for u in s["uavs"])
                for s in full)
-    final = read_snapshot(run_commands.out / "gcs_snapshot.json")
+    final = read_snapshot(run_paper.out / "gcs_snapshot.json")
     assert final is not None and sorted(u["id"] for u in final["uavs"]) == IDS
     assert all(u["fsm"] in STATE for u in final["uavs"])
 
@@ -800,7 +815,7 @@ def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
         trip = [s for k, s in enumerate(states) if k == 0 or s != states[k - 1]]
         assert trip == [3, 1, 2, 3], (vid, trip)
     # capped: the run took at least its simulated time / the cap of wall
-    assert run_commands.report["wall_s"] >= 110.0 / COMMANDS_SPEEDUP
+    assert run_commands.report["wall_s"] >= 170.0 / COMMANDS_SPEEDUP
 
 
 # --------------------------------------------------------------------------- hygiene
