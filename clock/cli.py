@@ -36,7 +36,7 @@ import zenoh
 
 from clock.core import LockstepClock
 from formation_core.errors import FormationError
-from formation_core.metrics import compute_report, json_ready
+from formation_core.metrics import compute_report, json_ready, report_extras
 from formation_core.scenario import Scenario, load_scenario
 from wire.lockstep import (
     clock_alive_key,
@@ -228,9 +228,11 @@ def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: Lockste
     if len(clock.record):
         record = clock.record.build()
         save_record(dataclasses.replace(record, solve_ms=[]), out / "trajectories.npz")
+        # the report from the whole record (solve times included, as `sim`'s); `up`
+        # extends it with what only it knows (the agents' radio counters, its processes)
         report = compute_report(record, scenario, scenario.dmpc.optimizer,
-                                extra={"seed": scenario.seed, "lockstep": True,
-                                       "deaths": summary.get("deaths", [])})
+                                extra=report_extras(record, scenario.seed, []))
+        report["deaths"] = summary.get("deaths", [])
         (out / "report.json").write_text(
             json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n")
     with contextlib.suppress(shutil.SameFileError, OSError):

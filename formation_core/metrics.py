@@ -7,6 +7,7 @@ Violation counts are vehicle-steps (pair-steps for pair constraints) at the cont
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -218,3 +219,15 @@ def compute_report(
     if extra:
         report.update(extra)
     return report
+
+
+def report_extras(record: RunRecord, seed: int, radios: Sequence[dict[str, int]]) -> dict:
+    """What `sim` and lockstep `up` add to compute_report's keys: the seed, the radio
+    model's counters summed over the receivers, the share of feasible solves."""
+    radio: dict[str, int] = {}
+    for counters in radios:
+        for key, n in counters.items():
+            radio[key] = radio.get(key, 0) + n
+    viol = record.solve_violation
+    return {"seed": seed, "radio": radio, "solve_violation": {
+        "feasible_share": float(np.mean(np.asarray(viol) == 0.0)) if viol else math.nan}}

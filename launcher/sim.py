@@ -28,7 +28,7 @@ import numpy as np
 from clock.core import LockstepClock
 from formation_core.dmpc import DmpcProblem
 from formation_core.errors import ScenarioError
-from formation_core.metrics import compute_report, json_ready
+from formation_core.metrics import compute_report, json_ready, report_extras
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
 from launcher import (
@@ -179,18 +179,6 @@ def run_sim(
         record, seed, [u.agent.mesh.radio.counters for u in uavs.values()]))
     report["deaths"] = [d.as_dict() for d in clock.deaths]
     return SimResult(record=record, report=report, problems=problems)
-
-
-def report_extras(record: RunRecord, seed: int, radios: Sequence[dict[str, int]]) -> dict:
-    """What `sim` and lockstep `up` add to compute_report's keys: the seed, the radio
-    model's counters summed over the receivers, the share of feasible solves."""
-    radio: dict[str, int] = {}
-    for counters in radios:
-        for key, n in counters.items():
-            radio[key] = radio.get(key, 0) + n
-    viol = record.solve_violation
-    return {"seed": seed, "radio": radio, "solve_violation": {
-        "feasible_share": float(np.mean(np.asarray(viol) == 0.0)) if viol else math.nan}}
 
 
 def convergence_traces(

@@ -258,6 +258,8 @@ class Launcher:
         c = self.cfg
         c.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(parents=True, exist_ok=True)
+        for name in ("report.json", "trajectories.npz", "clock.json"):  # not a stale run's
+            (c.out / name).unlink(missing_ok=True)
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         agents, vehicles, gcs, clock = self._plan()
@@ -430,7 +432,7 @@ class Launcher:
             ch.stop()
 
     def _finish(self, wall_s: float) -> int:
-        from formation_core.metrics import compute_report, json_ready
+        from formation_core.metrics import compute_report, json_ready, report_extras
 
         c = self.cfg
         lockstep = not c.realtime
@@ -458,21 +460,24 @@ class Launcher:
             except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
                 error = f"no safety numbers: {exc}"
         agents = _agent_summaries(self.logs, c.scenario.ids)
-        if record is not None:
-            from launcher.sim import report_extras
-
+        radios = [a["radio"] for a in agents.values() if "radio" in a]
+        if record is not None and lockstep:
+            # the clock's report, computed from its whole record (timings included)
+            report = _read_json(c.out / "report.json") or compute_report(
+                record, c.scenario, c.scenario.dmpc.optimizer)
+            report["radio"] = report_extras(record, c.scenario.seed, radios)["radio"]
+        elif record is not None:
             report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer,
-                                    extra=report_extras(record, c.scenario.seed, [
-                                        a["radio"] for a in agents.values() if "radio" in a]))
-            if not lockstep:  # lockstep: the clock wrote it; timings live in report.json only
-                save_record(dataclasses.replace(record, solve_ms=[]), c.out / "trajectories.npz")
-            if c.figures:
-                from gcs.figures import render_figures
+                                    extra=report_extras(record, c.scenario.seed, radios))
+            # timings live in report.json only: the record file is the same for the same run
+            save_record(dataclasses.replace(record, solve_ms=[]), c.out / "trajectories.npz")
+        if record is not None and c.figures:
+            from gcs.figures import render_figures
 
-                try:
-                    render_figures(record, c.scenario, c.out)
-                except Exception as exc:  # figures must never lose the report
-                    print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
+            try:
+                render_figures(record, c.scenario, c.out)
+            except Exception as exc:  # figures must never lose the report
+                print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
         if clock_summary is not None:
             _merge_clock_deaths(self.deaths, clock_summary.get("deaths", []))
         report.update({
