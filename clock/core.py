@@ -13,7 +13,6 @@ its UAV out: its agent cannot act any more.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -230,4 +229,4 @@ class LockstepClock:
     def summary(self) -> dict[str, object]:
         return {"steps": self.k, "last_k": self.last_k, "done": self.done,
                 "deaths": [d.as_dict() for d in self.deaths], "counters": dict(self.counters),
-                "t_s": self.t_s if not math.isnan(self.t_s) else None}
+                "t_s": self.t_s}

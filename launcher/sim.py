@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import shutil
 import sys
 import time
@@ -55,13 +54,6 @@ class SimResult:
     record: RunRecord
     report: dict
     problems: list[tuple[int, float, DmpcProblem]] = field(default_factory=list)
-
-
-def initial_states(scenario: Scenario) -> np.ndarray:
-    return np.array([
-        [v.north_m, v.east_m, v.speed_mps, math.radians(v.heading_deg)]
-        for v in scenario.vehicles
-    ])
 
 
 @dataclass

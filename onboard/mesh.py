@@ -25,7 +25,6 @@ import contextlib
 import heapq
 import json
 import math
-import os
 import re
 import threading
 import time
@@ -40,6 +39,7 @@ from formation_core.errors import ConfigError, PayloadError
 from formation_core.plan import Plan
 from onboard.payload import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
 from onboard.radio import RadioModel
+from wire.link import WakePipe
 from wire.lockstep import VehicleStep, decode_vehicle_step
 
 __all__ = [
@@ -337,9 +337,7 @@ class Mesh:
         self._traffic_k: dict[int, int] = {}  # newest broadcast step received per vehicle
         self._traffic_pending: list[tuple[float, int, int, VehicleStep]] = []
         self._traffic: dict[int, VehicleStep] = {}  # newest delivered per vehicle
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_r, False)
-        os.set_blocking(self._wake_w, False)
+        self._wake = WakePipe()
 
     # ------------------------------------------------------------------ wake-up
 
@@ -347,16 +345,13 @@ class Mesh:
     def wake_fd(self) -> int:
         """Readable when a plan (or anything :meth:`wake` is called for) arrived: the
         agent's loop waits on it beside its MAVLink socket instead of polling."""
-        return self._wake_r
+        return self._wake.fileno()
 
     def wake(self) -> None:
-        with contextlib.suppress(BlockingIOError, OSError):
-            os.write(self._wake_w, b"x")
+        self._wake.set()
 
     def clear_wake(self) -> None:
-        with contextlib.suppress(BlockingIOError, OSError):
-            while os.read(self._wake_r, 4096):
-                pass
+        self._wake.clear()
 
     # ------------------------------------------------------------------ lockstep
 
@@ -455,10 +450,9 @@ class Mesh:
             session.close()
 
     def __del__(self) -> None:
-        for fd in (getattr(self, "_wake_r", None), getattr(self, "_wake_w", None)):
-            if fd is not None:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
+        wake = getattr(self, "_wake", None)
+        if wake is not None:
+            wake.close()
 
     def __enter__(self) -> Mesh:
         return self if self.is_open else self.open()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import os
 import selectors
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -22,6 +21,7 @@ import zenoh
 
 from vehicle_sim.host import API, DueQueue, VehicleNode, catch_up
 from vehicle_sim.messages import FAILSAFE, mavlink, telemetry
+from wire.link import WakePipe
 from wire.lockstep import (
     Tick,
     TickBox,
@@ -93,9 +93,7 @@ class ClockLink:
                  config_file: str | None = None) -> None:
         self.ticks = TickBox()
         self.clock_seen = self.clock_gone = False
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_r, False)
-        os.set_blocking(self._wake_w, False)
+        self._wake = WakePipe()
         self.session = zenoh.open(client_config(connect, config_file))
         self._entities: list[Any] = []
         try:
@@ -117,24 +115,20 @@ class ClockLink:
 
     @property
     def wake_fd(self) -> int:
-        return self._wake_r
+        return self._wake.fileno()
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         self.clock_seen = True
         self.clock_gone = sample.kind != zenoh.SampleKind.PUT
-        with contextlib.suppress(OSError):
-            os.write(self._wake_w, b"x")
+        self._wake.set()
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(Exception):  # a bad payload never takes the vehicle down
             self.ticks.add_bytes(sample.payload.to_bytes())
-        with contextlib.suppress(OSError):
-            os.write(self._wake_w, b"x")
+        self._wake.set()
 
     def clear_wake(self) -> None:
-        with contextlib.suppress(OSError):
-            while os.read(self._wake_r, 4096):
-                pass
+        self._wake.clear()
 
     def publish(self, step: VehicleStep) -> None:
         self._pubs[step.uav].put(encode(step))
@@ -146,9 +140,7 @@ class ClockLink:
                 entity.undeclare()
         self._entities = []
         self.session.close()
-        for fd in (self._wake_r, self._wake_w):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+        self._wake.close()
 
 
 def run_lockstep(nodes: Sequence[VehicleNode], clock: ClockLink,

@@ -10,14 +10,16 @@ sender, streams and forwarded traffic to the configured remote and all live peer
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
+import os
 import socket
 from collections import deque
 from dataclasses import dataclass, replace
 
 from formation_core.errors import ConfigError
 
-__all__ = ["LinkUrl", "MemoryLink", "UdpLink", "parse_url"]
+__all__ = ["LinkUrl", "MemoryLink", "UdpLink", "WakePipe", "parse_url"]
 
 MAX_PEERS = 8
 PEER_TIMEOUT_S = 30.0  # wall seconds
@@ -181,3 +183,30 @@ class MemoryLink:
 
     def close(self) -> None:
         self._inbox.clear()
+
+
+class WakePipe:
+    """A self-pipe: zenoh's callback threads `set()` it, a select loop waits on `fileno()`
+    beside its sockets and `clear()`s it, instead of polling on a timer."""
+
+    def __init__(self) -> None:
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._r, False)
+        os.set_blocking(self._w, False)
+
+    def fileno(self) -> int:
+        return self._r
+
+    def set(self) -> None:
+        with contextlib.suppress(OSError):  # full: a wake-up is pending anyway
+            os.write(self._w, b"x")
+
+    def clear(self) -> None:
+        with contextlib.suppress(OSError):
+            while os.read(self._r, 4096):
+                pass
+
+    def close(self) -> None:
+        for fd in (self._r, self._w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
