@@ -38,6 +38,7 @@ from clock.core import LockstepClock
 from formation_core.errors import FormationError
 from formation_core.metrics import compute_report, json_ready, report_extras
 from formation_core.scenario import Scenario, load_scenario
+from wire.cli import OneLineParser
 from wire.lockstep import (
     clock_alive_key,
     decode_agent_step,
@@ -54,13 +55,8 @@ REPUT_S = 0.5  # wall: a tick nobody answered yet is put again (a subscriber sti
 POLL_S = 0.05
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"formation-sitl clock: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="formation-sitl clock", description=__doc__.split("\n")[0])
+    p = OneLineParser(prog="formation-sitl clock", description=__doc__.split("\n")[0])
     p.add_argument("--scenario", type=Path, required=True)
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh router(s) (default tcp/127.0.0.1:7447)")

@@ -58,6 +58,7 @@ from formation_core.reference import (
 from formation_core.scenario import Scenario
 from formation_core.vehicle import (
     VehicleParams,
+    loiter_direction_clear_of,
     loiter_radius_m,
     loiter_track,
     predict,
@@ -148,6 +149,7 @@ class FormationAgent:
         self.scenario = scenario
         self.id = uav_id
         self.optimizer = optimizer or scenario.dmpc.optimizer
+        self.solver = dmpc.SolverOptions.from_config(scenario.dmpc, self.optimizer)
         self.compiled = compiled
         self.keep_problem = keep_problem
         self.vehicle = VehicleParams.from_limits(scenario.limits, scenario.dt_s)
@@ -160,6 +162,8 @@ class FormationAgent:
         # position broadcasts heard (ADS-B-like, cooperative or not): id -> (t_s, state,
         # loiter centre north, east, radius or None)
         self.traffic: dict[int, tuple[float, tuple[float, ...], tuple[float, ...] | None]] = {}
+        # the failsafe sense predicted for a silent vehicle, per (uid, its entry state)
+        self._sense_memo: dict[tuple[int, tuple[float, ...]], int] = {}
         self.alive_ids: frozenset[int] | None = None  # the transport's alive set, if any
         self.seq = 0
         self.prev_u: NDArray[np.float64] | None = None
@@ -415,12 +419,8 @@ class FormationAgent:
             warm = None
             if cfg.warm_start and self.prev_u is not None and len(self.prev_u) == 2 * n:
                 warm = dmpc.shift_warm_start(self.prev_u, n)
-            sol = dmpc.solve(
-                problem, self.optimizer, self.rng, cfg.particles, cfg.iterations,
-                warm_start=warm, d_low=cfg.d_low, mutation_l=cfg.mutation_l,
-                diversity_mode=0 if cfg.diversity == "x" else 1,
-                b_divergence=cfg.b_divergence, compiled=self.compiled,
-            )
+            sol = dmpc.solve_problem(problem, self.solver, self.rng, warm_start=warm,
+                                     compiled=self.compiled)
             self.prev_u = sol.u
             u = sol.u
             states = sol.states
@@ -472,22 +472,42 @@ class FormationAgent:
             return _straight(kn[1:], kn[0], times)  # type: ignore[index]
         if newest_is_broadcast and tr[2] is not None:  # type: ignore[index]
             t0, x0, loiter = tr  # type: ignore[misc]
-            return self._loiter_at(np.array(x0), t0, loiter[:2], loiter[2], x0[2], times)
+            # the broadcast's radius is signed: negative is counter-clockwise
+            return self._loiter_at(np.array(x0), t0, loiter[:2], abs(loiter[2]), x0[2], times,
+                                   -1 if loiter[2] < 0 else 1)
         t0, x0 = (tr[0], tr[1]) if newest_is_broadcast else (kn[0], kn[1:])  # type: ignore
         t_fs = t0 + FAILSAFE_ASSUMED_S
         entry = _straight(x0, t0, np.array([t_fs]))[0]
         radius = loiter_radius_m(self.vehicle, float(x0[2]))
-        return self._loiter_at(entry, t_fs, (float(entry[0]), float(entry[1])), radius,
-                               float(x0[2]), times)
+        center = (float(entry[0]), float(entry[1]))
+        return self._loiter_at(entry, t_fs, center, radius, float(x0[2]), times,
+                               self._loiter_direction(uid, entry, radius, float(x0[2])))
+
+    def _loiter_direction(self, uid: int, entry: NDArray[np.float64], radius: float,
+                          speed: float) -> int:
+        """The sense `uid`'s vehicle chooses for its failsafe loiter, as the vehicle does
+        (`vehicle.loiter_direction_clear_of`): its declared sense unless the other keeps it
+        out of the no-fly zones longer."""
+        key = (uid, tuple(float(x) for x in entry))
+        if key not in self._sense_memo:
+            try:
+                preferred = self.scenario.vehicle(uid).loiter_direction
+            except KeyError:
+                preferred = 1
+            zones = np.array([[z.north_m, z.east_m, z.radius_m] for z in self.scenario.nfz])
+            self._sense_memo[key] = loiter_direction_clear_of(
+                entry, (float(entry[0]), float(entry[1])), radius, speed, self.vehicle,
+                zones, preferred)
+        return self._sense_memo[key]
 
     def _loiter_at(self, x0: NDArray[np.float64], t0: float, center: Sequence[float],
-                   radius: float, speed: float, times: NDArray[np.float64]
+                   radius: float, speed: float, times: NDArray[np.float64], direction: int
                    ) -> NDArray[np.float64]:
         """The loiter from state `x0` at `t0`, sampled at `times` (on t0's control grid)."""
         dt = self.scenario.dt_s
         ahead = max(0, round((float(times[-1]) - t0) / dt))
         track = loiter_track(x0, (float(center[0]), float(center[1])), radius, speed,
-                             self.vehicle, ahead)
+                             self.vehicle, ahead, direction)
         full = np.vstack([np.asarray(x0, float)[None, :], track])
         idx = np.clip(np.round((times - t0) / dt).astype(int), 0, len(full) - 1)
         return full[idx]
@@ -552,4 +572,7 @@ class FormationAgent:
             d_safe_m=sc.formation.d_safe_m, d_com_m=sc.formation.d_com_m,
             margin_m=cfg.margin_m, comm_mode=COMM_MODES[sc.formation.comm],
             nfz=nfz, ewr=ewr, adr=adr, neighbour_desired_cost=nd_cost, alpha=cfg.alpha,
+            # a vehicle whose agent is gone will not give way: keep well clear of it
+            neighbour_clearance_m=np.array(
+                [0.0 if self._alive(i) else cfg.noncooperative_clearance_m for i in others]),
         )

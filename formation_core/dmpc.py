@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
@@ -52,6 +53,9 @@ from formation_core.threats import (
     nfz_violation,
 )
 from formation_core.vehicle import VehicleParams, discrete_step, predict, wrap
+
+if TYPE_CHECKING:
+    from formation_core.scenario import DmpcConfig
 
 # Constraint priority: communication is weighted below safety (collision, zones, radars), so
 # that a plan which cannot satisfy everything gives up connectivity first.
@@ -100,6 +104,7 @@ class DmpcProblem:
     adr: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 6)))
     neighbour_desired_cost: float = 0.0
     alpha: float = 0.0
+    neighbour_clearance_m: NDArray[np.float64] | None = None  # (K,) added to d_safe per neighbour
 
     @property
     def horizon(self) -> int:
@@ -119,7 +124,18 @@ class DmpcProblem:
             np.ascontiguousarray(self.nfz, dtype=np.float64).reshape(-1, 3),
             np.ascontiguousarray(self.ewr, dtype=np.float64).reshape(-1, 5),
             np.ascontiguousarray(self.adr, dtype=np.float64).reshape(-1, 6),
+            self.clearance(),
         )
+
+    def clearance(self) -> NDArray[np.float64]:
+        """(K,) each neighbour's protected distance beyond d_safe (0 unless given)."""
+        k = int(np.asarray(self.neighbours).reshape(-1, self.horizon, 2).shape[0])
+        if self.neighbour_clearance_m is None:
+            return np.zeros(k)
+        clr = np.ascontiguousarray(self.neighbour_clearance_m, dtype=np.float64).reshape(-1)
+        if clr.shape != (k,):
+            raise ValueError(f"neighbour_clearance_m: {clr.shape[0]} values for {k} neighbours")
+        return clr
 
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Search box for U = [v_c(0..N-1), chi_c(0..N-1)].
@@ -153,6 +169,28 @@ class DmpcProblem:
 
 
 @dataclass(frozen=True)
+class SolverOptions:
+    """How one subproblem is solved: the optimiser and its settings, built once from the
+    scenario's [dmpc] table (`from_config`) and passed to :func:`solve_problem`."""
+
+    optimizer: str
+    particles: int
+    iterations: int
+    d_low: float
+    mutation_l: float
+    diversity_mode: int  # 0: DGQPSO_X, 1: DGQPSO_P
+    b_divergence: float
+
+    @classmethod
+    def from_config(cls, cfg: DmpcConfig, optimizer: str | None = None) -> SolverOptions:
+        """The scenario's settings; `optimizer` overrides its choice (a CLI flag)."""
+        return cls(optimizer=optimizer or cfg.optimizer, particles=cfg.particles,
+                   iterations=cfg.iterations, d_low=cfg.d_low, mutation_l=cfg.mutation_l,
+                   diversity_mode=0 if cfg.diversity == "x" else 1,
+                   b_divergence=cfg.b_divergence)
+
+
+@dataclass(frozen=True)
 class DmpcSolution:
     commands: NDArray[np.float64]  # (N, 2) speed_cmd_mps, heading_cmd_rad
     states: NDArray[np.float64]  # (N, 4) predicted states at k+1..k+N
@@ -176,7 +214,7 @@ def _dist(dx, dy):  # type: ignore[no-untyped-def]
 @numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
 def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
     """Cost and total violation of every particle: U is (M, 2N). Compiled, explicit loops."""
-    x0, des, p, w, nb, comp, sc, nfz, ewr, adr = params
+    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr = params
     M = U.shape[0]
     N = U.shape[1] // 2
     K = nb.shape[0]
@@ -212,7 +250,7 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
                 mind[k] = np.inf
             for k in range(K):
                 d = _dist(n - nb[k, s, 0], e - nb[k, s, 1])
-                g += collision_violation(d, d_safe, margin)
+                g += collision_violation(d, d_safe + clr[k], margin)
                 if mode == COMM_ALL_PAIRS:
                     g += COMM_WEIGHT * comm_violation(d, d_com, margin)
                 elif mode == COMM_CONNECTED:
@@ -262,7 +300,7 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
 
 def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, NDArray]:
     """The same cost as `dmpc_cost_kernel`, as plain vectorised numpy (the baseline)."""
-    x0, des, p, w, nb, comp, sc, nfz, ewr, adr = params
+    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr = params
     M = U.shape[0]
     N = U.shape[1] // 2
     d_safe, d_com, margin = sc[0], sc[1], sc[2]
@@ -289,7 +327,7 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
     if K:
         d = np.hypot(pn[:, :, None] - nb[None, :, :, 0].transpose(0, 2, 1),
                      pe[:, :, None] - nb[None, :, :, 1].transpose(0, 2, 1))  # (M, N, K)
-        g += collision_violation(d, d_safe, margin).sum(axis=2)
+        g += collision_violation(d, d_safe + clr[None, None, :], margin).sum(axis=2)
         if mode == COMM_ALL_PAIRS:
             g += COMM_WEIGHT * comm_violation(d, d_com, margin).sum(axis=2)
         elif mode == COMM_CONNECTED:
@@ -380,6 +418,16 @@ def neighbour_tracking_cost(
     ] ** 2 + weights.q_heading * err[..., 3] ** 2
     term[..., -1] *= weights.q_terminal
     return float(term.sum())
+
+
+def solve_problem(problem: DmpcProblem, options: SolverOptions, rng: np.random.Generator, *,
+                  warm_start: NDArray[np.float64] | None = None,
+                  compiled: bool = True) -> DmpcSolution:
+    """:func:`solve` with the settings of `options`."""
+    return solve(problem, options.optimizer, rng, options.particles, options.iterations,
+                 warm_start=warm_start, d_low=options.d_low, mutation_l=options.mutation_l,
+                 diversity_mode=options.diversity_mode, b_divergence=options.b_divergence,
+                 compiled=compiled)
 
 
 def solve(

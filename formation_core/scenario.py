@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from formation_core.errors import ScenarioError
+from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import min_enclosing_circle
 
 __all__ = [
@@ -40,7 +41,8 @@ __all__ = [
     "parse_scenario",
 ]
 
-EVENT_NAMES = ("form", "dissolve", "leave", "join", "task_start", "task_end", "agent_crash")
+# the formation commands (the FSM's vocabulary) and the faults of a run
+EVENT_NAMES = (*EVENT_BY_COMMAND, "agent_crash")
 # faults of the run, not formation commands: `agent_crash` kills agent `id` at t_s (its
 # vehicle flies on into its failsafe); `sim` and `up` enact it, agents never see it
 FAULT_EVENTS = frozenset({"agent_crash"})
@@ -113,6 +115,8 @@ class VehicleInit:
     north_m: float
     speed_mps: float
     heading_deg: float
+    # its failsafe loiter's sense: +1 clockwise, -1 counter-clockwise (seen from above)
+    loiter_direction: int = 1
 
 
 @dataclass(frozen=True)
@@ -161,6 +165,8 @@ class DmpcConfig:
     q_terminal: float = 2.0  # terminal weight, multiple of Q at s = N
     alpha: float = 0.5  # weight of the neighbours' term of (16) (constant in U_i)
     margin_m: float = 60.0  # planning tightening of d_safe, d_com, zones and radar ranges
+    # a vehicle whose agent is gone cannot avoid: planned against at d_safe + this (well clear)
+    noncooperative_clearance_m: float = 300.0
     d_low: float = 0.0004  # paper
     mutation_l: float = 0.000012  # paper
     diversity: str = "x"  # "x" (DGQPSO_X) or "p" (DGQPSO_P)
@@ -477,13 +483,22 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         speed = v.number("speed_mps", gt=0)
         if not limits.v_min_mps <= speed <= limits.v_max_mps:
             v.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {speed:g})")
+        east_m, north_m = v.number("east_m"), v.number("north_m")
+        # default: turn away from the formation - a vehicle starting left of the reference
+        # course loiters counter-clockwise, one on or right of it clockwise
+        chi0 = math.radians(reference.heading_deg)
+        right_m = (-(north_m - reference.north_m) * math.sin(chi0)
+                   + (east_m - reference.east_m) * math.cos(chi0))
+        side = "ccw" if right_m < -1e-6 else "cw"
+        loiter = v.string("loiter", side, choices=("cw", "ccw"))
         vehicles.append(
             VehicleInit(
                 id=vid,
-                east_m=v.number("east_m"),
-                north_m=v.number("north_m"),
+                east_m=east_m,
+                north_m=north_m,
                 speed_mps=speed,
                 heading_deg=v.number("heading_deg", ge=-360, le=360),
+                loiter_direction=1 if loiter == "cw" else -1,
             )
         )
         v.done()
@@ -566,6 +581,9 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     if dmpc.diversity not in ("x", "p"):
         raise ScenarioError(f"{source}: dmpc.diversity: must be one of x, p "
                             f"(got {dmpc.diversity!r})")
+    if not 0.0 <= dmpc.noncooperative_clearance_m <= 1.0e5:
+        raise ScenarioError(f"{source}: dmpc.noncooperative_clearance_m: must be in "
+                            f"[0, 100000] (got {dmpc.noncooperative_clearance_m:g})")
     if dmpc.horizon > 60:
         raise ScenarioError(f"{source}: dmpc.horizon: must be <= 60 (got {dmpc.horizon})")
     if not 2 <= dmpc.particles <= MAX_PARTICLES:

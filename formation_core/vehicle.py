@@ -245,21 +245,29 @@ def loiter_lead_rad(params: VehicleParams, speed_mps: float, radius_m: float) ->
 
 
 def loiter_heading(north_m: float, east_m: float, center_north_m: float, center_east_m: float,
-                   radius_m: float, heading_rad: float, lead_rad: float = 0.0) -> float:
-    """Heading command (rad) of a clockwise loiter about the centre (a vector field).
+                   radius_m: float, heading_rad: float, lead_rad: float = 0.0,
+                   direction: int = 1) -> float:
+    """Heading command (rad) of a loiter about the centre (a vector field), clockwise seen
+    from above for `direction` +1, counter-clockwise for -1 (the mirror image):
 
         theta = bearing from the centre to the vehicle (its own heading at the centre)
-        chi_c = theta + pi/2 + atan(k (d - R) / R) + lead
+        outside (d >= R): chi_c = theta + dir (pi/2 + atan(k (d - R) / R) + lead)
+        inside  (d <  R): chi_c = theta + dir (pi/2 + lead) (d / R)^2
 
     On the circle it is the tangent (clockwise seen from above, north up) plus the lead the
-    heading lag needs to turn at v / R (`loiter_lead_rad`); outside it turns in, inside out,
-    so every start converges to the circle.
+    heading lag needs to turn at v / R (`loiter_lead_rad`); outside it turns in. Inside it
+    flies out along its course (at the centre: straight on) and bends onto the circle as it
+    nears it, so a vehicle entering the failsafe where it stands does not turn at once into
+    its neighbours: it holds its course for the first seconds (about 0.4 R before it has
+    turned 15 deg), which is the time they get to open the gap. Every start converges.
     """
     dn, de = north_m - center_north_m, east_m - center_east_m
     d = math.hypot(dn, de)
     theta = math.atan2(de, dn) if d > 1e-6 else heading_rad
-    return wrap_float(theta + 0.5 * math.pi
-                      + math.atan(LOITER_GAIN * (d - radius_m) / radius_m) + lead_rad)
+    if d < radius_m:
+        return wrap_float(theta + direction * (0.5 * math.pi + lead_rad) * (d / radius_m) ** 2)
+    return wrap_float(theta + direction * (
+        0.5 * math.pi + math.atan(LOITER_GAIN * (d - radius_m) / radius_m) + lead_rad))
 
 
 def loiter_params(params: VehicleParams) -> VehicleParams:
@@ -270,15 +278,40 @@ def loiter_params(params: VehicleParams) -> VehicleParams:
 
 
 def loiter_track(state: NDArray[np.float64], center_ne: tuple[float, float], radius_m: float,
-                 speed_mps: float, params: VehicleParams, n_steps: int) -> NDArray[np.float64]:
-    """The predictor (`discrete_step`, one control step each) flying the loiter from `state`:
-    (n_steps, 4) states at dt, 2 dt, ... - how an agent predicts a vehicle in failsafe."""
+                 speed_mps: float, params: VehicleParams, n_steps: int,
+                 direction: int = 1) -> NDArray[np.float64]:
+    """The predictor (`discrete_step`, one control step each) flying the loiter from `state`
+    (`direction` as `loiter_heading`): (n_steps, 4) states at dt, 2 dt, ... - how an agent
+    predicts a vehicle in failsafe."""
     p = loiter_params(params).as_array()
     lead = loiter_lead_rad(params, speed_mps, radius_m)
     n, e, v, chi = (float(x) for x in state)
     out = np.empty((n_steps, 4))
     for s in range(n_steps):
-        chi_c = loiter_heading(n, e, center_ne[0], center_ne[1], radius_m, chi, lead)
+        chi_c = loiter_heading(n, e, center_ne[0], center_ne[1], radius_m, chi, lead, direction)
         n, e, v, chi = (float(x) for x in discrete_step(n, e, v, chi, speed_mps, chi_c, p))
         out[s] = (n, e, v, chi)
     return out
+
+
+def loiter_direction_clear_of(state: NDArray[np.float64], center_ne: tuple[float, float],
+                              radius_m: float, speed_mps: float, params: VehicleParams,
+                              zones: NDArray[np.float64], preferred: int = 1) -> int:
+    """The loiter's sense (+1 clockwise, -1 counter-clockwise) that keeps the vehicle out of
+    the no-fly zones longest over its first lap and a quarter (`zones`: (Z, 3) north, east,
+    radius of their enclosing circles); `preferred` when both do equally well. The vehicle
+    holds its geofence as PX4's does, and the others, knowing the same zones, predict it."""
+    zones = np.asarray(zones, dtype=float).reshape(-1, 3)
+    if not len(zones):
+        return -1 if preferred < 0 else 1
+    dt = params.dt_s
+    n_steps = max(1, math.ceil(1.25 * 2.0 * math.pi * radius_m / max(speed_mps, 1e-6) / dt))
+
+    def first_entry(direction: int) -> int:
+        track = loiter_track(state, center_ne, radius_m, speed_mps, params, n_steps, direction)
+        inside = (np.hypot(track[:, None, 0] - zones[None, :, 0],
+                           track[:, None, 1] - zones[None, :, 1]) < zones[None, :, 2]).any(axis=1)
+        return int(np.argmax(inside)) if inside.any() else n_steps + 1
+
+    first = -1 if preferred < 0 else 1
+    return first if first_entry(first) >= first_entry(-first) else -first

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import json
 import signal
 import socket
 import sys
@@ -29,25 +30,17 @@ from gcs.link import Codec, Endpoint, UdpLink, parse_url
 from gcs.model import GcsModel, ModelEvent
 from gcs.station import GroundStation
 from gcs.view import render
+from wire.cli import OneLineParser, UsageError
 
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
 DEFAULT_RELAY = "udpin:127.0.0.1:14551"
-
-
-class _UsageError(Exception):
-    """One line naming the flag; exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line instead of usage + message; exit 2
-        raise _UsageError(f"{self.prog}: {message}")
 
 
 def _endpoint(flag: str, url: str) -> Endpoint:
     try:
         return parse_url(url)
     except ConfigError as exc:
-        raise _UsageError(f"gcs: {flag}: {exc}") from None
+        raise UsageError(f"gcs: {flag}: {exc}") from None
 
 
 def _scenario(path: str | None) -> Scenario | None:
@@ -56,24 +49,24 @@ def _scenario(path: str | None) -> Scenario | None:
     try:
         return load_scenario(path)
     except ScenarioError as exc:
-        raise _UsageError(str(exc)) from None
+        raise UsageError(str(exc)) from None
 
 
 def _positive(flag: str, value: float | None) -> None:
     if value is not None and not value > 0:
-        raise _UsageError(f"gcs: {flag}: must be > 0 (got {value:g})")
+        raise UsageError(f"gcs: {flag}: must be > 0 (got {value:g})")
 
 
 def _sysid(value: int) -> None:
     if not 1 <= value <= 255:
-        raise _UsageError(f"gcs: --sysid: must be in 1..255 (got {value})")
+        raise UsageError(f"gcs: --sysid: must be in 1..255 (got {value})")
 
 
 # --------------------------------------------------------------------------- monitor
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="formation-sitl gcs", description=(
+    p = OneLineParser(raise_usage=True, prog="formation-sitl gcs", description=(
         "MAVLink ground station (sysid 255): live view of the formation, tlog recording, "
         "a relay for other MAVLink clients. `formation-sitl gcs send ACTION` sends a "
         "formation command."))
@@ -120,21 +113,21 @@ class MonitorConfig:
 
 
 def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
-    """Parse and validate; raises `_UsageError` (one line) on anything wrong."""
+    """Parse and validate; raises `UsageError` (one line) on anything wrong."""
     args = build_parser().parse_args(list(argv))
     _positive("--duration", args.duration)
     _positive("--log-interval", args.log_interval)
     _sysid(args.sysid)
     listen = _endpoint("--listen", args.listen)
     if listen.mode != "udpin":
-        raise _UsageError("gcs: --listen: the vehicle link must be udpin:HOST:PORT")
+        raise UsageError("gcs: --listen: the vehicle link must be udpin:HOST:PORT")
     relay = None if args.relay.lower() == "none" else _endpoint("--relay", args.relay)
     if relay is not None and relay.mode != "udpin":
-        raise _UsageError("gcs: --relay: must be udpin:HOST:PORT (or none)")
+        raise UsageError("gcs: --relay: must be udpin:HOST:PORT (or none)")
     forwards = tuple(_endpoint("--forward", f) for f in args.forward)
     for f in forwards:
         if f.mode != "udpout":
-            raise _UsageError(f"gcs: --forward: must be udpout:HOST:PORT (got {f})")
+            raise UsageError(f"gcs: --forward: must be udpout:HOST:PORT (got {f})")
     for flag, path in (("--tlog", args.tlog), ("--snapshot", args.snapshot)):
         if path:
             _output_file(flag, Path(path))
@@ -151,10 +144,10 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
 def _output_file(flag: str, path: Path) -> None:
     """A file this station will write: refuse it now, not after the links are open."""
     if path.is_dir():
-        raise _UsageError(f"gcs: {flag} {path}: is a directory")
+        raise UsageError(f"gcs: {flag} {path}: is a directory")
     parent = path.resolve().parent
     if not parent.is_dir():
-        raise _UsageError(f"gcs: {flag} {path}: no directory {parent}")
+        raise UsageError(f"gcs: {flag} {path}: no directory {parent}")
 
 
 def _bind_fails(endpoint: Endpoint) -> bool:
@@ -201,7 +194,7 @@ def _client_urls(station: GroundStation) -> list[str]:
 def monitor_main(argv: Sequence[str]) -> int:
     try:
         cfg = parse_monitor_args(argv)
-    except _UsageError as exc:
+    except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
     if cfg.check:
@@ -226,6 +219,9 @@ def monitor_main(argv: Sequence[str]) -> int:
         live = cfg.view and sys.stdout.isatty()
         if not live:
             print(header, file=sys.stderr, flush=True)
+        # the readiness contract (up waits for it): listening, the tlog open
+        print(json.dumps({"ready": "gcs", "listen": station.vehicles.local_url,
+                          "clients": _client_urls(station)}), file=sys.stderr, flush=True)
         _run(station, cfg, header, live, lambda: stop["flag"])
     except KeyboardInterrupt:
         pass
@@ -286,7 +282,7 @@ def summary_line(station: GroundStation, now: float) -> str:
 
 
 def build_send_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="formation-sitl gcs send", description=(
+    p = OneLineParser(raise_usage=True, prog="formation-sitl gcs send", description=(
         "Send a formation command (COMMAND_LONG 31010, docs/WIRE.md) to the agents and wait "
         "for their COMMAND_ACK. Exit 0 if every targeted agent answered ACCEPTED."))
     p.add_argument("action", choices=list(COMMANDS), help="; ".join(
@@ -330,11 +326,11 @@ def send_main(argv: Sequence[str]) -> int:
         args = build_send_parser().parse_args(list(argv))
         cmd = COMMANDS[args.action]
         if cmd.needs_id and args.uav is None:
-            raise _UsageError(f"gcs send {cmd.name}: needs a UAV id (gcs send {cmd.name} ID)")
+            raise UsageError(f"gcs send {cmd.name}: needs a UAV id (gcs send {cmd.name} ID)")
         if not cmd.needs_id and args.uav is not None:
-            raise _UsageError(f"gcs send {cmd.name}: takes no UAV id (got {args.uav})")
+            raise UsageError(f"gcs send {cmd.name}: takes no UAV id (got {args.uav})")
         if args.uav is not None and not 1 <= args.uav <= 254:
-            raise _UsageError(f"gcs send: ID: must be in 1..254 (got {args.uav})")
+            raise UsageError(f"gcs send: ID: must be in 1..254 (got {args.uav})")
         for flag, v in (("--timeout", args.timeout), ("--retry", args.retry),
                         ("--discover", args.discover)):
             _positive(flag, v)
@@ -346,12 +342,12 @@ def send_main(argv: Sequence[str]) -> int:
             try:
                 target = int(args.target)
             except ValueError:
-                raise _UsageError(f"gcs send: --target: a UAV id or 'all' "
+                raise UsageError(f"gcs send: --target: a UAV id or 'all' "
                                   f"(got {args.target!r})") from None
             if not 1 <= target <= 254:
-                raise _UsageError(f"gcs send: --target: must be in 1..254 (got {target})")
+                raise UsageError(f"gcs send: --target: must be in 1..254 (got {target})")
         scenario = _scenario(args.scenario)
-    except _UsageError as exc:
+    except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
     if args.check:

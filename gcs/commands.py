@@ -20,35 +20,15 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import ConfigError
-from formation_core.plan import I1, I5, I6, I7, I8, I9
 from gcs.link import AGENT_COMPID, AUTOPILOT_COMPID, Codec, Received, UdpLink
 from gcs.model import RESULT_NAMES, text_of
+from wire.commands import COMMANDS, EVENTS_WITH_ID
+from wire.mavlink import MAV_CMD_FORMATION
 
-MAV_CMD_FORMATION = mavlink2.MAV_CMD_USER_1  # 31010
 MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
 
 
-@dataclass(frozen=True)
-class FormationCommand:
-    name: str
-    event: int
-    needs_id: bool
-    help: str
-
-
-COMMANDS: dict[str, FormationCommand] = {
-    c.name: c
-    for c in (
-        FormationCommand("form", I1, False, "form the formation (I1)"),
-        FormationCommand("dissolve", I9, False, "dissolve the formation (I9)"),
-        FormationCommand("task-start", I7, False, "start a cooperative task (I7)"),
-        FormationCommand("task-end", I8, False, "end the cooperative task (I8)"),
-        FormationCommand("remove", I6, True, "remove UAV ID from the formation (I6)"),
-        FormationCommand("add", I5, True, "add UAV ID to the formation (I5)"),
-    )
-}
-EVENTS_WITH_ID = {I5, I6}
 VALID_EVENTS = {c.event for c in COMMANDS.values()}
 
 

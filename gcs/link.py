@@ -19,9 +19,7 @@ writes the bytes exactly as they were received (or sent).
 
 from __future__ import annotations
 
-import errno
 import selectors
-import socket
 import struct
 import time
 from collections.abc import Callable
@@ -31,7 +29,8 @@ from typing import BinaryIO
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from formation_core.errors import ConfigError
+from wire.link import LinkUrl, open_udp, parse_url, recv_datagrams
+from wire.mavlink import Decoder, Encoder
 
 Address = tuple[str, int]
 
@@ -42,41 +41,7 @@ AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1  # 1
 MAX_DATAGRAM = 65535
 
 
-@dataclass(frozen=True)
-class Endpoint:
-    """A pymavlink-style UDP URL: ``udpin:HOST:PORT`` (bind) or ``udpout:HOST:PORT`` (send)."""
-
-    mode: str  # "udpin" | "udpout"
-    host: str
-    port: int
-
-    def __str__(self) -> str:
-        return f"{self.mode}:{self.host}:{self.port}"
-
-
-def parse_url(url: str) -> Endpoint:
-    """Parse ``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` (``udp:`` is udpin, as in mavutil).
-
-    Raises :class:`ConfigError` with a one-line message naming the URL. Port 0 is allowed
-    for ``udpin`` (the system picks a free port; read :attr:`UdpLink.local_address`).
-    """
-    parts = url.strip().split(":")
-    if len(parts) != 3:
-        raise ConfigError(f"{url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
-    mode, host, port_s = parts
-    mode = {"udp": "udpin"}.get(mode, mode)
-    if mode not in ("udpin", "udpout"):
-        raise ConfigError(f"{url!r}: scheme must be udpin or udpout (got {mode!r})")
-    if not host:
-        raise ConfigError(f"{url!r}: missing host")
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise ConfigError(f"{url!r}: port must be an integer (got {port_s!r})") from None
-    lo = 0 if mode == "udpin" else 1
-    if not lo <= port <= 65535:
-        raise ConfigError(f"{url!r}: port must be in {lo}..65535 (got {port})")
-    return Endpoint(mode, host, port)
+Endpoint = LinkUrl  # the one URL type (wire.link), under the station's name
 
 
 # --------------------------------------------------------------------------- codec
@@ -90,54 +55,42 @@ class CodecStats:
 
 
 class Codec:
-    """Bytes <-> messages with the MAVLink 2 `common` dialect; no sockets.
+    """Bytes <-> messages: the one codec (`wire.mavlink`) as one ground-station identity.
 
-    Decoding is per datagram: a frame cut by the end of the datagram is malformed, so the
-    parser's buffer is reset after each datagram rather than glued to the next one.
+    Decoding is per datagram: a frame cut by the end of the datagram is malformed, never glued
+    to the next one. A well-formed frame of a message outside the `common` dialect is counted
+    as unknown and dropped (the station can neither show nor check it).
     """
 
     def __init__(self, src_system: int = GCS_SYSID, src_component: int = GCS_COMPID) -> None:
-        self._tx = mavlink2.MAVLink(None, src_system, src_component)
-        self._rx = mavlink2.MAVLink(None)
-        self._rx.robust_parsing = True
+        self._tx = Encoder(src_system, src_component)
+        self._src = (src_system, src_component)
+        self._rx = Decoder()
         self.stats = CodecStats()
 
     @property
     def src_system(self) -> int:
-        return int(self._tx.srcSystem)
+        return self._src[0]
 
     @property
     def src_component(self) -> int:
-        return int(self._tx.srcComponent)
+        return self._src[1]
 
     def encode(self, msg: mavlink2.MAVLink_message) -> bytes:
         """Pack one message with this codec's sysid/compid and the next sequence number."""
-        buf = bytes(msg.pack(self._tx))
-        self._tx.seq = (self._tx.seq + 1) % 256
-        return buf
+        return bytes(self._tx.encode(msg))
 
     def decode(self, data: bytes) -> list[mavlink2.MAVLink_message]:
         """All well-formed packets of one datagram; malformed bytes are dropped and counted."""
         out: list[mavlink2.MAVLink_message] = []
-        try:
-            msgs = self._rx.parse_buffer(data) or []
-        except Exception:  # pymavlink raises a few non-MAVError types on odd input
-            msgs = []
-            self.stats.bad += 1
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                self.stats.bad += 1
-                continue
-            if isinstance(m, mavlink2.MAVLink_unknown):
+        for fr in self._rx.frames(data):
+            if fr.msg is not None:
+                self.stats.packets += 1
+                out.append(fr.msg)
+            elif fr.error == "unknown_msg":
                 self.stats.unknown += 1
-            self.stats.packets += 1
-            out.append(m)
-        if self._rx.buf_len() > 0:  # a truncated frame at the end of the datagram
-            self.stats.bad += 1
-        self._rx.buf = bytearray()
-        self._rx.buf_index = 0
-        self._rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        self._rx.have_prefix_error = False
+            else:
+                self.stats.bad += 1
         return out
 
 
@@ -179,20 +132,6 @@ class _Peer:
 RCVBUF_BYTES = 8 << 20  # a formation at 10x sends ~3,000 datagrams/s: ride out stalls
 
 
-def _grow_receive_buffer(sock: socket.socket) -> None:
-    """Ask for a large receive buffer (beyond rmem_max when allowed: SO_RCVBUFFORCE needs
-    CAP_NET_ADMIN), so a busy moment of this process does not drop telemetry."""
-    force = getattr(socket, "SO_RCVBUFFORCE", None)
-    for opt in (force, socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, RCVBUF_BYTES)
-            return
-        except OSError:
-            continue
-
-
 class UdpLink:
     """One UDP socket speaking MAVLink (see the module docstring for the two modes)."""
 
@@ -204,19 +143,9 @@ class UdpLink:
         self._clock = clock
         self._sysid_addr: dict[int, Address] = {}
         self._peers: dict[Address, _Peer] = {}
-        self._remote: Address | None = None
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        _grow_receive_buffer(self.sock)
-        try:
-            if endpoint.mode == "udpin":
-                self.sock.bind((endpoint.host, endpoint.port))
-            else:
-                self._remote = (socket.gethostbyname(endpoint.host), endpoint.port)
-                self.sock.bind(("0.0.0.0", 0))
-        except OSError:
-            self.sock.close()
-            raise
-        self.sock.setblocking(False)
+        # the socket as every link opens it (wire.link); no SO_REUSEADDR, so a second station
+        # on the port fails with "address in use" rather than sharing it
+        self.sock, self._remote = open_udp(endpoint, RCVBUF_BYTES, reuse_addr=False)
 
     # -- addresses
     @property
@@ -252,20 +181,13 @@ class UdpLink:
     def recv_ready(self, wall: Callable[[], float] = time.time) -> list[Received]:
         """Drain every datagram already queued (non-blocking) and decode it."""
         out: list[Received] = []
-        while True:
-            try:
-                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:  # ICMP port unreachable after a send, etc.
-                if exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
+        while batch := recv_datagrams(self.sock, 256):
+            for data, addr in batch:
+                self.stats.datagrams_in += 1
+                t = wall()
+                msgs = self.codec.decode(data)
+                if not msgs:
                     continue
-                raise
-            self.stats.datagrams_in += 1
-            t = wall()
-            addr = (str(addr[0]), int(addr[1]))
-            msgs = self.codec.decode(data)
-            if msgs:
                 peer = self._peers.get(addr)
                 if peer is None:
                     peer = self._peers[addr] = _Peer(addr, self._clock())

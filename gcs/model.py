@@ -24,7 +24,6 @@ What each column comes from (docs/WIRE.md):
 from __future__ import annotations
 
 import math
-import re
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,19 +35,17 @@ from formation_core.geometry import geodetic_to_ned, is_connected, pairwise_dist
 from formation_core.plan import STATE_NAMES
 from formation_core.record import Transition
 from formation_core.scenario import Scenario
+from wire.mavlink import MAV_CMD_FORMATION
+from wire.telemetry import parse_fsm_text
 
 STALE_S = 1.5
 LOST_S = 3.5
 SETPOINT_FRESH_S = 3.0  # an agent command older than this yields to the vehicle's target
 AGENT_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
-MAV_CMD_FORMATION = mavlink2.MAV_CMD_USER_1  # 31010, docs/WIRE.md
 UINT16_UNKNOWN = 65535
 POSITION_TARGET_YAW_IGNORE = 1024
 
-_FSM_TEXT = re.compile(
-    r"^FSM S([1-5])>S([1-5]) I([1-9]) t=([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)\s*$"
-)
 
 SEVERITY_NAMES = {
     0: "EMERG", 1: "ALERT", 2: "CRIT", 3: "ERROR", 4: "WARN", 5: "NOTICE", 6: "INFO", 7: "DEBUG",
@@ -57,19 +54,6 @@ RESULT_NAMES = {
     0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
     5: "IN_PROGRESS", 6: "CANCELLED",
 }
-
-
-def parse_fsm_text(text: str) -> tuple[int, int, int, float] | None:
-    """``"FSM S2>S3 I2 t=12.0"`` -> (2, 3, 2, 12.0); anything else -> None."""
-    m = _FSM_TEXT.match(text.strip())
-    if m is None:
-        return None
-    return int(m.group(1)), int(m.group(2)), int(m.group(3)), float(m.group(4))
-
-
-def format_fsm_text(from_state: int, to_state: int, event: int, t_s: float) -> str:
-    """The STATUSTEXT an agent sends on a transition (docs/WIRE.md)."""
-    return f"FSM S{from_state}>S{to_state} I{event} t={t_s:.1f}"
 
 
 def link_state(age_s: float | None, stale_s: float = STALE_S, lost_s: float = LOST_S) -> str:

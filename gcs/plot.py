@@ -21,22 +21,15 @@ from formation_core.scenario import Scenario, load_scenario
 from gcs.figures import render_figures
 from gcs.summary import write_summary
 from gcs.tlog import record_from_tlog
+from wire.cli import OneLineParser, UsageError
 from wire.runfile import load_record
 
 RUN_FILE = "trajectories.npz"
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
-        raise _UsageError(f"{self.prog}: {message}")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="formation-sitl plot", description=__doc__.splitlines()[0])
+    p = OneLineParser(raise_usage=True, prog="formation-sitl plot",
+                      description=__doc__.splitlines()[0])
     p.add_argument("run", metavar="RUN", help="run directory or .tlog file")
     p.add_argument("--scenario", metavar="FILE",
                    help="scenario file (default: scenario.toml in the run directory / "
@@ -56,21 +49,21 @@ def _load(run: Path, scenario_flag: str | None, dt: float | None
         npz = run / RUN_FILE
         tlogs = sorted(run.glob("*.tlog"))
         if not npz.exists() and not tlogs:
-            raise _UsageError(f"plot: {run}: no {RUN_FILE} and no .tlog in the directory")
+            raise UsageError(f"plot: {run}: no {RUN_FILE} and no .tlog in the directory")
     elif run.is_file() and run.suffix == ".tlog":
         base, npz, tlogs = run.parent, None, [run]
     else:
-        raise _UsageError(f"plot: {run}: not a run directory or a .tlog file")
+        raise UsageError(f"plot: {run}: not a run directory or a .tlog file")
     scen_path = Path(scenario_flag) if scenario_flag else base / "scenario.toml"
     if not scen_path.exists():
-        raise _UsageError(f"plot: {run}: needs --scenario FILE (no {scen_path})")
+        raise UsageError(f"plot: {run}: needs --scenario FILE (no {scen_path})")
     scenario = load_scenario(scen_path)
     report = None
     if (base / "report.json").exists():
         try:
             report = json.loads((base / "report.json").read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
-            raise _UsageError(f"plot: {base / 'report.json'}: not valid JSON: {exc}") from None
+            raise UsageError(f"plot: {base / 'report.json'}: not valid JSON: {exc}") from None
     if npz is not None and npz.exists():
         return load_record(npz), scenario, str(npz), report, base
     return record_from_tlog(tlogs[0], scenario, dt), scenario, str(tlogs[0]), report, base
@@ -80,12 +73,12 @@ def main(argv: Sequence[str]) -> int:
     try:
         args = build_parser().parse_args(list(argv))
         if args.dt is not None and not args.dt > 0:
-            raise _UsageError(f"plot: --dt: must be > 0 (got {args.dt:g})")
+            raise UsageError(f"plot: --dt: must be > 0 (got {args.dt:g})")
         record, scenario, source, report, base = _load(Path(args.run), args.scenario, args.dt)
         if args.uav is not None and args.uav not in set(record.ids.tolist()):
-            raise _UsageError(f"plot: --uav: UAV {args.uav} is not in the run "
+            raise UsageError(f"plot: --uav: UAV {args.uav} is not in the run "
                               f"(ids {record.ids.tolist()})")
-    except _UsageError as exc:
+    except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
     except FormationError as exc:  # bad scenario, bad run file, tlog without positions

@@ -45,9 +45,10 @@ from gcs.model import (
     AGENT_COMPID,
     POSITION_TARGET_YAW_IGNORE,
     UINT16_UNKNOWN,
-    parse_fsm_text,
     text_of,
 )
+from wire.mavlink import split_datagram
+from wire.telemetry import parse_fsm_text
 
 HOLD_STEPS = 2.5
 LOST_S = 3.5
@@ -81,9 +82,9 @@ def iter_tlog(path: str | Path, stats: TlogStats | None = None
         if end > n:
             st.bad += n - pos
             break
-        try:
-            msg = mav.decode(bytearray(data[pos + 8:end]))
-        except Exception:  # bad CRC / length: resynchronise one byte on
+        frames = list(split_datagram(data[pos + 8:end], mav))
+        msg = frames[0].msg if len(frames) == 1 else None
+        if msg is None:  # bad CRC / length: resynchronise one byte on
             pos += 1
             st.bad += 1
             continue

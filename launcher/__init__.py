@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import platform
@@ -12,12 +11,9 @@ import tempfile
 from importlib import metadata, resources
 from pathlib import Path
 
+from wire.cli import OneLineParser as _OneLineParser
 
-class OneLineParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr (`PROG: MESSAGE`), exit status 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: {message}\n")  # one line, as every other command
+OneLineParser = _OneLineParser  # the one parser base (wire.cli)
 
 
 def out_problem(out: Path) -> str | None:

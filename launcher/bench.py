@@ -28,12 +28,10 @@ OPTIMIZERS = ("rqpso", "qpso", "pso")
 
 def _solve(problem: dmpc.DmpcProblem, scenario: Scenario, optimizer: str, seed: int,
            compiled: bool) -> tuple[float, dmpc.DmpcSolution]:
-    cfg = scenario.dmpc
+    options = dmpc.SolverOptions.from_config(scenario.dmpc, optimizer)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
-    sol = dmpc.solve(problem, optimizer, rng, cfg.particles, cfg.iterations, d_low=cfg.d_low,
-                     mutation_l=cfg.mutation_l, diversity_mode=0 if cfg.diversity == "x" else 1,
-                     b_divergence=cfg.b_divergence, compiled=compiled)
+    sol = dmpc.solve_problem(problem, options, rng, compiled=compiled)
     return (time.perf_counter() - t0) * 1000.0, sol
 
 

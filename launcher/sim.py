@@ -28,6 +28,7 @@ from clock.core import LockstepClock
 from formation_core.dmpc import DmpcProblem
 from formation_core.errors import ScenarioError
 from formation_core.metrics import compute_report, json_ready, report_extras
+from formation_core.radio import RadioModel
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
 from launcher import (
@@ -41,7 +42,6 @@ from launcher import (
 from onboard.agent import AgentConfig, OnboardAgent, VehicleLink
 from onboard.gate import MemoryGate
 from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig, formation_id_problem
-from onboard.radio import RadioModel
 from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.host import API, VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
@@ -189,8 +189,8 @@ def convergence_traces(
         traces = []
         for j, idx in enumerate(pick):
             _, _, prob = problems[idx]
-            sol = dmpc.solve(prob, opt, np.random.default_rng([seed, 7, j]), cfg.particles,
-                             cfg.iterations, d_low=cfg.d_low, mutation_l=cfg.mutation_l)
+            sol = dmpc.solve_problem(prob, dmpc.SolverOptions.from_config(cfg, opt),
+                                     np.random.default_rng([seed, 7, j]))
             tr = np.where(sol.trace_violation > 0, np.nan, sol.trace_cost)
             traces.append(tr)
         out[opt] = np.nanmedian(np.array(traces), axis=0)

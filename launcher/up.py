@@ -172,13 +172,26 @@ def _wait_exit(children: Sequence[Child], timeout_s: float) -> None:
         time.sleep(0.05)
 
 
-def _wait_for_line(path: Path, needle: str, deadline: float, proc: Child) -> bool:
+def _ready_in(path: Path, role: str) -> bool:
+    """The log holds the child's readiness line: a JSON object whose "ready" is `role`."""
+    with contextlib.suppress(OSError):
+        for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.startswith("{") and f'"ready": "{role}"' in line:
+                with contextlib.suppress(ValueError):
+                    if json.loads(line).get("ready") == role:
+                        return True
+    return False
+
+
+def _wait_ready(proc: Child, role: str, deadline: float, exits: bool = False) -> bool:
+    """Wait for `proc`'s readiness line `{"ready": role, ...}` (the contract every command
+    that up starts keeps, docs/SITL.md); with `exits`, also for its exit status 0."""
     while time.monotonic() < deadline:
-        if proc.returncode is not None:
-            return False
-        with contextlib.suppress(OSError):
-            if needle in path.read_text(encoding="utf-8", errors="replace"):
-                return True
+        rc = proc.returncode
+        if rc is not None:
+            return exits and rc == 0 and _ready_in(proc.log_path, role)
+        if not exits and _ready_in(proc.log_path, role):
+            return True
         time.sleep(0.1)
     return False
 
@@ -267,23 +280,28 @@ class Launcher:
         view = None
         wall0 = time.monotonic()
         try:
-            # compile the solver once here (numba caches it on disk), so the agents load it
-            # instead of compiling it N times at once
-            from onboard.agent import warmup
-
-            warmup(c.scenario)
+            deadline = time.monotonic() + c.startup_timeout_s
+            # compile the solver once (numba caches it on disk), so the agents load it
+            # instead of compiling it N times at once; meanwhile the router starts
+            warm = Child("warmup", cli_argv("agent", "--warmup", "--scenario",
+                                            str(c.scenario_path)), self.logs / "warmup.log")
+            self._warm = warm
+            warm.start(env)
             if not c.zenoh_connect:
-                from onboard.router import EmbeddedRouter
-
-                router = EmbeddedRouter(listen=[f"tcp/127.0.0.1:{c.zenoh_port}"])
-                router.__enter__()
+                router = Child("router", cli_argv(
+                    "router", "--listen", f"tcp/127.0.0.1:{c.zenoh_port}"),
+                    self.logs / "router.log")
+                self._start(router, env)
+                if not _wait_ready(router, "router", deadline):
+                    raise ConfigError(f"the zenoh router did not start (see {router.log_path})")
+            if not _wait_ready(warm, "warmup", deadline, exits=True):
+                warm.stop()
+                raise ConfigError(f"the solver warm-up failed (see {warm.log_path})")
             if gcs is not None:
                 self._start(gcs, env)
-            deadline = time.monotonic() + c.startup_timeout_s
             # the recording ground station must be listening before the first vehicle
             # packet, or the tlog loses the start of the run
-            if gcs is not None and not _wait_for_line(
-                    gcs.log_path, "formation-sitl gcs  listen", deadline, gcs):
+            if gcs is not None and not _wait_ready(gcs, "gcs", deadline):
                 raise ConfigError(f"gcs did not start (see {gcs.log_path})")
             if clock is not None:
                 # lockstep: nothing moves before the clock has seen every vehicle and agent
@@ -293,9 +311,8 @@ class Launcher:
                 self._start(clock, env)
                 for a in agents:
                     self._start(a, env)
-                for ch, needle in ((clock, '"ready": "clock"'),
-                                   *((a, '"ready": "agent"') for a in agents)):
-                    if not _wait_for_line(ch.log_path, needle, deadline, ch):
+                for ch, role in ((clock, "clock"), *((a, "agent") for a in agents)):
+                    if not _wait_ready(ch, role, deadline):
                         raise ConfigError(f"{ch.name} did not start (see {ch.log_path})")
                 for v in vehicles:
                     self._start(v, env)
@@ -305,7 +322,7 @@ class Launcher:
             for a in agents:
                 self._start(a, env)
             for a in agents:
-                if not _wait_for_line(a.log_path, '"ready": "agent"', deadline, a):
+                if not _wait_ready(a, "agent", deadline):
                     raise ConfigError(f"{a.name} did not start (see {a.log_path})")
             # one epoch for all vehicles: their simulated clocks (and so the agents') agree.
             # Every vehicle must be up before it (~0.7 s of CPU to start one, all at once on
@@ -332,6 +349,7 @@ class Launcher:
         return self._finish(time.monotonic() - wall0)
 
     _stopped = False
+    _warm: Child | None = None
 
     def _stop(self, router: Any, view: LiveView | None) -> None:
         # a second Ctrl-C must not cut the stop short: children are still being stopped
@@ -340,9 +358,9 @@ class Launcher:
         self._stopped = True
         if view is not None:
             view.close()
-        self._stop_all()
-        if router is not None:
-            router.__exit__(None, None, None)
+        if self._warm is not None:  # a start-up cut short while it compiles
+            self._warm.stop()
+        self._stop_all()  # the router among them, last
 
     def _finish_after_stop(self, router: Any, view: LiveView | None, wall0: float) -> int:
         self._stop(router, view)
@@ -424,9 +442,11 @@ class Launcher:
             time.sleep(0.05)
 
     def _stop_all(self) -> None:
-        # agents and vehicles first; the ground station last so its tlog holds everything
-        order = [ch for ch in self.children if ch.name != "gcs"] + [
-            ch for ch in self.children if ch.name == "gcs"]
+        # agents and vehicles first; the ground station then, so its tlog holds everything;
+        # the router last, so the others leave the mesh cleanly
+        last = ("gcs", "router")
+        order = [ch for ch in self.children if ch.name not in last] + [
+            ch for name in last for ch in self.children if ch.name == name]
         for ch in order:
             ch.expected_exit = True
             ch.stop()
@@ -755,12 +775,9 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         raise ConfigError(f"--hang-grace-s: must be > 0 (got {args.hang_grace_s:g})")
     if len(scenario.ids) > MAX_UAVS or max(scenario.ids) > MAX_UAVS:
         raise ConfigError(f"{args.scenario}: up runs UAV ids 1..{MAX_UAVS}")
-    if args.loss is not None and not 0 <= args.loss <= 1:
-        raise ConfigError(f"--loss: must be in [0, 1] (got {args.loss:g})")
-    if args.latency_ms is not None and not 0 <= args.latency_ms <= 60000:
-        raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {args.latency_ms:g})")
+    from formation_core.radio import merge_network
     from onboard.mesh import formation_id_problem
-    from onboard.radio import parse_blackout
+    from wire.flags import parse_blackout
     from wire.link import parse_url
 
     # the agents' formation id (their zenoh key chunk) is the scenario's name
@@ -773,11 +790,11 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
                               "PROTOCOL/ADDRESS (e.g. tcp/192.168.1.10:7447)")
 
     ids = list(scenario.ids)
-    for b in args.blackout:
-        try:
-            parse_blackout(b, ids)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+    try:  # the network flags, range-checked once (merge_network), as each agent will
+        merge_network(scenario.network, latency_ms=args.latency_ms, loss=args.loss,
+                      blackouts=[parse_blackout(b, ids) for b in args.blackout], known_ids=ids)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     kills = [_parse_kill(k) for k in args.kill_agent]
     for text, (vid, t_kill) in zip(args.kill_agent, kills, strict=True):
         _vehicle(f"--kill-agent {text!r}: ID", vid, ids)

@@ -38,26 +38,23 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core import dmpc
 from formation_core.agent import AgentOutput, FormationAgent, radar_keys
-from formation_core.plan import STATE_NAMES
+from formation_core.radio import RadioModel
 from formation_core.scenario import FAULT_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
 from onboard.mesh import Mesh, MeshConfig
-from onboard.radio import RadioModel
+from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
 from wire.lockstep import AgentStep
+from wire.mavlink import FAILSAFE, GUIDED, MASK_VELOCITY_YAW, MAV_CMD_FORMATION, Decoder, Encoder
+from wire.telemetry import FLOAT_NAMES, INT_NAMES, format_fsm_text
 
 log = logging.getLogger("onboard.agent")
 
 COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
-MAV_CMD_FORMATION = 31010  # MAV_CMD_USER_1: formation commands (docs/WIRE.md)
-GUIDED, FAILSAFE = 15, 9  # vehicle custom_mode (docs/WIRE.md)
-MASK_VELOCITY_YAW = 2503
 # telemetry the agent does not read, switched off on its own (API) link to save CPU:
 # GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD, SYS_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE,
 # POSITION_TARGET_LOCAL_NED, HOME_POSITION (LOCAL_POSITION_NED and HEARTBEAT stay)
 UNUSED_STREAMS = (33, 30, 74, 1, 24, 245, 85, 242)
-COMMAND_BY_EVENT = {1: "form", 9: "dissolve", 7: "task_start", 8: "task_end", 6: "leave",
-                    5: "join"}
 
 
 @dataclass(frozen=True)
@@ -84,8 +81,8 @@ class VehicleLink:
 
     def __init__(self, link: UdpLink | MemoryLink, sysid: int) -> None:
         self.link = link
-        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
-        self.mav.robust_parsing = True
+        self.encoder = Encoder(sysid, COMPID)
+        self.decoder = Decoder()
         self.vehicle_addr: tuple[str, int] | None = None
         self.sysid = sysid
         self.counters = {"rx": 0, "bad": 0, "tx": 0}
@@ -105,13 +102,9 @@ class VehicleLink:
         """Every message waiting now (none: an empty list)."""
         out = []
         for data, addr in self.link.recv_batch(256):
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:  # pymavlink raises on some malformed frames: drop, count
-                self.counters["bad"] += 1
-                continue
-            for m in msgs:
-                if m.get_type() == "BAD_DATA":
+            for fr in self.decoder.frames(data):
+                m = fr.msg
+                if m is None:
                     self.counters["bad"] += 1
                     continue
                 self.counters["rx"] += 1
@@ -121,8 +114,7 @@ class VehicleLink:
         return out
 
     def send(self, msg: Any) -> None:
-        buf = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
+        buf = self.encoder.encode(msg)
         dest = self.vehicle_addr or self.link.remote
         if dest is not None and self.link.send_to(buf, dest):
             self.counters["tx"] += 1
@@ -451,21 +443,18 @@ class OnboardAgent:
         for k, key in enumerate(self.radars[:4]):
             jam |= (view.jammer_of(key) or 0) << (8 * k)
         slot = view.slot_of(self.cfg.uav_id)
-        for name, value in (("FSM", view.state), ("EPOCH", view.epoch), ("ROLE", role),
-                            ("JAMMERS", jam), ("SLOT", -1 if slot is None else slot),
-                            ("MEMBERS", len(view.members)),
-                            ("DLMISS", self.stats.deadline_misses)):
+        ints = (view.state, view.epoch, role, jam, -1 if slot is None else slot,
+                len(view.members), self.stats.deadline_misses)
+        for name, value in zip(INT_NAMES, ints, strict=True):
             link.send(mavlink2.MAVLink_named_value_int_message(ms, name.encode(), int(value)))
         des = out.desired
-        for name, value in (("SOLVE_MS", solve_ms), ("COST", out.cost), ("VIOL", out.violation),
-                            ("VCMD", out.command[0]), ("HDGCMD", math.degrees(out.command[1])),
-                            ("DES_N", des[0]), ("DES_E", des[1]),
-                            ("REF_N", ref[0]), ("REF_E", ref[1])):
+        floats = (solve_ms, out.cost, out.violation, out.command[0], math.degrees(out.command[1]),
+                  des[0], des[1], ref[0], ref[1])
+        for name, value in zip(FLOAT_NAMES, floats, strict=True):
             link.send(mavlink2.MAVLink_named_value_float_message(ms, name.encode(), float(value)))
         for st in out.steps:
-            self._statustext(
-                f"FSM {STATE_NAMES[st.from_state]}>{STATE_NAMES[st.to_state]} "
-                f"I{st.event} t={t_s:.1f}", mavlink2.MAV_SEVERITY_NOTICE)
+            self._statustext(format_fsm_text(st.from_state, st.to_state, st.event, t_s),
+                             mavlink2.MAV_SEVERITY_NOTICE)
 
 
 def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import re
 import signal
@@ -14,25 +15,22 @@ from pathlib import Path
 import zenoh
 
 from formation_core.errors import ConfigError, ScenarioError
+from formation_core.radio import merge_network
 from formation_core.scenario import load_scenario
-from onboard.agent import AgentConfig, run_agent
+from onboard.agent import AgentConfig, run_agent, warmup
 from onboard.mesh import MeshConfig
-from onboard.radio import parse_blackout
+from wire.cli import OneLineParser
+from wire.flags import parse_blackout
 from wire.link import parse_url
 from wire.ports import api_port
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"formation-sitl agent: {message}\n")
-
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="formation-sitl agent", description=__doc__.split("\n")[0])
-    p.add_argument("--id", type=int, required=True, help="UAV id = the vehicle's sysid")
+    p = OneLineParser(prog="formation-sitl agent", description=__doc__.split("\n")[0])
+    p.add_argument("--id", type=int, default=None,
+                   help="UAV id = the vehicle's sysid (required, but with --warmup)")
     p.add_argument("--scenario", type=Path, required=True)
     p.add_argument("--mavlink-url", default=None,
                    help="link to the vehicle (default udpin:127.0.0.1:PORT, PORT = 14540+id-1 "
@@ -59,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "has released it, and report each step to it (docs/SITL.md)")
     p.add_argument("--check", action="store_true",
                    help="validate flags and scenario, then exit 0 without running")
+    p.add_argument("--warmup", action="store_true",
+                   help="compile the scenario's solver into numba's disk cache, print "
+                        '{"ready": "warmup"} and exit 0 (up runs it once before the agents, '
+                        "so they load the solver instead of compiling it N times at once)")
     return p
 
 
@@ -75,13 +77,13 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
     scenario = load_scenario(args.scenario)
     if args.id not in scenario.ids:
         raise ConfigError(f"--id: no vehicle {args.id} in {args.scenario}")
-    net = scenario.network
-    latency_ms = net.latency_ms if args.latency_ms is None else args.latency_ms
-    loss = net.loss if args.loss is None else args.loss
-    if not 0 <= latency_ms <= 60000:
-        raise ConfigError(f"--latency-ms: must be in [0, 60000] (got {latency_ms:g})")
-    if not 0 <= loss <= 1:
-        raise ConfigError(f"--loss: must be in [0, 1] (got {loss:g})")
+    try:  # the flags over the scenario's [network], range-checked once (merge_network)
+        net = merge_network(scenario.network, latency_ms=args.latency_ms, loss=args.loss,
+                            blackouts=[parse_blackout(b, scenario.ids) for b in args.blackout],
+                            known_ids=scenario.ids)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    latency_ms, loss = net.latency_ms, net.loss
     if not 0 < args.setpoint_hz <= 1000:
         raise ConfigError(f"--setpoint-hz: must be in (0, 1000] (got {args.setpoint_hz:g})")
     if args.duration is not None and not 0 < args.duration <= 1e6:
@@ -93,11 +95,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
             parse_url(args.mavlink_url)
         except ConfigError as exc:
             raise ConfigError(f"--mavlink-url: {exc}") from None
-    try:
-        blackouts = tuple(net.blackouts) + tuple(parse_blackout(b, scenario.ids)
-                                                 for b in args.blackout)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    blackouts = net.blackouts
     if args.zenoh_config is not None:
         try:
             zenoh.Config.from_file(str(args.zenoh_config))
@@ -129,7 +127,19 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
 
 
 def main(argv: Sequence[str]) -> int:
-    args = build_parser().parse_args(list(argv))
+    parser = build_parser()
+    args = parser.parse_args(list(argv))
+    if args.warmup:
+        try:
+            scenario = load_scenario(args.scenario)
+        except (ScenarioError, ConfigError) as exc:
+            print(f"formation-sitl agent: {exc}", file=sys.stderr)
+            return 2
+        warmup(scenario)
+        print(json.dumps({"ready": "warmup", "optimizer": scenario.dmpc.optimizer}), flush=True)
+        return 0
+    if args.id is None:
+        parser.error("the following arguments are required: --id")
     try:
         cfg = config_from_args(args)
     except (ScenarioError, ConfigError) as exc:

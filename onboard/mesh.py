@@ -9,7 +9,7 @@ Two sides:
 - zenoh's threads hand samples to callbacks that validate and decode them (every bad payload
   is dropped and counted, never raised) and queue the good plans and the liveliness changes;
 - the agent's loop calls :meth:`Mesh.poll` with its simulated time and position; the poll
-  applies the :class:`~onboard.radio.RadioModel` at the receiver (blackout, range, loss,
+  applies the :class:`~formation_core.radio.RadioModel` at the receiver (blackout, range, loss,
   latency in simulated time) and returns the latest admitted plan of each present sender and
   the join/leave events since the last poll (:class:`MeshInbox`).
 
@@ -37,10 +37,12 @@ import zenoh
 
 from formation_core.errors import ConfigError, PayloadError
 from formation_core.plan import Plan
+from formation_core.radio import RadioModel
 from onboard.payload import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
-from onboard.radio import RadioModel
 from wire.link import WakePipe
 from wire.lockstep import VehicleStep, decode_vehicle_step
+from wire.session import SessionLifetime
+from wire.telemetry import MAX_ID
 
 __all__ = [
     "COUNTER_KEYS",
@@ -72,7 +74,6 @@ PLAN_CONGESTION = zenoh.CongestionControl.DROP
 # express (one batch per plan) and a busy CPU, 2 slots dropped 0.1-2 % of plans at 5 x 50 Hz
 # (benchmarks/bench_mesh.py); 16 dropped none. Always set, a config file notwithstanding.
 PLAN_QUEUE_BATCHES = 16
-MAX_ID = 254
 MAX_QUEUED = 4096  # samples waiting for a poll; beyond this the oldest plan is dropped
 
 COUNTER_KEYS = (
@@ -304,13 +305,15 @@ def _sent_at(item: tuple[Any, ...]) -> float:
 # --------------------------------------------------------------------------- mesh
 
 
-class Mesh:
+class Mesh(SessionLifetime):
     """One agent's end of the zenoh mesh (see the module docstring).
 
     ``poll`` is meant to be called from one thread (the agent's loop); ``publish`` and
     ``counters`` may be used from any thread. Close it before the program ends (``with``):
     with zenoh-python 1.10 a session left open at interpreter exit hangs the process.
     """
+
+    _what = "mesh"
 
     def __init__(
         self,
@@ -454,21 +457,6 @@ class Mesh:
         if wake is not None:
             wake.close()
 
-    def __enter__(self) -> Mesh:
-        return self if self.is_open else self.open()
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    @property
-    def is_open(self) -> bool:
-        return self._session is not None
-
-    @property
-    def session(self) -> zenoh.Session:
-        if self._session is None:
-            raise RuntimeError("mesh is not open")
-        return self._session
 
     # ------------------------------------------------------------------ publish
 

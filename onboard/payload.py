@@ -17,6 +17,7 @@ import numpy as np
 
 from formation_core.errors import PayloadError
 from formation_core.plan import S1, S5, FormationView, Plan
+from wire.telemetry import MAX_ID
 
 __all__ = [
     "HEADER_SIZE",
@@ -34,7 +35,6 @@ MAGIC = b"FP"
 VERSION = 1
 MAX_PAYLOAD_BYTES = 4096
 MAX_HORIZON = 60
-MAX_ID = 254  # MAVLink system ids 1..254
 MAX_SEQ = 2**32 - 1
 
 # magic, version, sender, seq, t0_s, dt_s, fsm state, N, view length L

@@ -1,18 +1,17 @@
 """An embedded zenoh router, so that `formation-sitl up` needs no separate zenohd.
 
-In-process: ``with EmbeddedRouter(["tcp/127.0.0.1:7447"]) as router: ...``. As its own
-process (what the launcher starts and stops)::
+In-process (tests): ``with EmbeddedRouter(["tcp/127.0.0.1:7447"]) as router: ...``. As its
+own process (what the launcher starts and stops)::
 
-    python -m onboard.router --listen tcp/127.0.0.1:7447 [--connect EP] [--lease-ms 2000]
+    formation-sitl router --listen tcp/127.0.0.1:7447 [--connect EP] [--lease-ms 2000]
 
-prints ``router ready <endpoints>`` on stdout once listening, and exits 0 on SIGTERM/SIGINT
-(2 on bad flags, 1 if it cannot listen). Multicast scouting is off: agents connect to it
-explicitly (``MeshConfig(mode="client", connect=[...])``).
+prints ``{"ready": "router", "listen": [...]}`` on stdout once listening, and exits 0 on
+SIGTERM/SIGINT (2 on bad flags, 1 if it cannot listen). Multicast scouting is off: agents
+connect to it explicitly (``MeshConfig(mode="client", connect=[...])``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import signal
@@ -26,6 +25,8 @@ import zenoh
 
 from formation_core.errors import ConfigError
 from onboard.mesh import DEFAULT_LEASE_S, KEEP_ALIVES_PER_LEASE, PLAN_QUEUE_BATCHES
+from wire.cli import OneLineParser
+from wire.session import SessionLifetime
 
 __all__ = ["EmbeddedRouter", "main", "router_config"]
 
@@ -56,8 +57,10 @@ def router_config(
     return conf
 
 
-class EmbeddedRouter:
+class EmbeddedRouter(SessionLifetime):
     """A zenoh session in router mode, with an explicit lifetime (context manager)."""
+
+    _what = "router"
 
     def __init__(
         self,
@@ -82,25 +85,10 @@ class EmbeddedRouter:
         if session is not None:
             session.close()
 
-    def __enter__(self) -> EmbeddedRouter:
-        return self if self.is_open else self.open()
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    @property
-    def is_open(self) -> bool:
-        return self._session is not None
-
-    @property
-    def session(self) -> zenoh.Session:
-        if self._session is None:
-            raise RuntimeError("router is not open")
-        return self._session
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m onboard.router",
+    parser = OneLineParser(prog="formation-sitl router",
                                      description="embedded zenoh router for formation-sitl")
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -132,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"onboard.router: cannot start: {exc}", file=sys.stderr)
             return 1
         try:
-            print(f"router ready {' '.join(args.listen)}", flush=True)
+            print(json.dumps({"ready": "router", "listen": list(args.listen)}), flush=True)
             while not stop.wait(0.5):
                 pass
         finally:

@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from formation_core.geometry import ned_to_geodetic
 from gcs.commands import ack_message, parse_command
 from gcs.link import Codec
-from gcs.model import format_fsm_text
+from wire.telemetry import format_fsm_text
 
 # MODEL.md §7 transition table: (state, event) -> next state
 FSM_TABLE = {

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -390,7 +391,7 @@ def test_jammer_choice_changes_the_violation() -> None:
 
 def test_pack_shapes() -> None:
     prob = random_problem(COMM_CONNECTED, JAM_SELF, JAM_NONE, k=3, seed=0)
-    x0, des, p, w, nb, comp, sc, nfz, ewr, adr = prob.pack()
+    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr = prob.pack()
     assert x0.shape == (4,) and des.shape == (N_AGREE, 4)
     assert np.array_equal(p, prob.vehicle.as_array(), equal_nan=True)
     assert nb.shape == (3, N_AGREE, 2) and comp.shape == (3, N_AGREE) and comp.dtype == np.int64
@@ -398,3 +399,49 @@ def test_pack_shapes() -> None:
     assert nfz.shape == (2, 3) and ewr.shape == (2, 5) and adr.shape == (2, 6)
     assert w.tolist() == [1e-4, 2e-3, 4.0, 2.0]
     assert prob.horizon == N_AGREE
+    assert clr.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_a_neighbours_clearance_widens_its_protected_distance() -> None:
+    """Each neighbour may carry its own clearance beyond d_safe (a vehicle that cannot give
+    way): both implementations agree, and it counts exactly the metres inside the wider disc."""
+    prob = random_problem(COMM_CONNECTED, JAM_NONE, JAM_NONE, k=3, seed=4)
+    lo, hi = prob.bounds()
+    U = lo + (hi - lo) * np.random.default_rng(5).random((64, lo.size))
+    _, g0 = both(prob, U)
+    wide = replace(prob, neighbour_clearance_m=np.array([0.0, 0.0, 2500.0]))
+    _, g1 = both(wide, U)
+    assert np.all(g1 >= g0 - 1e-9) and np.any(g1 > g0 + 1.0)
+    # one neighbour dead ahead on the own straight track, 1000 m away at every step
+    x0 = np.array([0.0, 0.0, 150.0, 0.0])
+    own = predict(x0, np.full(N_AGREE, 150.0), np.zeros(N_AGREE), vparams())
+    nb = own[None, :, :2] + np.array([1000.0, 0.0])
+    one = DmpcProblem(x0=x0, desired=own, vehicle=vparams(), weights=prob.weights,
+                      neighbours=nb, neighbour_component=np.full((1, N_AGREE), -1),
+                      d_safe_m=500.0, d_com_m=2000.0, margin_m=60.0, comm_mode=COMM_CONNECTED)
+    straight = np.concatenate([np.full(N_AGREE, 150.0), np.zeros(N_AGREE)])[None]
+    assert both(one, straight)[1][0] == pytest.approx(0.0, abs=1e-6)
+    _, g = both(replace(one, neighbour_clearance_m=np.array([600.0])), straight)
+    assert g[0] == pytest.approx(N_AGREE * (500.0 + 60.0 + 600.0 - 1000.0), rel=1e-6)
+    with pytest.raises(ValueError, match="neighbour_clearance_m"):
+        replace(one, neighbour_clearance_m=np.zeros(2)).pack()
+
+
+def test_solver_options_come_from_the_scenario_once() -> None:
+    """The agent, sim's traces and the benchmark solve with the same settings."""
+    from pathlib import Path
+
+    from formation_core.dmpc import SolverOptions, solve, solve_problem
+    from formation_core.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml")
+    sc = sc.with_dmpc(diversity="p", b_divergence=1.5, particles=8, iterations=30)
+    opts = SolverOptions.from_config(sc.dmpc)
+    assert (opts.optimizer, opts.particles, opts.iterations, opts.diversity_mode,
+            opts.b_divergence) == ("rqpso", 8, 30, 1, 1.5)
+    assert SolverOptions.from_config(sc.dmpc, "pso").optimizer == "pso"
+    prob = random_problem(COMM_CONNECTED, JAM_NONE, JAM_NONE, k=2, seed=1)
+    a = solve_problem(prob, opts, np.random.default_rng(3))
+    b = solve(prob, "rqpso", np.random.default_rng(3), 8, 30, d_low=opts.d_low,
+              mutation_l=opts.mutation_l, diversity_mode=1, b_divergence=1.5)
+    np.testing.assert_array_equal(a.u, b.u)

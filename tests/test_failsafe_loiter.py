@@ -22,6 +22,7 @@ from formation_core.agent import FAILSAFE_ASSUMED_S, FormationAgent
 from formation_core.scenario import load_scenario
 from formation_core.vehicle import (
     VehicleParams,
+    loiter_direction_clear_of,
     loiter_heading,
     loiter_lead_rad,
     loiter_params,
@@ -42,7 +43,7 @@ H = SC.dmpc.physics_dt_s
 
 
 def fly_loiter(x0: np.ndarray, center: tuple[float, float], radius: float, speed: float,
-               seconds: float) -> np.ndarray:
+               seconds: float, direction: int = 1) -> np.ndarray:
     """The plant under the loiter guidance, sampled every control step."""
     x = np.array(x0, float)
     out = []
@@ -51,7 +52,8 @@ def fly_loiter(x0: np.ndarray, center: tuple[float, float], radius: float, speed
     lead = loiter_lead_rad(VP, speed, radius)
     for _ in range(round(seconds / SC.dt_s)):
         for _ in range(steps):
-            cmd = np.array([speed, loiter_heading(x[0], x[1], *center, radius, x[3], lead)])
+            cmd = np.array([speed, loiter_heading(x[0], x[1], *center, radius, x[3], lead,
+                                                  direction)])
             x = plant_step(x, cmd, vp, H)
         out.append(x.copy())
     return np.array(out)
@@ -67,23 +69,50 @@ def test_loiter_guidance_points_along_the_clockwise_tangent_on_the_circle() -> N
     # on the circle due north of the centre, clockwise (seen from above) is due east
     assert loiter_heading(1000.0, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi / 2)
     assert loiter_heading(0.0, 1000.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi)
-    # far outside it points inward (towards the centre), inside outward
+    # far outside it points inward (towards the centre)
     chi_far = loiter_heading(1e6, 0.0, 0.0, 0.0, 1000.0, 0.0)
     assert abs(abs(chi_far) - math.pi) < 0.01
-    assert loiter_heading(1.0, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi / 4, abs=1e-3)
+    # from the centre it flies straight on, bending onto the circle as it nears it
+    assert loiter_heading(0.0, 0.0, 0.0, 0.0, 1000.0, 0.7) == pytest.approx(0.7)
+    assert loiter_heading(1.0, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(0.0, abs=1e-5)
+    assert loiter_heading(500.0, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(math.pi / 8)
+    assert loiter_heading(999.999, 0.0, 0.0, 0.0, 1000.0, 0.0) == pytest.approx(
+        loiter_heading(1000.0, 0.0, 0.0, 0.0, 1000.0, 0.0), abs=1e-5)  # continuous at R
 
 
+def test_counter_clockwise_loiter_is_the_mirror_image() -> None:
+    # on the circle due north of the centre, counter-clockwise is due west
+    assert loiter_heading(1000.0, 0.0, 0.0, 0.0, 1000.0, 0.0, 0.1, -1) == pytest.approx(
+        -math.pi / 2 - 0.1)
+    for n, e, chi in ((300.0, 200.0, 0.4), (2500.0, -900.0, 2.0), (-40.0, 700.0, -1.0)):
+        cw = loiter_heading(n, e, 0.0, 0.0, 1000.0, chi, 0.05, 1)
+        ccw = loiter_heading(n, -e, 0.0, 0.0, 1000.0, -chi, 0.05, -1)  # mirrored in east
+        assert ccw == pytest.approx(-cw)
+
+
+@pytest.mark.parametrize("direction", [1, -1])
 @pytest.mark.parametrize("heading_deg", [0.0, 90.0, 200.0])
-def test_the_plant_settles_on_the_loiter_circle_from_its_centre(heading_deg: float) -> None:
+def test_the_plant_settles_on_the_loiter_circle_from_its_centre(heading_deg: float,
+                                                                direction: int) -> None:
     speed = 150.0
     radius = loiter_radius_m(VP, speed)
     x0 = np.array([0.0, 0.0, speed, math.radians(heading_deg)])
-    track = fly_loiter(x0, (0.0, 0.0), radius, speed, 300.0)
+    track = fly_loiter(x0, (0.0, 0.0), radius, speed, 300.0, direction)
     d = np.hypot(track[:, 0], track[:, 1])
     settled = d[120:]
+    print(f"loiter from its centre, heading {heading_deg:g}, dir {direction}: overshoot "
+          f"{d.max() / radius - 1:.1%}, settled within {np.abs(settled / radius - 1).max():.2%}")
     assert np.abs(settled - radius).max() < 0.05 * radius, (settled.min(), settled.max())
-    assert d.max() < 1.4 * radius  # getting there it overshoots, by a third at most (measured)
+    assert d.max() < 1.5 * radius  # getting there it overshoots (measured: docs/VEHICLE.md)
     np.testing.assert_allclose(track[:, 2], speed, atol=1e-6)  # at the speed flown
+    # it holds its course at first: 15 deg off it only after 0.4 R of flight
+    turned = np.abs(np.degrees((track[:, 3] - x0[3] + math.pi) % (2 * math.pi) - math.pi))
+    first = int(np.argmax(turned > 15.0))
+    assert np.hypot(*track[first, :2]) > 0.35 * radius, first
+    # in the sense asked: n ve - e vn about the centre is > 0 clockwise (north up, east right)
+    chi = track[150:, 3]
+    r_x_v = track[150:, 0] * np.sin(chi) - track[150:, 1] * np.cos(chi)
+    assert np.all(np.sign(r_x_v) == direction)
 
 
 def test_the_agents_prediction_of_a_loiter_stays_close_to_the_flight() -> None:
@@ -157,35 +186,38 @@ def test_an_agent_never_forgets_a_silent_vehicle_whose_agent_is_gone() -> None:
 # --------------------------------------------------------------------------- sim
 
 
-def crash_scenario(tmp: Path, t_s: float, extra: str = "") -> Path:
-    path = tmp / f"crash{t_s:g}.toml"
+def crash_scenario(tmp: Path, uav: int, t_s: float, extra: str = "") -> Path:
+    path = tmp / f"crash{uav}_{t_s:g}.toml"
     path.write_text(PAPER.read_text() + f'\n[[events]]\nt_s = {t_s:.1f}\nevent = "agent_crash"\n'
-                    f"id = 2\n" + extra)
+                    f"id = {uav}\n" + extra)
     return path
 
 
-@pytest.mark.parametrize(("t_s", "extra"), [
-    (80.0, ""),
-    # the broadcast blacked out too: the others predict its failsafe loiter
-    (80.0, "\n[network]\n[[network.blackouts]]\nstart_s = 80.0\nend_s = 200.0\nid = 2\n"),
-])  # crashes at 30 and 140 s, and with loss and latency: docs/SITL.md (measured alike)
-def test_sim_agent_crash_keeps_everyone_apart(tmp_path: Path, t_s: float, extra: str) -> None:
-    scenario = crash_scenario(tmp_path, t_s, extra)
+@pytest.mark.parametrize(("uav", "t_s", "extra"), [
+    # the lead: its neighbours are 523 m off, right and left behind it
+    (1, 80.0, ""),
+    # the left front, 1.4 km from no-fly zone 2 on its left, its broadcast blacked out too:
+    # it must loiter clockwise (away from the zone) and the others predict that
+    (3, 140.0, "\n[network]\n[[network.blackouts]]\nstart_s = 140.0\nend_s = 200.0\nid = 3\n"),
+])  # every agent at 30, 80 and 140 s, with loss and latency too: docs/SITL.md (measured)
+def test_sim_agent_crash_keeps_everyone_apart(tmp_path: Path, uav: int, t_s: float,
+                                              extra: str) -> None:
+    scenario = crash_scenario(tmp_path, uav, t_s, extra)
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(scenario),
                         "--out", str(out), "--no-figures"], cwd=ROOT, capture_output=True,
                        text=True, timeout=900)
     assert p.returncode in (0, 4), p.stderr
     rep = json.loads((out / "report.json").read_text())
-    print(f"agent 2 crashes at {t_s:g} s {extra.strip()[:40]!r}:",
+    print(f"agent {uav} crashes at {t_s:g} s {extra.strip()[:40]!r}:",
           {k: rep[k] for k in ("separation_violations", "separation_violations_nonmember",
                                "min_separation_m", "nfz_incursions", "comm_violations")})
-    assert rep["deaths"] == [{"uav": 2, "process": "agent2", "k": round(t_s), "at_sim_s": t_s,
-                              "reason": "agent_crash"}]
+    assert rep["deaths"] == [{"uav": uav, "process": f"agent{uav}", "k": round(t_s),
+                              "at_sim_s": t_s, "reason": "agent_crash"}]
     assert rep["separation_violations"] == 0 and rep["nfz_incursions"] == 0
     assert rep["min_separation_m"] > SC.formation.d_safe_m
     rec = load_record(out / "trajectories.npz")
-    col = list(rec.ids).index(2)
+    col = list(rec.ids).index(uav)
     k0 = round(t_s / SC.dt_s)
     assert rec.alive[:, col].all(), "its vehicle is in the air, and counted, to the end"
     assert rec.acting[:k0, col].all() and not rec.acting[k0:, col].any()
@@ -195,6 +227,88 @@ def test_sim_agent_crash_keeps_everyone_apart(tmp_path: Path, t_s: float, extra:
     later = rec.states[k0 + 2:, col, :2]
     d = np.hypot(later[:, 0] - x[0], later[:, 1] - x[1])
     assert d.max() < 2.2 * radius, d.max()
+    # clockwise both: the lead by its default, UAV 3 against its default (counter-clockwise,
+    # which would take it into zone 2)
+    on = rec.states[k0 + 40:, col]
+    r_x_v = (on[:, 0] - x[0]) * np.sin(on[:, 3]) - (on[:, 1] - x[1]) * np.cos(on[:, 3])
+    assert np.all(r_x_v > 0), "clockwise"
     # the others saw it leave: I6, or (inside a detour) a leave without a transition
     leaves = [tr for tr in rep["fsm_timeline"] if tr["event"] == "I6" and tr["t_s"] >= t_s]
     assert leaves or any(tr["to"] == "S5" and tr["t_s"] <= t_s for tr in rep["fsm_timeline"])
+
+
+# --------------------------------------------------------------------------- loiter sense
+
+
+def test_each_vehicle_loiters_away_from_the_formation_by_default(tmp_path: Path) -> None:
+    # paper: the reference flies east from (2800, 8200); UAVs 3 and 5 start north of it (left)
+    assert {v.id: v.loiter_direction for v in SC.vehicles} == {1: 1, 2: 1, 3: -1, 4: 1, 5: -1}
+    text = PAPER.read_text().replace("id = 2\n", 'id = 2\nloiter = "ccw"\n', 1)
+    path = tmp_path / "ccw.toml"
+    path.write_text(text)
+    assert load_scenario(path).vehicle(2).loiter_direction == -1
+    path.write_text(PAPER.read_text().replace("id = 2\n", 'id = 2\nloiter = "left"\n', 1))
+    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(path)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "vehicles[1].loiter" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_a_left_hand_vehicle_loiters_counter_clockwise_and_says_so() -> None:
+    ap = Autopilot(AutopilotConfig.from_scenario(SC, 3))
+    assert ap.params.fs_loiter_direction == -1
+    ap.mode = GUIDED
+    ap.advance_to(1.05)
+    assert ap.mode == FAILSAFE and ap.loiter_direction == -1
+    texts = [m.text for m in ap.take_announcements() if m.get_type() == "STATUSTEXT"]
+    assert any(t.endswith(" ccw") for t in texts), texts
+    heading0 = float(ap.state[3])
+    ap.advance_to(40.0)
+    # counter-clockwise: it has turned left (north of its easterly course)
+    assert float(ap.state[3]) < heading0 - math.radians(20)
+
+
+def test_the_agents_predict_a_silent_vehicle_in_its_declared_sense() -> None:
+    agent = FormationAgent(SC, 1)
+    x3 = (8700.0, 5000.0, 150.0, math.pi / 2)  # UAV 3, heading east, at t = 10 s
+    agent.known[3] = (10.0, *x3)
+    agent.alive_ids = frozenset({1, 2, 4, 5})
+    times = 10.0 + SC.dt_s * np.arange(1, 41)
+    track = agent._neighbour_track(3, 10.0, times, {})
+    assert track[-1, 0] > x3[0] + 300.0, "counter-clockwise from an easterly course: north"
+    agent.known[2] = (10.0, 7700.0, 5000.0, 150.0, math.pi / 2)
+    agent.alive_ids = frozenset({1, 4, 5})
+    assert agent._neighbour_track(2, 10.0, times, {})[-1, 0] < 7700.0 - 300.0  # cw: south
+    # a broadcast's negative radius is counter-clockwise too
+    agent.traffic[2] = (30.0, (100.0, 100.0, 150.0, 1.0), (0.0, 0.0, -2578.0))
+    flown = agent._neighbour_track(2, 30.0, 30.0 + np.arange(1, 9.0), {})
+    expect = loiter_track(np.array([100.0, 100.0, 150.0, 1.0]), (0.0, 0.0), 2578.0, 150.0,
+                          VP, 8, -1)
+    np.testing.assert_allclose(flown, expect)
+
+
+def test_a_dead_agents_vehicle_is_planned_against_well_clear() -> None:
+    agent = FormationAgent(SC, 1)
+    agent.known[2] = (10.0, 7700.0, 5000.0, 150.0, math.pi / 2)
+    agent.known[3] = (10.0, 8700.0, 5000.0, 150.0, math.pi / 2)
+    agent.alive_ids = frozenset({1, 3, 4, 5})
+    own = np.array([8200.0, 5000.0, 150.0, math.pi / 2])
+    desired = np.tile(own, (SC.dmpc.horizon, 1))
+    prob = agent._problem(10.0, own, desired, {})
+    clearance = dict(zip((2, 3), prob.clearance().tolist(), strict=True))
+    assert clearance == {2: SC.dmpc.noncooperative_clearance_m, 3: 0.0}
+    assert SC.dmpc.noncooperative_clearance_m == 300.0
+
+
+def test_the_loiter_turns_away_from_a_no_fly_zone() -> None:
+    x = np.array([0.0, 0.0, 150.0, math.pi / 2])  # heading east
+    radius = loiter_radius_m(VP, 150.0)
+    north_zone = np.array([[radius + 2000.0, 1000.0, 2500.0]])  # north of it: to its left
+    assert loiter_direction_clear_of(x, (0.0, 0.0), radius, 150.0, VP, north_zone, -1) == 1
+    assert loiter_direction_clear_of(x, (0.0, 0.0), radius, 150.0, VP, -north_zone * [1, 1, -1],
+                                     1) == -1  # the mirror: a zone to the south
+    far = np.array([[1e6, 0.0, 1000.0]])
+    for pref in (1, -1):
+        assert loiter_direction_clear_of(x, (0.0, 0.0), radius, 150.0, VP, far, pref) == pref
+        assert loiter_direction_clear_of(x, (0.0, 0.0), radius, 150.0, VP, np.zeros((0, 3)),
+                                         pref) == pref

@@ -12,8 +12,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from formation_core.geometry import ned_to_geodetic
 from formation_core.scenario import load_scenario
 from gcs.link import Codec
-from gcs.model import GcsModel, link_state, parse_fsm_text
+from gcs.model import GcsModel, link_state
 from gcs.view import render_text
+from wire.telemetry import parse_fsm_text
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 

@@ -14,9 +14,9 @@ from formation_core.geometry import ned_to_geodetic
 from formation_core.record import Transition
 from formation_core.scenario import load_scenario
 from gcs.link import Codec, TlogWriter
-from gcs.model import format_fsm_text
 from gcs.tlog import formation_timeline, iter_tlog, record_from_tlog
 from wire.runfile import load_record, save_record
+from wire.telemetry import format_fsm_text
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 SPEEDUP = 10.0  # wall clock runs 10x slower than simulated time in this log

@@ -14,9 +14,9 @@ import pytest
 
 from clock.core import LockstepClock
 from formation_core.plan import FormationView, Plan
+from formation_core.radio import RadioModel, link_uniform
 from formation_core.scenario import load_scenario
 from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig
-from onboard.radio import RadioModel, link_uniform
 from wire.lockstep import (
     AgentStep,
     LockstepPayloadError,

@@ -23,9 +23,9 @@ from mesh_support import (
     wait_for,
 )
 
+from formation_core.radio import RadioModel
 from onboard.mesh import Mesh, MeshConfig, MeshInbox, plan_key
 from onboard.payload import encode_plan
-from onboard.radio import RadioModel
 from onboard.router import EmbeddedRouter
 
 LEASE_S = 2.0

@@ -107,7 +107,7 @@ def lab() -> Iterator[Lab]:
 def test_plans_cross_namespaces_and_a_cut_link_is_a_leave_then_a_join(lab: Lab) -> None:
     router = lab.spawn(lab.ns("r"), "-m", "onboard.router", "--listen", ROUTER_EP,
                        "--lease-ms", str(LEASE_S * 1000))
-    router.wait(lambda o: o.get("text", "").startswith("router ready"), 15.0, "router ready")
+    router.wait(lambda o: o.get("ready") == "router", 15.0, "router ready")
     probes = {}
     for uav, suffix in ((1, "a"), (2, "b"), (3, "c")):
         probes[uav] = lab.spawn(

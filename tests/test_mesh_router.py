@@ -32,7 +32,8 @@ def test_router_process_carries_plans_and_exits_0_on_signal(sig: signal.Signals)
     endpoint = free_tcp_endpoint()
     proc, out = start_router("--listen", endpoint)
     try:
-        out.wait(lambda o: o.get("text", "") == f"router ready {endpoint}", 15.0, "ready")
+        out.wait(lambda o: o.get("ready") == "router" and o.get("listen") == [endpoint], 15.0,
+                 "ready")
         fid = unique_formation()
         with Mesh(MeshConfig(fid, 1, mode="client", connect=(endpoint,))) as a, \
                 Mesh(MeshConfig(fid, 2, mode="client", connect=(endpoint,))) as b:

@@ -13,6 +13,7 @@ import pytest
 from mesh_support import make_plan
 
 from formation_core.errors import ConfigError
+from formation_core.radio import RadioModel
 from formation_core.scenario import Blackout
 from onboard.mesh import (
     COUNTER_KEYS,
@@ -25,7 +26,6 @@ from onboard.mesh import (
     zenoh_config,
 )
 from onboard.payload import encode_plan
-from onboard.radio import RadioModel
 
 FID = "unit"
 HERE = (0.0, 0.0)

@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import pytest
 
 from formation_core.errors import ConfigError
+from formation_core.radio import RadioModel, blackout_applies, merge_network
 from formation_core.scenario import Blackout, NetworkConfig
-from onboard.radio import (
-    RadioModel,
-    add_network_arguments,
-    blackout_applies,
-    merge_network,
-    network_from_args,
-    parse_blackout,
-)
+from wire.flags import parse_blackout
 
 HERE = (0.0, 0.0)
 
@@ -161,19 +154,3 @@ def test_merge_network_flags_over_scenario() -> None:
         merge_network(net, latency_ms=-5.0)
     with pytest.raises(ValueError, match="PEER 9 is not a vehicle"):
         merge_network(net, blackouts=[Blackout(5, 6, id=2, peer=9)], known_ids=(1, 2, 3))
-
-
-def test_argparse_flags(capsys: pytest.CaptureFixture[str]) -> None:
-    parser = argparse.ArgumentParser(prog="agent")
-    add_network_arguments(parser)
-    args = parser.parse_args(["--latency-ms", "50", "--blackout", "2:1:3",
-                              "--blackout", "*:4:5"])
-    net = network_from_args(NetworkConfig(loss=0.1), args, known_ids=(1, 2))
-    assert net == NetworkConfig(latency_ms=50.0, loss=0.1,
-                                blackouts=(Blackout(1, 3, id=2), Blackout(4, 5)))
-    with pytest.raises(SystemExit) as info:
-        parser.parse_args(["--blackout", "2:3:1"])
-    assert info.value.code == 2
-    assert "END must be > START" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        parser.parse_args(["--loss", "nan"])

@@ -257,7 +257,7 @@ def test_sitl_across_namespaces_leave_and_rejoin_on_a_cut_link(lab: Lab, tmp_pat
     warmup(scenario)
 
     lab.spawn("router", lab.ns("r"), "-m", "onboard.router", "--listen", ROUTER_EP)
-    _wait(lambda: "router ready" in lab.log("router") or not lab.alive("router"), 20.0,
+    _wait(lambda: '"ready": "router"' in lab.log("router") or not lab.alive("router"), 20.0,
           "router ready")
     assert lab.alive("router"), lab.log("router")
 

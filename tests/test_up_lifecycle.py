@@ -235,7 +235,7 @@ def test_normal_end_stops_everything_and_writes_the_report(up: Up) -> None:
     assert report["seed"] == 4242  # the scenario's: the agents' random streams
     assert report["interrupted"] is False
     assert report["deaths"] == [], report["deaths"]
-    names = {"gcs", "clock",
+    names = {"gcs", "clock", "router",
              *(f"{k}{i}" for k in ("agent", "vehicle") for i in range(1, N_UAV + 1))}
     assert set(report["processes"]) == names
     # a clean end is clean for every child: none was killed by a signal
@@ -255,8 +255,9 @@ def test_interrupt_mid_run_stops_everything(up: Up, how: str) -> None:
     proc = up.start(sigint_ignored=how == "sigint-background-job")
     up.wait_running()
     running = up.processes()
-    # the scan sees the run: up, the ground station, the clock, every agent and vehicle
-    assert len(running) >= 1 + 1 + 1 + 2 * N_UAV, running
+    # the scan sees the run: up, the ground station, the clock, the router, every agent and
+    # vehicle
+    assert len(running) >= 1 + 1 + 1 + 1 + 2 * N_UAV, running
     t0 = time.monotonic()
     if how in ("sigint", "sigint-background-job"):
         proc.send_signal(signal.SIGINT)
@@ -278,7 +279,7 @@ def test_interrupt_mid_run_stops_everything(up: Up, how: str) -> None:
     report = up.report()
     assert report["interrupted"] is True
     assert report["deaths"] == []
-    assert len(report["processes"]) == 2 + 2 * N_UAV
+    assert len(report["processes"]) == 3 + 2 * N_UAV  # gcs, clock, router, agents, vehicles
     ok = {0, -signal.SIGTERM} if how == "ctrl-c-group" else {0}
     assert set(report["processes"].values()) <= ok, report["processes"]
     print(f"\n{how}: up exited {stop_s:.1f} s after the signal")

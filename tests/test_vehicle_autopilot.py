@@ -200,9 +200,13 @@ def test_failsafe_after_timeout_loiters_and_resumes() -> None:
     assert math.hypot(ap.state[0] - cn, ap.state[1] - ce) < speed * 0.06
     assert speed < 180.0 and ap.cmd[0] == speed
     assert any("FAILSAFE" in s and "loiter" in s for s in texts(ap))
-    ap.advance_to(5.0)
-    assert ap.state[HEADING] > math.radians(108.0)  # turning into the loiter (clockwise)
-    sp_local(ap, 150.0, 95.0, t=5.0)
+    chi_fs = float(ap.state[HEADING])
+    ap.advance_to(5.0)  # it nearly holds its course at first (out from the loiter's centre)
+    assert abs(ap.state[HEADING] - chi_fs) < math.radians(6.0)
+    ap.advance_to(15.0)
+    # into the loiter: UAV 3 starts left of the reference course, so counter-clockwise
+    assert ap.loiter_direction == -1 and ap.state[HEADING] < chi_fs - math.radians(15.0)
+    sp_local(ap, 150.0, 95.0, t=15.0)
     assert ap.mode == GUIDED and any("resumed" in s for s in texts(ap))
 
 

@@ -292,15 +292,18 @@ def test_velocity_yaw_setpoint_turns_at_model_rates_then_failsafe(rig: Rig) -> N
     _, last_sp = stream(rig, setpoint(120.0, 81.0), 0.6, keep)
     stream(rig, None, 3.0, keep)
     samples = [lpn_state(r) for r in keep if r.type == "LOCAL_POSITION_NED"]
-    # turning left towards 81 deg until the failsafe, then right into the clockwise loiter
-    right = [t for (t, a), (_, b) in itertools.pairwise(samples) if b[3] - a[3] > 1e-6]
-    t_loiter = min(t for t in right if t > last_sp)
+    # turning left towards 81 deg at the rate limit until the failsafe; then the loiter,
+    # which from its centre flies out along the course: the turn stops
+    rates = [(tb, (b[3] - a[3]) / (tb - ta))
+             for (ta, a), (tb, b) in itertools.pairwise(samples) if tb > ta]
+    assert min(r for t, r in rates if t <= last_sp + 0.5) < -math.radians(3.0)
+    t_loiter = min(t for t, r in rates if t > last_sp and abs(r) < math.radians(1.0))
     # not before the 1 s timeout (step and sample quantisation: 0.2 s); the client's view of
     # the vehicle clock can only lag, so the upper bound is loose
     assert 0.8 <= t_loiter - last_sp <= 1.8, (t_loiter, last_sp)
-    after = [x for t, x in samples if t > t_loiter + 0.1]
-    assert after and all(b[3] >= a[3] - 1e-9 for a, b in itertools.pairwise(after))
-    assert math.degrees(min(x[3] for _, x in samples)) > 90.0  # well short of 81 deg
+    after = [x[3] for t, x in samples if t > t_loiter + 0.1]
+    assert after and max(after) - min(after) < math.radians(2.0)
+    assert math.degrees(min(x[3] for _, x in samples)) > 85.0  # well short of 81 deg
     hb = rig.gcs.wait(lambda r: r.type == "HEARTBEAT" and r.sysid == 3, keep=keep)
     assert hb.msg.custom_mode == FAILSAFE and hb.msg.system_status == M.MAV_STATE_CRITICAL
     assert any(r.type == "STATUSTEXT" and "FAILSAFE" in r.msg.text for r in keep)

@@ -25,6 +25,7 @@ from formation_core.vehicle import (
     SPEED,
     VehicleParams,
     clamp_heading,
+    loiter_direction_clear_of,
     loiter_heading,
     loiter_lead_rad,
     loiter_params,
@@ -38,11 +39,12 @@ from vehicle_sim.messages import FAILSAFE, GUIDED, HOLD, Snapshot, ftp_nak, mavl
 from vehicle_sim.mission import MISSION_MSG_IDS, MissionStore
 from vehicle_sim.params import DEFAULT_FS_TIMEOUT_S, ParamTable
 from vehicle_sim.streams import StreamSchedule
+from wire.mavlink import MASK_VELOCITY_YAW
 
 __all__ = ["Autopilot", "AutopilotConfig", "Counters", "advance_fleet"]
 
 M = mavlink
-MASK_VEL_YAW = 2503  # 0x09C7: velocity + yaw
+MASK_VEL_YAW = MASK_VELOCITY_YAW  # 0x09C7: velocity + yaw (wire.mavlink)
 MASK_VEL = 3527  # 0x0DC7: velocity only (heading = course of v)
 FORCE_DISARM = 21196
 CMD_COUNTERS = M.MAV_CMD_USER_2  # 31011 to compid 1: counters as STATUSTEXT
@@ -78,6 +80,9 @@ class AutopilotConfig:
     # a position-target setpoint takes effect this long after the time it is stamped with
     # (the state it was computed from): the scenario's [network] compute_delay_ms
     compute_delay_s: float = 0.0
+    fs_loiter_direction: int = 1  # the failsafe loiter's preferred sense (FS_LOIT_DIR)
+    # the geofence: no-fly zones as enclosing circles, north_m, east_m, radius_m
+    fence_circles: tuple[tuple[float, float, float], ...] = ()
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, vid: int, n_links: int = 2,
@@ -92,6 +97,8 @@ class AutopilotConfig:
             physics_dt_s=scenario.dmpc.physics_dt_s, n_links=n_links,
             stream_phase_s=stream_phase_s,
             compute_delay_s=scenario.network.compute_delay_ms / 1000.0,
+            fs_loiter_direction=init.loiter_direction,
+            fence_circles=tuple((z.north_m, z.east_m, z.radius_m) for z in scenario.nfz),
         )
 
 
@@ -166,9 +173,11 @@ class Autopilot:
         self.last_setpoint_s = 0.0
         self.setpoint_stamp_ms: int | None = None  # time_boot_ms of the last setpoint applied
         self._delayed: list[tuple[float, NDArray[np.float64]]] = []  # (apply at s, command)
-        # FAILSAFE's loiter: centre north/east (m), radius (m), speed (m/s)
+        # FAILSAFE's loiter: centre north/east (m), radius (m), speed (m/s); its sense
         self.loiter: tuple[float, float, float, float] | None = None
-        self.params = ParamTable(cfg.vehicle, cfg.sysid, cfg.physics_dt_s, cfg.fs_timeout_s)
+        self.loiter_direction = 1
+        self.params = ParamTable(cfg.vehicle, cfg.sysid, cfg.physics_dt_s, cfg.fs_timeout_s,
+                                 cfg.fs_loiter_direction)
         self.streams = [StreamSchedule(cfg.physics_dt_s, cfg.stream_phase_s)
                         for _ in range(cfg.n_links)]
         self.mission = MissionStore()
@@ -203,10 +212,11 @@ class Autopilot:
     def begin_step(self) -> NDArray[np.float64]:
         """Checks the failsafe at the start of a step and returns the command for it.
 
-        FAILSAFE loiters (PX4's Hold on a fixed-wing): clockwise about the point where the
-        setpoints stopped, at the speed flown then, with radius `loiter_radius_m` (1.5 x the
-        tightest turn at that speed, at least FS_LOIT_RAD); the heading command comes from
-        `formation_core.vehicle.loiter_heading` at every physics step.
+        FAILSAFE loiters (PX4's Hold on a fixed-wing) about the point where the setpoints
+        stopped, in the sense FS_LOIT_DIR says, at the speed flown then, with radius
+        `loiter_radius_m` (1.5 x the tightest turn at that speed, at least FS_LOIT_RAD); the
+        heading command comes from `formation_core.vehicle.loiter_heading` at every physics
+        step.
         """
         timeout = self.params.fs_timeout_s
         if (self.mode == GUIDED and timeout > 0
@@ -215,9 +225,15 @@ class Autopilot:
             speed = float(self.state[SPEED])
             radius = loiter_radius_m(self.params.vehicle, speed, self.params.fs_loiter_radius_m)
             self.loiter = (float(self.state[0]), float(self.state[1]), radius, speed)
+            # FS_LOIT_DIR's sense unless the other keeps it out of the no-fly zones longer
+            self.loiter_direction = loiter_direction_clear_of(
+                self.state, (self.loiter[0], self.loiter[1]), radius, speed,
+                self.params.vehicle, np.array(self.cfg.fence_circles).reshape(-1, 3),
+                self.params.fs_loiter_direction)
             self.counters.failsafe += 1
+            sense = "cw" if self.loiter_direction > 0 else "ccw"
             self._say(M.MAV_SEVERITY_CRITICAL,
-                      f"FAILSAFE: no setpoint for {timeout:g}s, loiter r={radius:.0f}m")
+                      f"FAILSAFE: no setpoint for {timeout:g}s, loiter r={radius:.0f}m {sense}")
         while self._delayed and self._delayed[0][0] <= self.t_s + EPS:
             self.cmd = self._delayed.pop(0)[1]  # a delayed setpoint's time has come
         if self.mode == FAILSAFE and self.loiter is not None:
@@ -225,7 +241,7 @@ class Autopilot:
             self.cmd = np.array([speed, loiter_heading(
                 float(self.state[0]), float(self.state[1]), cn, ce, radius,
                 float(self.state[HEADING]),
-                loiter_lead_rad(self.params.vehicle, speed, radius))])
+                loiter_lead_rad(self.params.vehicle, speed, radius), self.loiter_direction)])
         return self.cmd
 
     @property

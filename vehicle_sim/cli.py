@@ -27,6 +27,7 @@ from vehicle_sim.clock import SimClock
 from vehicle_sim.host import VehicleNode, run
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
 from vehicle_sim.signing import load_key
+from wire.cli import OneLineParser, UsageError
 from wire.link import LinkUrl, UdpLink, parse_url
 from wire.ports import api_port
 
@@ -36,15 +37,6 @@ log = logging.getLogger("vehicle_sim")
 
 DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
 STREAM_SPREAD_S = 0.1  # --count: vehicle k's streams start at 0.1 * k / K simulated s
-
-
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise _UsageError(message)
 
 
 def _epoch(text: str) -> float:
@@ -65,7 +57,8 @@ def _epoch(text: str) -> float:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="formation-sitl vehicle", description=__doc__.split("\n\n")[0])
+    p = OneLineParser(raise_usage=True, prog="formation-sitl vehicle",
+                      description=__doc__.split("\n\n")[0])
     p.add_argument("--id", type=int, required=True, help="system id of the (first) vehicle")
     p.add_argument("--scenario", required=True, help="scenario TOML ([[vehicles]] entries)")
     p.add_argument("--gcs-url", action="append", default=None,
@@ -106,7 +99,7 @@ def _links_for(k: int, vid: int, gcs: LinkUrl, api: LinkUrl | None) -> list[Link
          else LinkUrl("udpout", "127.0.0.1", api_port(vid)))
     for url in (g, a):
         if not 0 < url.port < 65536:
-            raise _UsageError(f"vehicle {vid}: link port {url.port} out of range")
+            raise UsageError(f"vehicle {vid}: link port {url.port} out of range")
     return [g, a]
 
 
@@ -114,37 +107,39 @@ def main(argv: list[str]) -> int:
     try:
         args = _parser().parse_args(argv)
         if not 1 <= args.id <= 254:
-            raise _UsageError(f"--id: must be 1..254 (got {args.id})")
+            raise UsageError(f"--id: must be 1..254 (got {args.id})")
         if args.count < 1 or args.id + args.count - 1 > 254:
-            raise _UsageError(f"--count: ids {args.id}..{args.id + args.count - 1} "
+            raise UsageError(f"--count: ids {args.id}..{args.id + args.count - 1} "
                               "must stay within 1..254")
         if not (math.isfinite(args.speedup) and args.speedup > 0):
-            raise _UsageError(f"--speedup: must be > 0 (got {args.speedup})")
+            raise UsageError(f"--speedup: must be > 0 (got {args.speedup})")
         if args.duration is not None and not (math.isfinite(args.duration)
                                               and args.duration > 0):
-            raise _UsageError(f"--duration: must be > 0 (got {args.duration})")
+            raise UsageError(f"--duration: must be > 0 (got {args.duration})")
         gcs_urls = [parse_url(u) for u in (args.gcs_url or [DEFAULT_GCS_URL])]
         gcs, extra_gcs = gcs_urls[0], gcs_urls[1:]
         if args.epoch is not None and not (math.isfinite(args.epoch) and
                                            abs(args.epoch - time.time()) < 3600):
-            raise _UsageError(f"--epoch: must be a time.time() within an hour of now "
+            raise UsageError(f"--epoch: must be a time.time() within an hour of now "
                               f"(got {args.epoch})")
         api = parse_url(args.api_url) if args.api_url is not None else None
         scenario = load_scenario(args.scenario)
         ids = list(range(args.id, args.id + args.count))
         missing = [i for i in ids if i not in scenario.ids]
         if missing:
-            raise _UsageError(f"{scenario.source}: vehicles: no [[vehicles]] entry with id "
+            raise UsageError(f"{scenario.source}: vehicles: no [[vehicles]] entry with id "
                               f"{missing[0]} (has {', '.join(map(str, scenario.ids))})")
         if args.lockstep and (args.epoch is not None or args.speedup != 1.0):
-            raise _UsageError("--lockstep: the clock paces the run; drop --speedup/--epoch")
+            raise UsageError("--lockstep: the clock paces the run; drop --speedup/--epoch")
         if not args.lockstep and (args.zenoh_connect or args.zenoh_config
                                   or args.formation_id):
-            raise _UsageError("--zenoh-connect/--zenoh-config/--formation-id need --lockstep")
+            raise UsageError("--zenoh-connect/--zenoh-config/--formation-id need --lockstep")
         key = load_key(args.signing_key) if args.signing_key else None
         urls = [_links_for(k, vid, gcs, api) for k, vid in enumerate(ids)]
-    except (_UsageError, FormationError) as exc:
-        print(f"formation-sitl vehicle: {exc}", file=sys.stderr)
+    except (UsageError, FormationError) as exc:
+        text = str(exc)  # the parser's own errors already name the command
+        prefix = "formation-sitl vehicle: "
+        print(text if text.startswith(prefix) else prefix + text, file=sys.stderr)
         return 2
 
     logging.basicConfig(level=args.log_level, stream=sys.stderr,

@@ -79,7 +79,8 @@ class LockstepFleet:
         ap = node.autopilot
         loiter = None
         if ap.mode == FAILSAFE and ap.loiter is not None:
-            loiter = ap.loiter[:3]
+            cn, ce, radius, _ = ap.loiter  # radius signed: negative is counter-clockwise
+            loiter = (cn, ce, radius * ap.loiter_direction)
         self.publish(VehicleStep(uav=node.sysid, k=self.k,
                                  state=tuple(map(float, ap.state)),  # type: ignore[arg-type]
                                  applied=self.applied[node.sysid], mode=ap.mode,

@@ -1,14 +1,8 @@
-"""MAVLink 2 as a codec: frames in, decoded messages out; plain message objects in, bytes out.
+"""The vehicle's MAVLink messages as plain data; no socket, no clock.
 
-pymavlink's generated `common` dialect is used only for its message classes, its packer and its
-decoder; nothing here touches a socket or a clock. Three pieces:
+The codec (Encoder, scan_datagram, decode_frame, split_datagram) and the shared numbers are
+the one in :mod:`wire.mavlink`, re-exported here for the vehicle's modules.
 
-- :class:`Encoder` packs message objects into frames for one (sysid, compid, link): its own
-  sequence number and, when a key is set, MAVLink 2 signing (timestamps come from the caller).
-- :func:`scan_datagram` cuts one UDP datagram into CRC-checked frames and classifies the rest
-  (bad prefix, truncated, bad CRC, ...); :func:`decode_frame` decodes one (:func:`split_datagram`
-  does both). Each datagram is parsed on its own, so a truncated frame never swallows the next
-  datagram, and frames rejected early (CRC, signature) are never decoded.
 - Builders (:func:`heartbeat`, :func:`telemetry`, ...) turn a :class:`Snapshot` of the vehicle
   into the message objects the vehicle streams.
 """
@@ -17,12 +11,22 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Iterator
-from dataclasses import dataclass, replace
-
-from pymavlink.dialects.v20 import common as mavlink
+from dataclasses import dataclass
 
 from formation_core.geometry import ned_to_geodetic, wrap_2pi, wrap_pi
+from wire.mavlink import (
+    CUSTOM_MODE_NAMES,
+    FAILSAFE,
+    GUIDED,
+    HOLD,
+    MASK_VELOCITY_YAW,
+    Encoder,
+    Frame,
+    decode_frame,
+    mavlink,
+    scan_datagram,
+    split_datagram,
+)
 
 __all__ = [
     "CUSTOM_MODE_NAMES",
@@ -44,18 +48,6 @@ __all__ = [
     "target_of",
     "telemetry",
 ]
-
-# Vehicle modes: HEARTBEAT custom_mode (docs/WIRE.md)
-# The numbers mean the same in ArduPlane's numbering, which MAVProxy and pymavlink's
-# mode_string_v10 apply to every fixed-wing: 7 CRUISE (hold heading and speed), 15 GUIDED;
-# 9 is unassigned there, so no tool shows a wrong name for the failsafe.
-HOLD, GUIDED, FAILSAFE = 7, 15, 9
-CUSTOM_MODE_NAMES = {HOLD: "HOLD", GUIDED: "GUIDED", FAILSAFE: "FAILSAFE"}
-
-MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
-HEADER_V1, HEADER_V2 = 6, 10
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
 
 GRAVITY_MPS2 = 9.80665
 UINT16_MAX = 65535
@@ -99,143 +91,6 @@ SENSORS = (
 # No geofence, so none is breached: the GEOFENCE health bit is set as ArduPilot sets it
 # (MAVProxy announces "fence breach" for a vehicle whose health lacks it).
 NO_BREACH = mavlink.MAV_SYS_STATUS_GEOFENCE
-
-
-# --------------------------------------------------------------------------- encoding
-
-
-class Encoder:
-    """Packs messages as one (sysid, compid) on one link: own sequence, optional signing.
-
-    Signing uses pymavlink's packer (`MAVLink_message.sign_packet`); the caller passes the
-    current signing timestamp (10 µs units since 2015-01-01, see :mod:`vehicle_sim.signing`)
-    and the encoder keeps its outgoing timestamps strictly increasing.
-    """
-
-    def __init__(
-        self, sysid: int, compid: int, link_id: int = 0, key: bytes | None = None,
-    ) -> None:
-        self._mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        if key is not None:
-            self._mav.signing.secret_key = key
-            self._mav.signing.sign_outgoing = True
-            self._mav.signing.link_id = link_id & 0xFF
-
-    @property
-    def signing(self) -> bool:
-        return bool(self._mav.signing.sign_outgoing)
-
-    def encode(self, msg: mavlink.MAVLink_message, signing_ts: int = 0) -> bytes:
-        mav = self._mav
-        if mav.signing.sign_outgoing:
-            mav.signing.timestamp = max(mav.signing.timestamp, signing_ts)
-        buf = msg.pack(mav)
-        mav.seq = (mav.seq + 1) & 0xFF
-        return buf
-
-
-# --------------------------------------------------------------------------- decoding
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One frame cut from a datagram: `msg` when it decoded, else `error` names the reason.
-
-    `raw` is the frame's exact bytes (forwarded unchanged by the router). `error` is one of
-    ``bad_prefix`` (bytes before a start marker), ``truncated``, ``bad_incompat`` (unknown
-    incompat flags), ``bad_crc``, ``bad_payload``, ``unknown_msg`` (msgid not in `common`).
-    """
-
-    raw: bytes
-    msg: mavlink.MAVLink_message | None = None
-    error: str | None = None
-    msgid: int = -1
-    sysid: int = 0
-    compid: int = 0
-    signed: bool = False
-
-    @property
-    def version(self) -> int:
-        return 2 if self.raw[:1] == bytes([MAGIC_V2]) else 1
-
-
-def scan_datagram(data: bytes) -> Iterator[Frame]:
-    """Cut `data` (one UDP datagram) into frames and check their CRC; never raises.
-
-    Frames that pass have `error` None and `msg` None (decode them with :func:`decode_frame`
-    once they are wanted, e.g. after the signature check). A frame whose CRC fails is consumed
-    whole, as the reference C parser does; garbage between frames is one ``bad_prefix`` per
-    run; a header that does not fit, or a frame longer than the datagram, is ``truncated``
-    and the scan resumes on the next start marker.
-    """
-    n = len(data)
-    i = 0
-    while i < n:
-        magic = data[i]
-        if magic != MAGIC_V2 and magic != MAGIC_V1:
-            j2, j1 = data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)
-            j = min((x for x in (j2, j1) if x >= 0), default=n)
-            yield Frame(raw=bytes(data[i:j]), error="bad_prefix")
-            i = j
-            continue
-        header = HEADER_V2 if magic == MAGIC_V2 else HEADER_V1
-        if n - i < header + 2:
-            yield Frame(raw=bytes(data[i:]), error="truncated")
-            return
-        plen = data[i + 1]
-        incompat = data[i + 2] if magic == MAGIC_V2 else 0
-        if incompat & ~IFLAG_SIGNED:
-            yield Frame(raw=bytes(data[i:i + 1]), error="bad_incompat")
-            i += 1  # resynchronise on the next start marker
-            continue
-        signed = bool(incompat & IFLAG_SIGNED)
-        flen = header + plen + 2 + (SIGNATURE_LEN if signed else 0)
-        if n - i < flen:
-            yield Frame(raw=bytes(data[i:i + 1]), error="truncated")
-            i += 1  # a later frame may still start inside this datagram
-            continue
-        raw = bytes(data[i:i + flen])
-        i += flen
-        if magic == MAGIC_V2:
-            sysid, compid = raw[5], raw[6]
-            msgid = raw[7] | (raw[8] << 8) | (raw[9] << 16)
-        else:
-            sysid, compid, msgid = raw[3], raw[4], raw[5]
-        cls = mavlink.mavlink_map.get(msgid)
-        if cls is None:
-            yield Frame(raw=raw, error="unknown_msg", msgid=msgid, sysid=sysid, compid=compid,
-                        signed=signed)
-            continue
-        end = header + plen
-        crc = mavlink.x25crc(raw[1:end])
-        crc.accumulate(bytes((cls.crc_extra,)))
-        if crc.crc != raw[end] | (raw[end + 1] << 8):
-            yield Frame(raw=raw, error="bad_crc", msgid=msgid, sysid=sysid, compid=compid,
-                        signed=signed)
-            continue
-        yield Frame(raw=raw, msgid=msgid, sysid=sysid, compid=compid, signed=signed)
-
-
-def decode_frame(fr: Frame, decoder: mavlink.MAVLink) -> Frame:
-    """The frame with its decoded `msg`, or with error ``bad_payload``; never raises.
-
-    `decoder` is a `mavlink.MAVLink` without a signing key (signatures are checked by
-    :mod:`vehicle_sim.signing`, which, unlike pymavlink's parser, never lets a badly signed
-    frame advance a stream's timestamp).
-    """
-    try:
-        msg = decoder.decode(bytearray(fr.raw))
-    except Exception:  # any decoder surprise (bad strings, ...) is bad input, not a crash
-        return replace(fr, error="bad_payload")
-    if isinstance(msg, mavlink.MAVLink_unknown):
-        return replace(fr, error="unknown_msg")
-    return replace(fr, msg=msg)
-
-
-def split_datagram(data: bytes, decoder: mavlink.MAVLink) -> Iterator[Frame]:
-    """:func:`scan_datagram` then :func:`decode_frame`: every frame, decoded or classified."""
-    for fr in scan_datagram(data):
-        yield fr if fr.error is not None else decode_frame(fr, decoder)
 
 
 def target_of(msg: mavlink.MAVLink_message) -> tuple[int, int] | None:
@@ -366,7 +221,7 @@ def telemetry(msgid: int, s: Snapshot) -> mavlink.MAVLink_message:
     if msgid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
         return mavlink.MAVLink_position_target_local_ned_message(
             time_boot_ms=s.time_boot_ms, coordinate_frame=mavlink.MAV_FRAME_LOCAL_NED,
-            type_mask=2503, x=0.0, y=0.0, z=0.0,
+            type_mask=MASK_VELOCITY_YAW, x=0.0, y=0.0, z=0.0,
             vx=s.speed_cmd_mps * math.cos(s.heading_cmd_rad),
             vy=s.speed_cmd_mps * math.sin(s.heading_cmd_rad), vz=0.0, afx=0.0, afy=0.0,
             afz=0.0, yaw=float(wrap_pi(s.heading_cmd_rad)), yaw_rate=0.0,

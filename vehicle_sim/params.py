@@ -50,6 +50,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("FS_SP_TIMEOUT", REAL32, 0, 600, "s", "setpoint-loss failsafe, 0 = off"),
     ParamSpec("FS_LOIT_RAD", REAL32, 0, 100000, "m",
               "failsafe loiter radius at least (else 1.5 x the tightest turn)"),
+    ParamSpec("FS_LOIT_DIR", INT32, -1, 1, "",
+              "failsafe loiter sense: 1 clockwise, -1 counter-clockwise (0 counts as 1)"),
     ParamSpec("SIM_PHYS_DT", REAL32, 0.0001, 10, "s", "physics step (scenario)", True),
 )
 _BY_NAME = {p.name: i for i, p in enumerate(PARAMS)}
@@ -59,7 +61,8 @@ class ParamTable:
     """Current parameter values; :meth:`set` validates and rebuilds the VehicleParams."""
 
     def __init__(self, vehicle: VehicleParams, sysid: int, physics_dt_s: float,
-                 fs_timeout_s: float = DEFAULT_FS_TIMEOUT_S) -> None:
+                 fs_timeout_s: float = DEFAULT_FS_TIMEOUT_S, fs_loiter_direction: int = 1
+                 ) -> None:
         self._dt_s = vehicle.dt_s
         has_bounds = not math.isnan(vehicle.heading_min_rad)
         self._values: dict[str, float] = {
@@ -76,6 +79,7 @@ class ParamTable:
             "LAG_STEP_S": vehicle.dt_s,
             "FS_SP_TIMEOUT": fs_timeout_s,
             "FS_LOIT_RAD": 0.0,
+            "FS_LOIT_DIR": float(fs_loiter_direction),
             "SIM_PHYS_DT": physics_dt_s,
         }
         self.vehicle = vehicle
@@ -90,6 +94,10 @@ class ParamTable:
     @property
     def fs_loiter_radius_m(self) -> float:
         return self._values["FS_LOIT_RAD"]
+
+    @property
+    def fs_loiter_direction(self) -> int:
+        return -1 if self._values["FS_LOIT_DIR"] < 0 else 1
 
     def index(self, name: str) -> int | None:
         return _BY_NAME.get(name)

@@ -19,7 +19,8 @@ from dataclasses import dataclass, replace
 
 from formation_core.errors import ConfigError
 
-__all__ = ["LinkUrl", "MemoryLink", "UdpLink", "WakePipe", "parse_url"]
+__all__ = ["LinkUrl", "MemoryLink", "UdpLink", "WakePipe", "open_udp", "parse_url",
+           "recv_datagrams"]
 
 MAX_PEERS = 8
 PEER_TIMEOUT_S = 30.0  # wall seconds
@@ -43,45 +44,90 @@ class LinkUrl:
 
 
 def parse_url(url: str) -> LinkUrl:
-    """`udpout:127.0.0.1:14550` → LinkUrl; ConfigError (one line) for anything else."""
-    parts = url.split(":")
+    """A pymavlink-style UDP URL: ``udpin:HOST:PORT`` (bind) or ``udpout:HOST:PORT`` (send);
+    ``udp:`` is udpin, as in mavutil. HOST is an IPv4 address or a host name (resolved when
+    the link opens; ``localhost`` is 127.0.0.1). Port 0 is allowed for ``udpin`` (the system
+    picks a free port). ConfigError (one line, naming the URL) for anything else."""
+    parts = url.strip().split(":")
     if len(parts) != 3 or parts[0] not in ("udpout", "udpin", "udp"):
         raise ConfigError(f"bad link URL {url!r}: want udpout:HOST:PORT or udpin:HOST:PORT")
     mode, host, port_s = parts
+    mode = "udpin" if mode == "udp" else mode
+    if not host:
+        raise ConfigError(f"bad link URL {url!r}: missing host")
     try:
         port = int(port_s)
     except ValueError:
         raise ConfigError(f"bad link URL {url!r}: port {port_s!r} is not a number") from None
-    if not 0 < port < 65536:
-        raise ConfigError(f"bad link URL {url!r}: port must be 1..65535")
+    lo = 0 if mode == "udpin" else 1
+    if not lo <= port <= 65535:
+        raise ConfigError(f"bad link URL {url!r}: port must be {lo}..65535")
+    return LinkUrl(mode, "127.0.0.1" if host == "localhost" else host, port)
+
+
+def grow_receive_buffer(sock: socket.socket, nbytes: int) -> None:
+    """Ask for a large receive buffer (beyond rmem_max when allowed: SO_RCVBUFFORCE needs
+    CAP_NET_ADMIN), so a busy moment of this process does not drop datagrams."""
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    for opt in (force, socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+            return
+        except OSError:
+            continue
+
+
+def open_udp(url: LinkUrl, rcvbuf_bytes: int = RCVBUF_BYTES, reuse_addr: bool = True
+             ) -> tuple[socket.socket, Addr | None]:
+    """The non-blocking socket of a link and its fixed remote (udpout) or None (udpin).
+
+    udpin binds HOST:PORT; udpout resolves HOST and binds an ephemeral port on loopback for a
+    loopback remote, else on every interface. Raises OSError (address in use, unknown host)
+    with the socket closed.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        ipaddress.IPv4Address(host)
-    except ValueError:
-        if host != "localhost":
-            raise ConfigError(f"bad link URL {url!r}: host must be an IPv4 address") from None
-        host = "127.0.0.1"
-    return LinkUrl("udpin" if mode == "udp" else mode, host, port)
+        grow_receive_buffer(sock, rcvbuf_bytes)
+        if url.mode == "udpin":
+            if reuse_addr:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((url.host, url.port))
+            remote = None
+        else:
+            host = socket.gethostbyname(url.host)
+            sock.bind(("127.0.0.1" if ipaddress.IPv4Address(host).is_loopback else "0.0.0.0", 0))
+            remote = (host, url.port)
+    except OSError:
+        sock.close()
+        raise
+    sock.setblocking(False)
+    return sock, remote
+
+
+def recv_datagrams(sock: socket.socket, max_n: int) -> list[tuple[bytes, Addr]]:
+    """Up to `max_n` datagrams already queued on a non-blocking socket (never blocks)."""
+    out: list[tuple[bytes, Addr]] = []
+    for _ in range(max_n):
+        try:
+            data, addr = sock.recvfrom(MAX_DATAGRAM)
+        except (BlockingIOError, InterruptedError):
+            break
+        except OSError:  # e.g. ICMP port unreachable reported on the socket
+            continue
+        out.append((data, (str(addr[0]), int(addr[1]))))
+    return out
 
 
 class UdpLink:
     def __init__(self, url: LinkUrl, name: str) -> None:
         self.url = url
         self.name = name
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-            if url.mode == "udpin":
-                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                self.sock.bind((url.host, url.port))
-                self.remote: Addr | None = None
-            else:
-                local = "127.0.0.1" if ipaddress.IPv4Address(url.host).is_loopback else "0.0.0.0"
-                self.sock.bind((local, 0))
-                self.remote = (url.host, url.port)
+            self.sock, self.remote = open_udp(url)
         except OSError as exc:
-            self.sock.close()
             raise ConfigError(f"{name} link {url}: {exc.strerror or exc}") from None
-        self.sock.setblocking(False)
         self._peers: dict[Addr, float] = {}
         self.tx_errors = 0
 
@@ -116,16 +162,7 @@ class UdpLink:
             return False
 
     def recv_batch(self, max_n: int) -> list[tuple[bytes, Addr]]:
-        out: list[tuple[bytes, Addr]] = []
-        for _ in range(max_n):
-            try:
-                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # e.g. ICMP port unreachable reported on the socket
-                continue
-            out.append((data, (str(addr[0]), int(addr[1]))))
-        return out
+        return recv_datagrams(self.sock, max_n)
 
     def close(self) -> None:
         self.sock.close()

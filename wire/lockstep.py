@@ -103,7 +103,8 @@ class VehicleStep:
     applied: int = -1
     mode: int = 0
     t_s: float = 0.0  # simulated time of step k
-    # FAILSAFE: the loiter it flies, centre north_m, east_m and radius_m
+    # FAILSAFE: the loiter it flies, centre north_m, east_m and radius_m; the radius is
+    # signed as PX4's NAV_LOITER_RAD: negative is counter-clockwise
     loiter: tuple[float, float, float] | None = None
 
 

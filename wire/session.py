@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import zenoh
 
-__all__ = ["LEASE_MS", "client_config"]
+__all__ = ["LEASE_MS", "SessionLifetime", "client_config"]
 
 LEASE_MS = 2000
 
@@ -32,3 +32,33 @@ def client_config(connect: Sequence[str], config_file: str | None = None) -> zen
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
+
+
+class SessionLifetime:
+    """The explicit lifetime of an object that owns one zenoh session (`with obj: ...`):
+    the subclass sets `_session` in `open()` (returning self) and clears it in `close()`."""
+
+    _session: zenoh.Session | None = None
+    _what = "session"
+
+    def open(self) -> SessionLifetime:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):  # type: ignore[no-untyped-def]  # the subclass's own type
+        return self if self.is_open else self.open()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError(f"{self._what} is not open")
+        return self._session

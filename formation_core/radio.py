@@ -1,14 +1,12 @@
-"""The radio model at the receiver (INTERFACES.md "The zenoh mesh"): range, latency, loss,
-blackouts. Pure: simulated time is passed in, loss draws come from a seeded numpy Generator.
-
-Also the ``--latency-ms``, ``--loss`` and ``--blackout ID:START:END[:PEER]`` flags, which
-merge over a scenario's ``[network]`` table (:func:`add_network_arguments`,
-:func:`network_from_args`).
+"""The radio model at the receiver (docs/SITL.md "The zenoh mesh"): range, latency, loss,
+blackouts. Pure: simulated time is passed in, loss draws are seeded hashes
+(:func:`link_uniform`). Also :func:`merge_network`, the one range check of the
+``--latency-ms``, ``--loss`` and ``--blackout`` flags that every command merges over a
+scenario's ``[network]`` table (their text is parsed by `wire.flags`).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import replace
@@ -19,15 +17,11 @@ from formation_core.scenario import Blackout, NetworkConfig
 __all__ = [
     "DROP_REASONS",
     "RadioModel",
-    "add_network_arguments",
     "blackout_applies",
     "link_uniform",
     "merge_network",
-    "network_from_args",
-    "parse_blackout",
 ]
 
-MAX_ID = 254
 DROP_REASONS = ("blackout", "range", "loss")
 
 
@@ -192,61 +186,6 @@ class RadioModel:
         return self.decide(t_s, sender_id, receiver_id, sender_pos_ne, receiver_pos_ne, seq)[0]
 
 
-# --------------------------------------------------------------------------- flags
-
-
-def _vehicle_id(text: str, what: str, flag: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_ID} "
-                         f"(got {text!r})") from None
-    if not 1 <= value <= MAX_ID:
-        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_ID} (got {value})")
-    return value
-
-
-def _time(text: str, what: str, flag: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError(f"{flag}: {what} must be a time in s (got {text!r})") from None
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"{flag}: {what} must be a finite time >= 0 s (got {text!r})")
-    return value
-
-
-def parse_blackout(text: str, ids: Sequence[int] | None = None) -> Blackout:
-    """``ID:START:END[:PEER]`` -> Blackout; ID ``*`` (or ``all``) means every vehicle.
-
-    Examples: ``3:10:20`` (vehicle 3 hears and is heard by nobody for 10 <= t < 20 s),
-    ``3:10:20:4`` (only the link 3 <-> 4), ``*:10:20`` (every link). With ``ids`` (the
-    scenario's vehicles), ID and PEER must be among them. Raises ValueError with a one-line
-    message naming the flag and the bad part.
-    """
-    flag = f"--blackout {text!r}"
-    parts = text.strip().split(":")
-    if len(parts) not in (3, 4):
-        raise ValueError(f"{flag}: expected ID:START:END[:PEER] (got {len(parts)} fields)")
-    vid = None if parts[0].strip() in ("*", "all") else _vehicle_id(parts[0], "ID", flag)
-    start_s = _time(parts[1], "START", flag)
-    end_s = _time(parts[2], "END", flag)
-    if end_s <= start_s:
-        raise ValueError(f"{flag}: END must be > START ({end_s:g} <= {start_s:g})")
-    peer = None
-    if len(parts) == 4:
-        if vid is None:
-            raise ValueError(f"{flag}: PEER needs a vehicle ID (a link is ID <-> PEER)")
-        peer = _vehicle_id(parts[3], "PEER", flag)
-        if peer == vid:
-            raise ValueError(f"{flag}: PEER must differ from ID")
-    for what, v in (("ID", vid), ("PEER", peer)):
-        if ids is not None and v is not None and v not in ids:
-            raise ValueError(f"{flag}: {what}: {v} is not a vehicle of the scenario "
-                             f"(vehicles {', '.join(map(str, ids))})")
-    return Blackout(start_s=start_s, end_s=end_s, id=vid, peer=peer)
-
-
 def merge_network(
     network: NetworkConfig,
     *,
@@ -276,46 +215,4 @@ def merge_network(
         latency_ms=network.latency_ms if latency_ms is None else float(latency_ms),
         loss=network.loss if loss is None else float(loss),
         blackouts=network.blackouts + extra,
-    )
-
-
-def _blackout_arg(text: str) -> Blackout:
-    try:
-        return parse_blackout(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _float_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite (got {text!r})")
-    return value
-
-
-def add_network_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--latency-ms``, ``--loss`` and ``--blackout`` (repeatable) to a CLI parser."""
-    group = parser.add_argument_group("radio model (merged over the scenario's [network])")
-    group.add_argument("--latency-ms", type=_float_arg, default=None, metavar="MS",
-                       help="one-way plan latency in simulated ms (replaces the scenario's)")
-    group.add_argument("--loss", type=_float_arg, default=None, metavar="P",
-                       help="plan loss probability in [0, 1] (replaces the scenario's)")
-    group.add_argument("--blackout", type=_blackout_arg, action="append", default=[],
-                       metavar="ID:START:END[:PEER]",
-                       help="add a blackout (ID '*' = all vehicles); repeatable")
-
-
-def network_from_args(
-    network: NetworkConfig, args: argparse.Namespace, known_ids: Iterable[int] | None = None
-) -> NetworkConfig:
-    """Merge the parsed flags of :func:`add_network_arguments` over ``network``."""
-    return merge_network(
-        network,
-        latency_ms=args.latency_ms,
-        loss=args.loss,
-        blackouts=args.blackout,
-        known_ids=known_ids,
     )
