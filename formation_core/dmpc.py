@@ -46,6 +46,7 @@ from formation_core.constraints import (
 )
 from formation_core.jitcache import stamp_with_sources
 from formation_core.optimizers import pso, qpso, rqpso
+from formation_core.paper import B_DIVERGENCE, D_LOW, MUTATION_L
 from formation_core.threats import (
     adr_violation,
     ewr_effective_radius,
@@ -438,10 +439,10 @@ def solve(
     iterations: int,
     *,
     warm_start: NDArray[np.float64] | None = None,
-    d_low: float = 0.0004,
-    mutation_l: float = 0.000012,
+    d_low: float = D_LOW,
+    mutation_l: float = MUTATION_L,
     diversity_mode: int = 0,
-    b_divergence: float = 1.8,
+    b_divergence: float = B_DIVERGENCE,
     compiled: bool = True,
 ) -> DmpcSolution:
     """Solve one DMPC subproblem; `compiled=False` runs the numpy baseline."""

@@ -57,6 +57,7 @@ from numba.extending import overload, register_jitable
 from numpy.typing import NDArray
 
 from formation_core.errors import ConfigError
+from formation_core.paper import B_DIVERGENCE, D_LOW, ITERATIONS, MUTATION_L, PARTICLES
 
 __all__ = [
     "DIVERSITY_P",
@@ -618,8 +619,9 @@ def qpso(cost_fn: CostFn, params: tuple, lo: Array, hi: Array, rng: np.random.Ge
 
 @register_jitable(inline="always")
 def rqpso(cost_fn: CostFn, params: tuple, lo: Array, hi: Array, rng: np.random.Generator,
-          particles: int = 20, iterations: int = 400, d_low: float = 0.0004,
-          mutation_l: float = 0.000012, diversity_mode: int = 0, b_divergence: float = 1.8,
+          particles: int = PARTICLES, iterations: int = ITERATIONS, d_low: float = D_LOW,
+          mutation_l: float = MUTATION_L, diversity_mode: int = 0,
+          b_divergence: float = B_DIVERGENCE,
           init: Array | None = None) -> OptTuple:
     """Revised QPSO (Section 6.2, Steps 1-13): QPSO plus selection (31)-(32) and diversity
     guidance (28)-(30); the iteration is spelled out in :func:`_quantum_for`.
@@ -638,9 +640,10 @@ def rqpso(cost_fn: CostFn, params: tuple, lo: Array, hi: Array, rng: np.random.G
 
 @register_jitable(inline="always")
 def rqpso_diagnostics(cost_fn: CostFn, params: tuple, lo: Array, hi: Array,
-                      rng: np.random.Generator, particles: int = 20, iterations: int = 400,
-                      d_low: float = 0.0004, mutation_l: float = 0.000012,
-                      diversity_mode: int = 0, b_divergence: float = 1.8,
+                      rng: np.random.Generator, particles: int = PARTICLES,
+                      iterations: int = ITERATIONS, d_low: float = D_LOW,
+                      mutation_l: float = MUTATION_L, diversity_mode: int = 0,
+                      b_divergence: float = B_DIVERGENCE,
                       init: Array | None = None) -> tuple:
     """:func:`rqpso`'s run (same draws, same result) plus two more traces:
     ``trace_diversity[t]`` (diversity after iteration t) and ``trace_divergent[t]`` (whether

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import min_enclosing_circle
@@ -157,8 +158,8 @@ class ScenarioEvent:
 class DmpcConfig:
     horizon: int = 8  # N prediction steps
     optimizer: str = "rqpso"
-    particles: int = 20  # paper, Section 7
-    iterations: int = 400  # paper, Section 7
+    particles: int = paper.PARTICLES
+    iterations: int = paper.ITERATIONS
     q_pos: float = 1.0e-4  # 1/m^2: 100 m of slot error costs 1
     q_speed: float = 2.0e-3  # 1/(m/s)^2: 22 m/s costs 1 (low: closing a slot gap at full speed)
     q_heading: float = 4.0  # 1/rad^2: 0.5 rad costs 1
@@ -167,10 +168,10 @@ class DmpcConfig:
     margin_m: float = 60.0  # planning tightening of d_safe, d_com, zones and radar ranges
     # a vehicle whose agent is gone cannot avoid: planned against at d_safe + this (well clear)
     noncooperative_clearance_m: float = 300.0
-    d_low: float = 0.0004  # paper
-    mutation_l: float = 0.000012  # paper
+    d_low: float = paper.D_LOW
+    mutation_l: float = paper.MUTATION_L
     diversity: str = "x"  # "x" (DGQPSO_X) or "p" (DGQPSO_P)
-    b_divergence: float = 1.8
+    b_divergence: float = paper.B_DIVERGENCE
     warm_start: bool = True
     physics_dt_s: float = 0.05  # plant integration step
 
@@ -204,6 +205,23 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
+class MonteCarloConfig:
+    """`[montecarlo]`: what `formation-sitl mc` draws for each run (1 sigma, per axis)."""
+
+    position_sigma_m: float = 100.0  # each vehicle's initial north and east
+    speed_sigma_mps: float = 5.0  # initial speed (kept inside [v_min, v_max])
+    heading_sigma_deg: float = 2.0  # initial heading
+    threat_position_sigma_m: float = 0.0  # each radar's north and east
+    nfz_position_sigma_m: float = 0.0  # each no-fly zone, moved as a whole
+    loss_range: tuple[float, float] = (0.0, 0.2)  # plan loss probability, uniform
+    latency_ms_range: tuple[float, float] = (0.0, 200.0)  # one-way latency, uniform
+    blackout_probability: float = 0.0  # a run gets one blackout of one UAV ...
+    blackout_duration_s: float = 10.0  # ... this long, at a uniform time
+    agent_crash_probability: float = 0.0  # a run loses one agent (agent_crash) ...
+    agent_crash_window_s: tuple[float, float] | None = None  # ... at a uniform time in this
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     duration_s: float
@@ -221,6 +239,7 @@ class Scenario:
     dmpc: DmpcConfig = field(default_factory=DmpcConfig)
     fsm: FsmConfig = field(default_factory=FsmConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    montecarlo: MonteCarloConfig = field(default_factory=MonteCarloConfig)
     source: str = "<scenario>"
 
     @property
@@ -635,13 +654,55 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                        f"(got {network.compute_delay_ms:g})")
         net_r.done()
 
+    mc_r = _optional_table(root, "montecarlo")
+    montecarlo = MonteCarloConfig() if mc_r is None else _montecarlo(mc_r, duration_s)
+
     root.done()
     return Scenario(
         name=name, duration_s=duration_s, dt_s=dt_s, seed=seed, origin=origin,
         limits=limits, formation=formation, reference=reference, vehicles=tuple(vehicles),
         ewr=tuple(ewr), adr=tuple(adr), nfz=tuple(nfz), events=tuple(events),
-        dmpc=dmpc, fsm=fsm, network=network, source=source,
+        dmpc=dmpc, fsm=fsm, network=network, montecarlo=montecarlo, source=source,
     )
+
+
+def _montecarlo(t: _Reader, duration_s: float) -> MonteCarloConfig:
+    d = MonteCarloConfig()
+
+    def span(name: str, default: tuple[float, float] | None, lo: float, hi: float
+             ) -> tuple[float, float] | None:
+        if not t.has(name):
+            return default
+        value = t.array(name)
+        if (len(value) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                                       for x in value)):
+            t.fail(name, f"must be [low, high] (got {value!r})")
+        a, b = float(value[0]), float(value[1])
+        if not (math.isfinite(a) and math.isfinite(b) and lo <= a <= b <= hi):
+            t.fail(name, f"must satisfy {lo:g} <= low <= high <= {hi:g} (got {value!r})")
+        return a, b
+
+    cfg = MonteCarloConfig(
+        position_sigma_m=t.number("position_sigma_m", d.position_sigma_m, ge=0, le=1e5),
+        speed_sigma_mps=t.number("speed_sigma_mps", d.speed_sigma_mps, ge=0, le=1e3),
+        heading_sigma_deg=t.number("heading_sigma_deg", d.heading_sigma_deg, ge=0, le=180),
+        threat_position_sigma_m=t.number("threat_position_sigma_m", d.threat_position_sigma_m,
+                                         ge=0, le=1e6),
+        nfz_position_sigma_m=t.number("nfz_position_sigma_m", d.nfz_position_sigma_m,
+                                      ge=0, le=1e6),
+        loss_range=span("loss_range", d.loss_range, 0.0, 1.0),  # type: ignore[arg-type]
+        latency_ms_range=span("latency_ms_range", d.latency_ms_range,  # type: ignore[arg-type]
+                              0.0, 60000.0),
+        blackout_probability=t.number("blackout_probability", d.blackout_probability,
+                                      ge=0, le=1),
+        blackout_duration_s=t.number("blackout_duration_s", d.blackout_duration_s, gt=0,
+                                     le=MAX_DURATION_S),
+        agent_crash_probability=t.number("agent_crash_probability", d.agent_crash_probability,
+                                         ge=0, le=1),
+        agent_crash_window_s=span("agent_crash_window_s", None, 0.0, duration_s),
+    )
+    t.done()
+    return cfg
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -21,9 +21,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import ConfigError
 from gcs.link import AGENT_COMPID, AUTOPILOT_COMPID, Codec, Received, UdpLink
-from gcs.model import RESULT_NAMES, text_of
+from gcs.model import RESULT_NAMES
 from wire.commands import COMMANDS, EVENTS_WITH_ID
 from wire.mavlink import MAV_CMD_FORMATION
+from wire.telemetry import text_of
 
 MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS

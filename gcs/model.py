@@ -36,7 +36,7 @@ from formation_core.plan import STATE_NAMES
 from formation_core.record import Transition
 from formation_core.scenario import Scenario
 from wire.mavlink import MAV_CMD_FORMATION
-from wire.telemetry import parse_fsm_text
+from wire.telemetry import named_value, parse_fsm_text, text_of
 
 STALE_S = 1.5
 LOST_S = 3.5
@@ -64,13 +64,6 @@ def link_state(age_s: float | None, stale_s: float = STALE_S, lost_s: float = LO
     if age_s > stale_s:
         return "STALE"
     return "OK"
-
-
-def text_of(value: Any) -> str:
-    """A MAVLink char[] field as str (pymavlink gives str or bytes depending on version)."""
-    if isinstance(value, bytes | bytearray):
-        value = bytes(value).decode("utf-8", errors="replace")
-    return str(value).split("\x00", 1)[0]
 
 
 @dataclass(frozen=True)
@@ -309,7 +302,7 @@ class GcsModel:
             u.target_heading = float(msg.yaw) % (2 * math.pi)
 
     def _on_named_value_int(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        name, value = text_of(msg.name), int(msg.value)
+        name, value = named_value(msg)
         if name == "FSM" and 1 <= value <= 5:
             u.fsm = value
         elif name == "ROLE":
@@ -323,7 +316,7 @@ class GcsModel:
         u.values[name] = float(value)
 
     def _on_named_value_float(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        name, value = text_of(msg.name), float(msg.value)
+        name, value = named_value(msg)
         if name == "VCMD":
             u.agent_speed_cmd, u.agent_cmd_s = value, now_s
         elif name == "HDGCMD":

@@ -48,7 +48,7 @@ from gcs.model import (
     text_of,
 )
 from wire.mavlink import split_datagram
-from wire.telemetry import parse_fsm_text
+from wire.telemetry import named_value, parse_fsm_text
 
 HOLD_STEPS = 2.5
 LOST_S = 3.5
@@ -186,7 +186,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
                 hdg = float(msg.yaw)
             u.target.add(t, math.hypot(msg.vx, msg.vy), hdg)
         elif kind == "NAMED_VALUE_FLOAT":
-            name, value = text_of(msg.name), float(msg.value)
+            name, value = named_value(msg)
             if name == "VCMD":
                 u.agent_v.add(t, value)
             elif name == "HDGCMD":
@@ -206,7 +206,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
             elif name == "VIOL":
                 solve_viol.append(value)
         elif kind == "NAMED_VALUE_INT":
-            name, value = text_of(msg.name), int(msg.value)
+            name, value = named_value(msg)
             if name == "FSM" and 1 <= value <= 5:
                 u.fsm.add(t, value)
             elif name == "ROLE":

@@ -8,8 +8,10 @@ NAMED_VALUE_FLOAT `FLOAT_NAMES`, and a STATUSTEXT per FSM transition in the form
 from __future__ import annotations
 
 import re
+from typing import Any
 
-__all__ = ["FLOAT_NAMES", "INT_NAMES", "MAX_ID", "format_fsm_text", "parse_fsm_text"]
+__all__ = ["FLOAT_NAMES", "INT_NAMES", "MAX_ID", "format_fsm_text", "named_value",
+           "parse_fsm_text", "text_of"]
 
 MAX_ID = 254  # MAVLink system ids 1..254: the ids a UAV may have
 
@@ -37,3 +39,19 @@ def parse_fsm_text(text: str) -> tuple[int, int, int, float] | None:
     if m is None:
         return None
     return int(m.group(1)), int(m.group(2)), int(m.group(3)), float(m.group(4))
+
+
+def text_of(value: Any) -> str:
+    """A MAVLink char[] field as str (pymavlink gives str or bytes depending on version)."""
+    if isinstance(value, bytes | bytearray):
+        value = bytes(value).decode("utf-8", errors="replace")
+    return str(value).split("\x00", 1)[0]
+
+
+def named_value(msg: Any) -> tuple[str, int | float]:
+    """A NAMED_VALUE_INT / NAMED_VALUE_FLOAT as (name, value): int for the one, float for the
+    other - the one reading of the agent's named values (its names: `INT_NAMES`,
+    `FLOAT_NAMES`)."""
+    name = text_of(msg.name)
+    return (name, int(msg.value)) if msg.get_type() == "NAMED_VALUE_INT" else (
+        name, float(msg.value))
