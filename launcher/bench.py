@@ -53,6 +53,7 @@ def run_bench(
                            "particles": scenario.dmpc.particles,
                            "iterations": scenario.dmpc.iterations,
                            "horizon": scenario.dmpc.horizon}
+    paired: dict[str, tuple[list[float], list[float]]] = {}
     for opt in OPTIMIZERS:
         times, costs, viols, traces = [], [], [], []
         for j, prob in enumerate(problems):
@@ -62,6 +63,7 @@ def run_bench(
                 costs.append(sol.cost)
                 viols.append(sol.violation)
                 traces.append(np.where(sol.trace_violation > 0, np.nan, sol.trace_cost))
+        paired[opt] = (costs, viols)  # in (instance, seed) order: the same draws' seeds
         tr = np.array(traces)
         with np.errstate(all="ignore"):
             med = np.nanmedian(np.where(np.isfinite(tr), tr, np.nan), axis=0)
@@ -72,6 +74,8 @@ def run_bench(
             "violation_rate": float(np.mean(np.asarray(viols) > 0)),
             "trace_median": [None if not np.isfinite(v) else float(v) for v in med],
         }
+    out["paired"] = {f"rqpso_vs_{other}": paired_stats(*paired["rqpso"], *paired[other])
+                     for other in ("pso", "qpso")}
     base_times, fast_times = [], []
     for j, prob in enumerate(problems[:baseline_instances]):
         ms_np, _ = _solve(prob, scenario, "rqpso", base_seed * 1000 + 17 * j, False)
@@ -85,6 +89,35 @@ def run_bench(
         "compiled_same_instances_ms_p50": float(np.percentile(fast_times, 50)),
         "speedup_p50": float(np.percentile(base_times, 50) / np.percentile(fast_times, 50)),
     }
+    return out
+
+
+def paired_stats(cost_a: Sequence[float], viol_a: Sequence[float], cost_b: Sequence[float],
+                 viol_b: Sequence[float]) -> dict[str, Any]:
+    """A against B on the same (instance, seed) pairs: how often A's plan is better by the
+    solver's own rule (less violation; equal violation, less cost), the median cost ratio
+    A/B over the pairs where both are feasible, and the Wilcoxon signed-rank p-value of the
+    cost differences there (two-sided; `wilcoxon_p_less`: A's costs lower, one-sided)."""
+    from scipy.stats import wilcoxon
+
+    ca, va, cb, vb = (np.asarray(x, dtype=float) for x in (cost_a, viol_a, cost_b, viol_b))
+    if not ca.shape == va.shape == cb.shape == vb.shape:
+        raise ValueError("paired_stats: the four sequences must have one length")
+    better = (va < vb) | ((va == vb) & (ca < cb))
+    tie = (va == vb) & (ca == cb)
+    both = (va <= 0) & (vb <= 0) & (cb > 0)
+    out: dict[str, Any] = {"pairs": len(ca), "win_rate": float(better.mean()),
+                           "tie_rate": float(tie.mean()), "both_feasible": int(both.sum())}
+    if both.any():
+        out["median_cost_ratio"] = float(np.median(ca[both] / cb[both]))
+        diff = ca[both] - cb[both]
+        if np.any(diff != 0):
+            out["wilcoxon_p"] = float(wilcoxon(ca[both], cb[both]).pvalue)
+            out["wilcoxon_p_less"] = float(wilcoxon(ca[both], cb[both],
+                                                    alternative="less").pvalue)
+    out.setdefault("median_cost_ratio", None)
+    out.setdefault("wilcoxon_p", None)
+    out.setdefault("wilcoxon_p_less", None)
     return out
 
 
@@ -166,4 +199,9 @@ def main(argv: Sequence[str]) -> int:
               f"{b['solve_ms']['p95']:8.2f} ms{extra}")
     print(f"speed-up (numpy baseline / compiled rqpso, p50, same instances): "
           f"{bench['numpy_baseline']['speedup_p50']:.1f}x")
+    for key, p in bench["paired"].items():
+        ratio = "n/a" if p["median_cost_ratio"] is None else f"{p['median_cost_ratio']:.3f}"
+        pval = "n/a" if p["wilcoxon_p"] is None else f"{p['wilcoxon_p']:.2g}"
+        print(f"{key}: wins {p['win_rate']:.0%} of {p['pairs']} paired (instance, seed) runs, "
+              f"median cost ratio {ratio}, Wilcoxon p {pval}")
     return 0

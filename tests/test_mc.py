@@ -217,3 +217,23 @@ def test_a_dask_cluster_gives_the_local_pools_reports(tmp_path: Path) -> None:
     assert q.returncode == 0, q.stderr
     assert stored_reports(remote) == stored_reports(local)
     assert len(stored_reports(local)) == 8
+
+
+def test_paired_statistics_of_the_benchmark() -> None:
+    """bench.json["paired"]: wins by the solver's own rule, and scipy's signed-rank test."""
+    from scipy.stats import wilcoxon
+
+    from launcher.bench import paired_stats
+
+    a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
+    b = [1.5, 2.5, 2.9, 4.5, 6.0, 6.5, 9.0, 8.5]
+    va, vb = [0.0] * 8, [0.0] * 7 + [3.0]  # B's last plan is infeasible: A wins it
+    p = paired_stats(a, va, b, vb)
+    assert p["pairs"] == 8 and p["win_rate"] == pytest.approx(7 / 8)
+    assert p["both_feasible"] == 7
+    assert p["median_cost_ratio"] == pytest.approx(sorted(x / y for x, y in zip(a[:7], b[:7],
+                                                                            strict=True))[3])
+    assert p["wilcoxon_p"] == pytest.approx(wilcoxon(a[:7], b[:7]).pvalue)
+    assert p["wilcoxon_p_less"] < p["wilcoxon_p"]
+    with pytest.raises(ValueError):
+        paired_stats(a, va, b[:3], vb)

@@ -148,6 +148,10 @@ def test_bench_writes_the_documented_shape(tmp_path: Path) -> None:
         assert len(b["trace_median"]) == bench["iterations"] == 400
     assert set(bench["numpy_baseline"]["solve_ms"]) == {"p50", "p95"}
     assert bench["instances"] == 4 and bench["seeds"] == 2
+    for key in ("rqpso_vs_pso", "rqpso_vs_qpso"):  # paired by (instance, seed)
+        paired = bench["paired"][key]
+        assert paired["pairs"] == 8 and 0.0 <= paired["win_rate"] <= 1.0
+        assert {"median_cost_ratio", "wilcoxon_p"} <= set(paired)
     assert (tmp_path / "bench.png").stat().st_size > 10_000
     assert "speed-up" in proc.stdout
 
