@@ -65,11 +65,14 @@ def perturb_document(doc: Mapping[str, Any], scenario: Scenario, seed: int
     out["scenario"] = {**out["scenario"], "seed": int(seed)}
     lim = scenario.limits
     for v in out.get("vehicles", []):
+        # its failsafe sense as the scenario has it: a moved start must not flip the default
+        v["loiter"] = "cw" if scenario.vehicle(int(v["id"])).loiter_direction > 0 else "ccw"
         v["north_m"] = float(v["north_m"]) + float(rng.normal(0.0, cfg.position_sigma_m))
         v["east_m"] = float(v["east_m"]) + float(rng.normal(0.0, cfg.position_sigma_m))
         speed = float(v["speed_mps"]) + float(rng.normal(0.0, cfg.speed_sigma_mps))
         v["speed_mps"] = min(max(speed, lim.v_min_mps), lim.v_max_mps)
-        v["heading_deg"] = float(v["heading_deg"]) + float(rng.normal(0.0, cfg.heading_sigma_deg))
+        heading = float(v["heading_deg"]) + float(rng.normal(0.0, cfg.heading_sigma_deg))
+        v["heading_deg"] = (heading + 180.0) % 360.0 - 180.0  # the parser's range
     threats = out.get("threats", {})
     for kind in ("ewr", "adr"):
         for r in threats.get(kind, []):

@@ -19,11 +19,13 @@ input, 130/143 when interrupted (the finished runs are kept).
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import hashlib
 import json
 import math
 import multiprocessing
 import os
+import re
 import signal
 import socket
 import sqlite3
@@ -38,6 +40,7 @@ from typing import Any
 import tomli_w
 
 from formation_core.errors import ScenarioError
+from formation_core.metrics import json_ready
 from formation_core.montecarlo import (
     CERTIFICATE_KINDS,
     certificate,
@@ -46,11 +49,18 @@ from formation_core.montecarlo import (
     run_summary,
 )
 from formation_core.scenario import Scenario, load_scenario, parse_scenario
-from launcher import EXIT_SAFETY, OneLineParser, resolve_scenario, write_provenance
+from launcher import (
+    EXIT_SAFETY,
+    OneLineParser,
+    out_problem,
+    resolve_scenario,
+    write_provenance,
+)
 
 __all__ = ["Store", "main", "run_document"]
 
 EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
+_SCHEDULER = re.compile(r"tcp://[A-Za-z0-9.\-\[\]:]+:\d{1,5}")
 # the report's fields that measure the host, not the run: left out when runs are compared
 WALL_KEYS = ("solve_ms", "wall_s")
 
@@ -72,7 +82,8 @@ def run_document(text: str) -> dict[str, Any]:
     report = dict(result.report)
     report["wall_s"] = round(time.perf_counter() - t0, 3)
     report["host"] = socket.gethostname()
-    return json.loads(json.dumps(report, default=_plain))  # plain JSON types only
+    # as `sim` writes report.json: NaN as null, plain JSON types only
+    return json.loads(json.dumps(json_ready(report), default=_plain, allow_nan=False))
 
 
 def _plain(x: Any) -> Any:
@@ -83,9 +94,14 @@ def _plain(x: Any) -> Any:
     raise TypeError(f"not JSON: {type(x).__name__}")
 
 
-def _quiet_worker() -> None:
-    # the parent owns Ctrl-C: a worker finishes (or is cancelled with) its run
+def _worker_init(scenario_text: str) -> None:
+    """A pool worker: the parent owns Ctrl-C (it stops the workers with SIGTERM, which kills
+    them outright), and the compiled solver is loaded before the first run."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    from onboard.agent import warmup
+
+    warmup(parse_scenario(tomllib.loads(scenario_text), source="mc worker"))
 
 
 # --------------------------------------------------------------------------- the store
@@ -147,32 +163,37 @@ class Store:
 # --------------------------------------------------------------------------- executors
 
 
-def _guarded(item: tuple[int, str]) -> tuple[int, Any, str | None]:
-    """A run in a pool worker: its report, or the error it raised (the pool goes on)."""
-    k, text = item
-    try:
-        return k, run_document(text), None
-    except Exception as exc:  # a run that raises is reported, not fatal to the study
-        return k, None, f"{type(exc).__name__}: {exc}"
-
-
 RunAll = Callable[[list[str]], Iterator[tuple[int, Any, str | None]]]
 
 
-def _local(workers: int, scenario: Scenario) -> RunAll:
-    def run_all(texts: list[str]) -> Iterator[tuple[int, Any, str | None]]:
-        # load the compiled solver once here: the forked workers start with it
-        from launcher.sim import run_sim  # noqa: F401
-        from onboard.agent import warmup
+def _error_of(fut: Any) -> str | None:
+    """A finished future's error as one line (a run that raised, a worker that died, a
+    cancelled task), or None for a result."""
+    try:
+        exc = fut.exception()
+    except BaseException as cancelled:
+        return f"{type(cancelled).__name__}: {cancelled}"
+    return None if exc is None else f"{type(exc).__name__}: {exc}"
 
-        warmup(scenario)
-        pool = multiprocessing.get_context("fork").Pool(workers, initializer=_quiet_worker)
+
+def _local(workers: int, scenario_text: str) -> RunAll:
+    def run_all(texts: list[str]) -> Iterator[tuple[int, Any, str | None]]:
+        # spawned, not forked: a worker shares no lock or thread with this process (the
+        # progress bar's); a worker that dies fails its runs (BrokenProcessPool), it never
+        # hangs the study
+        ex = cf.ProcessPoolExecutor(max_workers=workers,
+                                    mp_context=multiprocessing.get_context("spawn"),
+                                    initializer=_worker_init, initargs=(scenario_text,))
         try:
-            yield from pool.imap_unordered(_guarded, list(enumerate(texts)))
-            pool.close()
+            futures = {ex.submit(run_document, t): k for k, t in enumerate(texts)}
+            for fut in cf.as_completed(futures):
+                error = _error_of(fut)
+                yield futures[fut], None if error else fut.result(), error
         finally:
-            pool.terminate()  # an interrupted study stops its runs at once; kept ones stay
-            pool.join()
+            # an interrupted study stops its runs at once; the finished ones are stored
+            for proc in list(getattr(ex, "_processes", {}).values()):
+                proc.terminate()
+            ex.shutdown(wait=True, cancel_futures=True)
     return run_all
 
 
@@ -185,9 +206,8 @@ def _dask(address: str) -> RunAll:
             index = {f.key: k for k, f in enumerate(futures)}
             try:
                 for fut in as_completed(futures):
-                    exc = fut.exception()
-                    yield index[fut.key], None if exc else fut.result(), (
-                        None if exc is None else f"{type(exc).__name__}: {exc}")
+                    error = _error_of(fut)
+                    yield index[fut.key], None if error else fut.result(), error
             finally:
                 client.cancel(futures)
     return run_all
@@ -228,7 +248,7 @@ def certificate_markdown(cert: dict[str, Any], scenario: Scenario) -> str:
                                                    ("min", "p5", "p50", "p95", "max")) + " |")
     lines += ["", "Worst runs (replay: `formation-sitl sim FILE`):", ""]
     lines += [f"- run {w['run']} (seed {w['seed']}): {'FAILED' if w['failed'] else 'ok'}, "
-              f"min separation {w['min_separation_m']:.0f} m -> `{w['replay']}`"
+              f"min separation {_m(w['min_separation_m'])} -> `{w['replay']}`"
               for w in cert["worst"]]
     return "\n".join(lines) + "\n"
 
@@ -288,10 +308,10 @@ def main(argv: Sequence[str]) -> int:
 
     args.scenario = resolve_scenario(args.scenario)
     try:
+        scenario = load_scenario(args.scenario)  # every problem of the file, one line
         text = Path(args.scenario).read_text(encoding="utf-8")
-        scenario = load_scenario(args.scenario)
         doc = tomllib.loads(text)
-    except (OSError, ScenarioError, tomllib.TOMLDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, ScenarioError, tomllib.TOMLDecodeError) as exc:
         return bad(str(exc))
     if not 1 <= args.runs <= 1_000_000:
         return bad(f"--runs: must be in 1..1000000 (got {args.runs})")
@@ -299,29 +319,33 @@ def main(argv: Sequence[str]) -> int:
         return bad(f"--workers: must be in 1..1024 (got {args.workers})")
     if args.workers is not None and args.scheduler is not None:
         return bad("--workers: the Dask cluster's workers run the runs; drop one of the two")
-    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
+    if args.scheduler is not None and not _SCHEDULER.fullmatch(args.scheduler):
         return bad(f"--scheduler: must be tcp://HOST:PORT (got {args.scheduler!r})")
     if args.seed is not None and args.seed < 0:
         return bad(f"--seed: must be >= 0 (got {args.seed})")
     base_seed = scenario.seed if args.seed is None else args.seed
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        return bad(f"--out {out}: not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    store = Store(out / "mc.sqlite")
+    problem = out_problem(out.resolve())
+    if problem is not None:
+        return bad(f"--out {out}: {problem}")
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        store = Store(out / "mc.sqlite")
         problem = store.bind(text, base_seed)
+    except (OSError, sqlite3.Error) as exc:
+        return bad(f"--out {out}: cannot keep the study there ({exc})")
+    try:
         if problem is not None:
             return bad(problem)
         write_provenance(out, ["mc", *argv])
-        return _study(args, scenario, doc, base_seed, store, out)
+        return _study(args, scenario, text, doc, base_seed, store, out)
     finally:
         store.close()
 
 
-def _study(args: Any, scenario: Scenario, doc: dict[str, Any], base_seed: int,
-           store: Store, out: Path) -> int:
-    done = store.done()
+def _study(args: Any, scenario: Scenario, scenario_text: str, doc: dict[str, Any],
+           base_seed: int, store: Store, out: Path) -> int:
+    done = store.done() & set(range(args.runs))
     todo = [k for k in range(args.runs) if k not in done]
     seeds = {k: run_seed(base_seed, k) for k in todo}
     texts = {k: tomli_w.dumps(perturb_document(doc, scenario, seeds[k])) for k in todo}
@@ -340,14 +364,19 @@ def _study(args: Any, scenario: Scenario, doc: dict[str, Any], base_seed: int,
     failures = sum(1 for *_, rep in store.results(args.runs)[0]
                    if any(rep.get(k) for k in CERTIFICATE_KINDS))
     order = list(todo)
-    run_all = _dask(args.scheduler) if args.scheduler else _local(workers, scenario)
+    run_all = _dask(args.scheduler) if args.scheduler else _local(workers, scenario_text)
     progress = _Progress(args.runs, len(done), failures)
-    results_in = run_all([texts[k] for k in order])
+    results_in = run_all([texts[k] for k in order]) if order else iter(())
     try:
         for j, report, error in results_in:
             k = order[j]
             store.put(k, seeds[k], texts[k], report, error)
             progress.update(report, error)
+    except (OSError, TimeoutError) as exc:  # the cluster cannot be reached, or went away
+        progress.close()
+        print(f"formation-sitl mc: {where}: {exc}; {len(store.done())} runs kept in "
+              f"{store.path}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         signum = stop["signal"] or signal.SIGINT
         progress.close()
@@ -355,7 +384,8 @@ def _study(args: Any, scenario: Scenario, doc: dict[str, Any], base_seed: int,
               f"in {store.path} (the same command completes the rest)", file=sys.stderr)
         return EXIT_INTERRUPTED.get(signum, 130)
     finally:
-        results_in.close()  # stops the workers now (an interrupted study), not at exit
+        if hasattr(results_in, "close"):
+            results_in.close()  # stops the workers now (an interrupted study), not at exit
         for s, h in previous.items():
             signal.signal(s, h)
         progress.close()
@@ -371,6 +401,10 @@ def _study(args: Any, scenario: Scenario, doc: dict[str, Any], base_seed: int,
     if errors:
         return 1
     return EXIT_SAFETY if cert["failed_runs"] else 0
+
+
+def _m(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.0f} m"
 
 
 def _fmt(d: dict[str, Any] | None) -> str:

@@ -32,7 +32,7 @@ from formation_core.vehicle import (
 )
 from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.messages import FAILSAFE, GUIDED, Encoder, mavlink, split_datagram
-from wire.lockstep import VehicleStep, decode_vehicle_step, encode
+from wire.lockstep import LockstepPayloadError, VehicleStep, decode_vehicle_step, encode
 from wire.runfile import load_record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -156,6 +156,13 @@ def test_a_broadcast_carries_the_loiter() -> None:
     assert decode_vehicle_step(encode(vs)) == vs
     plain = VehicleStep(uav=2, k=1, state=(1.0, 2.0, 150.0, 0.5), t_s=1.0)
     assert decode_vehicle_step(encode(plain)).loiter is None
+    ccw = VehicleStep(uav=3, k=9, state=(1.0, 2.0, 150.0, 0.5), mode=FAILSAFE, t_s=9.0,
+                      loiter=(10.0, 20.0, -2578.1))
+    assert decode_vehicle_step(encode(ccw)).loiter == (10.0, 20.0, -2578.1)
+    for radius in (0.0, -0.5):  # not a circle: dropped (and counted) by the receiver
+        with pytest.raises(LockstepPayloadError, match="radius_m"):
+            decode_vehicle_step(encode(VehicleStep(uav=3, k=9, state=(1.0, 2.0, 150.0, 0.5),
+                                                   loiter=(10.0, 20.0, radius))))
 
 
 def test_an_agent_never_forgets_a_silent_vehicle_whose_agent_is_gone() -> None:

@@ -83,6 +83,14 @@ def test_each_run_has_its_own_reproducible_draws() -> None:
     assert 0 < max(moved) < 1000.0  # 100 m per axis by default
     assert 0.0 <= a["network"]["loss"] <= 0.2 and 0.0 <= a["network"]["latency_ms"] <= 200.0
     parse_scenario(a)  # a run's document is a valid scenario
+    # a moved start keeps each vehicle's failsafe sense (the default follows the start side)
+    assert [v["loiter"] for v in a["vehicles"]] == ["cw", "cw", "ccw", "cw", "ccw"]
+    # wide heading spreads stay inside the parser's range
+    wide = tomllib.loads(PAPER.read_text())
+    wide["montecarlo"] = {"heading_sigma_deg": 180.0}
+    sc_wide = parse_scenario(wide)
+    for k in range(30):
+        parse_scenario(perturb_document(wide, sc_wide, run_seed(3, k)))
     # more draws when the table asks: a crash, a blackout, moved zones
     doc["montecarlo"] = {"agent_crash_probability": 1.0, "blackout_probability": 1.0,
                          "nfz_position_sigma_m": 500.0, "agent_crash_window_s": [50.0, 60.0]}

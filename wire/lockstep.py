@@ -218,6 +218,9 @@ def decode_tick(data: bytes) -> Tick:
 def decode_vehicle_step(data: bytes) -> VehicleStep:
     obj = _load(data)
     loiter = None if obj.get("loiter") is None else _floats(obj, "loiter", 3)
+    if loiter is not None and not abs(loiter[2]) >= 1.0:  # a circle, signed by its sense
+        raise LockstepPayloadError(f"loiter: radius_m must be at least 1 m in size "
+                                   f"(got {loiter[2]!r})")
     return VehicleStep(uav=_int(obj, "id", 1, MAX_ID), k=_int(obj, "k", 0, 2**31),
                        state=_floats(obj, "x", 4, finite=False),  # type: ignore[arg-type]
                        applied=_int(obj, "applied", -1, 2**31), mode=_int(obj, "mode", 0, 255),
