@@ -48,6 +48,7 @@ from launcher.live import LiveView
 from wire.ports import MAX_UAVS, api_port
 from wire.runfile import load_record, save_record
 
+WARMUP_TIMEOUT_S = 1800.0  # wall: the solver's first compilation on a cold cache
 REPO = Path(__file__).resolve().parents[1]
 PAPER = shipped_scenario("paper")
 _PR_SET_PDEATHSIG = 1
@@ -294,9 +295,12 @@ class Launcher:
                 self._start(router, env)
                 if not _wait_ready(router, "router", deadline):
                     raise ConfigError(f"the zenoh router did not start (see {router.log_path})")
-            if not _wait_ready(warm, "warmup", deadline, exits=True):
+            # compiling on a cold cache may take minutes on a slow host: its own limit, and the
+            # start-up timeout counts from when it is done
+            if not _wait_ready(warm, "warmup", time.monotonic() + WARMUP_TIMEOUT_S, exits=True):
                 warm.stop()
                 raise ConfigError(f"the solver warm-up failed (see {warm.log_path})")
+            deadline = time.monotonic() + c.startup_timeout_s
             if gcs is not None:
                 self._start(gcs, env)
             # the recording ground station must be listening before the first vehicle

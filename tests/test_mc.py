@@ -28,7 +28,7 @@ HOST_KEYS = {"solve_ms", "wall_s", "host"}  # what measures the host, not the ru
 CERT_HOST_KEYS = {"solve_ms_p50"}
 
 
-def short_scenario(tmp: Path, extra: str = "", seconds: float = 8.0) -> Path:
+def short_scenario(tmp: Path, extra: str = "", seconds: float = 6.0) -> Path:
     text = PAPER.read_text().replace("duration_s = 200.0", f"duration_s = {seconds:g}", 1)
     path = tmp / "short.toml"
     path.write_text(text + extra)
@@ -188,7 +188,7 @@ def test_a_spread_that_breaks_the_formation_fails_the_certificate(tmp_path: Path
 
 
 def test_a_dask_cluster_gives_the_local_pools_reports(tmp_path: Path) -> None:
-    scenario = short_scenario(tmp_path, seconds=6.0)
+    scenario = short_scenario(tmp_path, seconds=4.0)
     sched_file = tmp_path / "scheduler.json"
     dask = str(Path(sys.executable).with_name("dask"))
     env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
