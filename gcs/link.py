@@ -38,7 +38,6 @@ GCS_SYSID = 255
 GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER  # 190
 AGENT_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1  # 1
-MAX_DATAGRAM = 65535
 
 
 Endpoint = LinkUrl  # the one URL type (wire.link), under the station's name

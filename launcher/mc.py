@@ -61,8 +61,6 @@ __all__ = ["Store", "main", "run_document"]
 
 EXIT_INTERRUPTED = {signal.SIGINT: 130, signal.SIGTERM: 143}
 _SCHEDULER = re.compile(r"tcp://[A-Za-z0-9.\-\[\]:]+:\d{1,5}")
-# the report's fields that measure the host, not the run: left out when runs are compared
-WALL_KEYS = ("solve_ms", "wall_s")
 
 
 # --------------------------------------------------------------------------- one run

@@ -1,6 +1,6 @@
 """`formation-sitl up`: the real SITL on one machine, and `formation-sitl demo`.
 
-Starts an embedded zenoh router (a zenoh session in router mode, in this process), the
+Starts the solver warm-up and a zenoh router (`formation-sitl router`), the
 recording ground station, the lockstep clock, one agent process and one vehicle process per
 UAV — each as the same `formation-sitl ...` command a user would type — and supervises them: a
 child that dies is reported, not hidden; everything is stopped on the scenario's end, on
@@ -277,7 +277,6 @@ class Launcher:
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         agents, vehicles, gcs, clock = self._plan()
-        router = None
         view = None
         wall0 = time.monotonic()
         try:
@@ -322,7 +321,7 @@ class Launcher:
                     self._start(v, env)
                 self._supervise_lockstep(clock, vehicles, agents, view)
                 _wait_exit([*agents, *vehicles], AGENT_EXIT_GRACE_S)
-                return self._finish_after_stop(router, view, wall0)
+                return self._finish_after_stop(view, wall0)
             for a in agents:
                 self._start(a, env)
             for a in agents:
@@ -349,13 +348,13 @@ class Launcher:
                 self.stop_signal = signal.SIGINT
         finally:
             if not self._stopped:
-                self._stop(router, view)
+                self._stop(view)
         return self._finish(time.monotonic() - wall0)
 
     _stopped = False
     _warm: Child | None = None
 
-    def _stop(self, router: Any, view: LiveView | None) -> None:
+    def _stop(self, view: LiveView | None) -> None:
         # a second Ctrl-C must not cut the stop short: children are still being stopped
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)
@@ -366,8 +365,8 @@ class Launcher:
             self._warm.stop()
         self._stop_all()  # the router among them, last
 
-    def _finish_after_stop(self, router: Any, view: LiveView | None, wall0: float) -> int:
-        self._stop(router, view)
+    def _finish_after_stop(self, view: LiveView | None, wall0: float) -> int:
+        self._stop(view)
         return self._finish(time.monotonic() - wall0)
 
     def _start(self, child: Child, env: dict[str, str]) -> None:
