@@ -30,6 +30,7 @@ from formation_core import dmpc
 from formation_core.constraints import COMM_MODES, components
 from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
 from formation_core.geometry import assign_slots, is_connected, pairwise_distances
+from formation_core.jamming import jammer_stations
 from formation_core.plan import (
     I1,
     I2,
@@ -185,19 +186,50 @@ class FormationAgent:
                 out[i] = np.array([n + v * math.cos(chi) * dt, e + v * math.sin(chi) * dt])
         return out
 
+    def _desired(self, view: FormationView, uid: int, times: NDArray[np.float64]
+                 ) -> NDArray[np.float64]:
+        """Desired states (len(times), 4) of `uid` under `view`: its slot (MODEL.md §3), or,
+        for a jammer, its interference station (`formation_core.jamming`)."""
+        sc = self.scenario
+        ref = self.reference(view)
+        jamming = {j for _, j in view.jammers}
+        if uid not in jamming:
+            slot = view.slot_of(uid)
+            if slot is None:
+                return np.full((len(np.atleast_1d(times)), 4), np.nan)
+            return desired_states(sc, ref, slot, times)
+        r = ref.at(np.asarray(times, float)).reshape(-1, 4)
+        ne = slot_positions(sc, r)
+        slots = {i: ne[:, s, :] for i, s in view.slots
+                 if i not in jamming and i in view.members}
+        out = r.copy()
+        out[:, :2] = jammer_stations(sc, r, slots, view.jammers, sc.fsm.jammer_lead_m)[uid]
+        return out
+
     def _assign(
         self, t_s: float, view: FormationView, members: frozenset[int]
     ) -> tuple[tuple[int, int], ...]:
         """Slots for the members (MODEL.md §3): the assignment minimising the summed squared
-        UAV-to-slot distance at the current reference point (Hungarian). Jammers get no
-        slot of their own: the radar constraints in the DMPC place them, and the smallest
-        reshuffle keeps reconfiguration short."""
+        UAV-to-slot distance at the current reference point (Hungarian), made first for the
+        UAVs that jam nothing (they fly the slots) and then for the jammers among the slots
+        left (a jammer flies its station and keeps its slot for when the task ends)."""
         ref = self.reference(view).at(t_s)
         slots_ne = slot_positions(self.scenario, ref)
         pos = self._positions(t_s, members)
-        ids = sorted(i for i in members if i in pos)
-        cols = assign_slots(np.array([pos[i] for i in ids]).reshape(-1, 2), slots_ne)
-        return tuple((i, int(c)) for i, c in zip(ids, cols, strict=True))
+        jamming = {j for _, j in view.jammers}
+        out: list[tuple[int, int]] = []
+        free = list(range(len(slots_ne)))
+        for group in ([i for i in sorted(members) if i in pos and i not in jamming],
+                      [i for i in sorted(members) if i in pos and i in jamming]):
+            if not group or not free:
+                continue
+            group = group[:len(free)]
+            cols = assign_slots(np.array([pos[i] for i in group]).reshape(-1, 2),
+                                slots_ne[free])
+            taken = [free[int(c)] for c in cols]
+            out.extend(zip(group, taken, strict=True))
+            free = [c for c in free if c not in taken]
+        return tuple(sorted(out))
 
     def _sensed_now(self, t_s: float, members: frozenset[int]) -> set[str]:
         pos = self._positions(t_s, members)
@@ -311,11 +343,33 @@ class FormationAgent:
                 abs(float(wrap(self.known[i][4] - chi_r))) <= tol
                 for i in members if i in self.known
             )
-            if clear and turned and aligned:
+            if clear and turned and aligned and self._closed_up(t_s, members):
                 ev.add(I4)
-        if v.state in (S2, S4) and members <= v.ready and self.id in v.ready:
+        # I2 is the readiness of this epoch's formation: a step that also changes the
+        # formation (membership, tasks) starts a new one, which must be reached first
+        if v.state in (S2, S4) and members <= v.ready and self.id in v.ready \
+                and not ev & {I5, I6, I7, I8}:
             ev.add(I2)
         return ev, zone
+
+    def _closed_up(self, t_s: float, members: frozenset[int]) -> bool:
+        """I4's last condition: every member that jams nothing is back within the position
+        tolerance of its slot, so S5 ends with the formation in shape (Table 5: S5 -> S2 ->
+        S3 in one step at 73 s). A jammer is left out: its station may lie beyond a zone's
+        edge, where it cannot be reached."""
+        jamming = {j for _, j in self.view.jammers}
+        tol = self.scenario.fsm.position_tolerance_m
+        pos = self._positions(t_s, members)
+        now = np.array([t_s])
+        for i in members:
+            if i in jamming or i not in pos:
+                continue
+            des = self._desired(self.view, i, now)[0]
+            if not np.all(np.isfinite(des[:2])):
+                continue
+            if math.hypot(pos[i][0] - des[0], pos[i][1] - des[1]) > tol:
+                return False
+        return True
 
     def step(
         self,
@@ -413,9 +467,9 @@ class FormationAgent:
         else:
             ref = self.reference()
             times = t_s + sc.dt_s * np.arange(1, n + 1)
-            desired = desired_states(sc, ref, slot, times)
-            desired_now = desired_states(sc, ref, slot, np.array([t_s]))[0]
-            problem = self._problem(t_s, own, desired, plans)
+            desired = self._desired(view, self.id, times)
+            desired_now = self._desired(view, self.id, np.array([t_s]))[0]
+            problem = self._problem(t_s, own, desired, plans, desired_now)
             warm = None
             if cfg.warm_start and self.prev_u is not None and len(self.prev_u) == 2 * n:
                 warm = dmpc.shift_warm_start(self.prev_u, n)
@@ -514,7 +568,7 @@ class FormationAgent:
 
     def _problem(
         self, t_s: float, own: NDArray[np.float64], desired: NDArray[np.float64],
-        plans: Mapping[int, Plan],
+        plans: Mapping[int, Plan], desired_now: NDArray[np.float64] | None = None,
     ) -> dmpc.DmpcProblem:
         sc = self.scenario
         cfg = sc.dmpc
@@ -546,7 +600,7 @@ class FormationAgent:
             s_i = view.slot_of(i)
             if s_i is not None and i in plans:
                 nd_cost += dmpc.neighbour_tracking_cost(
-                    nb[k][None], desired_states(sc, ref, s_i, times)[None], self.weights)
+                    nb[k][None], self._desired(view, i, times)[None], self.weights)
         weights = self.weights
         if view.state == S5:
             weights = replace(weights, q_pos=weights.q_pos * S5_POSITION_WEIGHT)
@@ -566,8 +620,13 @@ class FormationAgent:
         adr = np.array([[r.north_m, r.east_m, r.range_m, r.jam_m, math.radians(r.beam_deg) / 2,
                          jam_col(f"adr{k}")]
                         for k, r in enumerate(sc.adr) if f"adr{k}" in view.sensed]).reshape(-1, 6)
+        prev_rel = None
+        if self.prev_u is not None and len(self.prev_u) == 2 * n and desired_now is not None:
+            prev_rel = np.array([self.prev_u[0] - desired_now[2],
+                                 float(wrap(self.prev_u[n] - desired_now[3]))])
         return dmpc.DmpcProblem(
-            x0=own, desired=desired, vehicle=self.vehicle, weights=weights,
+            x0=own, desired=desired, r_speed=cfg.r_speed, r_heading=cfg.r_heading,
+            command_prev_rel=prev_rel, vehicle=self.vehicle, weights=weights,
             neighbours=nb[:, :, :2], neighbour_component=comp,
             d_safe_m=sc.formation.d_safe_m, d_com_m=sc.formation.d_com_m,
             margin_m=cfg.margin_m, comm_mode=COMM_MODES[sc.formation.comm],

@@ -61,6 +61,10 @@ if TYPE_CHECKING:
 # Constraint priority: communication is weighted below safety (collision, zones, radars), so
 # that a plan which cannot satisfy everything gives up connectivity first.
 COMM_WEIGHT = 0.1
+# A jammer's share of the others' radar shadow: each of them holds its own shadow at full
+# weight in its own problem; the jammer leads where it can, but never trades a zone or a
+# collision for it (its station can lie against a zone: formation_core.jamming)
+JAMMER_SHARE_WEIGHT = 0.25
 JAM_NONE, JAM_SELF = -1, -2  # jammer column: -1 none assigned, -2 this agent, k >= 0 neighbour k
 
 Params = tuple  # the packed problem handed to the cost functions (tuple of arrays)
@@ -106,6 +110,12 @@ class DmpcProblem:
     neighbour_desired_cost: float = 0.0
     alpha: float = 0.0
     neighbour_clearance_m: NDArray[np.float64] | None = None  # (K,) added to d_safe per neighbour
+    # move suppression: r_speed 1/(m/s)^2, r_heading 1/rad^2 on the step-to-step change of
+    # the command relative to the desired state (so following a turning reference is free);
+    # `command_prev_rel` is the previous applied command minus the desired state now (NaN: none)
+    r_speed: float = 0.0
+    r_heading: float = 0.0
+    command_prev_rel: NDArray[np.float64] | None = None
 
     @property
     def horizon(self) -> int:
@@ -126,7 +136,15 @@ class DmpcProblem:
             np.ascontiguousarray(self.ewr, dtype=np.float64).reshape(-1, 5),
             np.ascontiguousarray(self.adr, dtype=np.float64).reshape(-1, 6),
             self.clearance(),
+            self.move_params(),
         )
+
+    def move_params(self) -> NDArray[np.float64]:
+        """[r_speed, r_heading, previous speed-command offset, heading offset, has previous]."""
+        prev = self.command_prev_rel
+        has = prev is not None and bool(np.all(np.isfinite(prev)))
+        pv, pc = (float(prev[0]), float(prev[1])) if has else (0.0, 0.0)  # type: ignore[index]
+        return np.array([self.r_speed, self.r_heading, pv, pc, 1.0 if has else 0.0])
 
     def clearance(self) -> NDArray[np.float64]:
         """(K,) each neighbour's protected distance beyond d_safe (0 unless given)."""
@@ -215,7 +233,7 @@ def _dist(dx, dy):  # type: ignore[no-untyped-def]
 @numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
 def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
     """Cost and total violation of every particle: U is (M, 2N). Compiled, explicit loops."""
-    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr = params
+    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr, mv = params
     M = U.shape[0]
     N = U.shape[1] // 2
     K = nb.shape[0]
@@ -235,7 +253,14 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
         n, e, v, chi = x0[0], x0[1], x0[2], x0[3]
         c = 0.0
         g = 0.0
+        pv, pc = mv[2], mv[3]
         for s in range(N):
+            # move suppression: change of the command's offset from the desired state
+            ov = U[m, s] - des[s, 2]
+            oc = wrap(U[m, N + s] - des[s, 3])
+            if s > 0 or mv[4] > 0.0:
+                c += mv[0] * (ov - pv) * (ov - pv) + mv[1] * wrap(oc - pc) * wrap(oc - pc)
+            pv, pc = ov, oc
             n, e, v, chi = discrete_step(n, e, v, chi, U[m, s], U[m, N + s], p)
             dn = n - des[s, 0]
             de = e - des[s, 1]
@@ -268,7 +293,7 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
                 if j == JAM_SELF:
                     reff = ewr_effective_radius(ewr[r, 2], ewr[r, 3], dr)
                     for k in range(K):
-                        g += ewr_violation(nb_ewr[r, s, k], reff, margin)
+                        g += JAMMER_SHARE_WEIGHT * ewr_violation(nb_ewr[r, s, k], reff, margin)
                 elif j >= 0:
                     dj = nb_ewr[r, s, j]
                     g += ewr_violation(dr, ewr_effective_radius(ewr[r, 2], ewr[r, 3], dj), margin)
@@ -283,8 +308,8 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
                         bn, be = nb[k, s, 0] - adr[r, 0], nb[k, s, 1] - adr[r, 1]
                         rho_k = _dist(bn, be)
                         cs = (an * bn + ae * be) / max(rho_i * rho_k, 1e-9)
-                        g += adr_violation(rho_k, rho_i, cs, adr[r, 2], adr[r, 3], adr[r, 4],
-                                           margin, True)
+                        g += JAMMER_SHARE_WEIGHT * adr_violation(
+                            rho_k, rho_i, cs, adr[r, 2], adr[r, 3], adr[r, 4], margin, True)
                 elif j >= 0:
                     bn, be = nb[j, s, 0] - adr[r, 0], nb[j, s, 1] - adr[r, 1]
                     rho_j = _dist(bn, be)
@@ -301,7 +326,7 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
 
 def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, NDArray]:
     """The same cost as `dmpc_cost_kernel`, as plain vectorised numpy (the baseline)."""
-    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr = params
+    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr, mv = params
     M = U.shape[0]
     N = U.shape[1] // 2
     d_safe, d_com, margin = sc[0], sc[1], sc[2]
@@ -319,6 +344,14 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
     ] ** 2
     term[:, -1] *= w[3]
     cost = term.sum(axis=1)
+    # move suppression (see the kernel)
+    ov = U[:, :N] - des[None, :, 2]
+    oc = wrap(U[:, N:] - des[None, :, 3])
+    dv_ = np.diff(ov, axis=1)
+    dc_ = wrap(np.diff(oc, axis=1))
+    cost = cost + mv[0] * (dv_ ** 2).sum(axis=1) + mv[1] * (dc_ ** 2).sum(axis=1)
+    if mv[4] > 0.0:
+        cost = cost + mv[0] * (ov[:, 0] - mv[2]) ** 2 + mv[1] * wrap(oc[:, 0] - mv[3]) ** 2
 
     pn, pe = X[..., 0], X[..., 1]  # (M, N)
     g = np.zeros((M, N))
@@ -346,7 +379,7 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
         if j == JAM_SELF:
             reff = ewr_effective_radius(ewr[r, 2], ewr[r, 3], dr)  # (M, N)
             dk = np.hypot(nb[:, :, 0] - ewr[r, 0], nb[:, :, 1] - ewr[r, 1])  # (K, N)
-            g += ewr_violation(dk[None], reff[:, None, :], margin).sum(axis=1)
+            g += JAMMER_SHARE_WEIGHT * ewr_violation(dk[None], reff[:, None, :], margin).sum(axis=1)
         elif j >= 0:
             dj = np.hypot(nb[j, :, 0] - ewr[r, 0], nb[j, :, 1] - ewr[r, 1])  # (N,)
             g += ewr_violation(dr, ewr_effective_radius(ewr[r, 2], ewr[r, 3], dj)[None], margin)
@@ -361,8 +394,9 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
             rho_k = np.hypot(bn, be)
             cs = (an[:, None] * bn[None] + ae[:, None] * be[None]) / np.maximum(
                 rho_i[:, None] * rho_k[None], 1e-9)
-            g += adr_violation(rho_k[None], rho_i[:, None], cs, adr[r, 2], adr[r, 3], adr[r, 4],
-                               margin, True).sum(axis=1)
+            g += JAMMER_SHARE_WEIGHT * adr_violation(rho_k[None], rho_i[:, None], cs, adr[r, 2],
+                                                     adr[r, 3], adr[r, 4], margin, True
+                                                     ).sum(axis=1)
         elif j >= 0:
             bn, be = nb[j, :, 0] - adr[r, 0], nb[j, :, 1] - adr[r, 1]
             rho_j = np.hypot(bn, be)

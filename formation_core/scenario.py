@@ -168,6 +168,11 @@ class DmpcConfig:
     margin_m: float = 60.0  # planning tightening of d_safe, d_com, zones and radar ranges
     # a vehicle whose agent is gone cannot avoid: planned against at d_safe + this (well clear)
     noncooperative_clearance_m: float = 300.0
+    # move suppression on each step's change of the command relative to the reference:
+    # without it the agents, replanning at once against each other's previous plans, flip
+    # UAV1's speed command by ~56 m/s per step (docs/MODEL-CHOICES.md)
+    r_speed: float = 0.01  # 1/(m/s)^2: a 10 m/s step costs 1
+    r_heading: float = 300.0  # 1/rad^2: a 3.3 deg step costs 1
     d_low: float = paper.D_LOW
     mutation_l: float = paper.MUTATION_L
     diversity: str = "x"  # "x" (DGQPSO_X) or "p" (DGQPSO_P)
@@ -184,6 +189,9 @@ class FsmConfig:
     nfz_lookahead_m: float = 10000.0  # I3/I4 look-ahead along the current reference path
     plan_timeout_s: float = 5.0  # a UAV not heard of (directly or relayed) this long has left (I6)
     track_memory_s: float = 60.0  # ... but its last state, extrapolated, is avoided this long
+    # a jammer's interference station leads the most radar-ward other UAV by this, towards
+    # its radar (formation_core.jamming): d_safe + margin + 240 m of room to reach it
+    jammer_lead_m: float = 800.0
 
 
 @dataclass(frozen=True)

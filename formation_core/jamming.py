@@ -1,0 +1,120 @@
+"""The formation's shape under cooperative jamming (paper Section 5.2 and 6, MODEL.md §7 S4).
+
+A radar under a cooperative task has a jammer J (`FormationView.jammers`). The paper: the
+formation "transforms based on this UAV and the reference trajectory point". This module is
+that transformation, as a pure function of the reference, the slot table and the jammer
+roles, so every agent derives the same desired states from the same view:
+
+- every UAV that jams nothing keeps its slot;
+- a jammer leaves its slot for its *interference station*: on the line from the reference
+  point towards its radar, `lead_m` beyond the most radar-ward of the others, so that
+  every other UAV is behind it as the radar sees it. Under (7) a UAV i != J is seen while
+  rho_i < rho_J - R_jam, so with the jammer leading by lead_m >= 0 everyone else is in the
+  jammed shadow with a margin of lead_m + R_jam (to first order in formation size over
+  range; the second-order term makes the others farther still). Under (8) the others are
+  outside the strobe's apex (rho_i > rho_J + R_adr is then the one left to hold for a UAV
+  inside R_max; outside R_max it is safe anyway).
+- the station moves with the reference and turns with the bearing to the radar, so the
+  shadow holds while the formation flies past it; it stays within the formation's radius
+  plus d_safe of the reference point, the footprint the no-fly-zone detours keep clear
+  (`within_reach`). Where that holds it back, the others' own radar constraints in the
+  DMPC hold the shadow.
+
+Radars are processed ADRs first, then EWRs: an EWR's shadow must cover every other UAV,
+the ADR's jammer included (it is not exempt from the EWR), so the EWR's station is placed
+ahead of the ADR's. A UAV jamming several radars leads in each of their directions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation_core.scenario import Scenario
+
+
+def radar_north_east(scenario: Scenario, key: str) -> tuple[float, float]:
+    """(north_m, east_m) of a radar key ("ewr0", "adr1")."""
+    kind, idx = key[:3], int(key[3:])
+    r = scenario.ewr[idx] if kind == "ewr" else scenario.adr[idx]
+    return r.north_m, r.east_m
+
+
+def station_order(jammers: Sequence[tuple[str, int]]) -> list[tuple[str, int]]:
+    """The order stations are placed in: ADRs, then EWRs, each by radar key."""
+    return sorted(jammers, key=lambda kj: (kj[0][:3] != "adr", kj[0]))
+
+
+def within_reach(ref_ne: NDArray[np.float64], points_ne: NDArray[np.float64],
+                 reach_m: float) -> NDArray[np.float64]:
+    """`points_ne` (T, 2) pulled towards the reference point `ref_ne` (T, 2) to at most
+    `reach_m` from it.
+
+    The reference keeps the formation's radius plus d_safe clear of every no-fly zone
+    (I3's inflation, and each detour's), so a station within that reach never asks a
+    jammer into a zone, and it moves with the reference instead of sliding along a zone's
+    edge: a point held on a circle hugging a zone would have to turn with it, which the
+    heading bounds need not allow (in the paper's scenario a station 620 m off zone 2,
+    south-west of it, needed more than the 110 deg bound, and its jammer drifted 24 m in).
+    """
+    d = points_ne - ref_ne
+    r = np.linalg.norm(d, axis=1)
+    scale = np.minimum(1.0, reach_m / np.maximum(r, 1e-9))
+    return ref_ne + d * scale[:, None]
+
+
+def jammer_stations(
+    scenario: Scenario,
+    ref_states: NDArray[np.float64],
+    slot_ne: Mapping[int, NDArray[np.float64]],
+    jammers: Sequence[tuple[str, int]],
+    lead_m: float,
+) -> dict[int, NDArray[np.float64]]:
+    """Interference station (north_m, east_m) of every jammer at each reference sample.
+
+    `ref_states` (T, 4) reference north, east, speed, heading; `slot_ne` the (T, 2) slot
+    positions of the UAVs that jam nothing; `jammers` ((radar key, uav), ...). Returns
+    uav -> (T, 2) for each jammer.
+    """
+    ref = np.asarray(ref_states, float).reshape(-1, 4)[:, :2]
+    placed: dict[int, NDArray[np.float64]] = {
+        i: np.asarray(p, float).reshape(-1, 2) for i, p in slot_ne.items()}
+    stations: dict[int, NDArray[np.float64]] = {}
+    for key, j in station_order(jammers):
+        rn, re = radar_north_east(scenario, key)
+        toward = np.stack([rn - ref[:, 0], re - ref[:, 1]], axis=1)
+        u = toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
+        others = [p for i, p in placed.items() if i != j]
+        if others:
+            # the most radar-ward of the others, as a distance along u from the reference
+            front = np.max([np.einsum("tk,tk->t", p - ref, u) for p in others], axis=0)
+        else:
+            front = np.zeros(len(ref))
+        need = front + lead_m
+        if j in stations:  # it jams an earlier radar too: push it forward along this one
+            have = np.einsum("tk,tk->t", stations[j] - ref, u)
+            stations[j] = stations[j] + np.maximum(0.0, need - have)[:, None] * u
+        else:
+            stations[j] = ref + need[:, None] * u
+        placed[j] = stations[j]
+    reach = scenario.formation.radius_m + scenario.formation.d_safe_m
+    stations = {j: within_reach(ref, p, reach) for j, p in stations.items()}
+    # the reach can hold an EWR's station back: then no other jammer may lead it (towards
+    # that radar) - it is not exempt from the EWR - so it falls back behind, with room to pass
+    room = scenario.formation.d_safe_m + scenario.dmpc.margin_m
+    for key, j in station_order(jammers):
+        if key[:3] != "ewr":
+            continue
+        rn, re = radar_north_east(scenario, key)
+        toward = np.stack([rn - ref[:, 0], re - ref[:, 1]], axis=1)
+        u = toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
+        limit = np.einsum("tk,tk->t", stations[j] - ref, u) - room
+        for q in stations:
+            if q == j:
+                continue
+            excess = np.maximum(0.0, np.einsum("tk,tk->t", stations[q] - ref, u) - limit)
+            if excess.any():
+                stations[q] = within_reach(ref, stations[q] - excess[:, None] * u, reach)
+    return stations
