@@ -71,6 +71,7 @@ class RecordBuilder:
         solve_ms: list[float] = []
         solve_cost: list[float] = []
         solve_viol: list[float] = []
+        fcost = np.full((T, n), np.nan)
         transitions: list[Transition] = []
         for k, (st, ag) in enumerate(self._rows):
             for i, x in st.items():
@@ -94,6 +95,7 @@ class RecordBuilder:
                     solve_ms.append(a.solve_ms)
                     solve_cost.append(a.cost)
                     solve_viol.append(a.violation)
+                    fcost[k, c] = a.formation_cost
                 for f, to, ev in a.transitions:
                     transitions.append(Transition(a.t_s, i, f, to, ev))
             live = [ag[i] for i in ids if i in ag]
@@ -107,7 +109,7 @@ class RecordBuilder:
             t_s=np.arange(T) * sc.dt_s, ids=np.array(ids), states=states, commands=commands,
             desired=desired, fsm_state=fsm, jammer=jam, agree=agree, alive=alive,
             solve_ms=solve_ms, solve_cost=solve_cost, solve_violation=solve_viol,
-            transitions=transitions, reference=reference, acting=acting,
+            transitions=transitions, reference=reference, acting=acting, formation_cost=fcost,
         )
 
 

@@ -30,7 +30,7 @@ from formation_core import dmpc
 from formation_core.constraints import COMM_MODES, components
 from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
 from formation_core.geometry import assign_slots, is_connected, pairwise_distances
-from formation_core.jamming import jammer_stations
+from formation_core.jamming import jammer_stations, radar_keys
 from formation_core.plan import (
     I1,
     I2,
@@ -100,13 +100,6 @@ def _straight(x0: Sequence[float], t0: float, times: NDArray[np.float64]
     dt = times - t0
     return np.stack([pn + v * np.cos(chi) * dt, pe + v * np.sin(chi) * dt,
                      np.full(len(times), v), np.full(len(times), chi)], axis=1)
-
-
-def radar_keys(scenario: Scenario) -> list[str]:
-    """Radar order used everywhere (ROLE bitmask, report columns): EWRs, then ADRs."""
-    return [f"ewr{k}" for k in range(len(scenario.ewr))] + [
-        f"adr{k}" for k in range(len(scenario.adr))
-    ]
 
 
 def radar_position(scenario: Scenario, key: str) -> tuple[float, float, float]:
@@ -465,7 +458,6 @@ class FormationAgent:
             states = predict(own, u[None, :n], u[None, n:], self.vehicle)[0]
             self.prev_u = None
         else:
-            ref = self.reference()
             times = t_s + sc.dt_s * np.arange(1, n + 1)
             desired = self._desired(view, self.id, times)
             desired_now = self._desired(view, self.id, np.array([t_s]))[0]
@@ -594,7 +586,6 @@ class FormationAgent:
                 adj = pairwise_distances(p[:, 0], p[:, 1]) <= sc.formation.d_com_m
                 comp[mem, s] = components(adj)
         # the alpha term of (16): neighbours' predictions against their own slots
-        ref = self.reference()
         nd_cost = 0.0
         for k, i in enumerate(others):
             s_i = view.slot_of(i)

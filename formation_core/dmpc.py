@@ -64,7 +64,7 @@ COMM_WEIGHT = 0.1
 # A jammer's share of the others' radar shadow: each of them holds its own shadow at full
 # weight in its own problem; the jammer leads where it can, but never trades a zone or a
 # collision for it (its station can lie against a zone: formation_core.jamming)
-JAMMER_SHARE_WEIGHT = 0.25
+JAMMER_SHARE_WEIGHT = 1.0
 JAM_NONE, JAM_SELF = -1, -2  # jammer column: -1 none assigned, -2 this agent, k >= 0 neighbour k
 
 Params = tuple  # the packed problem handed to the cost functions (tuple of arrays)

@@ -35,6 +35,13 @@ from numpy.typing import NDArray
 from formation_core.scenario import Scenario
 
 
+def radar_keys(scenario: Scenario) -> list[str]:
+    """Radar order used everywhere (ROLE bitmask, report columns): EWRs, then ADRs."""
+    return [f"ewr{k}" for k in range(len(scenario.ewr))] + [
+        f"adr{k}" for k in range(len(scenario.adr))
+    ]
+
+
 def radar_north_east(scenario: Scenario, key: str) -> tuple[float, float]:
     """(north_m, east_m) of a radar key ("ewr0", "adr1")."""
     kind, idx = key[:3], int(key[3:])

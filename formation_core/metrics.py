@@ -13,8 +13,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from formation_core.geometry import is_connected, pairwise_distances
-from formation_core.plan import S1, S3, STATE_NAMES
+from formation_core.geometry import (
+    body_to_map,
+    is_connected,
+    map_to_body,
+    pairwise_distances,
+    wrap_pi,
+)
+from formation_core.jamming import radar_keys
+from formation_core.plan import S1, S3, S4, STATE_NAMES
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
 from formation_core.threats import adr_violation, ewr_effective_radius
@@ -51,45 +58,155 @@ def _stats(values: list[float] | NDArray[np.float64], keys: tuple[str, ...]) -> 
     return out
 
 
+def radar_hits(
+    scenario: Scenario, key: str, positions_ne: NDArray[np.float64], ids: NDArray[np.int64],
+    jammer: int,
+) -> NDArray[np.bool_]:
+    """Which UAVs one radar sees at one instant with jammer `jammer` (0 = none), by (7) or
+    (8) strictly, with no planning margin: this is the measurement. (n,) bool."""
+    n = len(ids)
+    pn, pe = positions_ne[:, 0], positions_ne[:, 1]
+    col = {int(v): k for k, v in enumerate(ids)}
+    kind, idx = key[:3], int(key[3:])
+    if kind == "ewr":
+        radar = scenario.ewr[idx]
+        d = np.hypot(pn - radar.north_m, pe - radar.east_m)
+        reff = radar.range_m
+        if jammer in col:
+            reff = float(ewr_effective_radius(radar.range_m, radar.jam_m, d[col[jammer]]))
+        hit = d < reff
+    else:
+        adr = scenario.adr[idx]
+        an, ae = pn - adr.north_m, pe - adr.east_m
+        rho = np.hypot(an, ae)
+        if jammer in col:
+            j = col[jammer]
+            cs = (an * an[j] + ae * ae[j]) / np.maximum(rho * rho[j], 1e-9)
+            hit = adr_violation(rho, rho[j], cs, adr.range_m, adr.jam_m,
+                                math.radians(adr.beam_deg) / 2, 0.0, True) > 0
+        else:
+            hit = rho < adr.range_m
+    hit = np.array(hit, dtype=bool).reshape(n)
+    if jammer in col:
+        hit[col[jammer]] = False  # the jammer is exempt from its own radar
+    return hit
+
+
 def detected(
     scenario: Scenario, positions_ne: NDArray[np.float64], ids: NDArray[np.int64],
     jammers: NDArray[np.int64],
 ) -> NDArray[np.bool_]:
-    """Which UAVs a radar sees at one instant, with the jammers assigned (MODEL.md §4).
+    """Which UAVs any radar sees at one instant, with the jammers assigned (MODEL.md §4).
 
     `positions_ne` (n, 2); `jammers` (n_radars,) jammer id per radar (0 = none), radar
-    order EWRs then ADRs. Returns (n,) bool. No planning margin: this is the measurement.
+    order EWRs then ADRs. Returns (n,) bool.
     """
-    n = len(ids)
-    out = np.zeros(n, dtype=bool)
-    pn, pe = positions_ne[:, 0], positions_ne[:, 1]
-    col = {int(v): k for k, v in enumerate(ids)}
-    for r, radar in enumerate(scenario.ewr):
-        jid = int(jammers[r]) if r < len(jammers) else 0
-        d = np.hypot(pn - radar.north_m, pe - radar.east_m)
-        reff = radar.range_m
-        if jid in col:
-            j = col[jid]
-            reff = float(ewr_effective_radius(radar.range_m, radar.jam_m, d[j]))
-        hit = d < reff
-        if jid in col:
-            hit[col[jid]] = False
-        out |= hit
-    for a, radar in enumerate(scenario.adr):
-        r = len(scenario.ewr) + a
-        jid = int(jammers[r]) if r < len(jammers) else 0
-        an, ae = pn - radar.north_m, pe - radar.east_m
-        rho = np.hypot(an, ae)
-        if jid in col:
-            j = col[jid]
-            cs = (an * an[j] + ae * ae[j]) / np.maximum(rho * rho[j], 1e-9)
-            viol = adr_violation(rho, rho[j], cs, radar.range_m, radar.jam_m,
-                                 math.radians(radar.beam_deg) / 2, 0.0, True)
-            hit = viol > 0
-            hit[j] = False
-        else:
-            hit = rho < radar.range_m
-        out |= hit
+    out = np.zeros(len(ids), dtype=bool)
+    for r, key in enumerate(radar_keys(scenario)):
+        out |= radar_hits(scenario, key, positions_ne, ids,
+                          int(jammers[r]) if r < len(jammers) else 0)
+    return out
+
+
+def _body_offsets(record: RunRecord, k: int) -> NDArray[np.float64]:
+    """(n, 2) each UAV's desired position at step k as (right_m, forward_m) of the
+    reference (NaN where it had none)."""
+    ref = record.reference
+    out = np.full((len(record.ids), 2), np.nan)
+    if ref is None or not np.all(np.isfinite(ref[k, [0, 1, 3]])):
+        return out
+    r, f = map_to_body(float(ref[k, 0]), float(ref[k, 1]), float(ref[k, 3]),
+                       record.desired[k, :, 0], record.desired[k, :, 1])
+    out[:, 0], out[:, 1] = r, f
+    return out
+
+
+def jamming_report(record: RunRecord, scenario: Scenario, timeline: Sequence[Transition]
+                   ) -> list[dict[str, Any]]:
+    """`report["jamming"]`: one object per radar task (a radar re-tasked later gets another).
+
+    - `detections`: vehicle-steps of the formation as flown that the radar saw during the
+      task, by (7)/(8) strictly;
+    - `detections_unreshaped`: the same count for the formation of the step before the
+      task (each UAV's body-frame offset then, jammer included) flown along the same
+      reference with the same jammer: what the reshape bought;
+    - `max_offset_change_m`: the largest change of a UAV's body-frame desired offset during
+      the task's S4 against the step before the task.
+    """
+    out: list[dict[str, Any]] = []
+    ref = record.reference
+    T = len(record.t_s)
+    if ref is None or T == 0:
+        return out
+    members = record.members
+    for r, key in enumerate(radar_keys(scenario)):
+        col = record.jammer[:, r]
+        k = 0
+        while k < T:
+            if col[k] == 0:
+                k += 1
+                continue
+            start, jam = k, int(col[k])
+            while k < T and col[k] != 0:
+                k += 1
+            t0, t1 = float(record.t_s[start]), float(record.t_s[k - 1])
+            s4 = next((tr for tr in timeline if tr.to_state == S4 and t0 - 1e-9 <= tr.t_s <= t1),
+                      None)
+            s4_end = None
+            if s4 is not None:
+                s4_end = next((tr.t_s for tr in timeline
+                               if tr.t_s > s4.t_s and tr.from_state == S4), None)
+            before = _body_offsets(record, max(start - 1, 0))
+            seen = seen_unreshaped = 0
+            change = 0.0
+            for step in range(start, k):
+                m = members[step]
+                ids = record.ids[m]
+                seen += int(radar_hits(scenario, key, record.states[step, m, :2], ids,
+                                       jam).sum())
+                ok = m & np.isfinite(before[:, 0])
+                if ok.any() and np.all(np.isfinite(ref[step, [0, 1, 3]])):
+                    n_, e_ = body_to_map(ref[step, 0], ref[step, 1], ref[step, 3],
+                                         before[ok, 0], before[ok, 1])
+                    seen_unreshaped += int(radar_hits(
+                        scenario, key, np.stack([n_, e_], axis=1), record.ids[ok], jam).sum())
+                t = float(record.t_s[step])
+                if s4 is not None and s4.t_s - 1e-9 <= t and (s4_end is None or t < s4_end):
+                    d = _body_offsets(record, step) - before
+                    moved = np.hypot(d[:, 0], d[:, 1])
+                    if np.isfinite(moved).any():
+                        change = max(change, float(np.nanmax(moved)))
+            out.append({"radar": key, "kind": key[:3], "jammer": jam,
+                        "start_s": t0, "end_s": t1,
+                        "s4_start_s": None if s4 is None else s4.t_s, "s4_end_s": s4_end,
+                        "detections": seen, "detections_unreshaped": seen_unreshaped,
+                        "max_offset_change_m": change})
+    return out
+
+
+def command_changes(record: RunRecord, states: tuple[int, ...] = (S3, S4)
+                    ) -> dict[str, dict[str, float]]:
+    """`report["command_change"]`: per UAV, the mean absolute step-to-step change of its
+    commands relative to the reference (speed command minus reference speed, heading
+    command minus reference heading) over consecutive steps it spent in `states` - the
+    smoothness of Figs. 10-11, free of the reference's own turns."""
+    out: dict[str, dict[str, float]] = {}
+    ref = record.reference
+    if ref is None or len(record.t_s) < 2:
+        return out
+    for c, uid in enumerate(record.ids):
+        dv = record.commands[:, c, 0] - ref[:, 2]
+        dc = np.asarray(wrap_pi(record.commands[:, c, 1] - ref[:, 3]), float)
+        inside = np.isin(record.fsm_state[:, c], states)
+        pair = inside[1:] & inside[:-1] & np.isfinite(dv[1:]) & np.isfinite(dv[:-1])
+        if not pair.any():
+            continue
+        out[f"UAV{int(uid)}"] = {
+            "speed_mps": float(np.mean(np.abs(np.diff(dv)[pair]))),
+            "heading_deg": float(np.degrees(np.mean(np.abs(
+                np.asarray(wrap_pi(np.diff(dc)), float)[pair])))),
+            "steps": int(pair.sum()),
+        }
     return out
 
 
@@ -216,6 +333,16 @@ def compute_report(
             for tr in timeline
         ],
     }
+    report["jamming"] = jamming_report(record, scenario, timeline)
+    report["command_change"] = command_changes(record)
+    if record.formation_cost is not None:
+        fc = record.formation_cost
+        per_step = np.where(np.isfinite(fc), fc, 0.0).sum(axis=1)
+        has = np.isfinite(fc).any(axis=1)
+        report["formation_cost"] = {**_stats(list(fc[np.isfinite(fc)]),
+                                             ("p50", "p95", "max", "mean")),
+                                    "sum_per_step_mean": float(per_step[has].mean())
+                                    if has.any() else math.nan}
     if extra:
         report.update(extra)
     return report

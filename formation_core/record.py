@@ -38,6 +38,7 @@ class RunRecord:
       None means the same as `alive` (a record from a tlog)
     - `solve_ms` list of per-solve times (ms), `solve_cost` list of final costs
     - `transitions` every agent's transitions; `timeline` the formation-level one
+    - `formation_cost` (T, n) or None: each agent's formation cost (16) of the step
     - `traces` optional {optimizer: (iterations,) best-cost trace} for Fig. 14
     """
 
@@ -58,6 +59,7 @@ class RunRecord:
     traces: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     reference: NDArray[np.float64] | None = None  # (T, 4) virtual leader state
     acting: NDArray[np.bool_] | None = None
+    formation_cost: NDArray[np.float64] | None = None  # (T, n) (16) per agent-step, NaN: none
 
     @property
     def members(self) -> NDArray[np.bool_]:

@@ -137,6 +137,7 @@ class _Uav:
     fsm: _Series = field(default_factory=_Series)
     role: _Series = field(default_factory=_Series)
     des_n: _Series = field(default_factory=_Series)
+    fcost: _Series = field(default_factory=_Series)
     des_e: _Series = field(default_factory=_Series)
     ref_n: _Series = field(default_factory=_Series)
     ref_e: _Series = field(default_factory=_Series)
@@ -195,6 +196,8 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
                 u.des_n.add(t, value)
             elif name == "DES_E":
                 u.des_e.add(t, value)
+            elif name == "FCOST":
+                u.fcost.add(t, value)
             elif name == "REF_N":
                 u.ref_n.add(t, value)
             elif name == "REF_E":
@@ -239,6 +242,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
     n_radars = len(scenario.ewr) + len(scenario.adr)
     jammer = np.zeros((T, n_radars), dtype=np.int64)
     role_masks = np.zeros((T, n), dtype=np.int64)
+    fcost = np.full((T, n), np.nan)
     for j, vid in enumerate(ids):
         u = uavs[vid]
         st, age = pos_series[vid].hold(grid, 4)
@@ -255,6 +259,9 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
         dn, _ = u.des_n.hold(grid, 1, hold_s)
         de, _ = u.des_e.hold(grid, 1, hold_s)
         desired[:, j, 0], desired[:, j, 1] = dn[:, 0], de[:, 0]
+        if u.fcost.t:
+            fc, _ = u.fcost.hold(grid, 1, hold_s)
+            fcost[:, j] = fc[:, 0]
         f, _ = u.fsm.hold(grid, 1)
         fsm_state[:, j] = np.where(np.isfinite(f[:, 0]), f[:, 0], 0).astype(np.int64)
         r, _ = u.role.hold(grid, 1)
@@ -299,6 +306,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
         transitions=transitions,
         timeline=formation_timeline(transitions),
         reference=reference,
+        formation_cost=fcost,
     )
 
 

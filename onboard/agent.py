@@ -378,7 +378,7 @@ class OnboardAgent:
                 transitions=tuple((s.from_state, s.to_state, s.event) for s in out.steps),
                 solved=out.solved, cost=float(out.cost), violation=float(out.violation),
                 solve_ms=solve_ms, reference=tuple(map(float, ref)),  # type: ignore[arg-type]
-                heard=len(plans)))
+                heard=len(plans), formation_cost=float(out.formation_cost)))
         self.stats.late_s.append(late_s)
         self.stats.steps += 1
         if out.solved:
@@ -449,7 +449,7 @@ class OnboardAgent:
             link.send(mavlink2.MAVLink_named_value_int_message(ms, name.encode(), int(value)))
         des = out.desired
         floats = (solve_ms, out.cost, out.violation, out.command[0], math.degrees(out.command[1]),
-                  des[0], des[1], ref[0], ref[1])
+                  des[0], des[1], ref[0], ref[1], out.formation_cost)
         for name, value in zip(FLOAT_NAMES, floats, strict=True):
             link.send(mavlink2.MAVLink_named_value_float_message(ms, name.encode(), float(value)))
         for st in out.steps:

@@ -127,6 +127,7 @@ class AgentStep:
     solve_ms: float  # wall: measured, never compared
     reference: tuple[float, float, float, float]  # the virtual leader at t_s
     heard: int = 0  # plans it used in this step
+    formation_cost: float = math.nan  # (16): own cost + alpha * the neighbours' term
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
 
@@ -145,7 +146,8 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                 "cmd": list(msg.command), "des": list(msg.desired), "fsm": msg.fsm,
                 "jam": [list(j) for j in msg.jammers], "tr": [list(t) for t in msg.transitions],
                 "solved": msg.solved, "cost": msg.cost, "viol": msg.violation,
-                "ms": msg.solve_ms, "ref": list(msg.reference), "heard": msg.heard}
+                "ms": msg.solve_ms, "ref": list(msg.reference), "heard": msg.heard,
+                "fcost": msg.formation_cost}
     # Python's float repr round-trips exactly: the record gets the sender's bits
     return json.dumps({"v": VERSION, **body}, separators=(",", ":")).encode()
 
@@ -250,6 +252,8 @@ def decode_agent_step(data: bytes) -> AgentStep:
         solve_ms=_float(obj.get("ms"), "ms", finite=False),
         reference=_floats(obj, "ref", 4, finite=False),  # type: ignore[arg-type]
         heard=_int(obj, "heard", 0, 2**31),
+        formation_cost=math.nan if obj.get("fcost") is None
+        else _float(obj.get("fcost"), "fcost", finite=False),
     )
 
 

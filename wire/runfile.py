@@ -13,6 +13,7 @@ One ``numpy.savez_compressed`` archive, no pickles, format version 1:
 | ``trace_<i>`` | (iterations,) float64 | ``traces[trace_names[i]]`` |
 | ``reference`` | (T, 4) float64, only when present | `reference` |
 | ``acting`` | (T, n) bool, only when present | `acting` |
+| ``formation_cost`` | (T, n) float64, only when present | `formation_cost` |
 """
 
 from __future__ import annotations
@@ -63,6 +64,8 @@ def save_record(record: RunRecord, path: str | Path) -> Path:
         data["reference"] = np.asarray(record.reference, dtype=float)
     if record.acting is not None:
         data["acting"] = np.asarray(record.acting, dtype=bool)
+    if record.formation_cost is not None:
+        data["formation_cost"] = np.asarray(record.formation_cost, dtype=float)
     np.savez_compressed(p, **data)
     return p
 
@@ -88,6 +91,8 @@ def load_record(path: str | Path) -> RunRecord:
             traces = {name: np.asarray(z[f"trace_{i}"], float) for i, name in enumerate(names)}
             reference = np.asarray(z["reference"], float) if "reference" in files else None
             acting = np.asarray(z["acting"], bool) if "acting" in files else None
+            fcost = (np.asarray(z["formation_cost"], float) if "formation_cost" in files
+                     else None)
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         if isinstance(exc, PayloadError):
             raise
@@ -104,6 +109,8 @@ def load_record(path: str | Path) -> RunRecord:
         raise PayloadError(f"{p}: reference: shape {reference.shape}, expected ({T}, 4)")
     if acting is not None and acting.shape != (T, n):
         raise PayloadError(f"{p}: acting: shape {acting.shape}, expected ({T}, {n})")
+    if fcost is not None and fcost.shape != (T, n):
+        raise PayloadError(f"{p}: formation_cost: shape {fcost.shape}, expected ({T}, {n})")
     return RunRecord(
         t_s=arrays["t_s"].astype(float),
         ids=arrays["ids"].astype(np.int64),
@@ -122,4 +129,5 @@ def load_record(path: str | Path) -> RunRecord:
         traces=traces,
         reference=reference,
         acting=acting,
+        formation_cost=fcost,
     )

@@ -21,7 +21,8 @@ MAX_ID = 254  # MAVLink system ids 1..254: the ids a UAV may have
 INT_NAMES = ("FSM", "EPOCH", "ROLE", "JAMMERS", "SLOT", "MEMBERS", "DLMISS")
 # NAMED_VALUE_FLOAT: solve time (ms), own cost, violation (m), speed command (m/s), heading
 # command (deg), desired north/east (m), reference (virtual leader) north/east (m)
-FLOAT_NAMES = ("SOLVE_MS", "COST", "VIOL", "VCMD", "HDGCMD", "DES_N", "DES_E", "REF_N", "REF_E")
+FLOAT_NAMES = ("SOLVE_MS", "COST", "VIOL", "VCMD", "HDGCMD", "DES_N", "DES_E", "REF_N", "REF_E",
+               "FCOST")
 
 _FSM_TEXT = re.compile(
     r"^FSM S([1-5])>S([1-5]) I([1-9]) t=([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)\s*$"
