@@ -185,7 +185,7 @@ class FormationAgent:
         for a jammer, its interference station (`formation_core.jamming`)."""
         sc = self.scenario
         ref = self.reference(view)
-        jamming = {j for _, j in view.jammers}
+        jamming = {j for _, j in view.jammers} if sc.fsm.jammer_stations else set()
         if uid not in jamming:
             slot = view.slot_of(uid)
             if slot is None:
@@ -209,7 +209,7 @@ class FormationAgent:
         ref = self.reference(view).at(t_s)
         slots_ne = slot_positions(self.scenario, ref)
         pos = self._positions(t_s, members)
-        jamming = {j for _, j in view.jammers}
+        jamming = {j for _, j in view.jammers} if self.scenario.fsm.jammer_stations else set()
         out: list[tuple[int, int]] = []
         free = list(range(len(slots_ne)))
         for group in ([i for i in sorted(members) if i in pos and i not in jamming],
@@ -350,7 +350,7 @@ class FormationAgent:
         tolerance of its slot, so S5 ends with the formation in shape (Table 5: S5 -> S2 ->
         S3 in one step at 73 s). A jammer is left out: its station may lie beyond a zone's
         edge, where it cannot be reached."""
-        jamming = {j for _, j in self.view.jammers}
+        jamming = {j for _, j in self.view.jammers} if self.scenario.fsm.jammer_stations else set()
         tol = self.scenario.fsm.position_tolerance_m
         pos = self._positions(t_s, members)
         now = np.array([t_s])

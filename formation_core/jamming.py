@@ -111,6 +111,7 @@ def jammer_stations(
     # the reach can hold an EWR's station back: then no other jammer may lead it (towards
     # that radar) - it is not exempt from the EWR - so it falls back behind, with room to pass
     room = scenario.formation.d_safe_m + scenario.dmpc.margin_m
+    order = station_order(jammers)
     for key, j in station_order(jammers):
         if key[:3] != "ewr":
             continue
@@ -118,7 +119,10 @@ def jammer_stations(
         toward = np.stack([rn - ref[:, 0], re - ref[:, 1]], axis=1)
         u = toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
         limit = np.einsum("tk,tk->t", stations[j] - ref, u) - room
-        for q in stations:
+        # the ADRs' jammers and the EWRs' placed after this one fall back (two EWRs' would
+        # otherwise push each other back in turn)
+        after = order[order.index((key, j)) + 1:]
+        for q in dict.fromkeys(q for k, q in order if k[:3] == "adr" or (k, q) in after):
             if q == j:
                 continue
             excess = np.maximum(0.0, np.einsum("tk,tk->t", stations[q] - ref, u) - limit)

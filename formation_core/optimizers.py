@@ -174,7 +174,7 @@ def box_diagonal(lo: Array, hi: Array) -> float:
     return math.sqrt(s)
 
 
-def _diversity_loops(S: Array, diag: float) -> float:
+def _diversity_loops(S: Array, width: Array) -> float:
     M, D = S.shape
     centre = np.zeros(D)
     for i in range(M):
@@ -186,45 +186,60 @@ def _diversity_loops(S: Array, diag: float) -> float:
     for i in range(M):
         s = 0.0
         for j in range(D):
-            d = S[i, j] - centre[j]
+            d = (S[i, j] - centre[j]) / width[j]
             s += d * d
         total += math.sqrt(s)
-    return total / M / diag
+    return total / M / math.sqrt(D)
 
 
 @_compiled_as(_diversity_loops)
-def _diversity(S: Array, diag: float) -> float:
-    M = S.shape[0]
+def _diversity(S: Array, width: Array) -> float:
+    M, D = S.shape
     centre = S.sum(axis=0) / M
-    dist = np.sqrt(np.sum((S - centre) ** 2, axis=1))
-    return float(dist.sum() / M / diag)
+    dist = np.sqrt(np.sum(((S - centre) / width) ** 2, axis=1))
+    return float(dist.sum() / M / math.sqrt(D))
+
+
+@register_jitable
+def box_widths(lo: Array, hi: Array) -> Array:
+    """Each dimension's search width hi - lo (floored, so a degenerate one cannot divide
+    by zero)."""
+    return np.maximum(hi - lo, 1e-12)
 
 
 @register_jitable
 def diversity(S: Array, lo: Array, hi: Array) -> float:
     """Diversity (28) of a swarm ``S`` (M, D): mean distance of its rows to their centroid,
-    divided by |A| (:func:`box_diagonal`)."""
-    return _diversity(S, box_diagonal(lo, hi))
+    each dimension in units of its own search width, over sqrt(D).
+
+    For equal bounds this is (28)-(29) exactly (|A| = width sqrt(D)). For the DMPC's box -
+    speeds in m/s, headings in rad - the paper's |A| would be set by the speed widths
+    alone (tens of m/s against tenths of a rad) and the measure blind to the headings;
+    normalising per dimension weighs every dimension alike (a documented deviation from
+    MODEL.md §6).
+    """
+    return _diversity(S, box_widths(lo, hi))
 
 
-def _mutant_loops(G: Array, eps: Array, scale: float, lo: Array, hi: Array) -> Array:
+def _mutant_loops(G: Array, eps: Array, scale: Array, lo: Array, hi: Array) -> Array:
     out = np.empty(G.shape[0])
     for j in range(G.shape[0]):
-        out[j] = min(max(G[j] + scale * eps[j], lo[j]), hi[j])
+        out[j] = min(max(G[j] + scale[j] * eps[j], lo[j]), hi[j])
     return out
 
 
 @_compiled_as(_mutant_loops)
-def _mutant(G: Array, eps: Array, scale: float, lo: Array, hi: Array) -> Array:
+def _mutant(G: Array, eps: Array, scale: Array, lo: Array, hi: Array) -> Array:
     return np.minimum(np.maximum(G + scale * eps, lo), hi)
 
 
 @register_jitable
 def mutate(G: Array, lo: Array, hi: Array, mutation_l: float,
            rng: np.random.Generator) -> Array:
-    """Mutation (30): ``G + l |A| eps``, eps ~ N(0, 1) per dimension, clipped to [lo, hi]."""
+    """Mutation (30), per dimension: ``G_j + l sqrt(D) (hi_j - lo_j) eps_j``, eps ~ N(0, 1),
+    clipped to [lo, hi] - for equal bounds exactly (30)'s ``l |A| eps``."""
     eps = rng.standard_normal(G.shape[0])
-    return _mutant(G, eps, mutation_l * box_diagonal(lo, hi), lo, hi)
+    return _mutant(G, eps, mutation_l * math.sqrt(G.shape[0]) * box_widths(lo, hi), lo, hi)
 
 
 # --- per-iteration kernels --------------------------------------------------------------------
@@ -496,7 +511,8 @@ def _quantum_for(cost_fn: Callable) -> Callable:
         if diversity_mode != DIVERSITY_X and diversity_mode != DIVERSITY_P:
             raise ConfigError("rqpso: diversity_mode must be 0 (positions) or 1 (personal bests)")
         D = lo.shape[0]
-        diag = box_diagonal(lo, hi)
+        width = box_widths(lo, hi)
+        step = mutation_l * math.sqrt(D) * width  # (30) per dimension (see `mutate`)
         X = _uniform_swarm(rng.random((M, D)), lo, hi)
         _place_init(X, init, lo, hi)
         cost, viol = cost_fn(X, params)
@@ -511,7 +527,7 @@ def _quantum_for(cost_fn: Callable) -> Callable:
         k = np.arange(M)  # plain QPSO: every particle "selects" itself, so G_i = G
         divergent = False
         if revised:
-            divergent = _diversity(X if diversity_mode == DIVERSITY_X else P, diag) < d_low
+            divergent = _diversity(X if diversity_mode == DIVERSITY_X else P, width) < d_low
         trace_cost = np.empty(T)
         trace_viol = np.empty(T)
         trace_div = np.zeros(T)
@@ -531,7 +547,7 @@ def _quantum_for(cost_fn: Callable) -> Callable:
                 k = _other_index(rng.integers(1, M, size=M))
             _quantum_move(X, P, Pcost, Pviol, G, k, mbest, u, expo, b, lo, hi)
             if divergent:
-                X[g] = _mutant(G, rng.standard_normal(D), mutation_l * diag, lo, hi)
+                X[g] = _mutant(G, rng.standard_normal(D), step, lo, hi)
             cost, viol = cost_fn(X, params)
             _check_batch(cost, viol, M)
             _update_personal(X, cost, viol, P, Pcost, Pviol)
@@ -544,7 +560,7 @@ def _quantum_for(cost_fn: Callable) -> Callable:
             trace_cost[t] = Gcost
             trace_viol[t] = Gviol
             if revised:
-                d = _diversity(X if diversity_mode == DIVERSITY_X else P, diag)
+                d = _diversity(X if diversity_mode == DIVERSITY_X else P, width)
                 trace_div[t] = d
                 divergent = d < d_low
         return G, float(Gcost), float(Gviol), trace_cost, trace_viol, trace_div, trace_divergent

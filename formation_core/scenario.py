@@ -174,6 +174,7 @@ class DmpcConfig:
     r_speed: float = 0.01  # 1/(m/s)^2: a 10 m/s step costs 1
     r_heading: float = 300.0  # 1/rad^2: a 3.3 deg step costs 1
     d_low: float = paper.D_LOW
+    # (30)'s step, per dimension in units of its width x sqrt(D) (optimizers.mutate)
     mutation_l: float = paper.MUTATION_L
     diversity: str = "x"  # "x" (DGQPSO_X) or "p" (DGQPSO_P)
     b_divergence: float = paper.B_DIVERGENCE
@@ -192,6 +193,9 @@ class FsmConfig:
     # a jammer's interference station leads the most radar-ward other UAV by this, towards
     # its radar (formation_core.jamming): d_safe + margin + 240 m of room to reach it
     jammer_lead_m: float = 800.0
+    # S4 reshapes the formation around each EWR/ADR jammer's station; false: jammers keep
+    # their slots and the DMPC's radar constraints alone place everyone (see swarm.toml)
+    jammer_stations: bool = True
 
 
 @dataclass(frozen=True)

@@ -216,6 +216,32 @@ def test_box_diagonal_unequal_bounds() -> None:
     assert box_diagonal(np.array([0.0, -1.0]), np.array([3.0, 3.0])) == pytest.approx(5.0)
 
 
+@pytest.mark.parametrize("fn", [diversity, diversity_nb], ids=["py", "nb"])
+def test_diversity_weighs_every_dimension_by_its_width(fn: Callable) -> None:
+    # A speed-like dimension 100 wide and a heading-like one 0.5 wide, both spread over
+    # +-1/4 of their width: each contributes alike, and the narrow one is not lost.
+    lo, hi = np.array([100.0, 1.0]), np.array([200.0, 1.5])
+    S = np.array([[125.0, 1.125], [175.0, 1.375], [125.0, 1.375], [175.0, 1.125]])
+    assert fn(S, lo, hi) == pytest.approx(math.sqrt(2 * 0.25 ** 2) / math.sqrt(2), rel=1e-14)
+    # the headings collapsed: diversity halves in the normalised measure ...
+    S2 = S.copy()
+    S2[:, 1] = 1.25
+    assert fn(S2, lo, hi) == pytest.approx(0.25 / math.sqrt(2), rel=1e-14)
+    # ... where the longest-diagonal measure of (29) would barely notice (-0.001 %)
+    diag = box_diagonal(lo, hi)
+    d_paper = lambda A: np.mean(np.linalg.norm(A - A.mean(axis=0), axis=1)) / diag  # noqa: E731
+    assert d_paper(S2) / d_paper(S) > 0.99999
+
+
+def test_mutation_scales_each_dimension_by_its_width() -> None:
+    lo, hi = np.array([100.0, 1.0]), np.array([200.0, 1.5])
+    G = np.array([150.0, 1.25])
+    rng = np.random.default_rng(5)
+    steps = np.array([mutate(G, lo, hi, 0.01, rng) - G for _ in range(4000)])
+    want = 0.01 * math.sqrt(2) * (hi - lo)
+    np.testing.assert_allclose(steps.std(axis=0) / want, 1.0, atol=0.05)
+
+
 def test_mutation_scale_and_bounds() -> None:
     lo, hi = box(4, 1.0)
     G = np.array([0.0, 0.5, -0.25, 1.0])  # last coordinate on the upper bound
@@ -281,10 +307,11 @@ def test_kernels_numpy_and_loops_agree() -> None:
     np.testing.assert_array_equal(moved, better(cost, viol, Pcost, Pviol))
     assert moved.any() and not moved.all()
     eps = rng.standard_normal(D)
-    np.testing.assert_array_equal(opt._mutant(G, eps, 0.3, lo, hi),
-                                  opt._mutant.loops(G, eps, 0.3, lo, hi))
-    diag = box_diagonal(lo, hi)
-    assert opt._diversity(P, diag) == pytest.approx(opt._diversity.loops(P, diag), rel=1e-14)
+    scale = np.linspace(0.1, 0.5, D)
+    np.testing.assert_array_equal(opt._mutant(G, eps, scale, lo, hi),
+                                  opt._mutant.loops(G, eps, scale, lo, hi))
+    width = opt.box_widths(lo, hi)
+    assert opt._diversity(P, width) == pytest.approx(opt._diversity.loops(P, width), rel=1e-14)
 
 
 @pytest.mark.parametrize("kernel", [opt._quantum_move, opt._quantum_move.loops],

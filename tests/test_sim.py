@@ -21,7 +21,7 @@ REPORT_KEYS = {
     "scenario", "vehicles", "duration_s", "optimizer", "min_separation_m",
     "separation_violations", "max_pair_distance_m", "comm_violations", "disconnected_steps",
     "nfz_incursions", "radar_detections", "tracking_error_m", "solve_ms", "fsm_timeline",
-    "solve_cost",
+    "solve_cost", "jamming", "command_change", "formation_cost",
 }
 FIGURES = ("map.png", "speed_cmd.png", "heading_cmd.png", "tracking.png", "distances.png",
            "convergence.png")
@@ -55,10 +55,29 @@ def test_paper_safety_and_fsm_timeline(paper_run: Path) -> None:
         assert needed in steps, (needed, steps)
     assert any(to == "S5" and ev == "I3" for _, to, ev in steps), steps
     assert any(to == "S4" and ev == "I7" for _, to, ev in steps), steps
-    # S5 is a short manoeuvre phase (MODEL.md §7), not a state that lasts while a zone is near
-    t_in = next(t["t_s"] for t in report["fsm_timeline"] if t["to"] == "S5")
-    t_out = next(t["t_s"] for t in report["fsm_timeline"] if t["from"] == "S5" and t["to"] != "S5")
-    assert 0 < t_out - t_in <= 30.0
+    # Table 5's order and times: S3 -> S4 (EWR task), S5 (from S3 or S4), S5 -> S2 -> S3,
+    # S3 -> S4 (ADR task); each within 15 s of the paper's time
+    tl = report["fsm_timeline"]
+    first_s3 = next(t["t_s"] for t in tl if t["to"] == "S3")
+    jam = {j["radar"]: j for j in report["jamming"]}
+    ewr, adr = jam["ewr0"], jam["adr0"]
+    assert first_s3 < ewr["s4_start_s"] and abs(ewr["s4_start_s"] - 34.0) <= 15.0, tl
+    s5_in = next(t for t in tl if t["to"] == "S5")
+    assert s5_in["from"] in ("S3", "S4") and s5_in["t_s"] > ewr["s4_start_s"], tl
+    s5_out = next(t for t in tl if t["from"] == "S5")
+    assert s5_out["to"] == "S2" and abs(s5_out["t_s"] - 73.0) <= 15.0, tl
+    assert any(t["from"] == "S2" and t["to"] == "S3" and t["t_s"] > s5_out["t_s"] for t in tl)
+    assert abs(adr["s4_start_s"] - 112.0) <= 15.0, tl
+    # what jamming bought: the reshaped formation unseen, the unreshaped one seen
+    assert ewr["detections"] == 0 and ewr["detections_unreshaped"] > 0, ewr
+    for task in (ewr, adr):  # each S4 moves at least one UAV's slot offset by d_safe
+        assert task["max_offset_change_m"] >= 500.0, task
+    # smooth commands (Figs. 10-11): UAV1 in S3/S4, against the reference
+    change = report["command_change"]["UAV1"]
+    assert change["speed_mps"] <= 3.0 and change["heading_deg"] <= 1.0, change
+    assert report["formation_cost"]["mean"] > 0.0
+    record = load_record(paper_run / "trajectories.npz")
+    assert record.formation_cost is not None and np.isfinite(record.formation_cost).sum() > 500
     assert report["agreement"]["max_disagreement_steps"] <= 2
 
 
@@ -121,6 +140,9 @@ def test_safety_holds_on_other_scenarios(name: str) -> None:
         assert report[key] == 0, (name, key, report[key])
     states = [t["to"] for t in report["fsm_timeline"]]
     assert "S3" in states
+    if name == "turns.toml":  # smooth commands, free of the reference's own turns
+        change = report["command_change"]["UAV1"]
+        assert change["speed_mps"] <= 3.0 and change["heading_deg"] <= 1.0, change
 
 
 def test_turn_through_north_tracks_the_short_way() -> None:
