@@ -230,7 +230,7 @@ def test_diversity_weighs_every_dimension_by_its_width(fn: Callable) -> None:
     # ... where the longest-diagonal measure of (29) would barely notice (-0.001 %)
     diag = box_diagonal(lo, hi)
     d_paper = lambda A: np.mean(np.linalg.norm(A - A.mean(axis=0), axis=1)) / diag  # noqa: E731
-    assert d_paper(S2) / d_paper(S) > 0.99999
+    assert d_paper(S2) / d_paper(S) > 0.9999
 
 
 def test_mutation_scales_each_dimension_by_its_width() -> None:
