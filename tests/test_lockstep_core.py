@@ -6,6 +6,7 @@ tests pin who is waited for, what a death does and what the record gets.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -40,7 +41,8 @@ def agent_step(uav: int, k: int, seq: int | None = None, fsm: int = 2) -> AgentS
                      command=(150.0, 0.1 * uav), desired=(1.0, 2.0, 150.0, 0.0), fsm=fsm,
                      jammers=(("ewr0", 3),), transitions=((1, 2, 1),) if k == 0 else (),
                      solved=True, cost=1.5, violation=0.0, solve_ms=4.0,
-                     reference=(10.0, 20.0, 150.0, 0.0), heard=len(IDS) - 1)
+                     reference=(10.0, 20.0, 150.0, 0.0), heard=len(IDS) - 1,
+                     formation_cost=2.25)
 
 
 def vehicle_step(uav: int, k: int, applied: int | None = None) -> VehicleStep:
@@ -61,8 +63,14 @@ def test_messages_round_trip_bit_for_bit() -> None:
     assert back == vs and back.state[0] == 0.1 + 0.2  # float64 bits survive JSON
     a = agent_step(2, 4)
     assert decode_agent_step(encode(a)) == a
-    nan = AgentStep(**{**a.__dict__, "desired": (math.nan,) * 4, "cost": math.nan})
+    nan = AgentStep(**{**a.__dict__, "desired": (math.nan,) * 4, "cost": math.nan,
+                       "formation_cost": math.nan})
     assert math.isnan(decode_agent_step(encode(nan)).desired[0])
+    assert math.isnan(decode_agent_step(encode(nan)).formation_cost)
+    # a step from a sender without the formation cost: not measured, not an error
+    old = json.loads(encode(a))
+    del old["fcost"]
+    assert math.isnan(decode_agent_step(json.dumps(old).encode()).formation_cost)
 
 
 @pytest.mark.parametrize("data", [
