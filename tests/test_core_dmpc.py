@@ -391,7 +391,8 @@ def test_jammer_choice_changes_the_violation() -> None:
 
 def test_pack_shapes() -> None:
     prob = random_problem(COMM_CONNECTED, JAM_SELF, JAM_NONE, k=3, seed=0)
-    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr = prob.pack()
+    x0, des, p, w, nb, comp, sc, nfz, ewr, adr, clr, mv = prob.pack()
+    assert mv.tolist() == [0.0, 0.0, 0.0, 0.0, 0.0]  # no move suppression, no previous
     assert x0.shape == (4,) and des.shape == (N_AGREE, 4)
     assert np.array_equal(p, prob.vehicle.as_array(), equal_nan=True)
     assert nb.shape == (3, N_AGREE, 2) and comp.shape == (3, N_AGREE) and comp.dtype == np.int64
@@ -400,6 +401,33 @@ def test_pack_shapes() -> None:
     assert w.tolist() == [1e-4, 2e-3, 4.0, 2.0]
     assert prob.horizon == N_AGREE
     assert clr.tolist() == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("prev", [None, (12.0, -0.05)])
+def test_move_suppression_against_hand_values(prev: tuple[float, float] | None) -> None:
+    """r_speed and r_heading price each step's change of (command - desired state); a
+    plan that follows the desired speed and heading exactly pays only the first step's
+    change from the previous command, and the compiled and numpy costs agree."""
+    base = random_problem(COMM_NONE, JAM_NONE, JAM_NONE, k=0, seed=3)
+    r_v, r_c = 0.01, 300.0
+    prob = replace(base, r_speed=r_v, r_heading=r_c,
+                   command_prev_rel=None if prev is None else np.array(prev))
+    follow = np.concatenate([base.desired[:, 2], base.desired[:, 3]])[None]
+    extra = both(prob, follow)[0] - both(base, follow)[0]
+    want = 0.0 if prev is None else r_v * prev[0] ** 2 + r_c * prev[1] ** 2
+    np.testing.assert_allclose(extra, [want], rtol=1e-12, atol=1e-12)
+    # a constant 5 m/s above the desired speed changes only at the first step
+    faster = follow.copy()
+    faster[0, :N_AGREE] += 5.0
+    extra = both(prob, faster)[0] - both(base, faster)[0]
+    want = 0.0 if prev is None else r_v * (5.0 - prev[0]) ** 2 + r_c * prev[1] ** 2
+    np.testing.assert_allclose(extra, [want], rtol=1e-12, atol=1e-12)
+    # a zig-zag of +-5 m/s pays 10 m/s at every later step
+    zig = follow.copy()
+    zig[0, :N_AGREE] += 5.0 * (-1.0) ** np.arange(N_AGREE)
+    extra = both(prob, zig)[0] - both(base, zig)[0]
+    first = 0.0 if prev is None else r_v * (5.0 - prev[0]) ** 2 + r_c * prev[1] ** 2
+    np.testing.assert_allclose(extra, [first + r_v * 100.0 * (N_AGREE - 1)], rtol=1e-12)
 
 
 def test_a_neighbours_clearance_widens_its_protected_distance() -> None:
