@@ -17,7 +17,8 @@ from matplotlib.patches import Circle, Polygon
 from numpy.typing import NDArray
 
 from formation_core.geometry import wrap_pi
-from formation_core.plan import STATE_NAMES
+from formation_core.jamming import radar_keys, radar_north_east
+from formation_core.plan import S4, S5, STATE_NAMES
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
 from gcs.tlog import timeline_of
@@ -48,6 +49,33 @@ def _timeline_marks(ax: Axes, record: RunRecord) -> None:
             xycoords=("data", "axes fraction"), fontsize=7, color="0.4",
             xytext=(2, -9 - 8 * (k % 2)), textcoords="offset points",
         )
+
+
+PHASE_COLOURS = {S4: "tab:orange", S5: "tab:cyan"}
+PHASE_LABELS = {S4: "S4 reconfiguration", S5: "S5 avoidance"}
+
+
+def phase_spans(record: RunRecord) -> list[tuple[int, float, float]]:
+    """The formation's S4 and S5 phases as (state, start_s, end_s), from its timeline."""
+    spans: list[tuple[int, float, float]] = []
+    end = float(record.t_s[-1]) if len(record.t_s) else 0.0
+    current, since = None, 0.0
+    for tr in timeline_of(record):
+        if current in PHASE_COLOURS and tr.t_s > since:
+            spans.append((current, since, tr.t_s))
+        current, since = tr.to_state, tr.t_s
+    if current in PHASE_COLOURS and end > since:
+        spans.append((current, since, end))
+    return spans
+
+
+def _phase_shading(ax: Axes, record: RunRecord) -> None:
+    """S4 and S5 phases as shaded bands behind a time plot (each labelled once)."""
+    seen: set[int] = set()
+    for state, t0, t1 in phase_spans(record):
+        ax.axvspan(t0, t1, color=PHASE_COLOURS[state], alpha=0.12, linewidth=0,
+                   label=None if state in seen else PHASE_LABELS[state])
+        seen.add(state)
 
 
 def _uav_index(record: RunRecord, uav: int | None) -> int:
@@ -107,6 +135,16 @@ def map_figure(record: RunRecord, scenario: Scenario, path: Path) -> Path:
         ref = np.asarray(record.reference)
         ax.plot(ref[:, 1] * km, ref[:, 0] * km, color="black", linestyle="--", linewidth=1.0,
                 label="reference")
+    t = record.t_s
+    seen: set[int] = set()
+    for state, t0, t1 in phase_spans(record):  # S4/S5 stretches of every track, underlaid
+        k = (t >= t0) & (t <= t1)
+        for j in range(len(record.ids)):
+            n, e = record.states[k, j, 0], record.states[k, j, 1]
+            ax.plot(e * km, n * km, color=PHASE_COLOURS[state], linewidth=5.0, alpha=0.3,
+                    solid_capstyle="round",
+                    label=None if state in seen or j else PHASE_LABELS[state])
+        seen.add(state)
     for j, vid in enumerate(record.ids):
         n, e = record.states[:, j, 0], record.states[:, j, 1]
         ok = np.isfinite(n) & np.isfinite(e)
@@ -116,6 +154,7 @@ def map_figure(record: RunRecord, scenario: Scenario, path: Path) -> Path:
         first = int(np.flatnonzero(ok)[0])
         ax.plot(e[first] * km, n[first] * km, marker="o", color=line.get_color(),
                 markerfacecolor="white")
+    _jammer_marks(ax, record, scenario, km)
     ax.set_xlabel("east (km)")
     ax.set_ylabel("north (km)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -124,6 +163,37 @@ def map_figure(record: RunRecord, scenario: Scenario, path: Path) -> Path:
     ax.legend(fontsize=7, loc="best")
     ax.set_title("Formation tracks (o = start)")
     return _save(fig, path)
+
+
+def _jammer_marks(ax: Axes, record: RunRecord, scenario: Scenario, km: float,
+                  every_s: float = 20.0) -> None:
+    """Each jammer: a star where its task starts and a thin line to its radar every
+    `every_s` of the task (the jamming beam), labelled "UAVj jams EWR1"."""
+    colours = {"ewr": "tab:red", "adr": "tab:purple"}
+    col = {int(v): c for c, v in enumerate(record.ids)}
+    for r, key in enumerate(radar_keys(scenario)):
+        jam = record.jammer[:, r] if record.jammer.shape[1] > r else np.zeros(0, int)
+        rn, re = radar_north_east(scenario, key)
+        last_t, current = -math.inf, 0
+        for k, jid in enumerate(jam):
+            jid = int(jid)
+            if jid == 0 or jid not in col:
+                current = 0
+                continue
+            n, e = record.states[k, col[jid], 0], record.states[k, col[jid], 1]
+            if not (np.isfinite(n) and np.isfinite(e)):
+                continue
+            name = f"{key[:3].upper()}{int(key[3:]) + 1}"
+            if jid != current:
+                ax.plot(e * km, n * km, marker="*", markersize=12, color=colours[key[:3]],
+                        markeredgecolor="black", linestyle="none")
+                ax.annotate(f"UAV{jid} jams {name}", (e * km, n * km), fontsize=7,
+                            xytext=(6, -10), textcoords="offset points")
+                current, last_t = jid, -math.inf
+            if record.t_s[k] - last_t >= every_s:
+                ax.plot([e * km, re * km], [n * km, rn * km], color=colours[key[:3]],
+                        linewidth=0.6, alpha=0.5, linestyle=":")
+                last_t = float(record.t_s[k])
 
 
 def command_figures(record: RunRecord, out_dir: Path, uav: int | None) -> list[Path]:
@@ -138,6 +208,7 @@ def command_figures(record: RunRecord, out_dir: Path, uav: int | None) -> list[P
     ax.set_ylabel("speed (m/s)")
     ax.set_title(f"UAV{vid} speed: command and response")
     ax.grid(True, alpha=0.3)
+    _phase_shading(ax, record)
     ax.legend(fontsize=8)
     _timeline_marks(ax, record)
     speed = _save(fig, out_dir / "speed_cmd.png")
@@ -154,6 +225,7 @@ def command_figures(record: RunRecord, out_dir: Path, uav: int | None) -> list[P
     ax.set_ylabel("heading (deg, clockwise from north)")
     ax.set_title(f"UAV{vid} heading: command and response")
     ax.grid(True, alpha=0.3)
+    _phase_shading(ax, record)
     ax.legend(fontsize=8)
     _timeline_marks(ax, record)
     heading = _save(fig, out_dir / "heading_cmd.png")

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from formation_core.scenario import load_scenario
+from gcs.figures import phase_spans
 from launcher.sim import run_sim
 from wire.runfile import load_record
 
@@ -88,6 +89,13 @@ def test_paper_outputs(paper_run: Path) -> None:
     assert record.states.shape == (201, 5, 4)
     assert np.isfinite(record.states).all()
     assert set(record.traces) == {"rqpso", "pso"}
+    # the figures' S4/S5 phases are the formation timeline's
+    report = json.loads((paper_run / "report.json").read_text())
+    spans = phase_spans(record)
+    ewr = next(j for j in report["jamming"] if j["radar"] == "ewr0")
+    assert (4, ewr["s4_start_s"], ewr["s4_end_s"]) in spans, spans
+    s5 = next(t for t in report["fsm_timeline"] if t["to"] == "S5")
+    assert any(st == 5 and t0 == s5["t_s"] for st, t0, _ in spans), spans
 
 
 def test_no_progress_bar_when_not_a_tty(paper_run: Path, tmp_path: Path) -> None:
