@@ -19,6 +19,7 @@ one step after a transition, two at most when transitions race.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -30,7 +31,7 @@ from formation_core import dmpc
 from formation_core.constraints import COMM_MODES, components
 from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
 from formation_core.geometry import assign_slots, is_connected, pairwise_distances
-from formation_core.jamming import jammer_stations, radar_keys
+from formation_core.jamming import jammer_stations, radar_keys, stationed
 from formation_core.plan import (
     I1,
     I2,
@@ -66,6 +67,7 @@ from formation_core.vehicle import (
     wrap,
 )
 
+MAX_SLOT_SETS = 5000  # slot sets tried for a connected formation around its jammers' gaps
 S5_POSITION_WEIGHT = 0.2  # S5 relaxes slot tracking (MODEL.md §7); collision/comm/NFZ stay hard
 TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
 # a vehicle whose agent went silent holds its last command this long, then loiters: the
@@ -185,7 +187,7 @@ class FormationAgent:
         for a jammer, its interference station (`formation_core.jamming`)."""
         sc = self.scenario
         ref = self.reference(view)
-        jamming = {j for _, j in view.jammers} if sc.fsm.jammer_stations else set()
+        jamming = stationed(view.jammers) if sc.fsm.jammer_stations else set()
         if uid not in jamming:
             slot = view.slot_of(uid)
             if slot is None:
@@ -204,25 +206,55 @@ class FormationAgent:
     ) -> tuple[tuple[int, int], ...]:
         """Slots for the members (MODEL.md §3): the assignment minimising the summed squared
         UAV-to-slot distance at the current reference point (Hungarian), made first for the
-        UAVs that jam nothing (they fly the slots) and then for the jammers among the slots
-        left (a jammer flies its station and keeps its slot for when the task ends)."""
+        UAVs that fly slots and then for the jammers among the slots left (a jammer flies
+        its station and keeps its slot for when the task ends).
+
+        The slots a jammer leaves empty must not cut the formation's radio graph: among
+        the sets of slots that stay connected within d_com less the planning margin, the
+        cheapest is taken (`connected_slot_sets`). In the paper's layout the left-front
+        slot is UAV5's only link (its others are exactly d_com); the EWR's jammer leaving
+        it cut {3, 5} off from {1, 2, 4} at 146 s.
+        """
         ref = self.reference(view).at(t_s)
         slots_ne = slot_positions(self.scenario, ref)
         pos = self._positions(t_s, members)
-        jamming = {j for _, j in view.jammers} if self.scenario.fsm.jammer_stations else set()
+        jamming = stationed(view.jammers) if self.scenario.fsm.jammer_stations else set()
         out: list[tuple[int, int]] = []
+        flying = [i for i in sorted(members) if i in pos and i not in jamming]
+        jammers = [i for i in sorted(members) if i in pos and i in jamming]
         free = list(range(len(slots_ne)))
-        for group in ([i for i in sorted(members) if i in pos and i not in jamming],
-                      [i for i in sorted(members) if i in pos and i in jamming]):
-            if not group or not free:
-                continue
-            group = group[:len(free)]
+        if flying:
+            p = np.array([pos[i] for i in flying]).reshape(-1, 2)
+            best: tuple[float, list[int]] | None = None
+            for keep in self._slot_sets(slots_ne, min(len(flying), len(free))):
+                cols = assign_slots(p[:len(keep)], slots_ne[keep])
+                cost = float(((p[:len(keep)] - slots_ne[keep][cols]) ** 2).sum())
+                if best is None or cost < best[0]:
+                    best = (cost, [keep[int(c)] for c in cols])
+            if best is not None:  # more UAVs than slots: the last ones get none
+                out.extend(zip(flying, best[1], strict=False))
+                free = [c for c in free if c not in best[1]]
+        if jammers and free:
+            group = jammers[:len(free)]
             cols = assign_slots(np.array([pos[i] for i in group]).reshape(-1, 2),
                                 slots_ne[free])
-            taken = [free[int(c)] for c in cols]
-            out.extend(zip(group, taken, strict=True))
-            free = [c for c in free if c not in taken]
+            out.extend(zip(group, [free[int(c)] for c in cols], strict=True))
         return tuple(sorted(out))
+
+    def _slot_sets(self, slots_ne: NDArray[np.float64], n: int) -> list[list[int]]:
+        """The sets of n slots the UAVs that fly slots may take: all of them when n covers
+        every slot, else those whose radio graph (d_com less the planning margin) stays
+        connected; all sets if none does or there are too many to try."""
+        every = list(range(len(slots_ne)))
+        if n >= len(every):
+            return [every]
+        if math.comb(len(every), n) > MAX_SLOT_SETS:
+            return [every]
+        reach = self.scenario.formation.d_com_m - self.scenario.dmpc.margin_m
+        keep = [list(c) for c in itertools.combinations(every, n)
+                if is_connected(pairwise_distances(slots_ne[list(c), 0],
+                                                   slots_ne[list(c), 1]) <= reach)]
+        return keep or [every]
 
     def _sensed_now(self, t_s: float, members: frozenset[int]) -> set[str]:
         pos = self._positions(t_s, members)
@@ -242,7 +274,14 @@ class FormationAgent:
         sensed radar: the member nearest to it (ties: lower id), preferring UAVs not already
         jamming (MODEL.md §4, 5.2)."""
         pos = self._positions(t_s, members)
-        keep = {k: j for k, j in view.jammers if j in members and k in sensed}
+        # a jammer whose agent is alive (the transport says so) and was heard of lately keeps
+        # its task though a lossy link made it drop out of the members for a while: a new
+        # jammer would start from its slot, and the radar would see the others until the
+        # shape is rebuilt around it (paper scenario, 30 % loss: 22 detected steps)
+        memory = self.scenario.fsm.track_memory_s
+        keep = {k: j for k, j in view.jammers if k in sensed and (
+            j in members or (self.alive_ids is not None and j in self.alive_ids
+                             and t_s - self._news_t(j) <= memory + 1e-9))}
         had = {k for k, _ in view.jammers}
         for key in self.radars:
             if key in keep or key not in sensed or not pos:
@@ -350,7 +389,7 @@ class FormationAgent:
         tolerance of its slot, so S5 ends with the formation in shape (Table 5: S5 -> S2 ->
         S3 in one step at 73 s). A jammer is left out: its station may lie beyond a zone's
         edge, where it cannot be reached."""
-        jamming = {j for _, j in self.view.jammers} if self.scenario.fsm.jammer_stations else set()
+        jamming = stationed(self.view.jammers) if self.scenario.fsm.jammer_stations else set()
         tol = self.scenario.fsm.position_tolerance_m
         pos = self._positions(t_s, members)
         now = np.array([t_s])

@@ -50,8 +50,13 @@ def radar_north_east(scenario: Scenario, key: str) -> tuple[float, float]:
 
 
 def station_order(jammers: Sequence[tuple[str, int]]) -> list[tuple[str, int]]:
-    """The order stations are placed in: ADRs, then EWRs, each by radar key."""
-    return sorted(jammers, key=lambda kj: (kj[0][:3] != "adr", kj[0]))
+    """The tasks that get a station, in the order they are placed: EWRs, by radar key."""
+    return sorted((kj for kj in jammers if kj[0][:3] == "ewr"), key=lambda kj: kj[0])
+
+
+def stationed(jammers: Sequence[tuple[str, int]]) -> set[int]:
+    """The UAVs that fly a station instead of their slot."""
+    return {j for _, j in station_order(jammers)}
 
 
 def within_reach(ref_ne: NDArray[np.float64], points_ne: NDArray[np.float64],
