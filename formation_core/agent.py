@@ -67,6 +67,8 @@ from formation_core.vehicle import (
     wrap,
 )
 
+# within this of a vehicle whose agent is gone, commands are not smoothed (move suppression)
+NONCOOPERATIVE_NEAR_M = 5000.0
 MAX_SLOT_SETS = 5000  # slot sets tried for a connected formation around its jammers' gaps
 S5_POSITION_WEIGHT = 0.2  # S5 relaxes slot tracking (MODEL.md §7); collision/comm/NFZ stay hard
 TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
@@ -654,8 +656,16 @@ class FormationAgent:
         if self.prev_u is not None and len(self.prev_u) == 2 * n and desired_now is not None:
             prev_rel = np.array([self.prev_u[0] - desired_now[2],
                                  float(wrap(self.prev_u[n] - desired_now[3]))])
+        # move suppression smooths formation keeping; it must not slow the way out of a
+        # vehicle that will not give way (paper, UAV3's agent lost at 140 s under 30 % loss:
+        # 259 m with it, 554 m without)
+        r_speed, r_heading = cfg.r_speed, cfg.r_heading
+        wild = [k for k, i in enumerate(others) if not self._alive(i)]
+        if wild and float(np.min(np.hypot(nb[wild, :, 0] - own[0], nb[wild, :, 1] - own[1]))) \
+                <= NONCOOPERATIVE_NEAR_M:
+            r_speed = r_heading = 0.0
         return dmpc.DmpcProblem(
-            x0=own, desired=desired, r_speed=cfg.r_speed, r_heading=cfg.r_heading,
+            x0=own, desired=desired, r_speed=r_speed, r_heading=r_heading,
             command_prev_rel=prev_rel, vehicle=self.vehicle, weights=weights,
             neighbours=nb[:, :, :2], neighbour_component=comp,
             d_safe_m=sc.formation.d_safe_m, d_com_m=sc.formation.d_com_m,

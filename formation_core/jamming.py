@@ -5,24 +5,26 @@ formation "transforms based on this UAV and the reference trajectory point". Thi
 that transformation, as a pure function of the reference, the slot table and the jammer
 roles, so every agent derives the same desired states from the same view:
 
-- every UAV that jams nothing keeps its slot;
-- a jammer leaves its slot for its *interference station*: on the line from the reference
+- every UAV that jams no early-warning radar keeps its slot;
+- an EWR's jammer leaves its slot for its *interference station*: on the line from the reference
   point towards its radar, `lead_m` beyond the most radar-ward of the others, so that
   every other UAV is behind it as the radar sees it. Under (7) a UAV i != J is seen while
   rho_i < rho_J - R_jam, so with the jammer leading by lead_m >= 0 everyone else is in the
   jammed shadow with a margin of lead_m + R_jam (to first order in formation size over
-  range; the second-order term makes the others farther still). Under (8) the others are
-  outside the strobe's apex (rho_i > rho_J + R_adr is then the one left to hold for a UAV
-  inside R_max; outside R_max it is safe anyway).
+  range; the second-order term makes the others farther still).
 - the station moves with the reference and turns with the bearing to the radar, so the
   shadow holds while the formation flies past it; it stays within the formation's radius
   plus d_safe of the reference point, the footprint the no-fly-zone detours keep clear
   (`within_reach`). Where that holds it back, the others' own radar constraints in the
   DMPC hold the shadow.
 
-Radars are processed ADRs first, then EWRs: an EWR's shadow must cover every other UAV,
-the ADR's jammer included (it is not exempt from the EWR), so the EWR's station is placed
-ahead of the ADR's. A UAV jamming several radars leads in each of their directions.
+An ADR's jammer keeps its slot, for two measured reasons. Its strobe (8) is narrow
+(beta/2 = 5 deg is +-0.6 km at 7 km), so a station ahead of a wide formation's front left
+its flanks outside it (scenarios/swarm.toml: 12 detected vehicle-steps, 0 with the jammer in
+its slot and the DMPC's strobe constraints placing everyone). And a jammer far ahead of the
+others is where its own failsafe loiter crosses them when its agent dies (paper scenario,
+UAV5 jamming the ADR, agent lost at 140 s: 207 m from UAV4). A UAV jamming several EWRs
+leads in each of their directions; a later EWR's jammer falls back behind an earlier one's.
 """
 
 from __future__ import annotations
@@ -113,21 +115,19 @@ def jammer_stations(
         placed[j] = stations[j]
     reach = scenario.formation.radius_m + scenario.formation.d_safe_m
     stations = {j: within_reach(ref, p, reach) for j, p in stations.items()}
-    # the reach can hold an EWR's station back: then no other jammer may lead it (towards
-    # that radar) - it is not exempt from the EWR - so it falls back behind, with room to pass
+    # the reach can hold an EWR's station back: then no later EWR's jammer may lead it
+    # (towards that radar) - it is not exempt from it - so it falls back, with room to pass
     room = scenario.formation.d_safe_m + scenario.dmpc.margin_m
     order = station_order(jammers)
-    for key, j in station_order(jammers):
-        if key[:3] != "ewr":
-            continue
+    for key, j in order:
         rn, re = radar_north_east(scenario, key)
         toward = np.stack([rn - ref[:, 0], re - ref[:, 1]], axis=1)
         u = toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1e-9)
         limit = np.einsum("tk,tk->t", stations[j] - ref, u) - room
-        # the ADRs' jammers and the EWRs' placed after this one fall back (two EWRs' would
-        # otherwise push each other back in turn)
+        # only the EWRs' placed after this one fall back (else two would push each other
+        # back in turn)
         after = order[order.index((key, j)) + 1:]
-        for q in dict.fromkeys(q for k, q in order if k[:3] == "adr" or (k, q) in after):
+        for q in dict.fromkeys(q for _, q in after):
             if q == j:
                 continue
             excess = np.maximum(0.0, np.einsum("tk,tk->t", stations[q] - ref, u) - limit)

@@ -193,9 +193,10 @@ class FsmConfig:
     # a jammer's interference station leads the most radar-ward other UAV by this, towards
     # its radar (formation_core.jamming): d_safe + margin + 240 m of room to reach it
     jammer_lead_m: float = 800.0
-    # S4 reshapes the formation around each EWR/ADR jammer's station; false: jammers keep
-    # their slots and the DMPC's radar constraints alone place everyone (see swarm.toml)
-    jammer_stations: bool = True
+    # true: S4 reshapes the formation around each EWR jammer's station
+    # (formation_core.jamming); off by default: with it, a UAV out of its declared slot
+    # breaks the failsafe loiter's sense rule when its agent dies (docs/MODEL-CHOICES.md)
+    jammer_stations: bool = False
 
 
 @dataclass(frozen=True)

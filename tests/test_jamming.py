@@ -57,6 +57,14 @@ def test_station_shadows_every_other_uav_by_formula_7() -> None:
     assert radar_hits(sc, "ewr0", behind, ids, 1).any()
 
 
+def test_an_adr_task_gets_no_station() -> None:
+    sc = SCENARIO
+    ref = np.array([[0.0, 0.0, 150.0, np.pi / 2]])
+    st = jammer_stations(sc, ref, {2: np.array([[0.0, 0.0]])}, (("adr0", 1), ("ewr0", 3)),
+                         lead_m=800.0)
+    assert set(st) == {3}
+
+
 def test_a_second_ewrs_jammer_falls_back_behind_the_first() -> None:
     a = EWR(east_m=0.0, north_m=10000.0, range_m=20000.0, jam_m=300.0, sense_range_m=2e4)
     b = EWR(east_m=500.0, north_m=10000.0, range_m=20000.0, jam_m=300.0, sense_range_m=2e4)

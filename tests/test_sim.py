@@ -6,12 +6,13 @@ import dataclasses
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from formation_core.scenario import load_scenario
+from formation_core.scenario import load_scenario, parse_scenario
 from gcs.figures import phase_spans
 from launcher.sim import run_sim
 from wire.runfile import load_record
@@ -69,10 +70,7 @@ def test_paper_safety_and_fsm_timeline(paper_run: Path) -> None:
     assert s5_out["to"] == "S2" and abs(s5_out["t_s"] - 73.0) <= 15.0, tl
     assert any(t["from"] == "S2" and t["to"] == "S3" and t["t_s"] > s5_out["t_s"] for t in tl)
     assert abs(adr["s4_start_s"] - 112.0) <= 15.0, tl
-    # what jamming bought: the reshaped formation unseen, the unreshaped one seen
-    assert ewr["detections"] == 0 and ewr["detections_unreshaped"] > 0, ewr
-    for task in (ewr, adr):  # each S4 moves at least one UAV's slot offset by d_safe
-        assert task["max_offset_change_m"] >= 500.0, task
+    assert ewr["detections"] == 0 and adr["detections"] == 0, report["jamming"]
     # smooth commands (Figs. 10-11): UAV1 in S3/S4, against the reference
     change = report["command_change"]["UAV1"]
     assert change["speed_mps"] <= 3.0 and change["heading_deg"] <= 1.0, change
@@ -80,6 +78,24 @@ def test_paper_safety_and_fsm_timeline(paper_run: Path) -> None:
     record = load_record(paper_run / "trajectories.npz")
     assert record.formation_cost is not None and np.isfinite(record.formation_cost).sum() > 500
     assert report["agreement"]["max_disagreement_steps"] <= 2
+
+
+def test_jammer_stations_reshape_the_formation_and_buy_the_shadow(tmp_path: Path) -> None:
+    """`[fsm] jammer_stations = true` with a weak jammer (R_jam 300 m): the EWR's jammer
+    leads the others towards the radar, its slot offset moves by more than d_safe, and the
+    radar sees nobody - where the formation of the step before the task, flown along the
+    same reference with the same jammer, would have been seen."""
+    text = (SCENARIOS / "paper.toml").read_text()
+    text = text.replace("jam_m = 1500.0", "jam_m = 300.0", 1)
+    text = text.replace("[fsm]\n", "[fsm]\njammer_stations = true\n", 1)
+    scenario = parse_scenario(tomllib.loads(text))
+    assert scenario.fsm.jammer_stations and scenario.ewr[0].jam_m == 300.0
+    report = run_sim(dataclasses.replace(scenario, duration_s=120.0)).report
+    ewr = next(j for j in report["jamming"] if j["radar"] == "ewr0")
+    assert ewr["detections"] == 0 and ewr["detections_unreshaped"] > 0, ewr
+    assert ewr["max_offset_change_m"] >= scenario.formation.d_safe_m, ewr
+    for key in ("separation_violations", "nfz_incursions", "radar_detections"):
+        assert report[key] == 0, (key, report[key])
 
 
 def test_paper_outputs(paper_run: Path) -> None:
