@@ -211,7 +211,9 @@ class FormationAgent:
         UAVs that fly slots and then for the jammers among the slots left (a jammer flies
         its station and keeps its slot for when the task ends).
 
-        The slots a jammer leaves empty must not cut the formation's radio graph: among
+        The slots a jammer's station leaves empty must not cut the formation's radio graph
+        (a leave keeps the plain assignment: the UAVs there hold the slots they have, which
+        is quicker than moving one across to keep a planning margin): among
         the sets of slots that stay connected within d_com less the planning margin, the
         cheapest is taken (`connected_slot_sets`). In the paper's layout the left-front
         slot is UAV5's only link (its others are exactly d_com); the EWR's jammer leaving
@@ -228,7 +230,9 @@ class FormationAgent:
         if flying:
             p = np.array([pos[i] for i in flying]).reshape(-1, 2)
             best: tuple[float, list[int]] | None = None
-            for keep in self._slot_sets(slots_ne, min(len(flying), len(free))):
+            sets = self._slot_sets(slots_ne, min(len(flying), len(free))) if jammers \
+                else [free]
+            for keep in sets:
                 cols = assign_slots(p[:len(keep)], slots_ne[keep])
                 cost = float(((p[:len(keep)] - slots_ne[keep][cols]) ** 2).sum())
                 if best is None or cost < best[0]:

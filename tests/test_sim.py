@@ -90,7 +90,7 @@ def test_jammer_stations_reshape_the_formation_and_buy_the_shadow(tmp_path: Path
     text = text.replace("[fsm]\n", "[fsm]\njammer_stations = true\n", 1)
     scenario = parse_scenario(tomllib.loads(text))
     assert scenario.fsm.jammer_stations and scenario.ewr[0].jam_m == 300.0
-    report = run_sim(dataclasses.replace(scenario, duration_s=120.0)).report
+    report = run_sim(scenario).report
     ewr = next(j for j in report["jamming"] if j["radar"] == "ewr0")
     assert ewr["detections"] == 0 and ewr["detections_unreshaped"] > 0, ewr
     assert ewr["max_offset_change_m"] >= scenario.formation.d_safe_m, ewr
