@@ -31,7 +31,7 @@ from formation_core import dmpc
 from formation_core.constraints import COMM_MODES, components
 from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
 from formation_core.geometry import assign_slots, is_connected, pairwise_distances
-from formation_core.jamming import jammer_stations, radar_keys, stationed
+from formation_core.jamming import jammer_stations, radar_keys, radar_of, stationed
 from formation_core.plan import (
     I1,
     I2,
@@ -108,8 +108,7 @@ def _straight(x0: Sequence[float], t0: float, times: NDArray[np.float64]
 
 def radar_position(scenario: Scenario, key: str) -> tuple[float, float, float]:
     """(north_m, east_m, sense_range_m) of a radar key."""
-    kind, idx = key[:3], int(key[3:])
-    r = scenario.ewr[idx] if kind == "ewr" else scenario.adr[idx]
+    r = radar_of(scenario, key)
     return r.north_m, r.east_m, r.sense_range_m
 
 
@@ -183,13 +182,18 @@ class FormationAgent:
                 out[i] = np.array([n + v * math.cos(chi) * dt, e + v * math.sin(chi) * dt])
         return out
 
+    def _stationed(self, view: FormationView) -> set[int]:
+        """The UAVs that fly a jammer station instead of their slot (none unless the
+        scenario turns stations on)."""
+        return stationed(view.jammers) if self.scenario.fsm.jammer_stations else set()
+
     def _desired(self, view: FormationView, uid: int, times: NDArray[np.float64]
                  ) -> NDArray[np.float64]:
         """Desired states (len(times), 4) of `uid` under `view`: its slot (MODEL.md §3), or,
         for a jammer, its interference station (`formation_core.jamming`)."""
         sc = self.scenario
         ref = self.reference(view)
-        jamming = stationed(view.jammers) if sc.fsm.jammer_stations else set()
+        jamming = self._stationed(view)
         if uid not in jamming:
             slot = view.slot_of(uid)
             if slot is None:
@@ -215,14 +219,14 @@ class FormationAgent:
         (a leave keeps the plain assignment: the UAVs there hold the slots they have, which
         is quicker than moving one across to keep a planning margin): among
         the sets of slots that stay connected within d_com less the planning margin, the
-        cheapest is taken (`connected_slot_sets`). In the paper's layout the left-front
+        cheapest is taken (`_slot_sets`). In the paper's layout the left-front
         slot is UAV5's only link (its others are exactly d_com); the EWR's jammer leaving
         it cut {3, 5} off from {1, 2, 4} at 146 s.
         """
         ref = self.reference(view).at(t_s)
         slots_ne = slot_positions(self.scenario, ref)
         pos = self._positions(t_s, members)
-        jamming = stationed(view.jammers) if self.scenario.fsm.jammer_stations else set()
+        jamming = self._stationed(view)
         out: list[tuple[int, int]] = []
         flying = [i for i in sorted(members) if i in pos and i not in jamming]
         jammers = [i for i in sorted(members) if i in pos and i in jamming]
@@ -395,7 +399,7 @@ class FormationAgent:
         tolerance of its slot, so S5 ends with the formation in shape (Table 5: S5 -> S2 ->
         S3 in one step at 73 s). A jammer is left out: its station may lie beyond a zone's
         edge, where it cannot be reached."""
-        jamming = stationed(self.view.jammers) if self.scenario.fsm.jammer_stations else set()
+        jamming = self._stationed(self.view)
         tol = self.scenario.fsm.position_tolerance_m
         pos = self._positions(t_s, members)
         now = np.array([t_s])

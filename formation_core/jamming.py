@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from formation_core.scenario import Scenario
+from formation_core.scenario import ADR, EWR, Scenario
 
 
 def radar_keys(scenario: Scenario) -> list[str]:
@@ -44,10 +44,15 @@ def radar_keys(scenario: Scenario) -> list[str]:
     ]
 
 
+def radar_of(scenario: Scenario, key: str) -> EWR | ADR:
+    """The radar of a key ("ewr0", "adr1")."""
+    idx = int(key[3:])
+    return scenario.ewr[idx] if key[:3] == "ewr" else scenario.adr[idx]
+
+
 def radar_north_east(scenario: Scenario, key: str) -> tuple[float, float]:
-    """(north_m, east_m) of a radar key ("ewr0", "adr1")."""
-    kind, idx = key[:3], int(key[3:])
-    r = scenario.ewr[idx] if kind == "ewr" else scenario.adr[idx]
+    """(north_m, east_m) of a radar key."""
+    r = radar_of(scenario, key)
     return r.north_m, r.east_m
 
 

@@ -643,8 +643,9 @@ def rqpso(cost_fn: CostFn, params: tuple, lo: Array, hi: Array, rng: np.random.G
     guidance (28)-(30); the iteration is spelled out in :func:`_quantum_for`.
 
     Diversity is measured on positions (``diversity_mode=0``, DGQPSO_X) or on personal bests
-    (``1``, DGQPSO_P), relative to |A| = ||hi - lo||. While it is below ``d_low`` the swarm is
-    divergent: b = ``b_divergence``, and the global best is mutated by ``mutation_l |A| eps``
+    (``1``, DGQPSO_P), per dimension in units of its search width (:func:`diversity`). While
+    it is below ``d_low`` the swarm is divergent: b = ``b_divergence``, and the global best is
+    mutated by ``mutation_l sqrt(D) (hi - lo) eps`` (:func:`mutate`)
     into the next batch in place of its own particle's move, so the cost is evaluated exactly
     ``particles * (iterations + 1)`` times. ``init`` (D,) puts particle 0 there (clipped).
     Returns ``(x, cost, violation, trace_cost, trace_violation)``.
