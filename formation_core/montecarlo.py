@@ -73,6 +73,7 @@ def perturb_document(doc: Mapping[str, Any], scenario: Scenario, seed: int
         v["speed_mps"] = min(max(speed, lim.v_min_mps), lim.v_max_mps)
         heading = float(v["heading_deg"]) + float(rng.normal(0.0, cfg.heading_sigma_deg))
         v["heading_deg"] = (heading + 180.0) % 360.0 - 180.0  # the parser's range
+    _separate_starts(out.get("vehicles", []), doc.get("vehicles", []), scenario, seed)
     threats = out.get("threats", {})
     for kind in ("ewr", "adr"):
         for r in threats.get(kind, []):
@@ -103,6 +104,38 @@ def perturb_document(doc: Mapping[str, Any], scenario: Scenario, seed: int
         out["events"] = [*out.get("events", []),
                          {"t_s": float(rng.uniform(lo, hi)), "event": "agent_crash", "id": uav}]
     return out
+
+
+START_REDRAWS = 1000
+
+
+def _separate_starts(vehicles: list[dict[str, Any]], nominal: Sequence[Mapping[str, Any]],
+                     scenario: Scenario, seed: int) -> None:
+    """Redraw the initial positions while two UAVs start closer than `d_safe_m`.
+
+    Such a start is a violation before any control acts (a 3.9-sigma draw put two of
+    turns.toml's UAVs 368 m apart at t = 0), so it certifies nothing about the method. The
+    redraws come from a second stream of the run's seed, so every run whose first draw is
+    separated keeps it. After START_REDRAWS tries the last draw stands and the run fails:
+    a spread that cannot be flown is reported, not hidden.
+    """
+    d_safe = scenario.formation.d_safe_m
+    sigma = scenario.montecarlo.position_sigma_m
+
+    def separated() -> bool:
+        ne = np.array([[v["north_m"], v["east_m"]] for v in vehicles], dtype=float)
+        d = np.linalg.norm(ne[:, None, :] - ne[None, :, :], axis=-1)
+        return bool(np.all(d[np.triu_indices(len(ne), 1)] >= d_safe))
+
+    if len(vehicles) < 2 or separated():
+        return
+    retry = np.random.default_rng([int(seed), 1])
+    for _ in range(START_REDRAWS):
+        for v, v0 in zip(vehicles, nominal, strict=True):
+            v["north_m"] = float(v0["north_m"]) + float(retry.normal(0.0, sigma))
+            v["east_m"] = float(v0["east_m"]) + float(retry.normal(0.0, sigma))
+        if separated():
+            return
 
 
 def clopper_pearson_upper(failures: int, runs: int, confidence: float = 0.95) -> float:

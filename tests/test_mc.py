@@ -103,6 +103,26 @@ def test_each_run_has_its_own_reproducible_draws() -> None:
     assert parse_scenario(c).events[-1].event in ("agent_crash", "form")
 
 
+def test_a_start_closer_than_d_safe_is_redrawn(monkeypatch: pytest.MonkeyPatch) -> None:
+    import formation_core.montecarlo as mcmod
+
+    turns = PAPER.parent / "turns.toml"
+    sc, doc = load_scenario(turns), tomllib.loads(turns.read_text())
+
+    def min_start_gap(d: dict) -> float:
+        ne = [(v["north_m"], v["east_m"]) for v in d["vehicles"]]
+        return min(math.dist(p, q) for i, p in enumerate(ne) for q in ne[i + 1:])
+
+    seed = run_seed(sc.seed, 262)  # its first draw starts UAV3 and UAV4 368 m apart
+    redrawn, kept = perturb_document(doc, sc, seed), perturb_document(doc, sc, run_seed(sc.seed, 0))
+    monkeypatch.setattr(mcmod, "_separate_starts", lambda *a: None)
+    first, plain = perturb_document(doc, sc, seed), perturb_document(doc, sc, run_seed(sc.seed, 0))
+    assert min_start_gap(first) < sc.formation.d_safe_m <= min_start_gap(redrawn)
+    assert plain == kept  # a separated first draw is left as it was
+    assert {k: v for k, v in first.items() if k != "vehicles"} == {
+        k: v for k, v in redrawn.items() if k != "vehicles"}  # only the positions moved
+
+
 def test_bad_montecarlo_table_exits_2_naming_the_key(tmp_path: Path) -> None:
     path = short_scenario(tmp_path, "\n[montecarlo]\nloss_range = [0.5, 0.1]\n")
     p = mc(str(path), "--runs", "2", "--out", str(tmp_path / "out"))
