@@ -27,13 +27,16 @@ from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
 from gcs.commands import COMMANDS, discover, send_formation_command
 from gcs.link import Codec, Endpoint, UdpLink, parse_url
+from gcs.livemap import live_frame, scene_of
 from gcs.model import GcsModel, ModelEvent
 from gcs.station import GroundStation
 from gcs.view import render
+from gcs.web import MapServer, parse_http_address
 from wire.cli import OneLineParser, UsageError
 
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
 DEFAULT_RELAY = "udpin:127.0.0.1:14551"
+MAP_PERIOD_S = 0.05
 
 
 def _endpoint(flag: str, url: str) -> Endpoint:
@@ -89,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the live model as JSON to FILE every second and at exit")
     p.add_argument("--log-interval", type=float, default=5.0, metavar="S",
                    help="seconds between summary lines without the live view (default 5)")
+    p.add_argument("--http", metavar="HOST:PORT",
+                   help="serve the live map in a browser at http://HOST:PORT/ (port 0: any)")
     p.add_argument("--check", action="store_true",
                    help="validate flags and scenario, open nothing, exit 0")
     return p
@@ -110,6 +115,7 @@ class MonitorConfig:
     sysid: int
     log_interval_s: float
     check: bool
+    http: tuple[str, int] | None = None
 
 
 def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
@@ -131,13 +137,19 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
     for flag, path in (("--tlog", args.tlog), ("--snapshot", args.snapshot)):
         if path:
             _output_file(flag, Path(path))
+    http = None
+    if args.http is not None:
+        try:
+            http = parse_http_address("gcs: --http", args.http)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     return MonitorConfig(
         listen=listen, relay=relay, relay_is_default=args.relay == DEFAULT_RELAY,
         forwards=forwards, scenario=_scenario(args.scenario),
         tlog=Path(args.tlog) if args.tlog else None,
         snapshot=Path(args.snapshot) if args.snapshot else None,
         duration_s=args.duration, view=not args.no_view, sysid=args.sysid,
-        log_interval_s=args.log_interval, check=args.check,
+        log_interval_s=args.log_interval, check=args.check, http=http,
     )
 
 
@@ -206,6 +218,16 @@ def monitor_main(argv: Sequence[str]) -> int:
     except OSError as exc:
         print(f"gcs: cannot open links: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    web = None
+    if cfg.http is not None:
+        try:
+            web = MapServer(*cfg.http, scene_of(cfg.scenario))
+        except OSError as exc:
+            station.close()
+            print(f"gcs: --http {cfg.http[0]}:{cfg.http[1]}: cannot serve: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
+            return 1
+        print(f"gcs: map at {web.url}", file=sys.stderr, flush=True)
     stop = {"flag": False}
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -220,14 +242,19 @@ def monitor_main(argv: Sequence[str]) -> int:
         if not live:
             print(header, file=sys.stderr, flush=True)
         # the readiness contract (up waits for it): listening, the tlog open
-        print(json.dumps({"ready": "gcs", "listen": station.vehicles.local_url,
-                          "clients": _client_urls(station)}), file=sys.stderr, flush=True)
-        _run(station, cfg, header, live, lambda: stop["flag"])
+        ready = {"ready": "gcs", "listen": station.vehicles.local_url,
+                 "clients": _client_urls(station)}
+        if web is not None:
+            ready["http"] = web.url
+        print(json.dumps(ready), file=sys.stderr, flush=True)
+        _run(station, cfg, header, live, lambda: stop["flag"], web)
     except KeyboardInterrupt:
         pass
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, old)
+        if web is not None:
+            web.close()
         if cfg.snapshot is not None:
             station.write_snapshot(cfg.snapshot)
         station.close()
@@ -235,13 +262,18 @@ def monitor_main(argv: Sequence[str]) -> int:
 
 
 def _run(station: GroundStation, cfg: MonitorConfig, header: str, live: bool,
-         should_stop: Callable[[], bool]) -> None:
+         should_stop: Callable[[], bool], web: MapServer | None = None) -> None:
     t0 = station.clock()
-    last = {"snap": -1e9, "log": t0, "view": -1e9}
+    last = {"snap": -1e9, "log": t0, "view": -1e9, "map": -1e9, "map_msgs": -1}
     lv: Live | None = None
 
     def on_tick(events: list[ModelEvent]) -> None:
         now = station.clock()
+        # the map at the telemetry rate, at most 20 frames per wall second
+        msgs = station.model.messages
+        if web is not None and now - last["map"] >= MAP_PERIOD_S and msgs != last["map_msgs"]:
+            web.publish(live_frame(station.model, now))
+            last["map"], last["map_msgs"] = now, msgs
         if cfg.snapshot is not None and now - last["snap"] >= 1.0:
             station.write_snapshot(cfg.snapshot)
             last["snap"] = now

@@ -177,29 +177,37 @@ class UdpLink:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def recv_ready(self, wall: Callable[[], float] = time.time) -> list[Received]:
-        """Drain every datagram already queued (non-blocking) and decode it."""
+    def recv_ready(self, wall: Callable[[], float] = time.time, max_datagrams: int = 256
+                   ) -> list[Received]:
+        """Up to `max_datagrams` already queued (non-blocking), decoded. Bounded, so that a
+        sender faster than the decoder cannot starve its caller's other duties; the rest
+        stays queued for the next call."""
         out: list[Received] = []
-        while batch := recv_datagrams(self.sock, 256):
-            for data, addr in batch:
-                self.stats.datagrams_in += 1
-                t = wall()
-                msgs = self.codec.decode(data)
-                if not msgs:
-                    continue
-                peer = self._peers.get(addr)
-                if peer is None:
-                    peer = self._peers[addr] = _Peer(addr, self._clock())
-                peer.last_seen_s = self._clock()
-                for m in msgs:
-                    sysid = int(m.get_srcSystem())
-                    peer.sysids.add(sysid)
-                    self._sysid_addr[sysid] = addr
-                    out.append(Received(t, addr, m))
+        for data, addr in recv_datagrams(self.sock, max_datagrams):
+            out.extend(self.accept(data, addr, wall()))
+        return out
+
+    def accept(self, data: bytes, addr: Address, wall_s: float) -> list[Received]:
+        """One datagram received from `addr` at wall time `wall_s`: its messages (bad bytes
+        dropped and counted by the codec), and the peer and sysid it came from learnt."""
+        self.stats.datagrams_in += 1
+        msgs = self.codec.decode(data)
+        if not msgs:
+            return []
+        peer = self._peers.get(addr)
+        if peer is None:
+            peer = self._peers[addr] = _Peer(addr, self._clock())
+        peer.last_seen_s = self._clock()
+        out = []
+        for m in msgs:
+            sysid = int(m.get_srcSystem())
+            peer.sysids.add(sysid)
+            self._sysid_addr[sysid] = addr
+            out.append(Received(wall_s, addr, m))
         return out
 
     def recv(self, timeout_s: float, wall: Callable[[], float] = time.time) -> list[Received]:
-        """Wait up to `timeout_s` for traffic, then drain it."""
+        """Wait up to `timeout_s` for traffic, then read what is queued (`recv_ready`)."""
         with selectors.DefaultSelector() as sel:
             sel.register(self.sock, selectors.EVENT_READ)
             sel.select(max(0.0, timeout_s))

@@ -19,6 +19,8 @@ What each column comes from (docs/WIRE.md):
   POSITION_TARGET_LOCAL_NED (speed = |v|, heading = yaw, or the course of v when yaw is
   ignored by its type_mask).
 - link state: age of the last HEARTBEAT; OK, STALE after 1.5 s, LOST after 3.5 s.
+- plan / heard: the agent's DEBUG_FLOAT_ARRAY ``PLAN`` (its published plan, N + 1
+  north/east points) and ``HEARD`` (the UAVs whose plans it held that step), for the map.
 """
 
 from __future__ import annotations
@@ -36,7 +38,14 @@ from formation_core.plan import STATE_NAMES
 from formation_core.record import Transition
 from formation_core.scenario import Scenario
 from wire.mavlink import MAV_CMD_FORMATION
-from wire.telemetry import named_value, parse_fsm_text, text_of
+from wire.telemetry import (
+    HEARD_ARRAY,
+    PLAN_ARRAY,
+    ArrayAssembler,
+    named_value,
+    parse_fsm_text,
+    text_of,
+)
 
 STALE_S = 1.5
 LOST_S = 3.5
@@ -124,6 +133,10 @@ class _Uav:
     sim_time_s: float | None = None
     home: tuple[float, float] | None = None  # lat, lon of HOME_POSITION
     values: dict[str, float] = field(default_factory=dict)
+    plan: tuple[tuple[float, float], ...] = ()  # (north_m, east_m), step 0 first
+    plan_t_s: float | None = None  # the plan's step-0 time (simulated)
+    heard: tuple[int, ...] = ()
+    arrays: dict[str, ArrayAssembler] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -325,6 +338,21 @@ class GcsModel:
             u.solve_ms = value
         u.values[name] = value
 
+    def _on_debug_float_array(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
+        name = text_of(msg.name)
+        if compid != AGENT_COMPID or name not in (PLAN_ARRAY, HEARD_ARRAY):
+            return
+        flat = u.arrays.setdefault(name, ArrayAssembler()).add(
+            int(msg.time_usec), int(msg.array_id), list(msg.data))
+        if flat is None:
+            return
+        if name == PLAN_ARRAY:
+            u.plan = tuple((flat[k], flat[k + 1]) for k in range(0, len(flat) - 1, 2)
+                           if math.isfinite(flat[k]) and math.isfinite(flat[k + 1]))
+            u.plan_t_s = msg.time_usec / 1e6
+        else:
+            u.heard = tuple(sorted({int(v) for v in flat if math.isfinite(v) and 1 <= v <= 254}))
+
     def _on_statustext(self, u: _Uav, msg: Any, compid: int, now_s: float) -> list[ModelEvent]:
         text = text_of(msg.text)
         self.statustexts.append(StatusLine(now_s, u.id, compid, int(msg.severity), text))
@@ -359,6 +387,12 @@ class GcsModel:
             if role >> k & 1:
                 names.append(self.radar_names[k] if k < len(self.radar_names) else f"r{k}")
         return "jam " + ",".join(names)
+
+    def map_data(self, vid: int) -> tuple[tuple[tuple[float, float], ...], tuple[int, ...],
+                                          dict[str, float]]:
+        """A UAV's latest plan (north, east points), the UAVs it heard, its named values."""
+        u = self._uavs.get(vid)
+        return (u.plan, u.heard, dict(u.values)) if u else ((), (), {})
 
     def rows(self, now_s: float) -> list[UavRow]:
         out = []

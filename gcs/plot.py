@@ -4,6 +4,10 @@ RUN is either a directory written by `sim`/`up` (``trajectories.npz``, ``scenari
 ``report.json``; a directory holding only a ``.tlog`` works too) or a ``.tlog`` file, whose
 scenario comes from ``--scenario`` or a ``scenario.toml`` next to it. Figures and the
 summary go to ``--out`` (default: the run directory, or the tlog's directory).
+
+With ``--http HOST:PORT`` it writes nothing and serves the run in the browser map instead
+(a time slider; ``#t=SECONDS`` in the URL opens it at that time) until Ctrl-C or
+``--duration``.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -19,8 +24,10 @@ from formation_core.errors import FormationError
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
 from gcs.figures import render_figures
+from gcs.livemap import record_frames, scene_of, tlog_plans
 from gcs.summary import write_summary
 from gcs.tlog import record_from_tlog
+from gcs.web import MapServer, parse_http_address
 from wire.cli import OneLineParser, UsageError
 from wire.runfile import load_record
 
@@ -39,11 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="UAV of the command figures (default: the first, UAV1)")
     p.add_argument("--dt", type=float, metavar="S",
                    help="control step for a tlog (default: the scenario's dt_s)")
+    p.add_argument("--http", metavar="HOST:PORT",
+                   help="replay the run in a browser at http://HOST:PORT/ instead of "
+                        "writing figures (port 0: any free port)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="with --http: stop serving after S wall seconds")
     return p
 
 
 def _load(run: Path, scenario_flag: str | None, dt: float | None
-          ) -> tuple[RunRecord, Scenario, str, dict[str, Any] | None, Path]:
+          ) -> tuple[RunRecord, Scenario, str, dict[str, Any] | None, Path, Path | None]:
     if run.is_dir():
         base = run
         npz = run / RUN_FILE
@@ -64,9 +76,10 @@ def _load(run: Path, scenario_flag: str | None, dt: float | None
             report = json.loads((base / "report.json").read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise UsageError(f"plot: {base / 'report.json'}: not valid JSON: {exc}") from None
+    tlog = tlogs[0] if tlogs else None
     if npz is not None and npz.exists():
-        return load_record(npz), scenario, str(npz), report, base
-    return record_from_tlog(tlogs[0], scenario, dt), scenario, str(tlogs[0]), report, base
+        return load_record(npz), scenario, str(npz), report, base, tlog
+    return record_from_tlog(tlogs[0], scenario, dt), scenario, str(tlogs[0]), report, base, tlog
 
 
 def main(argv: Sequence[str]) -> int:
@@ -74,16 +87,22 @@ def main(argv: Sequence[str]) -> int:
         args = build_parser().parse_args(list(argv))
         if args.dt is not None and not args.dt > 0:
             raise UsageError(f"plot: --dt: must be > 0 (got {args.dt:g})")
-        record, scenario, source, report, base = _load(Path(args.run), args.scenario, args.dt)
+        if args.duration is not None and not args.duration > 0:
+            raise UsageError(f"plot: --duration: must be > 0 (got {args.duration:g})")
+        http = None if args.http is None else parse_http_address("plot: --http", args.http)
+        record, scenario, source, report, base, tlog = _load(Path(args.run), args.scenario,
+                                                             args.dt)
         if args.uav is not None and args.uav not in set(record.ids.tolist()):
             raise UsageError(f"plot: --uav: UAV {args.uav} is not in the run "
                               f"(ids {record.ids.tolist()})")
-    except UsageError as exc:
+    except (UsageError, ValueError) as exc:
         print(exc, file=sys.stderr)
         return 2
     except FormationError as exc:  # bad scenario, bad run file, tlog without positions
         print(f"plot: {exc}", file=sys.stderr)
         return 2
+    if http is not None:
+        return _serve(http, record, scenario, tlog, args.duration)
     out = Path(args.out) if args.out else base
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -94,6 +113,28 @@ def main(argv: Sequence[str]) -> int:
     summary = write_summary(record, scenario, out, source=source, figures=paths, report=report)
     for p in [*paths, summary]:
         print(p)
+    return 0
+
+
+def _serve(http: tuple[str, int], record: RunRecord, scenario: Scenario, tlog: Path | None,
+           duration_s: float | None) -> int:
+    plans, heard = tlog_plans(tlog) if tlog is not None else ({}, None)
+    frames = record_frames(record, scenario, plans, heard)
+    try:
+        server = MapServer(*http, scene_of(scenario, mode="replay"), frames=frames)
+    except OSError as exc:
+        print(f"plot: --http {http[0]}:{http[1]}: cannot serve: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 1
+    print(f"plot: replay of {len(frames)} samples at {server.url} (Ctrl-C stops)", flush=True)
+    try:
+        end = None if duration_s is None else time.monotonic() + duration_s
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
     return 0
 
 

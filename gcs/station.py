@@ -12,6 +12,12 @@ Every packet from a vehicle is copied to every client; a packet from a client go
 vehicle of its ``target_system`` (all vehicles when it has none or 0). Clients never hear
 each other. Everything received, and everything this station sends, is written once to
 the tlog.
+
+A receiver thread only moves datagrams from the sockets into memory (a few microseconds
+each, and it leaves the interpreter while it waits), so the kernel's buffers never fill
+while the main loop decodes, records and draws (about 60 us a message): on a busy host the
+station may lag the run, but it loses nothing. Each step handles a bounded batch, so a
+backlog cannot starve the heartbeat, the view or the map.
 """
 
 from __future__ import annotations
@@ -20,7 +26,9 @@ import gc
 import json
 import os
 import selectors
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,9 +37,52 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs.link import Codec, Endpoint, Received, TlogWriter, UdpLink, raw_bytes
 from gcs.model import GcsModel, ModelEvent
+from wire.link import recv_datagrams
 
 CLIENT_TTL_S = 10.0  # a relay client silent this long stops getting copies
 FORWARD_CHUNK = 1400  # bytes of MAVLink per forwarded datagram (below a typical MTU)
+DRAIN_S = 30.0  # at most this long reading the backlog after a stop
+STEP_DATAGRAMS = 256  # handled per step
+
+
+class _Receiver:
+    """Sockets -> memory, in its own thread: (link, datagram, address, wall s) in order."""
+
+    def __init__(self, links: list[UdpLink], wall: Callable[[], float]) -> None:
+        self.queue: deque[tuple[UdpLink, bytes, tuple[str, int], float]] = deque()
+        self.ready = threading.Event()
+        self._links = links
+        self._wall = wall
+        self._stop = threading.Event()
+        self._sel = selectors.DefaultSelector()
+        for link in links:
+            self._sel.register(link.sock, selectors.EVENT_READ, link)
+        self._thread = threading.Thread(target=self._run, name="gcs-rx", daemon=True)
+        self._thread.start()
+
+    def _sweep(self, link: UdpLink) -> int:
+        batch = recv_datagrams(link.sock, 256)
+        if batch:
+            t = self._wall()
+            self.queue.extend((link, data, addr, t) for data, addr in batch)
+            self.ready.set()
+        return len(batch)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for key, _ in self._sel.select(0.1):
+                self._sweep(key.data)
+
+    def stop(self) -> None:
+        """Stop the thread, then read what the sockets still hold (once)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for link in self._links:
+            while self._sweep(link):
+                pass
+        self._sel.close()
 
 
 @dataclass
@@ -76,10 +127,7 @@ class GroundStation:
         except Exception:
             self.close()
             raise
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self.vehicles.sock, selectors.EVENT_READ, self.vehicles)
-        for c in self.clients:
-            self._sel.register(c.sock, selectors.EVENT_READ, c)
+        self._rx = _Receiver([self.vehicles, *self.clients], wall)
 
     # ------------------------------------------------------------------ sending
     def heartbeat_bytes(self) -> bytes:
@@ -94,9 +142,9 @@ class GroundStation:
         self._log(data)
         return n
 
-    def _log(self, raw: bytes) -> None:
+    def _log(self, raw: bytes, wall_s: float | None = None) -> None:
         if self.tlog is not None:
-            self.tlog.write(raw, self.wall())
+            self.tlog.write(raw, self.wall() if wall_s is None else wall_s)
 
     # ------------------------------------------------------------------ loop
     def step(self, timeout_s: float = 0.05) -> list[ModelEvent]:
@@ -110,18 +158,35 @@ class GroundStation:
                 if c.endpoint.mode == "udpout":
                     c.send(hb)
         events: list[ModelEvent] = []
-        for key, _ in self._sel.select(max(0.0, timeout_s)):
-            link: UdpLink = key.data
-            rxs = link.recv_ready(self.wall)
-            if link is self.vehicles:
-                self._from_vehicles(rxs)
-            else:
-                self._from_client(rxs)
-            t = self.clock()
-            for rx in rxs:
-                self._log(rx.raw)
-                events.extend(self.model.feed(rx.msg, t))
+        rx = self._rx
+        if not rx.queue:
+            rx.ready.wait(max(0.0, timeout_s))
+        rx.ready.clear()
+        # a bounded batch, in arrival order, grouped in runs of one link
+        run: list[Received] = []
+        run_link: UdpLink | None = None
+        for _ in range(min(STEP_DATAGRAMS, len(rx.queue))):
+            link, data, addr, wall_s = rx.queue.popleft()
+            if link is not run_link and run_link is not None:
+                events.extend(self._handle(run_link, run))
+                run = []
+            run_link = link
+            run.extend(link.accept(data, addr, wall_s))
+        if run_link is not None:
+            events.extend(self._handle(run_link, run))
         events.extend(self.model.tick(self.clock()))
+        return events
+
+    def _handle(self, link: UdpLink, rxs: list[Received]) -> list[ModelEvent]:
+        if link is self.vehicles:
+            self._from_vehicles(rxs)
+        else:
+            self._from_client(rxs)
+        t = self.clock()
+        events: list[ModelEvent] = []
+        for r in rxs:
+            self._log(r.raw, r.t_wall_s)
+            events.extend(self.model.feed(r.msg, t))
         return events
 
     def _from_vehicles(self, rxs: list[Received]) -> None:
@@ -166,6 +231,18 @@ class GroundStation:
             events = self.step(wait)
             if on_tick is not None:
                 on_tick(events)
+        self.drain(on_tick)
+
+    def drain(self, on_tick: Callable[[list[ModelEvent]], None] | None = None,
+              max_s: float = DRAIN_S) -> None:
+        """Handle what is still queued when the station stops (the end of a run finds it
+        behind on a busy host), so that the tlog holds it."""
+        self._rx.stop()
+        end = self.clock() + max_s
+        while self._rx.queue and self.clock() < end:
+            events = self.step(0.0)
+            if on_tick is not None:
+                on_tick(events)
 
     # ------------------------------------------------------------------ status
     def write_snapshot(self, path: Path) -> None:
@@ -186,9 +263,9 @@ class GroundStation:
         return self.vehicles.codec.stats.bad + sum(c.codec.stats.bad for c in self.clients)
 
     def close(self) -> None:
-        sel = getattr(self, "_sel", None)
-        if sel is not None:
-            sel.close()
+        rx = getattr(self, "_rx", None)
+        if rx is not None:
+            rx.stop()
         for link in [getattr(self, "vehicles", None), *getattr(self, "clients", [])]:
             if link is not None:
                 link.close()

@@ -55,6 +55,8 @@ _PR_SET_PDEATHSIG = 1
 AGENT_EXIT_GRACE_S = 3.0  # wall: agents stop themselves at the scenario's end
 DEMO_SPEEDUP = 10.0
 DEMO_OUT = Path("out/demo")
+DEMO_HTTP = "127.0.0.1:8765"
+GCS_STOP_GRACE_S = 40.0  # its drain takes at most 30 s
 # the counters of each vehicle's exit line that go into report.json's "vehicle_counters"
 VEHICLE_COUNTERS = (
     "rx_frames", "bad_crc", "bad_payload", "unknown_msg", "wrong_target", "bad_signature",
@@ -140,6 +142,7 @@ class UpConfig:
     extra_gcs_url: list[str] = field(default_factory=list)
     hang_grace_s: float = 60.0
     live: bool = False  # a live view in the terminal
+    http: tuple[str, int] | None = None  # the ground station's browser map
     argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
 
     @property
@@ -173,15 +176,21 @@ def _wait_exit(children: Sequence[Child], timeout_s: float) -> None:
         time.sleep(0.05)
 
 
-def _ready_in(path: Path, role: str) -> bool:
-    """The log holds the child's readiness line: a JSON object whose "ready" is `role`."""
+def _ready_line(path: Path, role: str) -> dict[str, Any]:
+    """The child's readiness line in its log (a JSON object whose "ready" is `role`), or {}."""
     with contextlib.suppress(OSError):
         for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
             if line.startswith("{") and f'"ready": "{role}"' in line:
                 with contextlib.suppress(ValueError):
-                    if json.loads(line).get("ready") == role:
-                        return True
-    return False
+                    obj = json.loads(line)
+                    if isinstance(obj, dict) and obj.get("ready") == role:
+                        return obj
+    return {}
+
+
+def _ready_in(path: Path, role: str) -> bool:
+    """The log holds the child's readiness line."""
+    return bool(_ready_line(path, role))
 
 
 def _wait_ready(proc: Child, role: str, deadline: float, exits: bool = False) -> bool:
@@ -251,7 +260,8 @@ class Launcher:
                 "gcs", "--listen", f"udpin:127.0.0.1:{c.gcs_port}", "--tlog",
                 str(c.out / "run.tlog"), "--scenario", scen, "--no-view",
                 "--relay", f"udpin:127.0.0.1:{c.relay_port}",
-                "--snapshot", str(c.out / "gcs_snapshot.json")),
+                "--snapshot", str(c.out / "gcs_snapshot.json"),
+                *(["--http", f"{c.http[0]}:{c.http[1]}"] if c.http else [])),
                 self.logs / "gcs.log", background=True)
         clock = None
         if not c.realtime:
@@ -306,6 +316,9 @@ class Launcher:
             # packet, or the tlog loses the start of the run
             if gcs is not None and not _wait_ready(gcs, "gcs", deadline):
                 raise ConfigError(f"gcs did not start (see {gcs.log_path})")
+            if gcs is not None and c.http is not None:
+                url = _ready_line(gcs.log_path, "gcs").get("http")
+                print(f"formation-sitl up: map at {url}", file=sys.stderr, flush=True)
             if clock is not None:
                 # lockstep: nothing moves before the clock has seen every vehicle and agent
                 # on the mesh; the vehicles start once every agent said it is ready, so an
@@ -452,7 +465,8 @@ class Launcher:
             ch for name in last for ch in self.children if ch.name == name]
         for ch in order:
             ch.expected_exit = True
-            ch.stop()
+            # the ground station first reads its backlog into the tlog (gcs.station.drain)
+            ch.stop(GCS_STOP_GRACE_S if ch.name == "gcs" else 5.0)
 
     def _finish(self, wall_s: float) -> int:
         from formation_core.metrics import compute_report, json_ready, report_extras
@@ -749,6 +763,14 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
                    help="kill agent ID at simulated time S (dropout test)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    if demo:
+        p.add_argument("--http", default=DEMO_HTTP, metavar="HOST:PORT|none",
+                       help=f"the live map in a browser (default {DEMO_HTTP}, another free "
+                            "port when that one is taken; 'none': no map)")
+    else:
+        p.add_argument("--http", default=None, metavar="HOST:PORT",
+                       help="serve the live map in a browser at http://HOST:PORT/ "
+                            "(the ground station's; port 0: any free port)")
     return p
 
 
@@ -830,6 +852,18 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
                                      if args.api_base_port is not None else ""))
         if args.gcs_port == args.relay_port:
             raise ConfigError(f"--relay-port: {args.relay_port} is also --gcs-port")
+    http = None
+    if args.http is not None and args.http.lower() != "none":
+        if args.no_gcs:
+            raise ConfigError("--http: the map is the ground station's; drop --no-gcs")
+        from gcs.web import parse_http_address
+
+        try:
+            http = parse_http_address("--http", args.http)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if args.http == DEMO_HTTP and not port_free(http[1], socket.SOCK_STREAM):
+            http = (http[0], 0)  # demo's default taken (another demo?): any free port
     out = args.out.resolve()  # the children run in the repository, not in this directory
     cfg = UpConfig(
         scenario_path=args.scenario.resolve(), scenario=scenario, out=out,
@@ -840,7 +874,7 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         zenoh_connect=list(args.zenoh_connect),
         kill_agent=kills, figures=not args.no_figures,
         extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
-        hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(),
+        hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(), http=http,
     )
     problem = out_problem(out)  # bad input first; then whether the ports are free now
     if problem is not None:
@@ -854,6 +888,9 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         if not port_free(api_port(vid, cfg.api_base_port)):
             busy.append(f"--api-base-port: UAV {vid}'s API port "
                         f"{api_port(vid, cfg.api_base_port)} (UDP)")
+    if cfg.http is not None and cfg.http[1] and cfg.http[0] in ("127.0.0.1", "localhost") \
+            and not port_free(cfg.http[1], socket.SOCK_STREAM):
+        busy.append(f"--http {cfg.http[0]}:{cfg.http[1]} (TCP)")
     if not cfg.zenoh_connect and not port_free(cfg.zenoh_port, socket.SOCK_STREAM):
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:

@@ -46,7 +46,14 @@ from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
 from wire.lockstep import AgentStep
 from wire.mavlink import FAILSAFE, GUIDED, MASK_VELOCITY_YAW, MAV_CMD_FORMATION, Decoder, Encoder
-from wire.telemetry import FLOAT_NAMES, INT_NAMES, format_fsm_text
+from wire.telemetry import (
+    FLOAT_NAMES,
+    HEARD_ARRAY,
+    INT_NAMES,
+    PLAN_ARRAY,
+    array_chunks,
+    format_fsm_text,
+)
 
 log = logging.getLogger("onboard.agent")
 
@@ -384,7 +391,7 @@ class OnboardAgent:
         if out.solved:
             self.stats.solve_ms.append(solve_ms)
         self.last_out = out
-        self._report(out, t_step, solve_ms, ref)
+        self._report(out, t_step, solve_ms, ref, sorted(plans))
         # next step: the following multiple of dt; skip steps that are already past
         self.next_step_t = t_step + sc.dt_s
         self._skip_past(self.tel.t_s or t_now)
@@ -431,7 +438,8 @@ class OnboardAgent:
     def _statustext(self, text: str, severity: int) -> None:
         self.link.send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
 
-    def _report(self, out: AgentOutput, t_s: float, solve_ms: float, ref: Any) -> None:
+    def _report(self, out: AgentOutput, t_s: float, solve_ms: float, ref: Any,
+                heard: list[int]) -> None:
         link = self.link
         ms = round(t_s * 1000) & 0xFFFFFFFF
         view = out.view
@@ -452,6 +460,15 @@ class OnboardAgent:
                   des[0], des[1], ref[0], ref[1], out.formation_cost)
         for name, value in zip(FLOAT_NAMES, floats, strict=True):
             link.send(mavlink2.MAVLink_named_value_float_message(ms, name.encode(), float(value)))
+        # the plan as published (for the ground station's map) and whose plans it holds
+        plan = out.plan
+        points = [plan.state0[:2], *(s[:2] for s in plan.states)]
+        usec = round(t_s * 1e6)
+        for name, values in ((PLAN_ARRAY, [float(x) for p in points for x in p]),
+                             (HEARD_ARRAY, [float(u) for u in heard])):
+            for array_id, data in array_chunks(values):
+                link.send(mavlink2.MAVLink_debug_float_array_message(
+                    usec, name.encode(), array_id, data))
         for st in out.steps:
             self._statustext(format_fsm_text(st.from_state, st.to_state, st.event, t_s),
                              mavlink2.MAV_SEVERITY_NOTICE)

@@ -16,15 +16,18 @@ process (never by sleeping a fixed time), and is checked for processes or ports 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -339,9 +342,80 @@ def sim_paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return run_sim(PAPER, tmp_path_factory.mktemp("sim_paper"))
 
 
+# what the test reads from the live page, every half second of the run
+MAP_SAMPLE_JS = """(() => {
+  const f = window.fsitl && window.fsitl.frame;
+  if (!f) return null;
+  const q = (sel) => [...document.querySelectorAll(sel)];
+  return {
+    t_s: f.t_s, received: window.fsitl.received,
+    rows: q("#uav-table tbody tr").map((r) => [r.querySelector(".id").textContent,
+                                               r.querySelector(".fsm").textContent]),
+    plans: q("polyline.plan").map((p) => [Number(p.dataset.uav), Number(p.dataset.points),
+                                          p.getAttribute("points").trim().split(/\\s+/).length]),
+    nfz: q("#zones .nfz").length, nfz_circles: q("#zones circle").length,
+    radars: q("#radars circle").map((c) => c.dataset.radar),
+    timeline: q("#timeline li").length, jams: q("line.jam").length,
+    links: q("#links line").length,
+  };
+})()"""
+
+
+def _http_get(url: str) -> bytes | None:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return r.read()
+    except OSError:
+        return None
+
+
+def watch_map(run: SitlRun, port: int) -> dict[str, Any]:
+    """While `run` goes: the map open in headless Chromium (sampled every 0.5 s, one
+    screenshot mid-run next to the run) and an event stream that reads nothing at all."""
+    url = f"http://127.0.0.1:{port}/"
+    run.wait_for(lambda: _http_get(url + "scene.json"), RUN_TIMEOUT_S, "the map's page")
+    notes: dict[str, Any] = {"samples": [], "screenshot": None, "browser": False}
+    stalled = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # fills in a frame or two
+    stalled.connect(("127.0.0.1", port))
+    stalled.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    try:
+        if shutil.which("chromium") is None and not os.environ.get("CI"):
+            while run.poll():
+                time.sleep(0.5)
+            return notes
+        from browser import Browser
+
+        with Browser() as b:
+            notes["browser"] = True
+            b.open(url)
+            while run.poll():
+                sample = b.evaluate(MAP_SAMPLE_JS)
+                if sample:
+                    notes["samples"].append(sample)
+                    if notes["screenshot"] is None and (sample["t_s"] or 0) >= 110:
+                        notes["screenshot"] = str(b.screenshot(run.out / "live_map.png"))
+                time.sleep(0.5)
+    finally:
+        stalled.close()
+    return notes
+
+
 @pytest.fixture(scope="module")
 def run_paper(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
-    return run_to_end(PAPER, tmp_path_factory.mktemp("up_paper") / "run")
+    """The paper run, watched the whole time: the live map in a browser and a stalled event
+    stream (a browser that reads nothing). The tests below hold it to `sim`'s run bit for
+    bit all the same."""
+    http_port = free_tcp_port()
+    run = start_up(PAPER, tmp_path_factory.mktemp("up_paper") / "run",
+                   "--http", f"127.0.0.1:{http_port}")
+    try:
+        run.notes["map"] = watch_map(run, http_port)
+        run.notes["http_port"] = http_port
+        run.finish(timeout_s=RUN_TIMEOUT_S)
+    finally:
+        run.kill()
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -783,6 +857,115 @@ def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
     summary = (tmp_path / "summary.md").read_text()
     assert "paper" in summary and "S3" in summary
+
+
+# --------------------------------------------------------------------------- issue 13
+
+
+def test_the_live_map_shows_every_uav_its_plan_the_threats_and_fsm_changes(run_paper) -> None:
+    notes = run_paper.notes["map"]
+    if not notes["browser"]:
+        pytest.skip("chromium is not installed")
+    samples = [x for x in notes["samples"] if x["t_s"] is not None]
+    assert len(samples) >= 10, notes["samples"][-3:]
+    times = [x["t_s"] for x in samples]
+    assert times == sorted(times) and times[-1] >= 150.0, times[-5:]
+    ids = [f"UAV{v}" for v in IDS]
+    assert all([r[0] for r in x["rows"]] == ids for x in samples)
+    # the states change as the run goes: the table went through S2, S3 and S4 or S5
+    seen = [tuple(r[1] for r in x["rows"]) for x in samples]
+    changes = sum(a != b for a, b in itertools.pairwise(seen))
+    states = {st for row in seen for st in row}
+    assert {"S2", "S3"} <= states and states & {"S4", "S5"} and changes >= 2, (states, changes)
+    assert samples[-1]["timeline"] >= 5  # the transitions list grew with the run
+    # plans: one per UAV once they fly, each with N + 1 points
+    n_points = SCENARIO.dmpc.horizon + 1
+    late = [x for x in samples if x["t_s"] >= 30.0]
+    assert late and all(sorted(u for u, _, _ in x["plans"]) == IDS for x in late)
+    assert all(k == n_points and m == n_points for x in late for _, k, m in x["plans"])
+    # the scene: every no-fly zone (polygon and enclosing circle) and every radar's range
+    first = samples[0]
+    assert first["nfz"] >= len(SCENARIO.nfz) and first["nfz_circles"] == len(SCENARIO.nfz)
+    assert first["radars"] == [f"ewr{k}" for k in range(len(SCENARIO.ewr))] + [
+        f"adr{k}" for k in range(len(SCENARIO.adr))]
+    assert any(x["jams"] >= 1 for x in samples), "a jammer line during an S4"
+    assert all(x["links"] >= len(IDS) - 1 for x in late), "the radio links of a formation"
+    shot = Path(notes["screenshot"])
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+    print(f"map: {len(samples)} samples, t {times[0]:.0f}-{times[-1]:.0f} s, states {states},"
+          f" {samples[-1]['received']} frames received; screenshot {shot}")
+
+
+def test_a_stalled_browser_loses_the_tlog_nothing(run_paper) -> None:
+    """Every agent's FSM value and plan of every step is in the tlog of the run that had a
+    stream reading nothing (and its report is `sim`'s: test_lockstep_up_is_sim_bit_for_bit)."""
+    fsm: dict[int, set[int]] = {v: set() for v in IDS}
+    plans: dict[int, set[int]] = {v: set() for v in IDS}
+    for _, m in iter_tlog(run_paper.out / "run.tlog"):
+        if m.get_srcComponent() != AGENT_COMPID:
+            continue
+        kind = m.get_type()
+        if kind == "NAMED_VALUE_INT" and m.name == "FSM":
+            fsm[m.get_srcSystem()].add(m.time_boot_ms)
+        elif kind == "DEBUG_FLOAT_ARRAY" and m.name == "PLAN":
+            plans[m.get_srcSystem()].add(round(m.time_usec / 1000))
+    steps = {round(k * DT * 1000) for k in range(SCENARIO.steps)}
+    for vid in IDS:
+        assert steps <= fsm[vid], (vid, sorted(steps - fsm[vid])[:5])
+        assert steps <= plans[vid], (vid, sorted(steps - plans[vid])[:5])
+
+
+def _replay(run: Path, *extra: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formation_sitl_cli", "plot", str(run), "--http",
+         "127.0.0.1:0", "--duration", "300", *extra],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    m = re.search(r"at (http://\S+)", line)
+    assert m, line + proc.stdout.read() if proc.poll() is not None else line
+    return proc, m.group(1)
+
+
+def test_replay_shows_the_positions_of_the_run_at_a_given_time(run_paper, tmp_path) -> None:
+    """The replay page at t, from the run directory and from its tlog alone, against
+    trajectories.npz: within 1 m."""
+    from browser import chromium_or_skip
+
+    chromium_or_skip()
+    from browser import Browser
+
+    record = load_record(run_paper.out / "trajectories.npz")
+    tlog_only = tmp_path / "tlog_only"
+    tlog_only.mkdir()
+    shutil.copy(run_paper.out / "run.tlog", tlog_only / "run.tlog")
+    shutil.copy(run_paper.out / "scenario.toml", tlog_only / "scenario.toml")
+    with Browser() as b:
+        for source in (run_paper.out, tlog_only):
+            proc, url = _replay(source)
+            try:
+                for t in (40.0, 123.0):
+                    b.open(f"{url}#t={t:g}")
+                    b.wait_for(f"window.fsitl && window.fsitl.frame && "
+                               f"window.fsitl.frame.t_s === {t:g}")
+                    rows = b.evaluate(
+                        "[...document.querySelectorAll('#uav-table tbody tr')].map((r) => "
+                        "[r.querySelector('.id').textContent, "
+                        "Number(r.querySelector('.north').textContent), "
+                        "Number(r.querySelector('.east').textContent)])")
+                    k = int(np.flatnonzero(np.isclose(record.t_s, t))[0])
+                    for j, vid in enumerate(IDS):
+                        name, n, e = rows[j]
+                        assert name == f"UAV{vid}"
+                        err = math.hypot(n - record.states[k, j, 0], e - record.states[k, j, 1])
+                        assert err <= 1.0, (source.name, t, vid, err)
+                    plans = b.evaluate("document.querySelectorAll('polyline.plan').length")
+                    assert plans == len(IDS), "the replay draws each step's plans from the tlog"
+            finally:
+                proc.terminate()
+                proc.wait(10)
+                assert proc.stdout is not None
+                proc.stdout.close()
 
 
 def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
