@@ -34,11 +34,13 @@ services:
       - "/data/gcs.tlog"
       - "--snapshot"
       - "/data/gcs-snapshot.json"
+      - "--http"
+      - "0.0.0.0:8765"
       - "--no-view"
     networks:
       formation:
         ipv4_address: "172.28.0.2"
-    ports: ["14551:14551/udp"]
+    ports: ["14551:14551/udp", "127.0.0.1:8765:8765/tcp"]
     extra_hosts: ["host.docker.internal:host-gateway"]
     volumes: ["../runs/docker:/data"]
   clock:

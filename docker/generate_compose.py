@@ -23,7 +23,8 @@ QGroundControl on the host: the gcs service forwards every vehicle packet to
 default, and routes QGC's packets back to the vehicles. Its relay (UDP 14551) is
 published on the host for MAVProxy, QGC "UDP server" links and
 ``formation-sitl gcs send ... --listen udpout:127.0.0.1:14551``. The vehicle-facing port
-14550 itself is not published: that would take the host port QGC listens on.
+14550 itself is not published: that would take the host port QGC listens on. The browser
+map is published on the host's loopback: http://127.0.0.1:8765/.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ NETWORK = "formation"
 DEFAULT_SUBNET = "172.28.0.0/16"
 GCS_PORT = 14550  # vehicles -> gcs (PX4 convention)
 RELAY_PORT = 14551  # MAVLink clients <-> gcs
+MAP_PORT = 8765  # the ground station's browser map, published on the host's loopback
 ZENOH_PORT = 7447
 CONTAINER_ROOT = "/app"
 DATA_DIR = "/data"
@@ -102,9 +104,9 @@ def build_compose(scenario: Scenario, scenario_rel: str, *, speedup: float = 1.0
              "--relay", f"udpin:0.0.0.0:{RELAY_PORT}",
              "--forward", f"udpout:host.docker.internal:{GCS_PORT}",
              "--tlog", f"{DATA_DIR}/gcs.tlog", "--snapshot", f"{DATA_DIR}/gcs-snapshot.json",
-             "--no-view"],
+             "--http", f"0.0.0.0:{MAP_PORT}", "--no-view"],
             ip["gcs"],
-            ports=[f"{RELAY_PORT}:{RELAY_PORT}/udp"],
+            ports=[f"{RELAY_PORT}:{RELAY_PORT}/udp", f"127.0.0.1:{MAP_PORT}:{MAP_PORT}/tcp"],
             extra_hosts=["host.docker.internal:host-gateway"],
             volumes=[f"../runs/docker:{DATA_DIR}"],
         ),

@@ -103,15 +103,17 @@ def test_services_images_ports_networks(compose) -> None:
         assert ctx == ROOT, name
         assert (ctx / svc["build"]["dockerfile"]).resolve() == dockerfile
         assert svc["image"] == services["gcs"]["image"]
-    # ports: only the ground station publishes, its relay on UDP 14551; it forwards to a
-    # host ground station through host.docker.internal
+    # ports: only the ground station publishes, its relay on UDP 14551 and its browser map
+    # on the host's loopback; it forwards to a host ground station through
+    # host.docker.internal
     for name, svc in services.items():
         assert ("ports" in svc) == (name == "gcs"), name
-    assert services["gcs"]["ports"] == ["14551:14551/udp"]
+    assert services["gcs"]["ports"] == ["14551:14551/udp", "127.0.0.1:8765:8765/tcp"]
     assert "host.docker.internal:host-gateway" in services["gcs"]["extra_hosts"]
     gcs_cmd = services["gcs"]["command"]
     assert gcs_cmd[gcs_cmd.index("--forward") + 1] == "udpout:host.docker.internal:14550"
     assert gcs_cmd[gcs_cmd.index("--relay") + 1] == "udpin:0.0.0.0:14551"
+    assert gcs_cmd[gcs_cmd.index("--http") + 1] == "0.0.0.0:8765"
 
 
 def test_links_meet(compose) -> None:

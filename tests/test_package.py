@@ -37,7 +37,8 @@ def test_the_wheel_holds_every_package_and_the_scenarios(tmp_path: Path) -> None
     names = set(zipfile.ZipFile(wheel).namelist())
     for want in ("formation_sitl_cli.py", "scenarios/paper.toml", "scenarios/grid20.toml",
                  "wire/lockstep.py", "clock/cli.py", "clock/core.py", "onboard/gate.py",
-                 "vehicle_sim/lockstep.py", "launcher/live.py", "formation_core/agent.py"):
+                 "vehicle_sim/lockstep.py", "launcher/live.py", "formation_core/agent.py",
+                 "gcs/web.py", "gcs/static/map.html", "gcs/static/map.js", "gcs/static/map.css"):
         assert want in names, want
 
 
