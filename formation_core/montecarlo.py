@@ -63,6 +63,12 @@ def perturb_document(doc: Mapping[str, Any], scenario: Scenario, seed: int
     out = copy.deepcopy(dict(doc))
     out.pop("montecarlo", None)
     out["scenario"] = {**out["scenario"], "seed": int(seed)}
+    if not out.get("vehicles"):
+        # the pattern placed them: the run's file lists them, so that the draws move them
+        out["vehicles"] = [{"id": v.id, "east_m": v.east_m, "north_m": v.north_m,
+                            "speed_mps": v.speed_mps, "heading_deg": v.heading_deg}
+                           for v in scenario.vehicles]
+        out["formation"] = {k: x for k, x in out["formation"].items() if k != "start_scatter_m"}
     lim = scenario.limits
     for v in out.get("vehicles", []):
         # its failsafe sense as the scenario has it: a moved start must not flip the default
@@ -73,7 +79,8 @@ def perturb_document(doc: Mapping[str, Any], scenario: Scenario, seed: int
         v["speed_mps"] = min(max(speed, lim.v_min_mps), lim.v_max_mps)
         heading = float(v["heading_deg"]) + float(rng.normal(0.0, cfg.heading_sigma_deg))
         v["heading_deg"] = (heading + 180.0) % 360.0 - 180.0  # the parser's range
-    _separate_starts(out.get("vehicles", []), doc.get("vehicles", []), scenario, seed)
+    nominal = [{"north_m": v.north_m, "east_m": v.east_m} for v in scenario.vehicles]
+    _separate_starts(out.get("vehicles", []), nominal, scenario, seed)
     threats = out.get("threats", {})
     for kind in ("ewr", "adr"):
         for r in threats.get(kind, []):

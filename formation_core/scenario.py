@@ -15,10 +15,13 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
-from formation_core.geometry import min_enclosing_circle
+from formation_core.geometry import is_connected, min_enclosing_circle
+from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
 
 __all__ = [
     "ADR",
@@ -54,6 +57,7 @@ MIN_DT_S = 0.01  # control period
 MAX_PARTICLES = 10_000
 MAX_ITERATIONS = 100_000
 MAX_SUBSTEPS = 1000  # plant integration steps per control step
+MAX_ID = 254  # MAVLink system ids 1..254: the ids a UAV may have
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,9 @@ class FormationConfig:
     d_com_m: float
     comm: str  # "all_pairs" | "connected"
     slots: tuple[Slot, ...]
+    pattern: str | None = None  # the slots were generated (formation_core.patterns)
+    spacing_m: float | None = None
+    start_scatter_m: float = 0.0  # generated starts: normal scatter per axis about the slot
 
     @property
     def radius_m(self) -> float:
@@ -412,6 +419,49 @@ def _dataclass_from(reader: _Reader, cls: type, defaults: Any) -> Any:
     return cls(**values)
 
 
+def _check_pattern(t: _Reader, slots: list[Slot], d_safe: float, d_com: float,
+                   comm: str) -> None:
+    """A generated formation must itself be safe and connected."""
+    if len(slots) < 2:
+        return
+    xy = np.array([[s.right_m, s.forward_m] for s in slots])
+    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+    pair = d[np.triu_indices(len(slots), 1)]
+    if pair.min() < d_safe - 1e-6:
+        t.fail("spacing_m", f"slots {pair.min():.0f} m apart, below d_safe_m ({d_safe:g})")
+    if comm == "all_pairs" and pair.max() > d_com + 1e-6:
+        t.fail("count", f"the formation spans {pair.max():.0f} m, beyond d_com_m ({d_com:g}) "
+                        "with comm = \"all_pairs\"")
+    if comm == "connected" and not is_connected(d <= d_com + 1e-6):
+        t.fail("spacing_m", f"slots out of radio range of each other at d_com_m ({d_com:g})")
+
+
+def _default_loiter(north_m: float, east_m: float, reference: ReferenceConfig) -> int:
+    """The failsafe loiter's default sense: turn away from the formation - a vehicle starting
+    left of the reference course loiters counter-clockwise (-1), one on or right of it
+    clockwise (+1)."""
+    chi0 = math.radians(reference.heading_deg)
+    right_m = (-(north_m - reference.north_m) * math.sin(chi0)
+               + (east_m - reference.east_m) * math.cos(chi0))
+    return -1 if right_m < -1e-6 else 1
+
+
+def _pattern_vehicles(formation: FormationConfig, reference: ReferenceConfig,
+                      scenario_table: Any) -> list[VehicleInit]:
+    """UAVs 1..count at their generated slots about the reference start (MODEL.md frames),
+    at the first segment's speed and the reference heading."""
+    offsets = np.array([[s.right_m, s.forward_m] for s in formation.slots])
+    seed = scenario_table.get("seed", 0) if isinstance(scenario_table, Mapping) else 0
+    chi0 = math.radians(reference.heading_deg)
+    ne = start_positions(offsets, reference.north_m, reference.east_m, chi0,
+                         formation.start_scatter_m, int(seed) if isinstance(seed, int) else 0)
+    return [VehicleInit(id=k + 1, north_m=float(n), east_m=float(e),
+                        speed_mps=reference.segments[0].speed_mps,
+                        heading_deg=reference.heading_deg,
+                        loiter_direction=_default_loiter(float(n), float(e), reference))
+            for k, (n, e) in enumerate(ne)]
+
+
 def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
     """Validate a parsed TOML document and build the :class:`Scenario`."""
     root = _Reader(source, "", data)
@@ -460,21 +510,38 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     t.done()
 
     t = _table(root, "formation")
-    slots = []
-    for s in _tables(t, "slots"):
-        slots.append(Slot(right_m=s.number("right_m"), forward_m=s.number("forward_m")))
-        s.done()
-    if not slots:
-        t.fail("slots", "needs at least one slot")
     d_safe = t.number("d_safe_m", gt=0)
     d_com = t.number("d_com_m", gt=0)
     if d_com <= d_safe:
         t.fail("d_com_m", f"must be > d_safe_m ({d_com:g} <= {d_safe:g})")
+    comm = t.string("comm", choices=("all_pairs", "connected"))
+    pattern = spacing = None
+    scatter = 0.0
+    if t.has("pattern"):
+        if t.has("slots"):
+            t.fail("slots", "give either slots or pattern, not both")
+        pattern = t.string("pattern", choices=PATTERNS)
+        count = t.integer("count", ge=1)
+        if count > MAX_ID:
+            t.fail("count", f"must be <= {MAX_ID} (MAVLink system ids; got {count})")
+        spacing = t.number("spacing_m", gt=0)
+        scatter = t.number("start_scatter_m", 0.0, ge=0)
+        slots = [Slot(right_m=float(r), forward_m=float(f))
+                 for r, f in pattern_offsets(pattern, count, spacing)]
+        _check_pattern(t, slots, d_safe, d_com, comm)
+    else:
+        for key in ("count", "spacing_m", "start_scatter_m"):
+            if t.has(key):
+                t.fail(key, "only with pattern")
+        slots = []
+        for s in _tables(t, "slots"):
+            slots.append(Slot(right_m=s.number("right_m"), forward_m=s.number("forward_m")))
+            s.done()
+        if not slots:
+            t.fail("slots", "needs at least one slot (or a pattern)")
     formation = FormationConfig(
-        d_safe_m=d_safe,
-        d_com_m=d_com,
-        comm=t.string("comm", choices=("all_pairs", "connected")),
-        slots=tuple(slots),
+        d_safe_m=d_safe, d_com_m=d_com, comm=comm, slots=tuple(slots), pattern=pattern,
+        spacing_m=spacing, start_scatter_m=scatter,
     )
     t.done()
 
@@ -507,8 +574,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     seen: set[int] = set()
     for v in _tables(root, "vehicles"):
         vid = v.integer("id", ge=1)
-        if vid > 254:
-            v.fail("id", f"must be a MAVLink system id 1..254 (got {vid})")
+        if vid > MAX_ID:
+            v.fail("id", f"must be a MAVLink system id 1..{MAX_ID} (got {vid})")
         if vid in seen:
             v.fail("id", f"duplicate vehicle id {vid}")
         seen.add(vid)
@@ -516,12 +583,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         if not limits.v_min_mps <= speed <= limits.v_max_mps:
             v.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {speed:g})")
         east_m, north_m = v.number("east_m"), v.number("north_m")
-        # default: turn away from the formation - a vehicle starting left of the reference
-        # course loiters counter-clockwise, one on or right of it clockwise
-        chi0 = math.radians(reference.heading_deg)
-        right_m = (-(north_m - reference.north_m) * math.sin(chi0)
-                   + (east_m - reference.east_m) * math.cos(chi0))
-        side = "ccw" if right_m < -1e-6 else "cw"
+        side = "cw" if _default_loiter(north_m, east_m, reference) > 0 else "ccw"
         loiter = v.string("loiter", side, choices=("cw", "ccw"))
         vehicles.append(
             VehicleInit(
@@ -534,8 +596,13 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             )
         )
         v.done()
+    if vehicles and formation.start_scatter_m > 0:
+        root.fail("formation.start_scatter_m", "only when the pattern places the vehicles "
+                  "(no [[vehicles]])")
+    if not vehicles and formation.pattern is not None:
+        vehicles = _pattern_vehicles(formation, reference, root.table.get("scenario", {}))
     if not vehicles:
-        root.fail("vehicles", "needs at least one [[vehicles]] entry")
+        root.fail("vehicles", "needs at least one [[vehicles]] entry (or a formation pattern)")
     if len(vehicles) > len(slots):
         root.fail("vehicles", f"{len(vehicles)} vehicles but only {len(slots)} formation slots")
 
