@@ -577,6 +577,9 @@ class Launcher:
               f"({'lockstep' if lockstep else f'real time x{c.pace:g}'}); report "
               f"{c.out / 'report.json'}"
               + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
+        if c.http is not None and (c.out / "run.tlog").exists():
+            print(f"formation-sitl up: replay it on the map: formation-sitl plot {c.out} "
+                  f"--http {c.http[0]}:{c.http[1] or 8765}")
         if late is not None and error is None:
             why = []
             if late["deadline_misses"]:

@@ -458,7 +458,9 @@ def test_bench_refuses_a_negative_seed(capsys: pytest.CaptureFixture[str]) -> No
 
 def test_plot_unusable_out_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"
-    assert _cli(["sim", str(PAPER), "--out", str(run), "--no-figures"], capsys)[0] == 0
+    short = tmp_path / "short.toml"  # a run directory is all it needs: 5 s of the paper
+    short.write_text(re.sub(r"(?m)^duration_s = .*$", "duration_s = 5.0", PAPER.read_text()))
+    assert _cli(["sim", str(short), "--out", str(run), "--no-figures"], capsys)[0] == 0
     afile = tmp_path / "afile"
     afile.write_text("x")
     rc, _, err = _cli(["plot", str(run), "--out", str(afile)], capsys)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -194,8 +195,12 @@ def test_an_agent_never_forgets_a_silent_vehicle_whose_agent_is_gone() -> None:
 
 
 def crash_scenario(tmp: Path, uav: int, t_s: float, extra: str = "") -> Path:
+    """The paper scenario with agent `uav` crashing at `t_s`, run to 70 s after the crash (at
+    most the mission's 200 s): long enough for a loiter lap and the others to re-form."""
     path = tmp / f"crash{uav}_{t_s:g}.toml"
-    path.write_text(PAPER.read_text() + f'\n[[events]]\nt_s = {t_s:.1f}\nevent = "agent_crash"\n'
+    duration = min(SC.duration_s, t_s + 70.0)
+    text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {duration:.1f}", PAPER.read_text())
+    path.write_text(text + f'\n[[events]]\nt_s = {t_s:.1f}\nevent = "agent_crash"\n'
                     f"id = {uav}\n" + extra)
     return path
 

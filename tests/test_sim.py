@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -182,7 +183,10 @@ def test_turn_through_north_tracks_the_short_way() -> None:
 
 
 def test_bench_writes_the_documented_shape(tmp_path: Path) -> None:
-    proc = _cli("bench", str(SCENARIOS / "paper.toml"), "--out", str(tmp_path), "--instances",
+    short = tmp_path / "paper40.toml"  # the shape needs instances, not the whole mission
+    short.write_text(re.sub(r"(?m)^duration_s = .*$", "duration_s = 40.0",
+                            (SCENARIOS / "paper.toml").read_text()))
+    proc = _cli("bench", str(short), "--out", str(tmp_path), "--instances",
                 "4", "--seeds", "2", "--baseline-instances", "2")
     assert proc.returncode == 0, proc.stderr
     bench = json.loads((tmp_path / "bench.json").read_text())

@@ -313,15 +313,20 @@ def busy_loops(n: int = 2) -> Iterator[None]:
 
 
 CRASH_ID, CRASH_AT_S = 5, 140.0  # the lossy run's scenario fault (agent_crash)
+LOSSY_DURATION_S = 170.0
 
 
 def lossy_scenario(path: Path) -> Path:
     """The paper scenario with 30 % loss and 100 ms latency on every link ([network]), and
     agent 5 crashing at 140 s (a scenario event: the clock enacts it, as `sim` does)."""
-    path.write_text(PAPER.read_text() + "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n"
+    # to 170 s: the crash and 30 s of its aftermath (the whole mission is run_paper's)
+    text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {LOSSY_DURATION_S:.1f}",
+                  PAPER.read_text())
+    path.write_text(text + "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n"
                     f'\n[[events]]\nt_s = {CRASH_AT_S}\nevent = "agent_crash"\nid = {CRASH_ID}\n')
     sc = load_scenario(path)
     assert sc.network.loss == 0.3 and sc.network.latency_ms == 100.0
+    assert sc.duration_s == LOSSY_DURATION_S
     return path
 
 
