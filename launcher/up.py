@@ -87,6 +87,7 @@ class Child:
     expected_exit: bool = False
     started_wall: float = 0.0
     background: bool = False  # lower CPU priority (the recording ground station)
+    ready_lines: int = 1  # readiness lines it prints (an agent process hosting K agents: K)
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,6 +144,7 @@ class UpConfig:
     hang_grace_s: float = 60.0
     live: bool = False  # a live view in the terminal
     http: tuple[str, int] | None = None  # the ground station's browser map
+    agents_per_process: int = 1  # `agent --count K`: K agents share one process (lockstep)
     argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
 
     @property
@@ -188,9 +190,26 @@ def _ready_line(path: Path, role: str) -> dict[str, Any]:
     return {}
 
 
-def _ready_in(path: Path, role: str) -> bool:
-    """The log holds the child's readiness line."""
-    return bool(_ready_line(path, role))
+def _ready_in(path: Path, role: str, lines: int = 1) -> bool:
+    """The log holds the child's readiness line (`lines` of them: one per hosted agent)."""
+    if lines == 1:
+        return bool(_ready_line(path, role))
+    with contextlib.suppress(OSError):
+        text = path.read_text(encoding="utf-8", errors="replace")
+        return text.count(f'{{"ready": "{role}"') >= lines
+    return False
+
+
+def agent_groups(ids: Sequence[int], per_process: int) -> list[list[int]]:
+    """The agents of each agent process: runs of consecutive ids (`agent --id I --count K`
+    hosts I..I+K-1), at most `per_process` each."""
+    groups: list[list[int]] = []
+    for vid in sorted(ids):
+        if groups and vid == groups[-1][-1] + 1 and len(groups[-1]) < per_process:
+            groups[-1].append(vid)
+        else:
+            groups.append([vid])
+    return groups
 
 
 def _wait_ready(proc: Child, role: str, deadline: float, exits: bool = False) -> bool:
@@ -199,8 +218,8 @@ def _wait_ready(proc: Child, role: str, deadline: float, exits: bool = False) ->
     while time.monotonic() < deadline:
         rc = proc.returncode
         if rc is not None:
-            return exits and rc == 0 and _ready_in(proc.log_path, role)
-        if not exits and _ready_in(proc.log_path, role):
+            return exits and rc == 0 and _ready_in(proc.log_path, role, proc.ready_lines)
+        if not exits and _ready_in(proc.log_path, role, proc.ready_lines):
             return True
         time.sleep(0.1)
     return False
@@ -224,11 +243,18 @@ class Launcher:
         duration = f"{sc.duration_s:g}"
         zenoh = self.zenoh_endpoints
         agents, vehicles = [], []
-        for vid in sc.ids:
+        for group in agent_groups(sc.ids, c.agents_per_process):
+            vid = group[0]
             api = api_port(vid, c.api_base_port)
-            argv = ["agent", "--id", str(vid), "--scenario", scen,
-                    "--mavlink-url", f"udpin:127.0.0.1:{api}", "--duration", duration,
-                    "--log-jsonl", str(self.logs / f"agent{vid}.jsonl")]
+            argv = ["agent", "--id", str(vid), "--scenario", scen, "--duration", duration]
+            if len(group) == 1:
+                argv += ["--mavlink-url", f"udpin:127.0.0.1:{api}",
+                         "--log-jsonl", str(self.logs / f"agent{vid}.jsonl")]
+            else:  # each agent's port as its own process would have it
+                argv += ["--count", str(len(group)),
+                         "--log-jsonl", str(self.logs / "agent{id}.jsonl")]
+                if c.api_base_port is not None:
+                    argv += ["--mavlink-url", f"udpin:127.0.0.1:{api}"]
             for ep in zenoh:
                 argv += ["--zenoh-connect", ep]
             argv += ["--zenoh-mode", "client"]
@@ -240,7 +266,11 @@ class Launcher:
                 argv += ["--latency-ms", f"{c.latency_ms:g}"]
             for b in c.blackouts:
                 argv += ["--blackout", b]
-            agents.append(Child(f"agent{vid}", cli_argv(*argv), self.logs / f"agent{vid}.log"))
+            name = f"agent{vid}" if len(group) == 1 else f"agents{vid}-{group[-1]}"
+            agents.append(Child(name, cli_argv(*argv), self.logs / f"{name}.log",
+                                ready_lines=len(group)))
+        for vid in sc.ids:
+            api = api_port(vid, c.api_base_port)
             vargv = ["vehicle", "--id", str(vid), "--scenario", scen,
                      "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}",
                      "--api-url", f"udpout:127.0.0.1:{api}", "--duration", duration]
@@ -668,6 +698,14 @@ def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
         line = _exit_line(logs / f"agent{vid}.log", '{"agent": ')  # not the ready line
         if line is not None:
             out[str(vid)] = line
+    for path in sorted(logs.glob("agents*-*.log")):  # processes hosting several agents
+        with contextlib.suppress(OSError):
+            for text in path.read_text(encoding="utf-8", errors="replace").splitlines():
+                if text.startswith('{"agent": '):
+                    with contextlib.suppress(json.JSONDecodeError):
+                        value = json.loads(text)
+                        if isinstance(value, dict) and value.get("agent") in ids:
+                            out[str(value["agent"])] = value
     return out
 
 
@@ -766,6 +804,9 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
                    help="kill agent ID at simulated time S (dropout test)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                   help="host up to K agents (consecutive ids) in each agent process, sharing "
+                        "its runtime (`agent --count K`; lockstep only; default 1)")
     if demo:
         p.add_argument("--http", default=DEMO_HTTP, metavar="HOST:PORT|none",
                        help=f"the live map in a browser (default {DEMO_HTTP}, another free "
@@ -855,6 +896,15 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
                                      if args.api_base_port is not None else ""))
         if args.gcs_port == args.relay_port:
             raise ConfigError(f"--relay-port: {args.relay_port} is also --gcs-port")
+    if not 1 <= args.agents_per_process <= MAX_UAVS:
+        raise ConfigError(f"--agents-per-process: must be in 1..{MAX_UAVS} "
+                          f"(got {args.agents_per_process})")
+    if args.agents_per_process > 1 and args.realtime:
+        raise ConfigError("--agents-per-process: lockstep only (agents sharing a process take "
+                          "turns on its interpreter; a real-time run would be late)")
+    if args.agents_per_process > 1 and args.kill_agent:
+        raise ConfigError("--kill-agent: needs --agents-per-process 1 (it kills one agent's "
+                          "process)")
     http = None
     if args.http is not None and args.http.lower() != "none":
         if args.no_gcs:
@@ -878,6 +928,7 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
         kill_agent=kills, figures=not args.no_figures,
         extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
         hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(), http=http,
+        agents_per_process=args.agents_per_process,
     )
     problem = out_problem(out)  # bad input first; then whether the ports are free now
     if problem is not None:

@@ -1,4 +1,11 @@
-"""`formation-sitl agent`: one onboard agent (companion computer, compid 191)."""
+"""`formation-sitl agent`: one onboard agent (companion computer, compid 191), or K.
+
+With ``--count K`` one process hosts agents id..id+K-1, each in its own thread with its own
+zenoh session and its own MAVLink link (UDP ports as without --count, or ``--mavlink-url``
+for the first, +1 per agent), sharing the interpreter, numpy, numba's compiled solver and
+zenoh's runtime. Meant for lockstep runs: the threads share one interpreter lock, so their
+solves take turns (a real-time run would see them as late).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,7 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -31,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="formation-sitl agent", description=__doc__.split("\n")[0])
     p.add_argument("--id", type=int, default=None,
                    help="UAV id = the vehicle's sysid (required, but with --warmup)")
+    p.add_argument("--count", type=int, default=1, metavar="K",
+                   help="host agents id..id+K-1 in this process (default 1)")
     p.add_argument("--scenario", type=Path, required=True)
     p.add_argument("--mavlink-url", default=None,
                    help="link to the vehicle (default udpin:127.0.0.1:PORT, PORT = 14540+id-1 "
@@ -145,15 +155,76 @@ def main(argv: Sequence[str]) -> int:
     except (ScenarioError, ConfigError) as exc:
         print(f"formation-sitl agent: {exc}", file=sys.stderr)
         return 2
-    if args.check:
-        return 0
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format=f"%(asctime)s agent{args.id} %(levelname)s %(message)s")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     try:
-        return run_agent(cfg, stop)
+        cfgs = configs_for_count(args, cfg)
     except ConfigError as exc:
         print(f"formation-sitl agent: {exc}", file=sys.stderr)
         return 2
+    if args.check:
+        return 0
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(threadName)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if len(cfgs) == 1:
+        threading.current_thread().name = f"agent{cfg.uav_id}"
+        try:
+            return run_agent(cfg, stop)
+        except ConfigError as exc:
+            print(f"formation-sitl agent: {exc}", file=sys.stderr)
+            return 2
+    return run_agents(cfgs, stop)
+
+
+def configs_for_count(args: argparse.Namespace, first: AgentConfig) -> list[AgentConfig]:
+    """The configurations of agents id..id+K-1 (`--count K`): each its own link and log."""
+    k = args.count
+    if k < 1:
+        raise ConfigError(f"--count: must be >= 1 (got {k})")
+    if k == 1:
+        return [first]
+    ids = list(range(first.uav_id, first.uav_id + k))
+    missing = [i for i in ids if i not in first.scenario.ids]
+    if missing:
+        raise ConfigError(f"--count: ids {ids[0]}..{ids[-1]}: no vehicle {missing[0]} in "
+                          f"{args.scenario}")
+    if args.log_jsonl is not None and "{id}" not in str(args.log_jsonl):
+        raise ConfigError("--log-jsonl: with --count the path needs {id} (one log per agent)")
+    out = []
+    for n, vid in enumerate(ids):
+        url = f"udpin:127.0.0.1:{api_port(vid)}"
+        if args.mavlink_url is not None:
+            u = parse_url(args.mavlink_url)
+            url = f"{u.mode}:{u.host}:{u.port + n}"
+        log = (Path(str(args.log_jsonl).replace("{id}", str(vid)))
+               if args.log_jsonl is not None else None)
+        out.append(replace(first, uav_id=vid, mavlink_url=url, log_jsonl=log,
+                           mesh=replace(first.mesh, uav_id=vid)))
+    return out
+
+
+def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
+    """Agents in threads of this process until each ends (the scenario's end) or `stop`;
+    the worst exit status. An agent that fails stops only itself, as a process would."""
+    codes: dict[int, int] = {}
+
+    def one(cfg: AgentConfig) -> None:
+        try:
+            codes[cfg.uav_id] = run_agent(cfg, stop)
+        except ConfigError as exc:
+            print(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr, flush=True)
+            codes[cfg.uav_id] = 2
+        except Exception as exc:  # one agent's crash, reported as its process's would be
+            logging.getLogger(__name__).exception("agent %d failed", cfg.uav_id)
+            print(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr, flush=True)
+            codes[cfg.uav_id] = 1
+
+    threads = [threading.Thread(target=one, args=(c,), name=f"agent{c.uav_id}", daemon=True)
+               for c in cfgs]
+    for t in threads:
+        t.start()
+    while any(t.is_alive() for t in threads):  # joins that a signal can interrupt
+        for t in threads:
+            t.join(0.2)
+    return max(codes.values(), default=1)

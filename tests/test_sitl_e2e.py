@@ -864,6 +864,28 @@ def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -
     assert "paper" in summary and "S3" in summary
 
 
+# --------------------------------------------------------------------------- issue 12
+
+
+def test_agents_sharing_one_process_give_sims_run(tmp_path: Path) -> None:
+    """`up --agents-per-process 5`: one agent process hosts all five (`agent --count 5`),
+    each its own zenoh participant and MAVLink link; the run is still `sim`'s bit for bit."""
+    short = tmp_path / "paper45.toml"  # through the EWR task and into the detour
+    short.write_text(re.sub(r"(?m)^duration_s = .*$", "duration_s = 45.0", PAPER.read_text()))
+    sim = run_sim(short, tmp_path / "sim")
+    run = run_to_end(short, tmp_path / "up", "--agents-per-process", "5")
+    assert run.returncode == sim["returncode"], run.stderr()
+    logs = run.out / "logs"
+    assert (logs / "agents1-5.log").exists() and not list(logs.glob("agent[0-9].log"))
+    rep = run.report
+    assert sorted(map(int, rep["agents"])) == IDS  # every agent's exit summary
+    assert all(a["steps"] == 45 for a in rep["agents"].values())
+    assert same_run(rep, sim["report"]) == {}
+    assert_same_record(run.out / "trajectories.npz", sim["record"])
+    assert run.leftovers == [] and run.busy_ports == []
+    print(f"agents per process 5: wall {rep['wall_s']} s")
+
+
 # --------------------------------------------------------------------------- issue 13
 
 
