@@ -1,0 +1,61 @@
+"""Several agents in one process (issue 12): the grouping and the flags, without a run (the
+run against `sim` is tests/test_sitl_e2e.py::test_agents_sharing_one_process_give_sims_run)."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from launcher.up import agent_groups
+from onboard.cli import build_parser, config_from_args, configs_for_count
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+def test_groups_are_runs_of_consecutive_ids_of_at_most_k() -> None:
+    assert agent_groups([1, 2, 3, 5, 6, 7, 8], 3) == [[1, 2, 3], [5, 6, 7], [8]]
+    assert agent_groups([3, 1, 2], 1) == [[1], [2], [3]]
+    assert agent_groups(list(range(1, 13)), 5) == [[1, 2, 3, 4, 5], [6, 7, 8, 9, 10],
+                                                   [11, 12]]
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    return build_parser().parse_args(["--scenario", str(PAPER), *argv])
+
+
+def test_each_hosted_agent_gets_its_own_link_log_and_mesh_id(tmp_path: Path) -> None:
+    args = _args("--id", "2", "--count", "3", "--log-jsonl", str(tmp_path / "a{id}.jsonl"))
+    cfgs = configs_for_count(args, config_from_args(args))
+    assert [c.uav_id for c in cfgs] == [2, 3, 4] == [c.mesh.uav_id for c in cfgs]
+    assert [c.mavlink_url for c in cfgs] == [f"udpin:127.0.0.1:{p}" for p in (14541, 14542,
+                                                                             14543)]
+    assert [c.log_jsonl.name for c in cfgs] == ["a2.jsonl", "a3.jsonl", "a4.jsonl"]
+    args = _args("--id", "1", "--count", "2", "--mavlink-url", "udpin:127.0.0.1:30000")
+    assert [c.mavlink_url for c in configs_for_count(args, config_from_args(args))] == [
+        "udpin:127.0.0.1:30000", "udpin:127.0.0.1:30001"]
+
+
+@pytest.mark.parametrize(("argv", "what"), [
+    (["agent", "--id", "4", "--count", "3", "--check"], "--count: ids 4..6: no vehicle 6"),
+    (["agent", "--id", "1", "--count", "2", "--log-jsonl", "x.jsonl", "--check"],
+     "--log-jsonl: with --count the path needs {id}"),
+    (["agent", "--id", "1", "--count", "0", "--check"], "--count: must be >= 1"),
+    (["up", "paper", "--agents-per-process", "5", "--kill-agent", "2@50"],
+     "--kill-agent: needs --agents-per-process 1"),
+    (["up", "paper", "--agents-per-process", "5", "--realtime"],
+     "--agents-per-process: lockstep only"),
+    (["up", "paper", "--agents-per-process", "0"], "--agents-per-process: must be in 1..250"),
+])
+def test_bad_grouping_flags_exit_2_with_one_line(argv: list[str], what: str) -> None:
+    if argv[0] == "agent":
+        argv = [*argv, "--scenario", str(PAPER)]
+    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", *argv], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and what in lines[0], lines
