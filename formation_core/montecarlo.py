@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import beta
 
+from formation_core.geometry import pairwise_distances
 from formation_core.scenario import MonteCarloConfig, Scenario
 
 __all__ = [
@@ -130,9 +131,8 @@ def _separate_starts(vehicles: list[dict[str, Any]], nominal: Sequence[Mapping[s
     sigma = scenario.montecarlo.position_sigma_m
 
     def separated() -> bool:
-        ne = np.array([[v["north_m"], v["east_m"]] for v in vehicles], dtype=float)
-        d = np.linalg.norm(ne[:, None, :] - ne[None, :, :], axis=-1)
-        return bool(np.all(d[np.triu_indices(len(ne), 1)] >= d_safe))
+        d = pairwise_distances([v["north_m"] for v in vehicles], [v["east_m"] for v in vehicles])
+        return bool(np.all(d[np.triu_indices(len(vehicles), 1)] >= d_safe))
 
     if len(vehicles) < 2 or separated():
         return

@@ -20,7 +20,7 @@ import numpy as np
 from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
-from formation_core.geometry import is_connected, min_enclosing_circle
+from formation_core.geometry import is_connected, min_enclosing_circle, pairwise_distances
 from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
 
 __all__ = [
@@ -424,8 +424,7 @@ def _check_pattern(t: _Reader, slots: list[Slot], d_safe: float, d_com: float,
     """A generated formation must itself be safe and connected."""
     if len(slots) < 2:
         return
-    xy = np.array([[s.right_m, s.forward_m] for s in slots])
-    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+    d = pairwise_distances([s.forward_m for s in slots], [s.right_m for s in slots])
     pair = d[np.triu_indices(len(slots), 1)]
     if pair.min() < d_safe - 1e-6:
         t.fail("spacing_m", f"slots {pair.min():.0f} m apart, below d_safe_m ({d_safe:g})")
@@ -447,14 +446,13 @@ def _default_loiter(north_m: float, east_m: float, reference: ReferenceConfig) -
 
 
 def _pattern_vehicles(formation: FormationConfig, reference: ReferenceConfig,
-                      scenario_table: Any) -> list[VehicleInit]:
+                      seed: int) -> list[VehicleInit]:
     """UAVs 1..count at their generated slots about the reference start (MODEL.md frames),
     at the first segment's speed and the reference heading."""
     offsets = np.array([[s.right_m, s.forward_m] for s in formation.slots])
-    seed = scenario_table.get("seed", 0) if isinstance(scenario_table, Mapping) else 0
     chi0 = math.radians(reference.heading_deg)
     ne = start_positions(offsets, reference.north_m, reference.east_m, chi0,
-                         formation.start_scatter_m, int(seed) if isinstance(seed, int) else 0)
+                         formation.start_scatter_m, seed)
     return [VehicleInit(id=k + 1, north_m=float(n), east_m=float(e),
                         speed_mps=reference.segments[0].speed_mps,
                         heading_deg=reference.heading_deg,
@@ -600,7 +598,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         root.fail("formation.start_scatter_m", "only when the pattern places the vehicles "
                   "(no [[vehicles]])")
     if not vehicles and formation.pattern is not None:
-        vehicles = _pattern_vehicles(formation, reference, root.table.get("scenario", {}))
+        vehicles = _pattern_vehicles(formation, reference, seed)
     if not vehicles:
         root.fail("vehicles", "needs at least one [[vehicles]] entry (or a formation pattern)")
     if len(vehicles) > len(slots):

@@ -177,14 +177,12 @@ class UdpLink:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def recv_ready(self, wall: Callable[[], float] = time.time, max_datagrams: int = 256
-                   ) -> list[Received]:
-        """Up to `max_datagrams` already queued (non-blocking), decoded. Bounded, so that a
-        sender faster than the decoder cannot starve its caller's other duties; the rest
-        stays queued for the next call."""
+    def recv_ready(self, wall: Callable[[], float] = time.time) -> list[Received]:
+        """Drain every datagram already queued (non-blocking) and decode it."""
         out: list[Received] = []
-        for data, addr in recv_datagrams(self.sock, max_datagrams):
-            out.extend(self.accept(data, addr, wall()))
+        while batch := recv_datagrams(self.sock, 256):
+            for data, addr in batch:
+                out.extend(self.accept(data, addr, wall()))
         return out
 
     def accept(self, data: bytes, addr: Address, wall_s: float) -> list[Received]:
@@ -207,7 +205,7 @@ class UdpLink:
         return out
 
     def recv(self, timeout_s: float, wall: Callable[[], float] = time.time) -> list[Received]:
-        """Wait up to `timeout_s` for traffic, then read what is queued (`recv_ready`)."""
+        """Wait up to `timeout_s` for traffic, then drain it."""
         with selectors.DefaultSelector() as sel:
             sel.register(self.sock, selectors.EVENT_READ)
             sel.select(max(0.0, timeout_s))

@@ -143,7 +143,14 @@ PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
 def tlog_plans(path: Path) -> tuple[dict[PlanKey, list[list[float]]], dict[PlanKey, list[int]]]:
     """The agents' PLAN and HEARD arrays in a tlog, by (UAV, simulated ms)."""
     from gcs.tlog import iter_tlog
-    from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, text_of
+    from wire.telemetry import (
+        HEARD_ARRAY,
+        PLAN_ARRAY,
+        ArrayAssembler,
+        heard_ids,
+        plan_points,
+        text_of,
+    )
 
     plans: dict[PlanKey, list[list[float]]] = {}
     heard: dict[PlanKey, list[int]] = {}
@@ -160,11 +167,9 @@ def tlog_plans(path: Path) -> tuple[dict[PlanKey, list[list[float]]], dict[PlanK
             continue
         key = (uid, round(msg.time_usec / 1000))
         if name == PLAN_ARRAY:
-            plans[key] = [[round(flat[k], 2), round(flat[k + 1], 2)]
-                          for k in range(0, len(flat) - 1, 2)
-                          if math.isfinite(flat[k]) and math.isfinite(flat[k + 1])]
+            plans[key] = [[round(n, 2), round(e, 2)] for n, e in plan_points(flat)]
         else:
-            heard[key] = sorted({int(v) for v in flat if math.isfinite(v)})
+            heard[key] = heard_ids(flat)
     return plans, heard
 
 
@@ -180,14 +185,16 @@ def record_frames(record: RunRecord, scenario: Scenario,
     timeline = timeline_of(record)
     frames = []
     for k, t in enumerate(record.t_s):
+        jam = record.jammer[k] if record.jammer.size else np.zeros(0, int)
+        jammers = [[radars[r], int(j)] for r, j in enumerate(jam) if int(j) and r < len(radars)]
+        ms = round(float(t) * 1000)
         uavs = []
         for j, uid in enumerate(ids):
             n, e, v, h = (float(x) for x in record.states[k, j])
             placed = math.isfinite(n) and math.isfinite(e)
             alive = bool(record.alive[k, j]) and placed
             des = record.desired[k, j]
-            jams = [radars[r] for r, jid in enumerate(record.jammer[k]) if int(jid) == uid
-                    and r < len(radars)] if record.jammer.size else []
+            jams = [key for key, jid in jammers if jid == uid]
             uavs.append({
                 "id": uid, "fsm": _fsm(int(record.fsm_state[k, j])) if alive else "-",
                 "north_m": round(n, 2) if placed else None,
@@ -196,17 +203,15 @@ def record_frames(record: RunRecord, scenario: Scenario,
                 "heading_deg": round(math.degrees(h) % 360.0, 2) if math.isfinite(h) else None,
                 "link": "OK" if alive else "LOST",
                 "role": ("jam " + ",".join(jams)) if jams else ("member" if alive else "-"),
-                "plan": (plans or {}).get((uid, round(float(t) * 1000)), []),
+                "plan": (plans or {}).get((uid, ms), []),
                 "desired": _xy(des[0], des[1]),
-                "heard": (heard or {}).get((uid, round(float(t) * 1000)), []),
+                "heard": (heard or {}).get((uid, ms), []),
             })
-        jam = record.jammer[k] if record.jammer.size else np.zeros(0, int)
         ref = record.reference[k] if record.reference is not None else None
         frames.append({
             "t_s": round(float(t), 3), "uavs": uavs,
             "reference": None if ref is None else _xy(ref[0], ref[1]),
-            "jammers": [[radars[r], int(j)] for r, j in enumerate(jam)
-                        if int(j) and r < len(radars)],
+            "jammers": jammers,
             "links": _links(uavs, scenario.formation.d_com_m, know_heard=heard is not None),
             "timeline": _timeline([tr for tr in timeline if tr.t_s <= t + 1e-9]),
         })

@@ -42,8 +42,10 @@ from wire.telemetry import (
     HEARD_ARRAY,
     PLAN_ARRAY,
     ArrayAssembler,
+    heard_ids,
     named_value,
     parse_fsm_text,
+    plan_points,
     text_of,
 )
 
@@ -134,7 +136,6 @@ class _Uav:
     home: tuple[float, float] | None = None  # lat, lon of HOME_POSITION
     values: dict[str, float] = field(default_factory=dict)
     plan: tuple[tuple[float, float], ...] = ()  # (north_m, east_m), step 0 first
-    plan_t_s: float | None = None  # the plan's step-0 time (simulated)
     heard: tuple[int, ...] = ()
     arrays: dict[str, ArrayAssembler] = field(default_factory=dict)
 
@@ -347,11 +348,9 @@ class GcsModel:
         if flat is None:
             return
         if name == PLAN_ARRAY:
-            u.plan = tuple((flat[k], flat[k + 1]) for k in range(0, len(flat) - 1, 2)
-                           if math.isfinite(flat[k]) and math.isfinite(flat[k + 1]))
-            u.plan_t_s = msg.time_usec / 1e6
+            u.plan = tuple(plan_points(flat))
         else:
-            u.heard = tuple(sorted({int(v) for v in flat if math.isfinite(v) and 1 <= v <= 254}))
+            u.heard = tuple(heard_ids(flat))
 
     def _on_statustext(self, u: _Uav, msg: Any, compid: int, now_s: float) -> list[ModelEvent]:
         text = text_of(msg.text)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -128,9 +128,7 @@ def _serve(http: tuple[str, int], record: RunRecord, scenario: Scenario, tlog: P
         return 1
     print(f"plot: replay of {len(frames)} samples at {server.url} (Ctrl-C stops)", flush=True)
     try:
-        end = None if duration_s is None else time.monotonic() + duration_s
-        while end is None or time.monotonic() < end:
-            time.sleep(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
+        threading.Event().wait(duration_s)  # nothing sets it: --duration or Ctrl-C ends it
     except KeyboardInterrupt:
         pass
     finally:

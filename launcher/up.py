@@ -178,26 +178,23 @@ def _wait_exit(children: Sequence[Child], timeout_s: float) -> None:
         time.sleep(0.05)
 
 
-def _ready_line(path: Path, role: str) -> dict[str, Any]:
-    """The child's readiness line in its log (a JSON object whose "ready" is `role`), or {}."""
+def _ready_lines(path: Path, role: str) -> list[dict[str, Any]]:
+    """The child's readiness lines in its log: JSON objects whose "ready" is `role` (an
+    agent process hosting K agents prints K)."""
+    out: list[dict[str, Any]] = []
     with contextlib.suppress(OSError):
         for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
             if line.startswith("{") and f'"ready": "{role}"' in line:
                 with contextlib.suppress(ValueError):
                     obj = json.loads(line)
                     if isinstance(obj, dict) and obj.get("ready") == role:
-                        return obj
-    return {}
+                        out.append(obj)
+    return out
 
 
 def _ready_in(path: Path, role: str, lines: int = 1) -> bool:
-    """The log holds the child's readiness line (`lines` of them: one per hosted agent)."""
-    if lines == 1:
-        return bool(_ready_line(path, role))
-    with contextlib.suppress(OSError):
-        text = path.read_text(encoding="utf-8", errors="replace")
-        return text.count(f'{{"ready": "{role}"') >= lines
-    return False
+    """The log holds the child's `lines` readiness lines."""
+    return len(_ready_lines(path, role)) >= lines
 
 
 def agent_groups(ids: Sequence[int], per_process: int) -> list[list[int]]:
@@ -347,7 +344,7 @@ class Launcher:
             if gcs is not None and not _wait_ready(gcs, "gcs", deadline):
                 raise ConfigError(f"gcs did not start (see {gcs.log_path})")
             if gcs is not None and c.http is not None:
-                url = _ready_line(gcs.log_path, "gcs").get("http")
+                url = _ready_lines(gcs.log_path, "gcs")[0].get("http")
                 print(f"formation-sitl up: map at {url}", file=sys.stderr, flush=True)
             if clock is not None:
                 # lockstep: nothing moves before the clock has seen every vehicle and agent

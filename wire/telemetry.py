@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = ["ARRAY_FLOATS", "FLOAT_NAMES", "HEARD_ARRAY", "INT_NAMES", "MAX_ID", "PLAN_ARRAY",
-           "ArrayAssembler", "array_chunks", "format_fsm_text", "named_value",
-           "parse_fsm_text", "text_of"]
+           "ArrayAssembler", "array_chunks", "format_fsm_text", "heard_ids", "named_value",
+           "parse_fsm_text", "plan_points", "text_of"]
 
 MAX_ID = 254  # MAVLink system ids 1..254: the ids a UAV may have
 
@@ -113,3 +113,14 @@ class ArrayAssembler:
         flat = [v for k in range(chunks) for v in self.parts[k]][:n]
         self.parts = {}
         return flat
+
+
+def plan_points(flat: Sequence[float]) -> list[tuple[float, float]]:
+    """A whole `PLAN_ARRAY` as (north_m, east_m) points, step 0 first."""
+    return [(flat[k], flat[k + 1]) for k in range(0, len(flat) - 1, 2)
+            if math.isfinite(flat[k]) and math.isfinite(flat[k + 1])]
+
+
+def heard_ids(flat: Sequence[float]) -> list[int]:
+    """A whole `HEARD_ARRAY` as sorted UAV ids (anything not an id 1..MAX_ID dropped)."""
+    return sorted({int(v) for v in flat if math.isfinite(v) and 1 <= v <= MAX_ID})
