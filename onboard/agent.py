@@ -474,6 +474,16 @@ class OnboardAgent:
                              mavlink2.MAV_SEVERITY_NOTICE)
 
 
+_STDOUT_LOCK = threading.Lock()
+
+
+def _print_line(obj: dict[str, Any]) -> None:
+    """One JSON line on stdout, whole: agents sharing a process (`agent --count K`) print
+    from their own threads, and `up` reads each line back."""
+    with _STDOUT_LOCK:
+        print(json.dumps(obj), flush=True)
+
+
 def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
     """The agent process: UDP to its vehicle, zenoh to the others (and to the clock in
     lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line."""
@@ -500,14 +510,14 @@ def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
             log.info("agent %d: mesh open, waiting for vehicle on %s%s", cfg.uav_id,
                      cfg.mavlink_url, " (lockstep)" if cfg.lockstep else "")
             # readiness for whoever started us: the token is declared, the link is bound
-            print(json.dumps({"ready": "agent", "id": cfg.uav_id}), flush=True)
+            _print_line({"ready": "agent", "id": cfg.uav_id})
             while not stop.is_set():
                 link.wait(0.05, mesh.wake_fd)
                 mesh.clear_wake()
                 agent.feed()
                 if agent.pump():
                     break
-            print(json.dumps(agent.summary()), flush=True)
+            _print_line(agent.summary())
             if gate is not None:
                 gate.close()
     finally:
