@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_core import dmpc
-from formation_core.constraints import COMM_MODES, components
+from formation_core.constraints import COMM_MODES, link_components
 from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
 from formation_core.geometry import assign_slots, is_connected, pairwise_distances
 from formation_core.jamming import jammer_stations, radar_keys, radar_of, stationed
@@ -126,6 +126,21 @@ class AgentOutput:
     trace_cost: NDArray[np.float64] | None = None
     problem: dmpc.DmpcProblem | None = None
     solved: bool = False
+
+
+@dataclass(frozen=True)
+class PendingStep:
+    """A control step prepared up to its DMPC solve (`FormationAgent.begin_step`).
+
+    The solve reads only `problem`, `warm_start` and the agent's own generator, so the
+    pending steps of different agents can be solved at once (`sim` on several cores)."""
+
+    t_s: float
+    own: NDArray[np.float64]  # (4,) the state the step started from
+    steps: tuple[Step, ...]
+    desired_now: NDArray[np.float64]  # (4,) NaN outside formation
+    problem: dmpc.DmpcProblem | None = None  # None: nothing to solve (S1, or no slot)
+    warm_start: NDArray[np.float64] | None = None
 
 
 class FormationAgent:
@@ -428,7 +443,24 @@ class FormationAgent:
 
         `traffic` are position broadcasts heard: id -> (t_s, state, loiter or None), where
         loiter is (centre north_m, east_m, radius_m) of a vehicle in its failsafe loiter.
+        The same as `finish_step(p, solve_pending(p))` with `p = begin_step(...)`.
         """
+        pending = self.begin_step(t_s, own_state, plans, alive=alive, commands=commands,
+                                  traffic=traffic)
+        return self.finish_step(pending, self.solve_pending(pending))
+
+    def begin_step(
+        self,
+        t_s: float,
+        own_state: NDArray[np.float64],
+        plans: Mapping[int, Plan],
+        *,
+        alive: Iterable[int] | None = None,
+        commands: Iterable[str | tuple[str, int]] = (),
+        traffic: Mapping[int, tuple[float, Sequence[float], Sequence[float] | None]]
+        | None = None,
+    ) -> PendingStep:
+        """A step up to its solve: news merged, FSM stepped, the DMPC subproblem built."""
         own = np.asarray(own_state, float)
         sc = self.scenario
         for uid, (tb, xb, loiter) in (traffic or {}).items():
@@ -488,34 +520,51 @@ class FormationAgent:
             if state != self.view.state:
                 self.state_since_s = t_s
         self.view = view
+        return self._pending(t_s, own, plans, tuple(steps))
 
-        return self._control(t_s, own, plans, tuple(steps))
-
-    def _control(
+    def _pending(
         self, t_s: float, own: NDArray[np.float64], plans: Mapping[int, Plan],
         steps: tuple[Step, ...],
-    ) -> AgentOutput:
+    ) -> PendingStep:
         sc = self.scenario
-        cfg = sc.dmpc
-        n = cfg.horizon
+        n = sc.dmpc.horizon
         view = self.view
-        slot = view.slot_of(self.id)
-        desired_now = np.full(4, np.nan)
+        if view.state == S1 or view.slot_of(self.id) is None:
+            return PendingStep(t_s=t_s, own=own, steps=steps, desired_now=np.full(4, np.nan))
+        times = t_s + sc.dt_s * np.arange(1, n + 1)
+        desired = self._desired(view, self.id, times)
+        desired_now = self._desired(view, self.id, np.array([t_s]))[0]
+        problem = self._problem(t_s, own, desired, plans, desired_now)
+        warm = None
+        if sc.dmpc.warm_start and self.prev_u is not None and len(self.prev_u) == 2 * n:
+            warm = dmpc.shift_warm_start(self.prev_u, n)
+        return PendingStep(t_s=t_s, own=own, steps=steps, desired_now=desired_now,
+                           problem=problem, warm_start=warm)
+
+    def solve_pending(self, pending: PendingStep) -> dmpc.DmpcSolution | None:
+        """The step's DMPC solve (None when it has none). Touches only this agent's
+        generator: safe to run beside other agents' solves (the compiled solve drops the GIL)."""
+        if pending.problem is None:
+            return None
+        return dmpc.solve_problem(pending.problem, self.solver, self.rng,
+                                  warm_start=pending.warm_start, compiled=self.compiled)
+
+    def finish_step(self, pending: PendingStep,
+                    sol: dmpc.DmpcSolution | None) -> AgentOutput:
+        """The step after its solve: the command, the plan to publish, the ready flag."""
+        if (sol is None) != (pending.problem is None):
+            raise ValueError("finish_step: a solution is needed exactly when there is a problem")
+        sc = self.scenario
+        n = sc.dmpc.horizon
+        t_s, own, steps, desired_now = pending.t_s, pending.own, pending.steps, pending.desired_now
+        view = self.view
         out_kw: dict = {}
-        if view.state == S1 or slot is None:
+        if sol is None:
             u = np.concatenate([np.full(n, own[2]), np.full(n, own[3])])
             states = predict(own, u[None, :n], u[None, n:], self.vehicle)[0]
             self.prev_u = None
         else:
-            times = t_s + sc.dt_s * np.arange(1, n + 1)
-            desired = self._desired(view, self.id, times)
-            desired_now = self._desired(view, self.id, np.array([t_s]))[0]
-            problem = self._problem(t_s, own, desired, plans, desired_now)
-            warm = None
-            if cfg.warm_start and self.prev_u is not None and len(self.prev_u) == 2 * n:
-                warm = dmpc.shift_warm_start(self.prev_u, n)
-            sol = dmpc.solve_problem(problem, self.solver, self.rng, warm_start=warm,
-                                     compiled=self.compiled)
+            problem = pending.problem
             self.prev_u = sol.u
             u = sol.u
             states = sol.states
@@ -630,10 +679,7 @@ class FormationAgent:
         comp = np.full((len(others), n), -1, dtype=np.int64)
         mem = [k for k, i in enumerate(others) if i in view.members and i in heard_ids]
         if mem:
-            for s in range(n):
-                p = nb[mem, s, :2]
-                adj = pairwise_distances(p[:, 0], p[:, 1]) <= sc.formation.d_com_m
-                comp[mem, s] = components(adj)
+            comp[mem] = link_components(nb[mem, :, :2], sc.formation.d_com_m)
         # the alpha term of (16): neighbours' predictions against their own slots
         nd_cost = 0.0
         for k, i in enumerate(others):

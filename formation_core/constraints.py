@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 from numba.extending import register_jitable
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+KD_TREE_FROM = 64  # points per step from which range links are found by a k-d tree
 
 COMM_NONE, COMM_ALL_PAIRS, COMM_CONNECTED = 0, 1, 2
 COMM_MODES = {"all_pairs": COMM_ALL_PAIRS, "connected": COMM_CONNECTED}
@@ -42,3 +47,43 @@ def components(adjacency: np.ndarray) -> np.ndarray:
                 stack.append(int(j))
         c += 1
     return label
+
+
+def link_components(points_ne: np.ndarray, d_com_m: float) -> np.ndarray:
+    """(K, N) component label of each of K points at each of N steps, points linked when at
+    most `d_com_m` apart (the same labels as `components` of each step's adjacency).
+
+    All steps in one graph (no edge joins two steps, so each step's labels are consecutive
+    and only shifted); from KD_TREE_FROM points a k-d tree finds the candidate pairs instead
+    of the all-pairs matrix. Either way a pair is linked by the same test, np.hypot <= d_com,
+    so the labels do not depend on the method.
+    """
+    pts = np.asarray(points_ne, dtype=float)
+    k, n = pts.shape[0], pts.shape[1]
+    if k == 0 or n == 0:
+        return np.zeros((k, n), dtype=np.int64)
+    if k < KD_TREE_FROM:
+        d = np.hypot(pts[:, None, :, 0] - pts[None, :, :, 0],
+                     pts[:, None, :, 1] - pts[None, :, :, 1])  # (K, K, N)
+        i, j, s = np.nonzero(d <= d_com_m)
+    else:
+        ii, jj, ss = [], [], []
+        for step in range(n):
+            cand = cKDTree(pts[:, step]).query_pairs(d_com_m * (1 + 1e-9) + 1e-6,
+                                                     output_type="ndarray")
+            if len(cand):
+                a, b = cand[:, 0], cand[:, 1]
+                ok = np.hypot(pts[a, step, 0] - pts[b, step, 0],
+                              pts[a, step, 1] - pts[b, step, 1]) <= d_com_m
+                ii.append(a[ok])
+                jj.append(b[ok])
+                ss.append(np.full(int(ok.sum()), step))
+        i = np.concatenate(ii) if ii else np.zeros(0, dtype=np.int64)
+        j = np.concatenate(jj) if jj else np.zeros(0, dtype=np.int64)
+        s = np.concatenate(ss) if ss else np.zeros(0, dtype=np.int64)
+    node_i, node_j = s * k + i, s * k + j  # node of point q at step t: t * K + q
+    graph = coo_matrix((np.ones(len(node_i), dtype=np.int8), (node_i, node_j)),
+                       shape=(n * k, n * k))
+    _, labels = connected_components(graph, directed=False)
+    per_step = labels.reshape(n, k)
+    return (per_step - per_step.min(axis=1, keepdims=True)).T.astype(np.int64)

@@ -409,22 +409,24 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
 
 
 # --------------------------------------------------------------------------- solving
-# The whole solve is one compiled call: optimiser loop and cost kernel fused by numba.
+# The whole solve is one compiled call: optimiser loop and cost kernel fused by numba. It
+# releases the GIL (it touches no Python object but its own generator), so the agents of
+# one step solve in parallel threads (`sim`, `agent --count`).
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solve_rqpso(params, lo, hi, rng, particles, iterations, d_low, mutation_l,  # type: ignore[no-untyped-def]
                  diversity_mode, b_divergence, init):
     return rqpso(dmpc_cost_kernel, params, lo, hi, rng, particles, iterations, d_low,
                  mutation_l, diversity_mode, b_divergence, init)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solve_qpso(params, lo, hi, rng, particles, iterations, init):  # type: ignore[no-untyped-def]
     return qpso(dmpc_cost_kernel, params, lo, hi, rng, particles, iterations, init)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solve_pso(params, lo, hi, rng, particles, iterations, init):  # type: ignore[no-untyped-def]
     return pso(dmpc_cost_kernel, params, lo, hi, rng, particles, iterations, 0.5, 2.0, 2.0,
                0.2, init)

@@ -15,17 +15,20 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from clock.core import LockstepClock
-from formation_core.dmpc import DmpcProblem
+from formation_core.dmpc import DmpcProblem, DmpcSolution
 from formation_core.errors import ScenarioError
 from formation_core.metrics import compute_report, json_ready, report_extras
 from formation_core.radio import RadioModel
@@ -104,9 +107,26 @@ def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed
     return uavs
 
 
-def _exchange(uavs: dict[int, _Uav], acting: list[int]) -> None:
+def _solve_deferred(agents: list[OnboardAgent], pool: ThreadPoolExecutor,
+                    timer: Callable[[], float]) -> None:
+    """The solves the agents' pumps left pending, side by side (the compiled solve drops the
+    GIL), then each step finished in id order, as one after another would have."""
+
+    def solve(agent: OnboardAgent) -> tuple[DmpcSolution | None, float]:
+        t0 = timer()
+        sol = agent.core.solve_pending(agent.pending.core)  # type: ignore[union-attr]
+        return sol, timer() - t0
+
+    for agent, (sol, solve_s) in zip(agents, pool.map(solve, agents), strict=True):
+        agent.complete(sol, solve_s)
+
+
+def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor | None,
+              timer: Callable[[], float]) -> None:
     """Let vehicles and agents talk until nobody has anything left to say (in id order: the
-    order does not matter, an agent hears only plans put before its step)."""
+    order does not matter, an agent hears only plans put before its step). With a pool the
+    agents' solves of a round run in parallel and the steps finish in id order: the run is
+    the same bit for bit (an agent's step reads nothing another's step of that tick makes)."""
     while True:
         moved = False
         for i in acting:
@@ -115,6 +135,10 @@ def _exchange(uavs: dict[int, _Uav], acting: list[int]) -> None:
                 u.agent.feed()
                 moved = True
             u.agent.pump()
+        waiting = [uavs[i].agent for i in acting if uavs[i].agent.pending is not None]
+        if waiting and pool is not None:
+            _solve_deferred(waiting, pool, timer)
+            moved = True
         for u in uavs.values():
             if u.vehicle_end.pending:
                 u.fleet.on_datagrams(u.node, API, u.vehicle_end.recv_batch(1 << 30))
@@ -132,17 +156,33 @@ def run_sim(
     capture: bool = False,
     on_step: Callable[[int, int], None] | None = None,
     timer: Callable[[], float] = time.perf_counter,
+    threads: int = 1,
 ) -> SimResult:
     """Run the scenario; `capture` keeps every DMPC subproblem (for `bench`).
 
     The same vehicle and agent code as `up`, stepped by the same lockstep clock logic, with
     memory links instead of UDP and zenoh: lockstep `up` with the same seed gives the same run.
+    `threads` > 1 solves the agents of a step in that many threads, with the same result.
     """
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1 (got {threads})")
     opt = optimizer or scenario.dmpc.optimizer
     seed = scenario.seed if seed is None else seed
     clock = LockstepClock(scenario)
     uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
                       capture=capture, timer=timer)
+    with ExitStack() as stack:
+        pool = None
+        if threads > 1 and len(uavs) > 1:
+            pool = stack.enter_context(ThreadPoolExecutor(threads, thread_name_prefix="solve"))
+            for u in uavs.values():
+                u.agent.defer_solves = True
+        return _run(scenario, clock, uavs, opt, seed, capture, on_step, pool, timer)
+
+
+def _run(scenario: Scenario, clock: LockstepClock, uavs: dict[int, _Uav], opt: str, seed: int,
+         capture: bool, on_step: Callable[[int, int], None] | None,
+         pool: ThreadPoolExecutor | None, timer: Callable[[], float]) -> SimResult:
     problems: list[tuple[int, float, DmpcProblem]] = []
     while not clock.done:
         tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
@@ -151,7 +191,7 @@ def run_sim(
             uavs[i].gate.add(tick)
         for u in uavs.values():
             u.fleet.release(tick)
-        _exchange(uavs, acting)
+        _exchange(uavs, acting, pool, timer)
         if not clock.complete():
             raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
                                f"{clock.waiting_for()}")
@@ -207,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DMPC solver (default: the scenario's)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads that solve a step's agents side by side (default: one per "
+                        "core); the run is the same with any number")
     return p
 
 
@@ -244,6 +287,10 @@ def main(argv: Sequence[str]) -> int:
     if problem is not None:
         print(f"formation-sitl sim: --out {args.out}: {problem}", file=sys.stderr)
         return 2
+    if args.threads is not None and args.threads < 1:
+        print("formation-sitl sim: --threads: must be >= 1", file=sys.stderr)
+        return 2
+    threads = args.threads if args.threads is not None else len(os.sched_getaffinity(0))
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()
     if sys.stdout.isatty():
@@ -252,11 +299,11 @@ def main(argv: Sequence[str]) -> int:
         with Progress(transient=True) as bar:
             task = bar.add_task(f"sim {scenario.name}", total=scenario.steps)
             result = run_sim(scenario, optimizer=args.optimizer, seed=seed,
-                             capture=not args.no_figures,
+                             capture=not args.no_figures, threads=threads,
                              on_step=lambda k, n: bar.update(task, completed=k))
     else:
         result = run_sim(scenario, optimizer=args.optimizer, seed=seed,
-                         capture=not args.no_figures)
+                         capture=not args.no_figures, threads=threads)
     traces = None
     if not args.no_figures:
         traces = convergence_traces(result.problems, scenario, seed)

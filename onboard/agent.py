@@ -37,7 +37,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core import dmpc
-from formation_core.agent import AgentOutput, FormationAgent, radar_keys
+from formation_core.agent import AgentOutput, FormationAgent, PendingStep, radar_keys
+from formation_core.dmpc import DmpcSolution
 from formation_core.radio import RadioModel
 from formation_core.scenario import FAULT_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
@@ -149,6 +150,20 @@ class _Stats:
     manifest_timeouts: int = 0  # lockstep: a plan a tick named never came (not deterministic)
 
 
+@dataclass
+class _PendingControl:
+    """A control step `pump` prepared and left at its DMPC solve (``defer_solves``)."""
+
+    core: PendingStep
+    t_step: float
+    t_now: float
+    state: Any
+    inbox: Any
+    plans: dict[int, Any]
+    w0: float
+    begin_s: float | None = None  # wall seconds of the part before the solve, when deferred
+
+
 class OnboardAgent:
     """One agent over given transports (see the module docstring)."""
 
@@ -184,6 +199,10 @@ class OnboardAgent:
         self.jsonl: IO[str] | None = None
         self.done = False
         self.stopped_by_clock: int | None = None  # the step the clock counted it gone from
+        # `sim` on several cores: pump stops a step at its solve (`pending`), `complete`
+        # finishes it, so that the solves of one step's agents run side by side
+        self.defer_solves = False
+        self.pending: _PendingControl | None = None
 
     def feed(self) -> None:
         """Handle every message the vehicle link has now."""
@@ -194,6 +213,8 @@ class OnboardAgent:
         """Do what is due at the vehicle's simulated time; True once the run is over."""
         if self.done:
             return True
+        if self.pending is not None:
+            return False  # a step waits for its solve (`complete`)
         cfg = self.cfg
         sc = cfg.scenario
         # take GUIDED only with a command to stream: entering it starts the vehicle's
@@ -211,6 +232,13 @@ class OnboardAgent:
             self.next_step_t = math.ceil(t / sc.dt_s - 1e-9) * sc.dt_s
         if t >= self.next_step_t and self._gate_open():
             self._control_step(self.next_step_t, t)
+            if self.pending is not None:
+                return False  # `complete` finishes the step (and this pump)
+        self._between_steps(t)
+        return False
+
+    def _between_steps(self, t: float) -> None:
+        cfg = self.cfg
         if self.gate is None:
             # free-running: hold the setpoint alive between steps. Never in lockstep, where
             # simulated time stands still between steps and one setpoint per step is the
@@ -220,7 +248,16 @@ class OnboardAgent:
                 self._send_setpoint(t)
         if t - self.last_heartbeat_t >= 1.0:
             self._heartbeat(t)
-        return False
+
+    def complete(self, solution: DmpcSolution | None, solve_s: float) -> None:
+        """Finish the step `pump` left at its solve (``defer_solves``): `solution` is
+        ``self.core.solve_pending(self.pending.core)``, solved `solve_s` wall seconds."""
+        p = self.pending
+        if p is None:
+            raise RuntimeError(f"agent {self.cfg.uav_id}: no step is waiting for its solve")
+        self.pending = None
+        self._finish_control(p, solution, solve_s)
+        self._between_steps(p.t_now)
 
     def _gate_open(self) -> bool:
         """Lockstep: the tick of this step is in and every plan it names has arrived."""
@@ -335,7 +372,6 @@ class OnboardAgent:
     # ------------------------------------------------------------------ control
 
     def _control_step(self, t_step: float, t_now: float) -> None:
-        sc = self.cfg.scenario
         state = self.tel.state
         if state is None:
             return
@@ -359,9 +395,26 @@ class OnboardAgent:
         # gossip table keeps members that are alive but beyond radio range. In lockstep
         # `alive` is the clock's (set on the mesh from the tick)
         traffic = {u: (vs.t_s, vs.state, vs.loiter) for u, vs in inbox.traffic.items()}
-        out = self.core.step(t_step, state, plans, alive=inbox.alive, commands=commands,
-                             traffic=traffic)
-        solve_ms = (self.wall() - w0) * 1000.0
+        core = self.core.begin_step(t_step, state, plans, alive=inbox.alive,
+                                    commands=commands, traffic=traffic)
+        pending = _PendingControl(core=core, t_step=t_step, t_now=t_now, state=state,
+                                  inbox=inbox, plans=plans, w0=w0)
+        if self.defer_solves:
+            pending.begin_s = self.wall() - w0
+            self.pending = pending
+            return
+        self._finish_control(pending, self.core.solve_pending(core), 0.0)
+
+    def _finish_control(self, p: _PendingControl, solution: DmpcSolution | None,
+                        solve_s: float) -> None:
+        sc = self.cfg.scenario
+        mesh = self.mesh
+        t_step, t_now, state, inbox, plans = p.t_step, p.t_now, p.state, p.inbox, p.plans
+        w1 = self.wall()
+        out = self.core.finish_step(p.core, solution)
+        # the step's compute: all of it in one go, or its three parts when deferred
+        solve_ms = ((self.wall() - p.w0) if p.begin_s is None
+                    else p.begin_s + solve_s + (self.wall() - w1)) * 1000.0
         self.command = (float(out.command[0]), float(out.command[1]))
         self._send_setpoint(t_step if self.gate is not None else t_now)
         # CLOCK_MONOTONIC is one clock for every process of a machine, as is the mesh's

@@ -325,6 +325,8 @@ class Mesh(SessionLifetime):
         self.config = config
         self.radio = radio if radio is not None else RadioModel()
         self._clock = clock
+        self._decode_plan: Callable[[bytes], Plan] = decode_plan
+        self._decode_traffic: Callable[[bytes], VehicleStep] = decode_vehicle_step
         self._lock = threading.Lock()
         self._queue: list[tuple[Any, ...]] = []
         self._counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
@@ -382,7 +384,7 @@ class Mesh(SessionLifetime):
         self._count("traffic_received")
         parts = key.split("/")
         try:
-            vs = decode_vehicle_step(data)
+            vs = self._decode_traffic(data)
         except PayloadError:
             self._count("traffic_dropped_malformed")
             return None
@@ -517,7 +519,7 @@ class Mesh(SessionLifetime):
             self._count(reason or "dropped_malformed")
             return None
         try:
-            plan = decode_plan(data)
+            plan = self._decode_plan(data)
         except PlanPayloadError as exc:
             self._count({"version": "dropped_version", "oversize": "dropped_oversize"}.get(
                 exc.reason, "dropped_malformed"))
@@ -734,12 +736,44 @@ class Mesh(SessionLifetime):
 # --------------------------------------------------------------------------- in process
 
 
+class _Once:
+    """Decodes the payload the bus hands every mesh once, not once per mesh (at 20 UAVs
+    `sim` spent a quarter of its time decoding the same bytes 19 times). The decoded plan is
+    shared, so its arrays are made read-only: a receiver cannot change another's copy."""
+
+    def __init__(self, decode: Callable[[bytes], Any]) -> None:
+        self._decode = decode
+        self._data: bytes | None = None
+        self._out: Any = None
+        self._error: Exception | None = None
+
+    def __call__(self, data: bytes) -> Any:
+        if data is not self._data:
+            self._data, self._out, self._error = data, None, None
+            try:
+                self._out = _read_only(self._decode(data))
+            except Exception as exc:  # the same drop, counted by every mesh
+                self._error = exc
+        if self._error is not None:
+            raise self._error
+        return self._out
+
+
+def _read_only(obj: Any) -> Any:
+    if isinstance(obj, Plan):
+        obj.state0.flags.writeable = False
+        obj.states.flags.writeable = False
+    return obj
+
+
 class MemoryBus:
     """zenoh's stand-in for `sim`: a put reaches every other mesh on the bus at once, as the
     same bytes (the plan payload), in order. Lossless: the radio model does the losing."""
 
     def __init__(self) -> None:
         self.meshes: list[MemoryMesh] = []
+        self.decode_plan = _Once(decode_plan)
+        self.decode_traffic = _Once(decode_vehicle_step)
 
     def put(self, key: str, data: bytes, sender: MemoryMesh) -> None:
         for mesh in self.meshes:
@@ -759,6 +793,8 @@ class MemoryMesh(Mesh):
     def __init__(self, config: MeshConfig, radio: RadioModel | None, bus: MemoryBus) -> None:
         super().__init__(config, radio, clock=lambda: 0.0)  # no wall clock in sim
         self.bus = bus
+        self._decode_plan = bus.decode_plan
+        self._decode_traffic = bus.decode_traffic
         self._on_bus = False
 
     def open(self) -> MemoryMesh:
