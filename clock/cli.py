@@ -38,7 +38,7 @@ from clock.core import LockstepClock
 from formation_core.errors import FormationError
 from formation_core.metrics import compute_report, json_ready, report_extras
 from formation_core.scenario import Scenario, load_scenario
-from wire.cli import OneLineParser
+from wire.cli import OneLineParser, print_line
 from wire.lockstep import (
     clock_alive_key,
     decode_agent_step,
@@ -263,7 +263,7 @@ def main(argv: Sequence[str]) -> int:
         print(f"formation-sitl clock: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     clock = LockstepClock(scenario)
-    print(json.dumps({"ready": "clock", "formation": fid, "steps": scenario.steps}), flush=True)
+    print_line({"ready": "clock", "formation": fid, "steps": scenario.steps})
     try:
         summary = run_clock(clock, session, fid, args.speedup, args.startup_timeout_s,
                             args.hang_grace_s, stop)
@@ -271,7 +271,7 @@ def main(argv: Sequence[str]) -> int:
         session.close()
     if args.out is not None:
         write_run(args.out, args.scenario, scenario, clock, summary)
-    print(json.dumps(summary), flush=True)
+    print_line(summary)
     if "error" in summary:
         print(f"formation-sitl clock: {summary['error']}", file=sys.stderr)
         return 1

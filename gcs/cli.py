@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import errno
-import json
 import signal
 import socket
 import sys
@@ -32,7 +31,7 @@ from gcs.model import GcsModel, ModelEvent
 from gcs.station import GroundStation
 from gcs.view import render
 from gcs.web import MapServer, parse_http_address
-from wire.cli import OneLineParser, UsageError
+from wire.cli import OneLineParser, UsageError, print_line
 
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
 DEFAULT_RELAY = "udpin:127.0.0.1:14551"
@@ -246,7 +245,7 @@ def monitor_main(argv: Sequence[str]) -> int:
                  "clients": _client_urls(station)}
         if web is not None:
             ready["http"] = web.url
-        print(json.dumps(ready), file=sys.stderr, flush=True)
+        print_line(ready, file=sys.stderr)
         _run(station, cfg, header, live, lambda: stop["flag"], web)
     except KeyboardInterrupt:
         pass

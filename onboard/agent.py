@@ -43,6 +43,7 @@ from formation_core.radio import RadioModel
 from formation_core.scenario import FAULT_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
 from onboard.mesh import Mesh, MeshConfig
+from wire.cli import print_line
 from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
 from wire.lockstep import AgentStep
@@ -527,16 +528,6 @@ class OnboardAgent:
                              mavlink2.MAV_SEVERITY_NOTICE)
 
 
-_STDOUT_LOCK = threading.Lock()
-
-
-def _print_line(obj: dict[str, Any]) -> None:
-    """One JSON line on stdout, whole: agents sharing a process (`agent --count K`) print
-    from their own threads, and `up` reads each line back."""
-    with _STDOUT_LOCK:
-        print(json.dumps(obj), flush=True)
-
-
 def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
     """The agent process: UDP to its vehicle, zenoh to the others (and to the clock in
     lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line."""
@@ -563,14 +554,14 @@ def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
             log.info("agent %d: mesh open, waiting for vehicle on %s%s", cfg.uav_id,
                      cfg.mavlink_url, " (lockstep)" if cfg.lockstep else "")
             # readiness for whoever started us: the token is declared, the link is bound
-            _print_line({"ready": "agent", "id": cfg.uav_id})
+            print_line({"ready": "agent", "id": cfg.uav_id})
             while not stop.is_set():
                 link.wait(0.05, mesh.wake_fd)
                 mesh.clear_wake()
                 agent.feed()
                 if agent.pump():
                     break
-            _print_line(agent.summary())
+            print_line(agent.summary())
             if gate is not None:
                 gate.close()
     finally:

@@ -10,7 +10,6 @@ solves take turns (a real-time run would see them as late).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import re
 import signal
@@ -27,7 +26,7 @@ from formation_core.radio import merge_network
 from formation_core.scenario import load_scenario
 from onboard.agent import AgentConfig, run_agent, warmup
 from onboard.mesh import MeshConfig
-from wire.cli import OneLineParser
+from wire.cli import OneLineParser, print_line
 from wire.flags import parse_blackout
 from wire.link import parse_url
 from wire.ports import api_port
@@ -146,7 +145,7 @@ def main(argv: Sequence[str]) -> int:
             print(f"formation-sitl agent: {exc}", file=sys.stderr)
             return 2
         warmup(scenario)
-        print(json.dumps({"ready": "warmup", "optimizer": scenario.dmpc.optimizer}), flush=True)
+        print_line({"ready": "warmup", "optimizer": scenario.dmpc.optimizer})
         return 0
     if args.id is None:
         parser.error("the following arguments are required: --id")

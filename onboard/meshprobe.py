@@ -14,7 +14,6 @@ the mesh and exit 0.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
@@ -28,12 +27,13 @@ import zenoh
 from formation_core.errors import ConfigError
 from formation_core.plan import FormationView, Plan
 from onboard.mesh import Mesh, MeshConfig
+from wire.cli import print_line
 
 __all__ = ["main"]
 
 
 def _emit(obj: dict) -> None:
-    print(json.dumps(obj, separators=(",", ":")), flush=True)
+    print_line(obj, compact=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

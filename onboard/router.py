@@ -25,7 +25,7 @@ import zenoh
 
 from formation_core.errors import ConfigError
 from onboard.mesh import DEFAULT_LEASE_S, KEEP_ALIVES_PER_LEASE, PLAN_QUEUE_BATCHES
-from wire.cli import OneLineParser
+from wire.cli import OneLineParser, print_line
 from wire.session import SessionLifetime
 
 __all__ = ["EmbeddedRouter", "main", "router_config"]
@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"onboard.router: cannot start: {exc}", file=sys.stderr)
             return 1
         try:
-            print(json.dumps({"ready": "router", "listen": list(args.listen)}), flush=True)
+            print_line({"ready": "router", "listen": list(args.listen)})
             while not stop.wait(0.5):
                 pass
         finally:

@@ -59,3 +59,36 @@ def test_bad_grouping_flags_exit_2_with_one_line(argv: list[str], what: str) -> 
     assert p.returncode == 2, p.stdout + p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and what in lines[0], lines
+
+
+LINES_AND_LOGS = r"""
+import logging, sys, threading
+from wire.cli import print_line
+logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(threadName)s %(message)s")
+def one(i):
+    for k in range(300):
+        print_line({"ready": "agent", "id": i, "k": k, "pad": "x" * 200})
+        logging.info("agent %d: mesh open, waiting for vehicle (lockstep) %d", i, k)
+ts = [threading.Thread(target=one, args=(i,)) for i in range(8)]
+for t in ts: t.start()
+for t in ts: t.join()
+"""
+
+
+def test_json_lines_stay_whole_beside_other_threads_logs(tmp_path: Path) -> None:
+    """As `up` runs its children: unbuffered, stdout and stderr in one file. Eight threads
+    print JSON lines while logging; every line `up` reads back must parse (print's separate
+    newline write let a log record split a readiness line)."""
+    import json
+    import os
+
+    log = tmp_path / "children.log"
+    with log.open("wb") as fh:
+        subprocess.run([sys.executable, "-c", LINES_AND_LOGS], cwd=ROOT, stdout=fh,
+                       stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                       timeout=120, check=True)
+    lines = log.read_text().splitlines()
+    readiness = [json.loads(x) for x in lines if x.startswith("{")]
+    assert len(readiness) == 8 * 300
+    assert all(x.startswith("{") or x.startswith("MainThread") or x.startswith("Thread-")
+               for x in lines), [x for x in lines if "{" in x and not x.startswith("{")][:3]

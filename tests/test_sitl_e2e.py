@@ -867,8 +867,6 @@ def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -
 # --------------------------------------------------------------------------- issue 12
 
 
-@pytest.mark.xfail(strict=False, reason="known flake, issue 12 open: 1 of 4 runs timed out "
-                   "at start-up waiting for the 5 agents' readiness lines")
 def test_agents_sharing_one_process_give_sims_run(tmp_path: Path) -> None:
     """`up --agents-per-process 5`: one agent process hosts all five (`agent --count 5`),
     each its own zenoh participant and MAVLink link; the run is still `sim`'s bit for bit."""

@@ -11,7 +11,6 @@ stdout, a one-line summary to stderr, and the exit status is 0.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import signal
@@ -27,7 +26,7 @@ from vehicle_sim.clock import SimClock
 from vehicle_sim.host import VehicleNode, run
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
 from vehicle_sim.signing import load_key
-from wire.cli import OneLineParser, UsageError
+from wire.cli import OneLineParser, UsageError, print_line
 from wire.link import LinkUrl, UdpLink, parse_url
 from wire.ports import api_port
 
@@ -200,7 +199,7 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
                 node.close()
             print(f"formation-sitl vehicle: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
             return 2
-        print(json.dumps({"ready": "vehicle", "ids": list(ids)}), flush=True)
+        print_line({"ready": "vehicle", "ids": list(ids)})
     elif epoch is not None:  # shared start: wait for it, then anchor t = 0 at the epoch
         while not stop.is_set() and time.time() < epoch:
             time.sleep(min(0.05, max(0.0, epoch - time.time())))
@@ -238,7 +237,7 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
             } for n in nodes
         },
     }
-    print(json.dumps(report, separators=(",", ":")), flush=True)
+    print_line(report, compact=True)
     rx = sum(n.autopilot.counters.rx_frames for n in nodes)
     bad = sum(n.autopilot.counters.rx_errors for n in nodes)
     log.info("vehicle %s: %.1f s simulated in %.1f s wall; %d frames ok, %d dropped",

@@ -9,9 +9,28 @@ and turns into exit status 2 as it does its own validation errors.
 from __future__ import annotations
 
 import argparse
-from typing import Any, NoReturn
+import json
+import sys
+import threading
+from typing import IO, Any, NoReturn
 
-__all__ = ["OneLineParser", "UsageError"]
+__all__ = ["OneLineParser", "UsageError", "print_line"]
+
+_LINE_LOCK = threading.Lock()
+
+
+def print_line(obj: Any, *, file: IO[str] | None = None, compact: bool = False) -> None:
+    """One JSON line (a readiness line, an exit summary) in ONE write, then flushed.
+
+    `up` runs its children unbuffered with stdout and stderr in one log file and reads
+    these lines back from it; `print` writes the text and its newline separately, so a
+    log record from another thread could land between them and split the line (seen:
+    `agent --count 5` lost a readiness line and `up` waited 122 s for it)."""
+    out = sys.stdout if file is None else file
+    text = json.dumps(obj, separators=(",", ":") if compact else None) + "\n"
+    with _LINE_LOCK:
+        out.write(text)
+        out.flush()
 
 
 class UsageError(Exception):
