@@ -78,7 +78,8 @@ FAILSAFE_ASSUMED_S = 1.0
 
 
 def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
-                plans: Mapping[int, Plan], timeout_s: float) -> set[int]:
+                plans: Mapping[int, Plan], timeout_s: float,
+                advanced: Mapping[int, float] | None = None) -> set[int]:
     """The UAVs an agent counts as present at simulated time `t_s`.
 
     Present: news of it (its own plan, or relayed in another's `known` table) at most
@@ -88,12 +89,23 @@ def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
     everywhere at most 2 x timeout_s later (the sender's next plan withdraws it after one
     timeout). It keeps a far UAV, heard only through neighbours, from flapping under loss:
     a leave then needs a neighbour's plans lost for a whole timeout, not one of two hops.
+
+    Or its relayed news advanced here at most `timeout_s` ago (`advanced`: local time of the
+    last relay that brought a newer time stamp already older than `timeout_s`). News ages
+    about one step a hop, so across a long formation (a 100-UAV wedge: 15 hops) the time
+    stamps alone are older than any timeout while the UAV is well; that they still advance
+    is what says it is (gossip-style failure detection). A UAV that falls silent h hops away
+    is gone about h steps + `timeout_s` after it did. Only news too old for the rules above
+    counts this way, so a formation whose news is never that old is judged exactly as by
+    them.
     """
     eps = 1e-9
     out = {i for i, k in known.items() if t_s - k[0] <= timeout_s + eps}
     for p in plans.values():
         if t_s - p.t0_s <= timeout_s + eps:
             out.update(e[0] for e in p.view.known if p.t0_s - e[1] <= timeout_s + eps)
+    if advanced:
+        out.update(i for i, t_adv in advanced.items() if t_s - t_adv <= timeout_s + eps)
     return out
 
 
@@ -170,6 +182,7 @@ class FormationAgent:
         self.rng = np.random.default_rng([scenario.seed if seed is None else seed, uav_id])
         self.view = FormationView(state=S1, members=frozenset({uav_id}))
         self.known: dict[int, tuple[float, float, float, float, float]] = {}
+        self.advanced: dict[int, float] = {}  # when relayed news of a UAV last moved on
         self.removed: set[int] = set()
         # position broadcasts heard (ADS-B-like, cooperative or not): id -> (t_s, state,
         # loiter centre north, east, radius or None)
@@ -325,6 +338,7 @@ class FormationAgent:
 
     def _merge(self, t_s: float, own: NDArray[np.float64], plans: Mapping[int, Plan]) -> None:
         self.known[self.id] = (t_s, *map(float, own))
+        timeout_s = self.scenario.fsm.plan_timeout_s
         for p in plans.values():
             entries = [(p.sender, p.t0_s, *map(float, p.state0)), *list(p.view.known)]
             for uid, tk, n, e, v, chi in entries:
@@ -332,6 +346,10 @@ class FormationAgent:
                     continue
                 if uid not in self.known or tk > self.known[uid][0]:
                     self.known[uid] = (tk, n, e, v, chi)
+                    if uid != p.sender and t_s - tk > timeout_s + 1e-9:
+                        # relayed news moved on, too old to count by its time stamp: many
+                        # hops away (`present_ids`); nearer news counts by its stamp alone
+                        self.advanced[uid] = t_s
         views = [self.view] + [p.view for p in plans.values()]
         best = max(views, key=FormationView.order_key)
         sensed = frozenset().union(*(v.sensed for v in views))
@@ -492,7 +510,7 @@ class FormationAgent:
             else:
                 cmd_events.add(EVENT_BY_COMMAND[name])
 
-        heard = present_ids(t_s, self.known, plans, sc.fsm.plan_timeout_s)
+        heard = present_ids(t_s, self.known, plans, sc.fsm.plan_timeout_s, self.advanced)
         if alive is not None:
             heard &= set(alive) | {self.id}
         members = frozenset((heard | {self.id}) - (self.removed - {self.id}))
@@ -728,4 +746,4 @@ class FormationAgent:
             # a vehicle whose agent is gone will not give way: keep well clear of it
             neighbour_clearance_m=np.array(
                 [0.0 if self._alive(i) else cfg.noncooperative_clearance_m for i in others]),
-        )
+        ).interacting()

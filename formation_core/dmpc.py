@@ -27,7 +27,7 @@ checks they agree.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numba
@@ -138,6 +138,69 @@ class DmpcProblem:
             self.clearance(),
             self.move_params(),
         )
+
+    def interacting(self) -> DmpcProblem:
+        """This problem with only the neighbours that can change its cost within the horizon
+        (issue 12: a solve costs what its neighbourhood costs, not what the formation does).
+
+        The own UAV is within reach_s = dt (s + 1) max(v0, v_max) of x0 at step s, so a
+        neighbour whose predicted distance from x0 exceeds reach_s + d_safe + its clearance
+        + margin at every step adds no collision term, exactly. Kept besides: neighbours
+        within reach_s + d_com + margin at some step (links it may make or break), each link
+        component's nearest member at each step (a component out of reach still pulls), every
+        radar's assigned jammer, and, when this UAV jams a radar, every neighbour that comes
+        within that radar's range + margin (its share of their shadow). All-pairs
+        communication counts every pair, so it keeps everyone. When every neighbour is kept
+        the problem itself is returned: small formations solve exactly as before.
+        """
+        nb = np.asarray(self.neighbours, dtype=np.float64).reshape(-1, self.horizon, 2)
+        k, n = nb.shape[0], nb.shape[1]
+        if k == 0 or self.comm_mode == COMM_ALL_PAIRS:
+            return self
+        x0 = np.asarray(self.x0, dtype=np.float64)
+        veh = self.vehicle
+        reach = veh.dt_s * np.arange(1, n + 1) * max(float(x0[2]), veh.v_max_mps) + 1.0
+        gap = np.hypot(nb[..., 0] - x0[0], nb[..., 1] - x0[1]) - reach  # (K, N) lower bound
+        clr = self.clearance()
+        keep = (gap <= (self.d_safe_m + clr + self.margin_m)[:, None]).any(axis=1)
+        comp = np.asarray(self.neighbour_component, dtype=np.int64).reshape(k, n)
+        if self.comm_mode == COMM_CONNECTED:
+            keep |= ((gap <= self.d_com_m + self.margin_m) & (comp >= 0)).any(axis=1)
+            for s in range(n):
+                for c in np.unique(comp[comp[:, s] >= 0, s]):
+                    members = np.flatnonzero(comp[:, s] == c)
+                    keep[members[np.argmin(gap[members, s])]] = True
+        for radars, col in ((self.ewr, 4), (self.adr, 5)):
+            for r in np.asarray(radars, dtype=np.float64):
+                j = int(r[col])
+                if j >= 0:
+                    keep[j] = True
+                elif j == JAM_SELF:
+                    to_radar = np.hypot(nb[..., 0] - r[0], nb[..., 1] - r[1])
+                    keep |= (to_radar <= r[2] + self.margin_m).any(axis=1)
+        if keep.all():
+            return self
+        idx = np.flatnonzero(keep)
+        new_index = np.full(k, -1, dtype=np.int64)
+        new_index[idx] = np.arange(len(idx))
+        sub = comp[idx].copy()
+        for s in range(n):  # labels 0..C'-1 again, in the order of their lowest kept member
+            labels = sub[:, s]
+            _, first = np.unique(labels, return_index=True)
+            order = [int(labels[i]) for i in sorted(first) if labels[i] >= 0]
+            relabel = {c: m for m, c in enumerate(order)}
+            sub[:, s] = [relabel.get(int(c), -1) for c in labels]
+
+        def rejam(radars: NDArray[np.float64], col: int) -> NDArray[np.float64]:
+            out = np.array(radars, dtype=np.float64, copy=True)
+            for row in out:
+                if row[col] >= 0:
+                    row[col] = float(new_index[int(row[col])])
+            return out
+
+        return replace(self, neighbours=nb[idx], neighbour_component=sub,
+                       ewr=rejam(self.ewr, 4), adr=rejam(self.adr, 5),
+                       neighbour_clearance_m=clr[idx])
 
     def move_params(self) -> NDArray[np.float64]:
         """[r_speed, r_heading, previous speed-command offset, heading offset, has previous]."""

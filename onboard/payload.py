@@ -1,10 +1,16 @@
-"""The plan payload: :class:`formation_core.plan.Plan` <-> bytes (docs/WIRE.md, version 1).
+"""The plan payload: :class:`formation_core.plan.Plan` <-> bytes (docs/WIRE.md, versions 1, 2).
 
 Compact, little-endian, versioned. The encoding is canonical: every byte string that decodes
 re-encodes to the same bytes, and ``decode_plan(encode_plan(p))`` equals ``p`` field by field
 (float64 states bit for bit). Anything that is not a valid version-1 payload raises
 :class:`PlanPayloadError` (a :class:`formation_core.errors.PayloadError`) whose ``reason``
 names the check that failed, so the mesh can count drops by cause; nothing else escapes.
+
+Version 2 differs only in the gossip table: each UAV's known state as float32 (25 bytes a
+UAV instead of 41), its time still float64. A plan is sent as version 2 only when version 1
+would not fit in MAX_PAYLOAD_BYTES (from 84 UAVs at N = 8; up to 129), so every formation that
+fits version 1 sends exactly what it sent before; a version-2 payload that would have fitted
+version 1 is not canonical and is refused.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "REASONS",
     "VERSION",
+    "VERSION_COMPACT",
     "PlanPayloadError",
     "decode_plan",
     "encode_plan",
@@ -33,6 +40,7 @@ __all__ = [
 
 MAGIC = b"FP"
 VERSION = 1
+VERSION_COMPACT = 2  # the gossip table's states as float32, when version 1 would not fit
 MAX_PAYLOAD_BYTES = 4096
 MAX_HORIZON = 60
 MAX_SEQ = 2**32 - 1
@@ -54,6 +62,8 @@ _PAIR = struct.Struct("<BB")
 _JAMMER = struct.Struct("<BBB")
 _DETOUR = struct.Struct("<dB")
 _KNOWN = struct.Struct("<Bddddd")  # id, t_s, north_m, east_m, speed_mps, heading_rad
+_KNOWN_COMPACT = struct.Struct("<Bdffff")  # the same, the state as float32 (version 2)
+_KNOWN_SAVING = _KNOWN.size - _KNOWN_COMPACT.size  # 16 bytes a UAV
 
 # Reasons carried by PlanPayloadError.reason
 REASONS = (
@@ -125,7 +135,7 @@ def _count(n: int, what: str) -> bytes:
     return _U8.pack(n)
 
 
-def _encode_view(view: FormationView) -> bytes:
+def _encode_view(view: FormationView, compact: bool = False) -> bytes:
     epoch = _int_in(view.epoch, 0, MAX_SEQ)
     if epoch is None:
         raise _fail("view", f"epoch must be a uint32 (got {view.epoch!r})")
@@ -169,12 +179,16 @@ def _encode_view(view: FormationView) -> bytes:
     known = sorted(view.known)
     out.append(_count(len(known), "known states"))
     last_id = 0
+    entry = _KNOWN_COMPACT if compact else _KNOWN
     for uid, *values in known:
         uid = _check_id(uid, "known uav")
         if uid == last_id:
             raise _fail("view", f"uav {uid} has two known states")
         last_id = uid
-        out.append(_KNOWN.pack(uid, *(_float(v, f"known state of uav {uid}") for v in values)))
+        floats = [_float(v, f"known state of uav {uid}") for v in values]
+        if compact and not all(abs(v) < 3.0e38 for v in floats[1:]):
+            raise _fail("nonfinite", f"known state of uav {uid} overflows float32")
+        out.append(entry.pack(uid, *floats))
     return b"".join(out)
 
 
@@ -200,7 +214,8 @@ def _as_states(value: object, what: str, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def encode_plan(plan: Plan) -> bytes:
-    """The version-1 payload of ``plan``; raises PlanPayloadError if it cannot be encoded.
+    """The payload of ``plan``: version 1, or version 2 when version 1 would exceed 4096
+    bytes; raises PlanPayloadError if it cannot be encoded.
 
     Encodable means: sender 1..254, seq uint32, finite t0_s, finite dt_s > 0, view.state
     1..5, state0 of shape (4,), states of shape (N, 4) with N <= 60, all finite, a view that
@@ -227,11 +242,14 @@ def encode_plan(plan: Plan) -> bytes:
     if n > MAX_HORIZON:
         raise _fail("horizon", f"N must be <= {MAX_HORIZON} (got {n})")
     states = _as_states(raw, "states", (n, 4))
+    version = VERSION
     view = _encode_view(plan.view)
+    if HEADER_SIZE + _STATE * (n + 1) + len(view) > MAX_PAYLOAD_BYTES:
+        version, view = VERSION_COMPACT, _encode_view(plan.view, compact=True)
     if len(view) > 0xFFFF:
         raise _fail("oversize", f"view of {len(view)} bytes")
     data = b"".join((
-        _HEADER.pack(MAGIC, VERSION, sender, seq, t0_s, dt_s, state, n, len(view)),
+        _HEADER.pack(MAGIC, version, sender, seq, t0_s, dt_s, state, n, len(view)),
         state0.tobytes(),
         states.tobytes(),
         view,
@@ -275,7 +293,7 @@ def _decode_threat(kind: int, index: int) -> str:
     return f"{_THREAT_KINDS[kind]}{index}"
 
 
-def _decode_view(buf: memoryview, state: int) -> FormationView:
+def _decode_view(buf: memoryview, state: int, compact: bool = False) -> FormationView:
     cur = _Cursor(buf)
     epoch, author = cur.take(_EPOCH_AUTHOR, "epoch/author")
     _decode_id(author, "author", allow_zero=True)
@@ -328,8 +346,9 @@ def _decode_view(buf: memoryview, state: int) -> FormationView:
         ready.append(m)
 
     known: list[tuple[int, float, float, float, float, float]] = []
+    entry = _KNOWN_COMPACT if compact else _KNOWN
     for _ in range(cur.count("known")):
-        uid, *values = cur.take(_KNOWN, "known")
+        uid, *values = cur.take(entry, "known")
         _decode_id(uid, "known uav")
         if known and uid <= known[-1][0]:
             raise _fail("view", "known states not strictly increasing by id")
@@ -354,7 +373,7 @@ def _decode_view(buf: memoryview, state: int) -> FormationView:
 
 
 def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
-    """Parse a version-1 payload; raises PlanPayloadError (and nothing else) if invalid."""
+    """Parse a version-1 or -2 payload; raises PlanPayloadError (and nothing else) if invalid."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise _fail("type", f"expected bytes (got {type(data).__name__})")
     buf = memoryview(data).cast("B")
@@ -365,8 +384,9 @@ def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
         raise _fail("short", f"{size} bytes")
     if bytes(buf[:2]) != MAGIC:
         raise _fail("magic", f"{bytes(buf[:2])!r} is not {MAGIC!r}")
-    if buf[2] != VERSION:
-        raise _fail("version", f"version {buf[2]} (this build reads {VERSION})")
+    if buf[2] not in (VERSION, VERSION_COMPACT):
+        raise _fail("version", f"version {buf[2]} (this build reads {VERSION} and "
+                               f"{VERSION_COMPACT})")
     if size < _MIN_SIZE:
         raise _fail("short", f"{size} bytes < {_MIN_SIZE}")
     _, _, sender, seq, t0_s, dt_s, state, n, view_len = _HEADER.unpack_from(buf, 0)
@@ -387,7 +407,10 @@ def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
     if not np.isfinite(values).all():
         raise _fail("nonfinite", "NaN or infinite state value")
     values = values.astype(np.float64)  # a writable native copy
-    view = _decode_view(buf[HEADER_SIZE + _STATE * (n + 1):], state)
+    compact = buf[2] == VERSION_COMPACT
+    view = _decode_view(buf[HEADER_SIZE + _STATE * (n + 1):], state, compact)
+    if compact and size + _KNOWN_SAVING * len(view.known) <= MAX_PAYLOAD_BYTES:
+        raise _fail("view", "version 2, but the plan fits version 1 (not canonical)")
     return Plan(
         sender=sender,
         seq=seq,

@@ -136,7 +136,7 @@ def test_bad_payloads_are_counted_and_dropped_while_good_ones_arrive(
     good = encode_plan(make_plan(2, 1000, 0.0))
     bad = [
         (plan_key(fid, 2), b"not a plan"),
-        (plan_key(fid, 2), b"FP\x02" + good[3:]),  # version 2
+        (plan_key(fid, 2), b"FP\x09" + good[3:]),  # version 9 (this build reads 1 and 2)
         (plan_key(fid, 2), good[:-3]),  # truncated
         (plan_key(fid, 2), b"FP\x01" + bytes(6000)),  # oversize
         (plan_key(fid, 7), good),  # sender 2 on uav 7's key

@@ -1,4 +1,4 @@
-"""Plan payload v1: layout, round trip, every rejection reason, and fuzzing."""
+"""Plan payload v1 and v2: layout, round trip, every rejection reason, and fuzzing."""
 
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ from onboard.payload import (
     HEADER_SIZE,
     MAX_HORIZON,
     MAX_PAYLOAD_BYTES,
+    VERSION,
+    VERSION_COMPACT,
     PlanPayloadError,
     decode_plan,
     encode_plan,
@@ -212,7 +214,7 @@ def test_decode_reasons() -> None:
     assert reason_of(good[:40]) == "short"
     assert reason_of(b"FP\x01" + bytes(MAX_PAYLOAD_BYTES)) == "oversize"
     assert reason_of(b"XP" + good[2:]) == "magic"
-    assert reason_of(patched(good, 2, "<B", 2)) == "version"
+    assert reason_of(patched(good, 2, "<B", 3)) == "version"
     assert reason_of(patched(good, 2, "<B", 0)) == "version"
     assert reason_of(b"FP\x07") == "version"  # a future, shorter version still says version
     assert reason_of(good + b"\x00") == "length"
@@ -319,3 +321,70 @@ def test_gossip_fields_round_trip() -> None:
     with pytest.raises(PlanPayloadError):
         bad = FormationView(known=((2, 1.0, math.nan, 0.0, 0.0, 0.0),))
         encode_plan(Plan(4, 3, 10.0, 1.0, np.zeros(4), np.zeros((0, 4)), bad))
+
+
+# --------------------------------------------------------------------------- version 2
+
+
+def formation_plan(n_uavs: int, horizon: int = 8) -> Plan:
+    """The plan of UAV 1 in an n-UAV formation: every member, slot, ready flag, known state."""
+    ids = range(1, n_uavs + 1)
+    rng = np.random.default_rng(n_uavs)
+    view = FormationView(
+        state=S3, epoch=4, author=1, members=frozenset(ids), slots=tuple((i, i - 1) for i in ids),
+        ready=frozenset(ids), sensed=frozenset({"ewr0"}), jammers=(("ewr0", 2),),
+        known=tuple((i, 120.0 + 0.1 * i, *map(float, rng.normal(0, 8000, 2)), 150.0 + i / 7,
+                     0.3 + i / 1000) for i in ids))
+    x = np.array([10.0, 20.0, 150.0, 0.3])
+    return Plan(1, 5, 121.0, 1.0, x, np.tile(x, (horizon, 1)), view)
+
+
+def test_a_formation_that_fits_version_1_sends_version_1_exactly() -> None:
+    for n in (5, 20, 80):
+        data = encode_plan(formation_plan(n))
+        assert data[2] == VERSION
+        assert decode_plan(data).view.known == formation_plan(n).view.known
+
+
+def test_a_large_formation_sends_its_gossip_as_float32_in_version_2() -> None:
+    first_v2 = next(n for n in range(2, 255)
+                    if encode_plan(formation_plan(n))[2] == VERSION_COMPACT)
+    assert 80 < first_v2 < 90, first_v2  # where version 1 passes 4096 bytes at N = 8
+    plan = formation_plan(100)
+    data = encode_plan(plan)
+    assert data[2] == VERSION_COMPACT and len(data) <= MAX_PAYLOAD_BYTES
+    out = decode_plan(data)
+    assert out.view.members == plan.view.members and out.view.slots == plan.view.slots
+    assert np.array_equal(out.states, plan.states)  # the plan itself stays float64
+    for got, want in zip(out.view.known, plan.view.known, strict=True):
+        assert got[:2] == want[:2]  # id and time exact
+        assert got[2:] == tuple(float(np.float32(v)) for v in want[2:])  # float32 states
+    assert encode_plan(out) == data  # canonical
+    largest = max(n for n in range(2, 255)
+                  if _fits(formation_plan(n)))
+    assert largest >= 120, largest  # with every member, slot and ready flag, N = 8
+
+
+def _fits(plan: Plan) -> bool:
+    try:
+        encode_plan(plan)
+    except PlanPayloadError:
+        return False
+    return True
+
+
+def test_version_2_of_a_plan_that_fits_version_1_is_refused() -> None:
+    small = formation_plan(10)
+    v1 = encode_plan(small)
+    known = small.view.known
+    view_v1_len = struct.unpack_from("<H", v1, HEADER_SIZE - 2)[0]
+    # the same plan written as version 2 by hand: float32 known states, a shorter view
+    head, view = v1[:HEADER_SIZE], v1[HEADER_SIZE + 32 * 9:]
+    table = len(known) * 41
+    compact = b"".join(struct.pack("<Bdffff", *k) for k in known)
+    view2 = view[:-table] + compact
+    header2 = bytearray(head)
+    header2[2] = VERSION_COMPACT
+    struct.pack_into("<H", header2, HEADER_SIZE - 2, view_v1_len - 16 * len(known))
+    forged = bytes(header2) + v1[HEADER_SIZE:HEADER_SIZE + 32 * 9] + view2
+    assert reason_of(forged) == "view"

@@ -4,6 +4,7 @@ payload once for every receiver, range links found without the all-pairs matrix 
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,8 @@ import numpy as np
 import pytest
 
 from formation_core import constraints
+from formation_core.constraints import COMM_ALL_PAIRS, COMM_CONNECTED, COMM_NONE
+from formation_core.dmpc import JAM_SELF, DmpcProblem, DmpcWeights, dmpc_cost_kernel
 from formation_core.geometry import pairwise_distances
 from formation_core.plan import FormationView, Plan
 from formation_core.radio import RadioModel
@@ -107,3 +110,140 @@ def test_the_bus_decodes_a_put_once_and_receivers_cannot_change_it() -> None:
         assert m.counters["dropped_malformed"] == 1
     for m in meshes:
         m.close()
+
+
+# --------------------------------------------------------------------------- neighbourhood
+
+
+def _line_problem(comm: int, *, jam: float = -1.0, ewr_jam: float = -1.0,
+                  ewr_east_m: float = 30000.0,
+                  adr: tuple[float, float, float] = (60000.0, 1000.0, 8000.0)) -> DmpcProblem:
+    """UAV 50 of a 100-UAV line (1.5 km apart, eastbound at 150 m/s): 99 neighbours, of which
+    a handful are within reach of the 8-step horizon."""
+    n = 8
+    times = np.arange(1, n + 1, dtype=float)
+    north = (np.arange(100) - 50) * 1500.0
+    others = np.delete(north, 50)
+    nb = np.stack([np.repeat(others[:, None], n, axis=1),
+                   np.repeat((150.0 * times)[None, :], 99, axis=0)], axis=-1)  # (99, N, 2)
+    comp = constraints.link_components(nb, 2000.0)
+    desired = np.stack([np.zeros(n), 150.0 * times, np.full(n, 150.0), np.full(n, math.pi / 2)],
+                       axis=1)
+    return DmpcProblem(
+        x0=np.array([0.0, 0.0, 150.0, math.pi / 2]), desired=desired, vehicle=_vehicle(),
+        weights=DmpcWeights(1e-4, 2e-3, 4.0, 2.0), neighbours=nb, neighbour_component=comp,
+        d_safe_m=500.0, d_com_m=2000.0, margin_m=60.0, comm_mode=comm,
+        ewr=np.array([[0.0, ewr_east_m, 12000.0, 1500.0, ewr_jam]]),
+        adr=np.array([[*adr, 500.0, math.radians(5.0), jam]]),
+        neighbour_clearance_m=np.where(np.arange(99) == 52, 3000.0, 0.0))
+
+
+def _vehicle():  # type: ignore[no-untyped-def]
+    from formation_core.vehicle import VehicleParams
+    return VehicleParams(dt_s=1.0, v_min_mps=100.0, v_max_mps=200.0, dv_max_mps2=20.0,
+                         dheading_max_rps=math.radians(5.0), alpha_v=2.0, alpha_heading=2.0,
+                         heading_min_rad=math.nan, heading_max_rad=math.nan)
+
+
+def _particles(problem: DmpcProblem, m: int = 600) -> np.ndarray:
+    lo, hi = problem.bounds()
+    return np.random.default_rng(3).uniform(lo, hi, size=(m, lo.size))
+
+
+@pytest.mark.parametrize("comm", [COMM_NONE, COMM_CONNECTED])
+def test_the_interacting_neighbours_give_the_same_cost(comm: int) -> None:
+    full = _line_problem(comm)
+    small = full.interacting()
+    kept = small.neighbours.shape[0]
+    assert 2 <= kept <= 8, kept  # of 99: the two beside it, and the clear-of one (3 km)
+    U = _particles(full)
+    c_full, g_full = dmpc_cost_kernel(U, full.pack())
+    c_small, g_small = dmpc_cost_kernel(U, small.pack())
+    assert np.array_equal(c_full, c_small)
+    if comm == COMM_NONE:  # collision and radars only: exactly the same violations
+        assert np.array_equal(g_full, g_small)
+    else:  # a link term can differ only for a plan that breaks its links by > margin
+        ok = g_full < full.margin_m
+        assert ok.sum() > 50 and np.allclose(g_full[ok], g_small[ok], rtol=0, atol=1e-9)
+
+
+def test_a_far_jammer_is_kept_and_its_column_follows_it() -> None:
+    # an ADR 12 km north, jammed by neighbour 53, 6 km north: out of reach, but its strobe
+    # is what hides this UAV
+    full = _line_problem(COMM_CONNECTED, jam=53.0, adr=(12000.0, 0.0, 12000.0))
+    small = full.interacting()
+    j = int(small.adr[0, 5])
+    assert small.neighbours.shape[0] < 10
+    assert np.array_equal(small.neighbours[j], full.neighbours[53])
+    U = _particles(full)
+    g_full = dmpc_cost_kernel(U, full.pack())[1]
+    assert (g_full > 0).any() and (g_full == 0).any()  # the strobe matters to these plans
+    assert np.array_equal(g_full, dmpc_cost_kernel(U, small.pack())[1])
+
+
+def test_a_jammer_keeps_everyone_its_radar_can_see() -> None:
+    # this UAV jams an EWR 9 km east of it (and sits inside its range: the jammer may)
+    full = _line_problem(COMM_CONNECTED, ewr_jam=float(JAM_SELF), ewr_east_m=9000.0)
+    small = full.interacting()
+    near_radar = np.hypot(full.neighbours[..., 0] - 0.0, full.neighbours[..., 1] - 9000.0)
+    need = int((near_radar <= 12000.0 + 60.0).any(axis=1).sum())
+    assert need > 0 and small.neighbours.shape[0] >= need
+    U = _particles(full)
+    g_full = dmpc_cost_kernel(U, full.pack())[1]
+    g_small = dmpc_cost_kernel(U, small.pack())[1]
+    assert np.array_equal(g_full, g_small)  # its share of the shadow counts them all
+
+
+def test_all_pairs_communication_keeps_every_neighbour() -> None:
+    full = _line_problem(COMM_ALL_PAIRS)
+    assert full.interacting() is full
+
+
+# --------------------------------------------------------------------------- membership
+
+
+def _line_scenario(count: int, spacing_m: float, duration_s: float):  # type: ignore[no-untyped-def]
+    """grid20's sky with a generated line abreast: each UAV hears only the UAVs beside it
+    (1.5 km apart, d_com 2 km), so news of the far end crosses count - 1 hops."""
+    import tomllib
+
+    from formation_core.scenario import parse_scenario
+
+    doc = tomllib.loads((ROOT / "scenarios" / "grid20.toml").read_text())
+    doc.pop("vehicles")
+    doc["formation"] = {"d_safe_m": 400.0, "d_com_m": 2000.0, "comm": "connected",
+                        "pattern": "line", "count": count, "spacing_m": spacing_m,
+                        "start_scatter_m": 50.0}
+    doc["threats"] = {}
+    doc["scenario"]["duration_s"] = duration_s
+    doc["reference"]["segments"] = [{"until_s": duration_s, "speed_mps": 150.0,
+                                     "turn_rate_dps": 0.0}]
+    return parse_scenario(doc)
+
+
+def test_a_long_line_keeps_its_members_across_many_hops(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """14 abreast, 13 hops end to end: a time stamp relayed to the far end is 13 s old, past
+    the 5 s plan timeout, yet every agent counts all 14 as members to the end, because the
+    news keeps advancing (judged by time stamps alone, UAV 1 kept only UAVs 1-7)."""
+    from formation_core.agent import FormationAgent
+
+    sc = _line_scenario(14, 1500.0, 40.0)
+    assert sc.fsm.plan_timeout_s < 13
+    members: dict[int, frozenset[int]] = {}
+    finish = FormationAgent.finish_step
+
+    def spy(self, pending, sol):  # type: ignore[no-untyped-def]
+        out = finish(self, pending, sol)
+        members[self.id] = out.view.members
+        return out
+
+    monkeypatch.setattr(FormationAgent, "finish_step", spy)
+    result = run_sim(sc, threads=2)
+    assert members == {i: frozenset(range(1, 15)) for i in range(1, 15)}, {
+        i: sorted(m) for i, m in members.items() if len(m) < 14}
+    events = [(t["t_s"], t["event"]) for t in result.report["fsm_timeline"]]
+    assert not [e for e in events if e[1] in ("I5", "I6") and e[0] > 0], events
+    assert any(t["to"] == "S3" for t in result.report["fsm_timeline"]), events
+    assert result.report["comm_violations"] == 0
+    assert result.report["separation_violations"] == 0
