@@ -194,11 +194,18 @@ class FormationAgent:
         self.prev_u: NDArray[np.float64] | None = None
         self.radars = radar_keys(scenario)
         self.state_since_s = 0.0
+        self._references: dict[tuple[tuple[float, int], ...], ReferenceSamples] = {}
 
     # ------------------------------------------------------------------ helpers
 
     def reference(self, view: FormationView | None = None) -> ReferenceSamples:
-        return current_reference(self.scenario, (view or self.view).detours)
+        # memoised by detour chain here: the shared cache keys on the whole scenario, whose
+        # hash (every nested field) cost 5 % of a 20-UAV `sim`
+        detours = (view or self.view).detours
+        ref = self._references.get(detours)
+        if ref is None:
+            ref = self._references[detours] = current_reference(self.scenario, detours)
+        return ref
 
     def _positions(self, t_s: float, ids: Iterable[int]) -> dict[int, NDArray[np.float64]]:
         """Latest known (north, east) of the given UAVs, extrapolated to t_s."""

@@ -20,7 +20,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,37 +107,34 @@ def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed
     return uavs
 
 
-def _solve_deferred(agents: list[OnboardAgent], pool: ThreadPoolExecutor,
-                    timer: Callable[[], float]) -> None:
-    """The solves the agents' pumps left pending, side by side (the compiled solve drops the
-    GIL), then each step finished in id order, as one after another would have."""
+def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor | None,
+              timer: Callable[[], float]) -> None:
+    """Let vehicles and agents talk until nobody has anything left to say (in id order: the
+    order does not matter, an agent hears only plans put before its step).
+
+    With a pool, an agent's solve starts as soon as its pump has prepared it, beside the
+    next agents' preparation (the compiled solve drops the GIL), and the steps are finished
+    in id order as their solves end: the run is the same bit for bit, because an agent's
+    step reads nothing another's step of that tick makes."""
 
     def solve(agent: OnboardAgent) -> tuple[DmpcSolution | None, float]:
         t0 = timer()
         sol = agent.core.solve_pending(agent.pending.core)  # type: ignore[union-attr]
         return sol, timer() - t0
 
-    for agent, (sol, solve_s) in zip(agents, pool.map(solve, agents), strict=True):
-        agent.complete(sol, solve_s)
-
-
-def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor | None,
-              timer: Callable[[], float]) -> None:
-    """Let vehicles and agents talk until nobody has anything left to say (in id order: the
-    order does not matter, an agent hears only plans put before its step). With a pool the
-    agents' solves of a round run in parallel and the steps finish in id order: the run is
-    the same bit for bit (an agent's step reads nothing another's step of that tick makes)."""
     while True:
         moved = False
+        solving: list[tuple[OnboardAgent, Future[tuple[DmpcSolution | None, float]]]] = []
         for i in acting:
             u = uavs[i]
             if u.agent_end.pending:
                 u.agent.feed()
                 moved = True
             u.agent.pump()
-        waiting = [uavs[i].agent for i in acting if uavs[i].agent.pending is not None]
-        if waiting and pool is not None:
-            _solve_deferred(waiting, pool, timer)
+            if pool is not None and u.agent.pending is not None:
+                solving.append((u.agent, pool.submit(solve, u.agent)))
+        for agent, future in solving:
+            agent.complete(*future.result())
             moved = True
         for u in uavs.values():
             if u.vehicle_end.pending:

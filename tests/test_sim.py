@@ -91,7 +91,7 @@ def test_jammer_stations_reshape_the_formation_and_buy_the_shadow(tmp_path: Path
     text = text.replace("[fsm]\n", "[fsm]\njammer_stations = true\n", 1)
     scenario = parse_scenario(tomllib.loads(text))
     assert scenario.fsm.jammer_stations and scenario.ewr[0].jam_m == 300.0
-    report = run_sim(scenario).report
+    report = run_sim(scenario, threads=2).report
     ewr = next(j for j in report["jamming"] if j["radar"] == "ewr0")
     assert ewr["detections"] == 0 and ewr["detections_unreshaped"] > 0, ewr
     assert ewr["max_offset_change_m"] >= scenario.formation.d_safe_m, ewr
@@ -160,7 +160,7 @@ def test_another_seed_gives_another_run() -> None:
 @pytest.mark.parametrize("name", ["turns.toml", "swarm.toml"])
 def test_safety_holds_on_other_scenarios(name: str) -> None:
     scenario = load_scenario(SCENARIOS / name)
-    report = run_sim(scenario).report
+    report = run_sim(scenario, threads=2).report
     for key in ("separation_violations", "nfz_incursions", "radar_detections"):
         assert report[key] == 0, (name, key, report[key])
     states = [t["to"] for t in report["fsm_timeline"]]
@@ -174,7 +174,7 @@ def test_turn_through_north_tracks_the_short_way() -> None:
     """turns.toml's reference turns 330 -> 50 deg through north: the UAVs' headings must
     change by +80 deg, never spin the long way (-280 deg)."""
     scenario = dataclasses.replace(load_scenario(SCENARIOS / "turns.toml"), duration_s=100.0)
-    rec = run_sim(scenario).record
+    rec = run_sim(scenario, threads=2).record
     hdg = np.unwrap(rec.states[:, :, 3], axis=0)
     total = np.degrees(hdg[-1] - hdg[0])
     assert np.all((total > 60) & (total < 100)), total
