@@ -136,6 +136,8 @@ def main() -> int:
     ap.add_argument("--sim-s", type=float, default=20.0)
     ap.add_argument("--up-s", type=float, default=10.0)
     ap.add_argument("--no-up", action="store_true")
+    ap.add_argument("--parts", default="sim,neighbours,threads,up",
+                    help="which measurements (default: all)")
     args = ap.parse_args()
     if args.child is not None:
         path, threads, sample = args.child
@@ -147,7 +149,22 @@ def main() -> int:
     print(f"host: {cores} cores; sim {args.sim_s:g} simulated s, up {args.up_s:g} s; "
           f"grid 600 m apart, grid100.toml's threats")
 
-    sims = {n: run_child(str(write(tmp, f"grid{n}", scenario_text(n, args.sim_s))),
+    parts = set(args.parts.split(","))
+    if args.no_up:
+        parts.discard("up")
+    if "sim" in parts:
+        sim_table(tmp, sizes, args.sim_s, cores)
+    if "neighbours" in parts:
+        neighbour_table(tmp, args.sim_s)
+    if "threads" in parts:
+        threads_line(tmp, args.sim_s, cores)
+    if "up" in parts:
+        up_table(tmp, sizes, args.up_s, cores)
+    return 0
+
+
+def sim_table(tmp: Path, sizes: list[int], sim_s: float, cores: int) -> None:
+    sims = {n: run_child(str(write(tmp, f"grid{n}", scenario_text(n, sim_s))),
                          str(cores), "0") for n in sizes}
     base = sims[sizes[0]]
     print(f"\nsim, {cores} threads")
@@ -163,42 +180,56 @@ def main() -> int:
               f"{r['solve_p50_ms']:>12.1f} {r['solve_p50_ms'] / base['solve_p50_ms']:>8.1f} "
               f"{r['maxrss_mb']:>7.0f} {'yes' if s3 else 'no':>4} {viol:>5}")
 
-    line = {n: run_child(str(write(tmp, f"line{n}", scenario_text(
-        n, min(args.sim_s, 12.0), pattern="line", spacing_m=1500.0))), "1", "200")
-        for n in (5, 100)}
-    print("\nsame neighbourhood: a line abreast 1.5 km apart, 1 thread")
-    print(f"{'UAVs':>5} {'neighbours':>11} {'step p50 ms':>12} {'solve p50 ms':>13}")
-    for n, r in line.items():
-        print(f"{n:>5} {r['neighbours_mean']:>11.1f} {r['solve_p50_ms']:>12.1f} "
-              f"{r['kernel_p50_ms']:>13.1f}")
-    print(f"100 / 5: step {line[100]['solve_p50_ms'] / line[5]['solve_p50_ms']:.2f}x, "
-          f"solve {line[100]['kernel_p50_ms'] / line[5]['kernel_p50_ms']:.2f}x")
 
-    g20 = write(tmp, "grid20t", scenario_text(20, args.sim_s))
+def neighbour_table(tmp: Path, sim_s: float) -> None:
+    dur = min(sim_s, 12.0)
+    cases = {
+        "5 grid 600 m": scenario_text(5, dur),
+        "5 line 1.5 km": scenario_text(5, dur, pattern="line", spacing_m=1500.0),
+        "100 line 1.5 km": scenario_text(100, dur, pattern="line", spacing_m=1500.0),
+    }
+    rows = {name: run_child(str(write(tmp, name.replace(" ", "_"), text)), "1", "200")
+            for name, text in cases.items()}
+    print("\nsame neighbourhood, 1 thread: neighbours a solve kept (mean), the agents' step "
+          "compute p50, the compiled solve alone p50")
+    print(f"{'formation':>16} {'neighbours':>11} {'step p50 ms':>12} {'solve p50 ms':>13}")
+    for name, r in rows.items():
+        print(f"{name:>16} {r['neighbours_mean']:>11.1f} {r['solve_p50_ms']:>12.1f} "
+              f"{r['kernel_p50_ms']:>13.1f}")
+    big = rows["100 line 1.5 km"]
+    for name in ("5 grid 600 m", "5 line 1.5 km"):
+        small = rows[name]
+        print(f"100 line / {name}: step {big['solve_p50_ms'] / small['solve_p50_ms']:.2f}x, "
+              f"solve {big['kernel_p50_ms'] / small['kernel_p50_ms']:.2f}x")
+
+
+def threads_line(tmp: Path, sim_s: float, cores: int) -> None:
+    g20 = write(tmp, "grid20t", scenario_text(20, sim_s))
     one, many = run_child(str(g20), "1", "0"), run_child(str(g20), str(cores), "0")
     same = one["report"] == many["report"]
     print(f"\nsim of 20 UAVs: 1 thread {one['wall_s']:.1f} s, {cores} threads "
           f"{many['wall_s']:.1f} s: {many['wall_s'] / one['wall_s']:.2f}x; "
           f"reports {'the same' if same else 'DIFFER'}")
 
-    if not args.no_up:
-        print(f"\nlockstep up, agents 5 per process, {args.up_s:g} simulated s")
-        print(f"{'UAVs':>5} {'rc':>3} {'run wall s/sim s':>17} {'PSS MB':>8} "
-              f"{'agents MB':>10} {'vehicles MB':>12} {'other MB':>9} {'same as sim':>12}")
-        for n in sizes:
-            path = write(tmp, f"up{n}", scenario_text(n, args.up_s))
-            up = run_up(path, tmp / f"up{n}")
-            sim = run_child(str(path), str(cores), "0")["report"]
-            rep = {k: v for k, v in up["report"].items() if k in sim}
-            same = all(rep.get(k) == sim[k] for k in ("separation_violations", "nfz_incursions",
-                                                     "radar_detections", "comm_violations",
-                                                     "min_separation_m", "fsm_timeline"))
-            k = up["pss_by_kind_mb"]
-            per = (up["run_wall_s"] or float("nan")) / args.up_s
-            print(f"{n:>5} {up['rc']:>3} {per:>17.2f} {up['pss_mb']:>8.0f} {k['agent']:>10.0f} "
-                  f"{k['vehicle']:>12.0f} {k['other']:>9.0f} {'yes' if same else 'no':>12}")
-    return 0
 
+def up_table(tmp: Path, sizes: list[int], up_s: float, cores: int) -> None:
+    print(f"\nlockstep up, agents 5 per process, {up_s:g} simulated s")
+    print(f"{'UAVs':>5} {'rc':>3} {'run wall s/sim s':>17} {'PSS MB':>8} "
+          f"{'agents MB':>10} {'vehicles MB':>12} {'other MB':>9} {'same as sim':>12}")
+    for n in sizes:
+        path = write(tmp, f"up{n}", scenario_text(n, up_s))
+        up = run_up(path, tmp / f"up{n}")
+        sim = run_child(str(path), str(cores), "0")["report"]
+        rep = up["report"]
+        same = all(rep.get(k) == sim[k] for k in ("separation_violations", "nfz_incursions",
+                                                 "radar_detections", "comm_violations",
+                                                 "min_separation_m", "fsm_timeline"))
+        k = up["pss_by_kind_mb"]
+        per = (up["run_wall_s"] or float("nan")) / up_s
+        print(f"{n:>5} {up['rc']:>3} {per:>17.2f} {up['pss_mb']:>8.0f} {k['agent']:>10.0f} "
+              f"{k['vehicle']:>12.0f} {k['other']:>9.0f} {'yes' if same else 'no':>12}")
+        if rep.get("deaths"):
+            print(f"      {len(rep['deaths'])} deaths, first: {rep['deaths'][0]}")
 
 if __name__ == "__main__":
     sys.exit(main())

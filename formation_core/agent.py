@@ -610,6 +610,47 @@ class FormationAgent:
         """Its agent is alive as far as the transport tells (no alive set: assumed)."""
         return self.alive_ids is None or uid in self.alive_ids
 
+    def _may_interact(self, t_s: float, own: NDArray[np.float64],
+                      others: list[int]) -> list[int]:
+        """Of `others`, those that may come within interaction range in the horizon, judged
+        from their newest news before any track is built (the O(N) part of a step at scale).
+
+        A vehicle moves at most max(v_max, its speed) from its news on, this UAV at most its
+        reach; kept when that can bring it within max(d_com, d_safe + clearance) + margin, or
+        NONCOOPERATIVE_NEAR_M for one whose agent is gone (`_problem`'s move suppression);
+        a radar's jammer always; everyone when this UAV jams a radar (its share of their
+        shadow). `DmpcProblem.interacting` then keeps exactly what the cost needs; this only
+        spares the tracks of vehicles that cannot matter. A formation within that range
+        keeps everyone.
+        """
+        view = self.view
+        jammers = {view.jammer_of(k) for k in view.sensed}
+        if self.id in jammers or not others:
+            return others
+        sc = self.scenario
+        cfg = sc.dmpc
+        horizon_s = cfg.horizon * sc.dt_s
+        v_max = self.vehicle.v_max_mps
+        reach = horizon_s * max(float(own[2]), v_max)
+        near = max(sc.formation.d_com_m,
+                   sc.formation.d_safe_m + cfg.noncooperative_clearance_m) + cfg.margin_m
+        out = []
+        for i in others:
+            kn, tr = self.known.get(i), self.traffic.get(i)
+            if tr is not None and (kn is None or tr[0] >= kn[0]):
+                t_i, x_i = tr[0], tr[1]
+            elif kn is not None:
+                t_i, x_i = kn[0], kn[1:]
+            else:  # no news to judge by
+                out.append(i)
+                continue
+            travel = max(float(x_i[2]), v_max) * (max(0.0, t_s - t_i) + horizon_s)
+            gap = math.hypot(x_i[0] - own[0], x_i[1] - own[1]) - travel - reach
+            limit = near if self._alive(i) else max(near, NONCOOPERATIVE_NEAR_M + reach)
+            if i in jammers or gap <= limit + 100.0:
+                out.append(i)
+        return out
+
     def _news_t(self, uid: int) -> float:
         """When this agent last had news of `uid`: its plans or relays, or its broadcast."""
         return max(self.known[uid][0] if uid in self.known else -math.inf,
@@ -694,9 +735,9 @@ class FormationAgent:
         # (`_neighbour_track`): a live one whose news stopped is extrapolated for
         # track_memory_s; one whose agent is gone is flying its failsafe loiter, for good
         memory = max(sc.fsm.track_memory_s, sc.fsm.plan_timeout_s)
-        others = sorted(
+        others = self._may_interact(t_s, own, sorted(
             i for i in set(self.known) | set(self.traffic) if i != self.id and (
-                not self._alive(i) or t_s - self._news_t(i) <= memory + 1e-9))
+                not self._alive(i) or t_s - self._news_t(i) <= memory + 1e-9)))
         heard_ids = {i for i in others if i in self.known
                      and t_s - self.known[i][0] <= sc.fsm.plan_timeout_s + 1e-9}
         trajs = [self._neighbour_track(i, t_s, times, plans) for i in others]
