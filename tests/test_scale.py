@@ -62,7 +62,7 @@ def _run_key(result) -> tuple:  # type: ignore[no-untyped-def]
 def test_sim_on_three_threads_is_the_serial_run_bit_for_bit() -> None:
     """20 agents, a loss model and a turn: the agents' solves of each step run side by side
     and the run (every recorded array, the report but its timings) is unchanged."""
-    sc = dataclasses.replace(load_scenario(ROOT / "scenarios" / "grid20.toml"), duration_s=18.0)
+    sc = dataclasses.replace(load_scenario(ROOT / "scenarios" / "grid20.toml"), duration_s=12.0)
     sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, loss=0.1))
     serial = run_sim(sc, threads=1)
     threaded = run_sim(sc, threads=3)

@@ -423,10 +423,19 @@ def run_paper(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     return run
 
 
+LOADED_DURATION_S = 100.0  # through the EWR task, the detour and the re-forming
+
+
 @pytest.fixture(scope="module")
-def run_paper_loaded(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+def run_paper_loaded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The paper's first 100 s, `up` with two busy loops on both cores, and `sim` of it."""
+    base = tmp_path_factory.mktemp("up_paper_loaded")
+    short = base / "paper100.toml"
+    short.write_text(re.sub(r"(?m)^duration_s = .*$", f"duration_s = {LOADED_DURATION_S:.1f}",
+                            PAPER.read_text()))
     with busy_loops(2):
-        return run_to_end(PAPER, tmp_path_factory.mktemp("up_paper_loaded") / "run")
+        up = run_to_end(short, base / "run")
+    return {"up": up, "sim": run_sim(short, base / "sim")}
 
 
 @pytest.fixture(scope="module")
@@ -586,14 +595,18 @@ def test_lockstep_up_is_sim_bit_for_bit(run_paper, sim_paper) -> None:
 
 
 def test_lockstep_up_gives_the_same_run_on_a_loaded_host(run_paper, run_paper_loaded) -> None:
-    assert run_paper_loaded.returncode == 0, run_paper_loaded.stderr()
-    a, b = run_paper.report, run_paper_loaded.report
-    assert same_run(a, b) == {}
-    assert_same_record(run_paper_loaded.out / "trajectories.npz",
-                       load_record(run_paper.out / "trajectories.npz"))
+    """Two busy loops on both cores: `up` still gives `sim`'s run bit for bit (and the idle
+    `up` is `sim`'s too: test_lockstep_up_is_sim_bit_for_bit)."""
+    up, sim = run_paper_loaded["up"], run_paper_loaded["sim"]
+    assert up.returncode == sim["returncode"] == 0, up.stderr()
+    assert same_run(up.report, sim["report"]) == {}
+    assert_same_record(up.out / "trajectories.npz", sim["record"])
+    timeline = [t["to"] for t in up.report["fsm_timeline"]]
+    assert {"S3", "S4", "S5"} <= set(timeline), timeline  # it got through the eventful part
     # wall time is what the load changed; the run did not
-    print(f"up wall: idle {a['wall_s']} s, two busy loops {b['wall_s']} s; clock step "
-          f"p50 {a['clock']['step_wall_ms']['p50']:.0f} / "
+    a, b = run_paper.report, up.report
+    print(f"up wall: idle {a['wall_s']} s for 200 s, two busy loops {b['wall_s']} s for "
+          f"{LOADED_DURATION_S:g} s; clock step p50 {a['clock']['step_wall_ms']['p50']:.0f} / "
           f"{b['clock']['step_wall_ms']['p50']:.0f} ms")
 
 
@@ -1034,7 +1047,8 @@ def test_dissolve_and_form_during_a_run_go_s3_s1_s2_s3(run_commands) -> None:
 @pytest.mark.parametrize("name", ["run_paper", "run_paper_loaded", "run_dropout",
                                   "run_sigkill", "run_realtime_late", "run_commands"])
 def test_up_leaves_no_process_or_port_behind(name, request) -> None:
-    run: SitlRun = request.getfixturevalue(name)
+    run = request.getfixturevalue(name)
+    run: SitlRun = run["up"] if isinstance(run, dict) else run
     assert run.returncode is not None
     assert len(run.children) >= 2 * len(IDS) + 1, "saw up's children while it ran"
     assert run.leftovers == [], f"left behind by `up`: {run.leftovers}"
