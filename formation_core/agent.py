@@ -618,10 +618,11 @@ class FormationAgent:
         A vehicle moves at most max(v_max, its speed) from its news on, this UAV at most its
         reach; kept when that can bring it within max(d_com, d_safe + clearance) + margin, or
         NONCOOPERATIVE_NEAR_M for one whose agent is gone (`_problem`'s move suppression);
-        a radar's jammer always; everyone when this UAV jams a radar (its share of their
-        shadow). `DmpcProblem.interacting` then keeps exactly what the cost needs; this only
-        spares the tracks of vehicles that cannot matter. A formation within that range
-        keeps everyone.
+        a radar's jammer always; every member heard within the plan timeout (the link
+        components are built from them: dropping one could split a component or lose a far
+        one); everyone when this UAV jams a radar (its share of their shadow).
+        `DmpcProblem.interacting` then keeps what the cost needs; this only spares the
+        tracks of vehicles that cannot matter. A formation within that range keeps everyone.
         """
         view = self.view
         jammers = {view.jammer_of(k) for k in view.sensed}
@@ -634,9 +635,13 @@ class FormationAgent:
         reach = horizon_s * max(float(own[2]), v_max)
         near = max(sc.formation.d_com_m,
                    sc.formation.d_safe_m + cfg.noncooperative_clearance_m) + cfg.margin_m
+        timeout = sc.fsm.plan_timeout_s + 1e-9
         out = []
         for i in others:
             kn, tr = self.known.get(i), self.traffic.get(i)
+            if i in view.members and kn is not None and t_s - kn[0] <= timeout:
+                out.append(i)  # a link-graph member (`_problem`'s heard members)
+                continue
             if tr is not None and (kn is None or tr[0] >= kn[0]):
                 t_i, x_i = tr[0], tr[1]
             elif kn is not None:

@@ -140,8 +140,8 @@ class DmpcProblem:
         )
 
     def interacting(self) -> DmpcProblem:
-        """This problem with only the neighbours that can change its cost within the horizon
-        (issue 12: a solve costs what its neighbourhood costs, not what the formation does).
+        """This problem with only the neighbours that can matter to its cost within the
+        horizon (issue 12: a solve costs what its neighbourhood costs, not the formation).
 
         The own UAV is within reach_s = dt (s + 1) max(v0, v_max) of x0 at step s, so a
         neighbour whose predicted distance from x0 exceeds reach_s + d_safe + its clearance
@@ -150,8 +150,11 @@ class DmpcProblem:
         component's nearest member at each step (a component out of reach still pulls), every
         radar's assigned jammer, and, when this UAV jams a radar, every neighbour that comes
         within that radar's range + margin (its share of their shadow). All-pairs
-        communication counts every pair, so it keeps everyone. When every neighbour is kept
-        the problem itself is returned: small formations solve exactly as before.
+        communication counts every pair, so it keeps everyone. Exact for the collision and
+        radar terms; the link term too while some kept member is within d_com - margin of
+        the plan (a far component is then represented by the member nearest x0, which need
+        not be the one nearest the plan). When every neighbour is kept the problem itself is
+        returned: small formations solve exactly as before.
         """
         nb = np.asarray(self.neighbours, dtype=np.float64).reshape(-1, self.horizon, 2)
         k, n = nb.shape[0], nb.shape[1]

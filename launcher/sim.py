@@ -234,6 +234,13 @@ def convergence_traces(
     return out
 
 
+def _cores() -> int:
+    """The cores this process may run on (all of them where affinity is not known)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="formation-sitl sim", description=__doc__.split("\n")[0])
     p.add_argument("scenario", type=Path,
@@ -287,7 +294,7 @@ def main(argv: Sequence[str]) -> int:
     if args.threads is not None and args.threads < 1:
         print("formation-sitl sim: --threads: must be >= 1", file=sys.stderr)
         return 2
-    threads = args.threads if args.threads is not None else len(os.sched_getaffinity(0))
+    threads = args.threads if args.threads is not None else _cores()
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()
     if sys.stdout.isatty():

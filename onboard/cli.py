@@ -203,6 +203,12 @@ def configs_for_count(args: argparse.Namespace, first: AgentConfig) -> list[Agen
     return out
 
 
+def _error_line(text: str) -> None:
+    """One line on stderr in one write: the agents' threads share the log (`print_line`)."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
 def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
     """Agents in threads of this process until each ends (the scenario's end) or `stop`;
     the worst exit status. An agent that fails stops only itself, as a process would."""
@@ -212,11 +218,11 @@ def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
         try:
             codes[cfg.uav_id] = run_agent(cfg, stop)
         except ConfigError as exc:
-            print(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr, flush=True)
+            _error_line(f"formation-sitl agent {cfg.uav_id}: {exc}")
             codes[cfg.uav_id] = 2
         except Exception as exc:  # one agent's crash, reported as its process's would be
             logging.getLogger(__name__).exception("agent %d failed", cfg.uav_id)
-            print(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr, flush=True)
+            _error_line(f"formation-sitl agent {cfg.uav_id}: {exc}")
             codes[cfg.uav_id] = 1
 
     threads = [threading.Thread(target=one, args=(c,), name=f"agent{c.uav_id}", daemon=True)

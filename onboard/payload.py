@@ -1,10 +1,11 @@
 """The plan payload: :class:`formation_core.plan.Plan` <-> bytes (docs/WIRE.md, versions 1, 2).
 
 Compact, little-endian, versioned. The encoding is canonical: every byte string that decodes
-re-encodes to the same bytes, and ``decode_plan(encode_plan(p))`` equals ``p`` field by field
-(float64 states bit for bit). Anything that is not a valid version-1 payload raises
-:class:`PlanPayloadError` (a :class:`formation_core.errors.PayloadError`) whose ``reason``
-names the check that failed, so the mesh can count drops by cause; nothing else escapes.
+re-encodes to the same bytes, and for version 1 ``decode_plan(encode_plan(p))`` equals ``p``
+field by field (float64 states bit for bit; version 2 rounds the relayed states to
+float32). Anything that is not a valid payload raises :class:`PlanPayloadError` (a
+:class:`formation_core.errors.PayloadError`) whose ``reason`` names the check that failed,
+so the mesh can count drops by cause; nothing else escapes.
 
 Version 2 differs only in the gossip table: each UAV's known state as float32 (25 bytes a
 UAV instead of 41), its time still float64. A plan is sent as version 2 only when version 1
@@ -41,6 +42,9 @@ __all__ = [
 MAGIC = b"FP"
 VERSION = 1
 VERSION_COMPACT = 2  # the gossip table's states as float32, when version 1 would not fit
+# a relayed state must be relayable in either version: a receiver passes it on, and its own
+# plan may need version 2 (a value it could not send would stop its publishing)
+KNOWN_STATE_LIMIT = 3.0e38
 MAX_PAYLOAD_BYTES = 4096
 MAX_HORIZON = 60
 MAX_SEQ = 2**32 - 1
@@ -186,8 +190,8 @@ def _encode_view(view: FormationView, compact: bool = False) -> bytes:
             raise _fail("view", f"uav {uid} has two known states")
         last_id = uid
         floats = [_float(v, f"known state of uav {uid}") for v in values]
-        if compact and not all(abs(v) < 3.0e38 for v in floats[1:]):
-            raise _fail("nonfinite", f"known state of uav {uid} overflows float32")
+        if not all(abs(v) < KNOWN_STATE_LIMIT for v in floats[1:]):
+            raise _fail("nonfinite", f"known state of uav {uid} is beyond float32")
         out.append(entry.pack(uid, *floats))
     return b"".join(out)
 
@@ -352,8 +356,10 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
         _decode_id(uid, "known uav")
         if known and uid <= known[-1][0]:
             raise _fail("view", "known states not strictly increasing by id")
-        if not all(math.isfinite(v) for v in values):
-            raise _fail("nonfinite", f"known state of uav {uid} is not finite")
+        if not all(math.isfinite(v) for v in values) or not all(
+                abs(v) < KNOWN_STATE_LIMIT for v in values[1:]):
+            raise _fail("nonfinite", f"known state of uav {uid} is not finite (or beyond "
+                                     "float32)")
         known.append((uid, *values))
 
     if cur.pos != len(buf):
@@ -373,7 +379,8 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
 
 
 def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
-    """Parse a version-1 or -2 payload; raises PlanPayloadError (and nothing else) if invalid."""
+    """Parse a version-1 or -2 payload; raises PlanPayloadError (and nothing else) if invalid.
+    A relayed (known) state beyond float32's range is refused (`nonfinite`) in both."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise _fail("type", f"expected bytes (got {type(data).__name__})")
     buf = memoryview(data).cast("B")

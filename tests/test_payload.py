@@ -388,3 +388,18 @@ def test_version_2_of_a_plan_that_fits_version_1_is_refused() -> None:
     struct.pack_into("<H", header2, HEADER_SIZE - 2, view_v1_len - 16 * len(known))
     forged = bytes(header2) + v1[HEADER_SIZE:HEADER_SIZE + 32 * 9] + view2
     assert reason_of(forged) == "view"
+
+
+def test_a_relayed_state_beyond_float32_is_refused_both_ways() -> None:
+    """A receiver relays the states it hears, and its own plan may need version 2: a state it
+    could not send must not get in (it would stop the receiver's publishing)."""
+    huge = FormationView(known=((2, 1.0, 1.0e300, 0.0, 150.0, 0.0),))
+    plan = Plan(4, 3, 10.0, 1.0, np.zeros(4), np.zeros((2, 4)), huge)
+    with pytest.raises(PlanPayloadError) as info:
+        encode_plan(plan)
+    assert info.value.reason == "nonfinite"
+    ok = encode_plan(Plan(4, 3, 10.0, 1.0, np.zeros(4), np.zeros((2, 4)),
+                          FormationView(known=((2, 1.0, 5.0, 0.0, 150.0, 0.0),))))
+    at = ok.index(struct.pack("<d", 5.0))
+    forged = ok[:at] + struct.pack("<d", 1.0e300) + ok[at + 8:]
+    assert reason_of(forged) == "nonfinite"

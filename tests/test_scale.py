@@ -286,8 +286,11 @@ def test_only_vehicles_that_may_come_near_get_a_track() -> None:
     kept = agent._may_interact(10.0, own, others)
     # 8 s at 210 m/s each, plus d_com + margin + 100 m: within 5.58 km, so 4.5 km in, 6 km out
     assert set(kept) == {47, 48, 49, 51, 52, 53, 90}, kept
-    agent.view = dataclasses.replace(agent.view, sensed=frozenset({"ewr0"}),
-                                     jammers=(("ewr0", 7),))
+    # a member heard within the plan timeout is a node of the link graph: kept however far
+    agent.view = dataclasses.replace(agent.view, members=frozenset({50, 80}))
+    assert 80 in agent._may_interact(10.0, own, others)
+    agent.view = dataclasses.replace(agent.view, members=frozenset({50}),
+                                     sensed=frozenset({"ewr0"}), jammers=(("ewr0", 7),))
     assert 7 in agent._may_interact(10.0, own, others)  # the jammer, 64 km off
     agent.view = dataclasses.replace(agent.view, jammers=(("ewr0", 50),))
     assert agent._may_interact(10.0, own, others) == others  # it jams: all of them
