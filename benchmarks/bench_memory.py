@@ -68,6 +68,19 @@ def kind(cmd: str) -> str:
     return "other"
 
 
+def snapshot(pid: int) -> tuple[dict[str, int], dict[int, int]]:
+    """PSS (kB) of process `pid` and its children now: summed by kind, and of each agent
+    process by pid."""
+    sums = {"agent": 0, "vehicle": 0, "other": pss_kb(pid)}
+    agents: dict[int, int] = {}
+    for c in children(pid):
+        k, kb = kind(cmdline(c)), pss_kb(c)
+        sums[k] += kb
+        if k == "agent":
+            agents[c] = kb
+    return sums, agents
+
+
 def run(scenario: Path, per_process: int, speedup: float) -> dict[str, Any]:
     out = Path(tempfile.mkdtemp(prefix="bench_memory_"))
     n = len(re.findall(r"(?m)^\[\[vehicles\]\]", scenario.read_text())) or 5
@@ -81,12 +94,9 @@ def run(scenario: Path, per_process: int, speedup: float) -> dict[str, Any]:
     peak: dict[str, int] = {"agent": 0, "vehicle": 0, "other": 0}
     agent_peak: dict[int, int] = {}  # pid -> its peak PSS (kB)
     while proc.poll() is None:
-        sums = {"agent": 0, "vehicle": 0, "other": pss_kb(proc.pid)}
-        for c in children(proc.pid):
-            k, kb = kind(cmdline(c)), pss_kb(c)
-            sums[k] += kb
-            if k == "agent":
-                agent_peak[c] = max(agent_peak.get(c, 0), kb)
+        sums, agents = snapshot(proc.pid)
+        for c, kb in agents.items():
+            agent_peak[c] = max(agent_peak.get(c, 0), kb)
         for k, v in sums.items():
             peak[k] = max(peak[k], v)
         time.sleep(1.0)

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import resource
 import subprocess
@@ -38,7 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_memory import children, cmdline, kind, pss_kb  # noqa: E402
+from bench_memory import snapshot  # noqa: E402
+
+from launcher.sim import available_cores  # noqa: E402
 
 GRID100 = ROOT / "scenarios" / "grid100.toml"
 WALL_KEYS = ("solve_ms", "wall_s")
@@ -112,9 +113,7 @@ def run_up(path: Path, out: Path) -> dict[str, Any]:
     peak = 0
     by_kind: dict[str, int] = {"agent": 0, "vehicle": 0, "other": 0}
     while proc.poll() is None:
-        sums = {"agent": 0, "vehicle": 0, "other": pss_kb(proc.pid)}
-        for c in children(proc.pid):
-            sums[kind(cmdline(c))] += pss_kb(c)
+        sums, _ = snapshot(proc.pid)
         if sum(sums.values()) > peak:
             peak, by_kind = sum(sums.values()), sums
         time.sleep(1.0)
@@ -143,7 +142,7 @@ def main() -> int:
         path, threads, sample = args.child
         print(json.dumps(child_sim(Path(path), int(threads), int(sample))))
         return 0
-    cores = len(os.sched_getaffinity(0))
+    cores = available_cores()
     sizes = [int(x) for x in args.sizes.split(",")]
     tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
     print(f"host: {cores} cores; sim {args.sim_s:g} simulated s, up {args.up_s:g} s; "

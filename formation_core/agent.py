@@ -75,6 +75,8 @@ TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
 # a vehicle whose agent went silent holds its last command this long, then loiters: the
 # vehicles' setpoint-loss timeout (FS_SP_TIMEOUT, 1 s by default, PX4's COM_OF_LOSS_T)
 FAILSAFE_ASSUMED_S = 1.0
+# position broadcasts heard: id -> (t_s, state, loiter centre north, east, radius or None)
+Traffic = Mapping[int, tuple[float, Sequence[float], Sequence[float] | None]]
 
 
 def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
@@ -461,8 +463,7 @@ class FormationAgent:
         *,
         alive: Iterable[int] | None = None,
         commands: Iterable[str | tuple[str, int]] = (),
-        traffic: Mapping[int, tuple[float, Sequence[float], Sequence[float] | None]]
-        | None = None,
+        traffic: Traffic | None = None,
     ) -> AgentOutput:
         """One control step at simulated time `t_s` (see the module docstring).
 
@@ -482,8 +483,7 @@ class FormationAgent:
         *,
         alive: Iterable[int] | None = None,
         commands: Iterable[str | tuple[str, int]] = (),
-        traffic: Mapping[int, tuple[float, Sequence[float], Sequence[float] | None]]
-        | None = None,
+        traffic: Traffic | None = None,
     ) -> PendingStep:
         """A step up to its solve: news merged, FSM stepped, the DMPC subproblem built."""
         own = np.asarray(own_state, float)
@@ -638,23 +638,27 @@ class FormationAgent:
         timeout = sc.fsm.plan_timeout_s + 1e-9
         out = []
         for i in others:
-            kn, tr = self.known.get(i), self.traffic.get(i)
+            kn, news = self.known.get(i), self._newest(i)
             if i in view.members and kn is not None and t_s - kn[0] <= timeout:
                 out.append(i)  # a link-graph member (`_problem`'s heard members)
                 continue
-            if tr is not None and (kn is None or tr[0] >= kn[0]):
-                t_i, x_i = tr[0], tr[1]
-            elif kn is not None:
-                t_i, x_i = kn[0], kn[1:]
-            else:  # no news to judge by
+            if news is None:  # no news to judge by
                 out.append(i)
                 continue
+            t_i, x_i = news
             travel = max(float(x_i[2]), v_max) * (max(0.0, t_s - t_i) + horizon_s)
             gap = math.hypot(x_i[0] - own[0], x_i[1] - own[1]) - travel - reach
             limit = near if self._alive(i) else max(near, NONCOOPERATIVE_NEAR_M + reach)
             if i in jammers or gap <= limit + 100.0:
                 out.append(i)
         return out
+
+    def _newest(self, uid: int) -> tuple[float, Sequence[float]] | None:
+        """(t_s, state) of the newest news of `uid`: its broadcast, or its known state."""
+        kn, tr = self.known.get(uid), self.traffic.get(uid)
+        if tr is not None and (kn is None or tr[0] >= kn[0]):
+            return tr[0], tr[1]
+        return None if kn is None else (kn[0], kn[1:])
 
     def _news_t(self, uid: int) -> float:
         """When this agent last had news of `uid`: its plans or relays, or its broadcast."""
@@ -682,15 +686,14 @@ class FormationAgent:
         if self._alive(uid):
             if uid in plans and kn is not None and plans[uid].t0_s >= kn[0] - 1e-9:
                 return plans[uid].shifted(t_s, len(times))
-            if newest_is_broadcast:
-                return _straight(tr[1], tr[0], times)  # type: ignore[index]
-            return _straight(kn[1:], kn[0], times)  # type: ignore[index]
+            t0, x0 = self._newest(uid)  # type: ignore[misc]
+            return _straight(x0, t0, times)
         if newest_is_broadcast and tr[2] is not None:  # type: ignore[index]
             t0, x0, loiter = tr  # type: ignore[misc]
             # the broadcast's radius is signed: negative is counter-clockwise
             return self._loiter_at(np.array(x0), t0, loiter[:2], abs(loiter[2]), x0[2], times,
                                    -1 if loiter[2] < 0 else 1)
-        t0, x0 = (tr[0], tr[1]) if newest_is_broadcast else (kn[0], kn[1:])  # type: ignore
+        t0, x0 = self._newest(uid)  # type: ignore[misc]
         t_fs = t0 + FAILSAFE_ASSUMED_S
         entry = _straight(x0, t0, np.array([t_fs]))[0]
         radius = loiter_radius_m(self.vehicle, float(x0[2]))

@@ -169,7 +169,7 @@ class DmpcProblem:
         comp = np.asarray(self.neighbour_component, dtype=np.int64).reshape(k, n)
         if self.comm_mode == COMM_CONNECTED:
             keep |= ((gap <= self.d_com_m + self.margin_m) & (comp >= 0)).any(axis=1)
-            for s in range(n):
+            for s in range(n if not keep.all() else 0):  # (a small formation: all kept)
                 for c in np.unique(comp[comp[:, s] >= 0, s]):
                     members = np.flatnonzero(comp[:, s] == c)
                     keep[members[np.argmin(gap[members, s])]] = True

@@ -21,7 +21,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import ExitStack
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -168,41 +168,34 @@ def run_sim(
     clock = LockstepClock(scenario)
     uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
                       capture=capture, timer=timer)
-    with ExitStack() as stack:
-        pool = None
-        if threads > 1 and len(uavs) > 1:
-            pool = stack.enter_context(ThreadPoolExecutor(threads, thread_name_prefix="solve"))
-            for u in uavs.values():
-                u.agent.defer_solves = True
-        return _run(scenario, clock, uavs, opt, seed, capture, on_step, pool, timer)
-
-
-def _run(scenario: Scenario, clock: LockstepClock, uavs: dict[int, _Uav], opt: str, seed: int,
-         capture: bool, on_step: Callable[[int, int], None] | None,
-         pool: ThreadPoolExecutor | None, timer: Callable[[], float]) -> SimResult:
+    parallel = threads > 1 and len(uavs) > 1
+    for u in uavs.values():
+        u.agent.defer_solves = parallel
     problems: list[tuple[int, float, DmpcProblem]] = []
-    while not clock.done:
-        tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
-        acting = list(tick.alive)
-        for i in acting:
-            uavs[i].gate.add(tick)
-        for u in uavs.values():
-            u.fleet.release(tick)
-        _exchange(uavs, acting, pool, timer)
-        if not clock.complete():
-            raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
-                               f"{clock.waiting_for()}")
-        if capture:
+    with (ThreadPoolExecutor(threads, thread_name_prefix="solve") if parallel
+          else nullcontext()) as pool:
+        while not clock.done:
+            tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
+            acting = list(tick.alive)
             for i in acting:
-                u = uavs[i]
-                out = u.agent.last_out
-                if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
-                        and out.problem is not None:
-                    problems.append((i, tick.t_s, out.problem))
-                u.steps_seen = u.agent.stats.steps
-        if on_step is not None and not tick.end:
-            on_step(tick.k + 1, scenario.steps)
-        clock.advance()
+                uavs[i].gate.add(tick)
+            for u in uavs.values():
+                u.fleet.release(tick)
+            _exchange(uavs, acting, pool, timer)
+            if not clock.complete():
+                raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
+                                   f"{clock.waiting_for()}")
+            if capture:
+                for i in acting:
+                    u = uavs[i]
+                    out = u.agent.last_out
+                    if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
+                            and out.problem is not None:
+                        problems.append((i, tick.t_s, out.problem))
+                    u.steps_seen = u.agent.stats.steps
+            if on_step is not None and not tick.end:
+                on_step(tick.k + 1, scenario.steps)
+            clock.advance()
     record = clock.record.build()
     report = compute_report(record, scenario, opt, extra=report_extras(
         record, seed, [u.agent.mesh.radio.counters for u in uavs.values()]))
@@ -234,7 +227,7 @@ def convergence_traces(
     return out
 
 
-def _cores() -> int:
+def available_cores() -> int:
     """The cores this process may run on (all of them where affinity is not known)."""
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
@@ -294,7 +287,7 @@ def main(argv: Sequence[str]) -> int:
     if args.threads is not None and args.threads < 1:
         print("formation-sitl sim: --threads: must be >= 1", file=sys.stderr)
         return 2
-    threads = args.threads if args.threads is not None else _cores()
+    threads = args.threads if args.threads is not None else available_cores()
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()
     if sys.stdout.isatty():

@@ -155,12 +155,9 @@ class _Stats:
 class _PendingControl:
     """A control step `pump` prepared and left at its DMPC solve (``defer_solves``)."""
 
-    core: PendingStep
-    t_step: float
+    core: PendingStep  # its t_s is the step's, its own the state the step started from
     t_now: float
-    state: Any
     inbox: Any
-    plans: dict[int, Any]
     w0: float
     begin_s: float | None = None  # wall seconds of the part before the solve, when deferred
 
@@ -398,8 +395,7 @@ class OnboardAgent:
         traffic = {u: (vs.t_s, vs.state, vs.loiter) for u, vs in inbox.traffic.items()}
         core = self.core.begin_step(t_step, state, plans, alive=inbox.alive,
                                     commands=commands, traffic=traffic)
-        pending = _PendingControl(core=core, t_step=t_step, t_now=t_now, state=state,
-                                  inbox=inbox, plans=plans, w0=w0)
+        pending = _PendingControl(core=core, t_now=t_now, inbox=inbox, w0=w0)
         if self.defer_solves:
             pending.begin_s = self.wall() - w0
             self.pending = pending
@@ -410,7 +406,7 @@ class OnboardAgent:
                         solve_s: float) -> None:
         sc = self.cfg.scenario
         mesh = self.mesh
-        t_step, t_now, state, inbox, plans = p.t_step, p.t_now, p.state, p.inbox, p.plans
+        t_step, t_now, inbox = p.core.t_s, p.t_now, p.inbox
         w1 = self.wall()
         out = self.core.finish_step(p.core, solution)
         # the step's compute: all of it in one go, or its three parts when deferred
@@ -439,22 +435,22 @@ class OnboardAgent:
                 transitions=tuple((s.from_state, s.to_state, s.event) for s in out.steps),
                 solved=out.solved, cost=float(out.cost), violation=float(out.violation),
                 solve_ms=solve_ms, reference=tuple(map(float, ref)),  # type: ignore[arg-type]
-                heard=len(plans), formation_cost=float(out.formation_cost)))
+                heard=len(inbox.plans), formation_cost=float(out.formation_cost)))
         self.stats.late_s.append(late_s)
         self.stats.steps += 1
         if out.solved:
             self.stats.solve_ms.append(solve_ms)
         self.last_out = out
-        self._report(out, t_step, solve_ms, ref, sorted(plans))
+        self._report(out, t_step, solve_ms, ref, sorted(inbox.plans))
         # next step: the following multiple of dt; skip steps that are already past
         self.next_step_t = t_step + sc.dt_s
         self._skip_past(self.tel.t_s or t_now)
         if self.jsonl is not None:
             self.jsonl.write(json.dumps({
-                "t_s": t_step, "state": [float(x) for x in state],
+                "t_s": t_step, "state": [float(x) for x in p.core.own],
                 "command": list(self.command), "fsm": out.view.state, "epoch": out.view.epoch,
                 "jammers": out.view.jammers, "solve_ms": solve_ms, "late_s": late_s,
-                "heard": sorted(plans), "members": sorted(out.view.members),
+                "heard": sorted(inbox.plans), "members": sorted(out.view.members),
                 "steps": [(s.from_state, s.to_state, s.event) for s in out.steps],
                 "seq": out.plan.seq, "pub_mono_s": pub_mono_s,
                 "rx": {str(k): [rp.plan.seq, rp.rx_monotonic_s]

@@ -26,7 +26,7 @@ from formation_core.radio import merge_network
 from formation_core.scenario import load_scenario
 from onboard.agent import AgentConfig, run_agent, warmup
 from onboard.mesh import MeshConfig
-from wire.cli import OneLineParser, print_line
+from wire.cli import OneLineParser, print_line, write_line
 from wire.flags import parse_blackout
 from wire.link import parse_url
 from wire.ports import api_port
@@ -203,12 +203,6 @@ def configs_for_count(args: argparse.Namespace, first: AgentConfig) -> list[Agen
     return out
 
 
-def _error_line(text: str) -> None:
-    """One line on stderr in one write: the agents' threads share the log (`print_line`)."""
-    sys.stderr.write(text + "\n")
-    sys.stderr.flush()
-
-
 def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
     """Agents in threads of this process until each ends (the scenario's end) or `stop`;
     the worst exit status. An agent that fails stops only itself, as a process would."""
@@ -218,11 +212,11 @@ def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
         try:
             codes[cfg.uav_id] = run_agent(cfg, stop)
         except ConfigError as exc:
-            _error_line(f"formation-sitl agent {cfg.uav_id}: {exc}")
+            write_line(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr)
             codes[cfg.uav_id] = 2
         except Exception as exc:  # one agent's crash, reported as its process's would be
             logging.getLogger(__name__).exception("agent %d failed", cfg.uav_id)
-            _error_line(f"formation-sitl agent {cfg.uav_id}: {exc}")
+            write_line(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr)
             codes[cfg.uav_id] = 1
 
     threads = [threading.Thread(target=one, args=(c,), name=f"agent{c.uav_id}", daemon=True)

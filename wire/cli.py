@@ -14,7 +14,7 @@ import sys
 import threading
 from typing import IO, Any, NoReturn
 
-__all__ = ["OneLineParser", "UsageError", "print_line"]
+__all__ = ["OneLineParser", "UsageError", "print_line", "write_line"]
 
 _LINE_LOCK = threading.Lock()
 
@@ -26,10 +26,14 @@ def print_line(obj: Any, *, file: IO[str] | None = None, compact: bool = False) 
     these lines back from it; `print` writes the text and its newline separately, so a
     log record from another thread could land between them and split the line (seen:
     `agent --count 5` lost a readiness line and `up` waited 122 s for it)."""
+    write_line(json.dumps(obj, separators=(",", ":") if compact else None), file=file)
+
+
+def write_line(text: str, *, file: IO[str] | None = None) -> None:
+    """`text` and its newline in one write, then flushed (see `print_line`)."""
     out = sys.stdout if file is None else file
-    text = json.dumps(obj, separators=(",", ":") if compact else None) + "\n"
     with _LINE_LOCK:
-        out.write(text)
+        out.write(text + "\n")
         out.flush()
 
 
