@@ -244,6 +244,25 @@ class FormationAgent:
         out[:, :2] = jammer_stations(sc, r, slots, view.jammers, sc.fsm.jammer_lead_m)[uid]
         return out
 
+    def _desired_of(self, view: FormationView, uids: Sequence[int],
+                    times: NDArray[np.float64]) -> dict[int, NDArray[np.float64]]:
+        """`_desired` of several UAVs at the same times: the reference and the slot map
+        are computed once (`desired_states`' own operations, so the same values)."""
+        jamming = self._stationed(view)
+        out: dict[int, NDArray[np.float64]] = {}
+        flying_slots = [(i, view.slot_of(i)) for i in uids if i not in jamming]
+        if any(s is not None for _, s in flying_slots):
+            r = self.reference(view).at(np.asarray(times, float))
+            ne = slot_positions(self.scenario, r)
+            for i, s in flying_slots:
+                if s is not None:
+                    out[i] = r.copy()
+                    out[i][:, :2] = ne[:, s, :]
+        for i in uids:
+            if i not in out:
+                out[i] = self._desired(view, i, times)
+        return out
+
     def _assign(
         self, t_s: float, view: FormationView, members: frozenset[int]
     ) -> tuple[tuple[int, int], ...]:
@@ -756,11 +775,12 @@ class FormationAgent:
             comp[mem] = link_components(nb[mem, :, :2], sc.formation.d_com_m)
         # the alpha term of (16): neighbours' predictions against their own slots
         nd_cost = 0.0
+        tracked = [i for i in others if view.slot_of(i) is not None and i in plans]
+        nd_desired = self._desired_of(view, tracked, times)
         for k, i in enumerate(others):
-            s_i = view.slot_of(i)
-            if s_i is not None and i in plans:
+            if i in nd_desired:
                 nd_cost += dmpc.neighbour_tracking_cost(
-                    nb[k][None], self._desired(view, i, times)[None], self.weights)
+                    nb[k][None], nd_desired[i][None], self.weights)
         weights = self.weights
         if view.state == S5:
             weights = replace(weights, q_pos=weights.q_pos * S5_POSITION_WEIGHT)

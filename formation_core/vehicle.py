@@ -188,6 +188,8 @@ def plant_step(
     x = np.asarray(state, float)
     u = np.asarray(cmd, float)
     t_v, t_chi, dv_max, dchi_max = plant_derivative_limits(params)
+    if x.ndim == 1 and u.ndim == 1:
+        return _plant_step_one(x, u, params, h_s, t_v, t_chi, dv_max, dchi_max)
     v, chi = x[..., SPEED], x[..., HEADING]
     v_c = np.clip(u[..., 0], params.v_min_mps, params.v_max_mps)
     # exact first-order lag over h, then rate-limited
@@ -204,6 +206,27 @@ def plant_step(
     out[..., SPEED] = v_next
     out[..., HEADING] = chi_next
     return out
+
+
+def _plant_step_one(x: NDArray[np.float64], u: NDArray[np.float64], params: VehicleParams,
+                    h_s: float, t_v: float, t_chi: float, dv_max: float,
+                    dchi_max: float) -> NDArray[np.float64]:
+    """`plant_step` for one vehicle in Python floats: the same operations in the same order,
+    bit for bit (min/max for clip; numpy's cos and sin, as the array path has them), without
+    numpy's per-call cost on 4-element arrays (a vehicle takes 20 of these a second)."""
+    v, chi = float(x[SPEED]), float(x[HEADING])
+    v_c = min(max(float(u[0]), params.v_min_mps), params.v_max_mps)
+    dv = (v_c - v) * (1.0 - math.exp(-h_s / t_v))
+    dv = min(max(dv, -dv_max * h_s), dv_max * h_s)
+    err = wrap_float(float(u[1]) - chi)
+    dchi = err * (1.0 - math.exp(-h_s / t_chi))
+    dchi = min(max(dchi, -dchi_max * h_s), dchi_max * h_s)
+    v_next = min(max(v + dv, params.v_min_mps), params.v_max_mps)
+    chi_next = clamp_heading_float(chi + dchi, params.heading_min_rad, params.heading_max_rad)
+    cos0, sin0 = float(np.cos(chi)), float(np.sin(chi))
+    cos1, sin1 = float(np.cos(chi_next)), float(np.sin(chi_next))
+    return np.array((float(x[NORTH]) + 0.5 * h_s * (v * cos0 + v_next * cos1),
+                     float(x[EAST]) + 0.5 * h_s * (v * sin0 + v_next * sin1), v_next, chi_next))
 
 
 def plant_advance(

@@ -19,6 +19,7 @@ import os
 import shutil
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
@@ -49,7 +50,7 @@ from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.host import API, VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
 from wire.link import MemoryLink
-from wire.lockstep import VehicleStep, encode, vehicle_step_key
+from wire.lockstep import Tick, VehicleStep, encode, vehicle_step_key
 
 
 @dataclass
@@ -108,38 +109,59 @@ def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed
 
 
 def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor | None,
-              timer: Callable[[], float]) -> None:
-    """Let vehicles and agents talk until nobody has anything left to say (in id order: the
-    order does not matter, an agent hears only plans put before its step).
+              timer: Callable[[], float], tick: Tick | None = None) -> None:
+    """Let vehicles and agents talk until nobody has anything left to say.
 
-    With a pool, an agent's solve starts as soon as its pump has prepared it, beside the
-    next agents' preparation (the compiled solve drops the GIL), and the steps are finished
-    in id order as their solves end: the run is the same bit for bit, because an agent's
-    step reads nothing another's step of that tick makes."""
+    UAV by UAV in id order: the vehicle is released for `tick` (first round only), its agent
+    takes what the vehicle said and steps, and the vehicle takes the setpoint. With a pool
+    the agent's step stops at its solve (the compiled solve drops the GIL) and is finished
+    later, in id order, as soon as its solve and the earlier ones have ended, so the next
+    UAVs' vehicle physics and step preparation run beside the solves. The run is the same
+    bit for bit whatever the order: what one UAV says in a tick (its vehicle's broadcast,
+    its plan) reaches another's step only in a later tick (the mesh's lockstep poll)."""
 
     def solve(agent: OnboardAgent) -> tuple[DmpcSolution | None, float]:
         t0 = timer()
         sol = agent.core.solve_pending(agent.pending.core)  # type: ignore[union-attr]
         return sol, timer() - t0
 
+    def vehicle_takes(u: _Uav) -> bool:
+        if not u.vehicle_end.pending:
+            return False
+        u.fleet.on_datagrams(u.node, API, u.vehicle_end.recv_batch(1 << 30))
+        return True
+
+    def finish(u: _Uav, future: Future[tuple[DmpcSolution | None, float]]) -> None:
+        u.agent.complete(*future.result())
+        vehicle_takes(u)
+
+    if tick is not None:
+        for i, u in uavs.items():
+            if i not in acting:  # a vehicle whose agent is gone flies on
+                u.fleet.release(tick)
     while True:
         moved = False
-        solving: list[tuple[OnboardAgent, Future[tuple[DmpcSolution | None, float]]]] = []
+        solving: deque[tuple[_Uav, Future[tuple[DmpcSolution | None, float]]]] = deque()
         for i in acting:
             u = uavs[i]
+            if tick is not None:
+                u.fleet.release(tick)
             if u.agent_end.pending:
                 u.agent.feed()
                 moved = True
             u.agent.pump()
             if pool is not None and u.agent.pending is not None:
-                solving.append((u.agent, pool.submit(solve, u.agent)))
-        for agent, future in solving:
-            agent.complete(*future.result())
-            moved = True
-        for u in uavs.values():
-            if u.vehicle_end.pending:
-                u.fleet.on_datagrams(u.node, API, u.vehicle_end.recv_batch(1 << 30))
+                solving.append((u, pool.submit(solve, u.agent)))
                 moved = True
+            elif not solving:
+                moved |= vehicle_takes(u)
+            while solving and solving[0][1].done():
+                finish(*solving.popleft())
+        while solving:
+            finish(*solving.popleft())
+        for u in uavs.values():
+            moved |= vehicle_takes(u)
+        tick = None
         if not moved:
             return
 
@@ -179,9 +201,7 @@ def run_sim(
             acting = list(tick.alive)
             for i in acting:
                 uavs[i].gate.add(tick)
-            for u in uavs.values():
-                u.fleet.release(tick)
-            _exchange(uavs, acting, pool, timer)
+            _exchange(uavs, acting, pool, timer, tick)
             if not clock.complete():
                 raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
                                    f"{clock.waiting_for()}")

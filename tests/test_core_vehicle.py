@@ -348,3 +348,24 @@ def test_float_twins_of_wrap_and_clamp_heading_are_bit_for_bit() -> None:
         for lo, hi in ((math.radians(80), math.radians(110)),
                        (math.radians(-10), math.radians(20)), (math.nan, math.nan)):
             assert clamp_heading_float(a, lo, hi) == float(clamp_heading(a, lo, hi))
+
+
+def test_one_vehicle_plant_step_is_the_fleet_step_bit_for_bit() -> None:
+    """`sim` integrates each vehicle on its own (the float path); `vehicle --count K` integrates
+    a group as arrays: the two must give the same bits, or `up` and `sim` would part."""
+    from formation_core.vehicle import VehicleParams, plant_step
+
+    rng = np.random.default_rng(11)
+    for bounds in ((80.0, 110.0), (None, None)):
+        params = VehicleParams.from_limits(
+            Limits(v_min_mps=100.0, v_max_mps=220.0, dv_max_mps2=20.0, dheading_max_dps=5.0,
+                   alpha_v=2.0, alpha_heading=1.5, heading_min_deg=bounds[0],
+                   heading_max_deg=bounds[1]), 1.0)
+        states = np.column_stack([rng.uniform(-1e4, 1e4, 500), rng.uniform(-1e4, 1e4, 500),
+                                  rng.uniform(60.0, 260.0, 500), rng.uniform(-7.0, 7.0, 500)])
+        cmds = np.column_stack([rng.uniform(0.0, 300.0, 500), rng.uniform(-7.0, 7.0, 500)])
+        fleet = plant_step(states, cmds, params, 0.05)
+        for k in range(500):
+            one = plant_step(states[k], cmds[k], params, 0.05)
+            assert one.shape == (4,)
+            assert np.array_equal(one, fleet[k]), k

@@ -186,7 +186,8 @@ def decode_frame(fr: Frame, decoder: mavlink.MAVLink) -> Frame:
         return replace(fr, error="bad_payload")
     if isinstance(msg, mavlink.MAVLink_unknown):
         return replace(fr, error="unknown_msg")
-    return replace(fr, msg=msg)
+    # built directly: dataclasses.replace re-inspects the fields on every frame
+    return Frame(fr.raw, msg, None, fr.msgid, fr.sysid, fr.compid, fr.signed)
 
 
 def split_datagram(data: bytes, decoder: mavlink.MAVLink) -> Iterator[Frame]:
