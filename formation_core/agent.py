@@ -31,7 +31,14 @@ from formation_core import dmpc
 from formation_core.constraints import COMM_MODES, link_components
 from formation_core.fsm import EVENT_BY_COMMAND, Step, apply_events
 from formation_core.geometry import assign_slots, is_connected, pairwise_distances
-from formation_core.jamming import jammer_stations, radar_keys, radar_of, stationed
+from formation_core.jamming import (
+    jammer_stations,
+    radar_keys,
+    radar_of,
+    stationed,
+    strobe_places,
+    strobe_task,
+)
 from formation_core.plan import (
     I1,
     I2,
@@ -53,11 +60,10 @@ from formation_core.plan import (
 from formation_core.reference import (
     ReferenceSamples,
     current_reference,
-    desired_states,
     path_conflict,
     slot_positions,
 )
-from formation_core.scenario import Scenario
+from formation_core.scenario import Scenario, loiter_sense_away
 from formation_core.vehicle import (
     VehicleParams,
     loiter_direction_clear_of,
@@ -140,6 +146,8 @@ class AgentOutput:
     trace_cost: NDArray[np.float64] | None = None
     problem: dmpc.DmpcProblem | None = None
     solved: bool = False
+    # the failsafe loiter's sense for this UAV's place now (FS_LOIT_DIR; None: no place)
+    loiter_sense: int | None = None
 
 
 @dataclass(frozen=True)
@@ -191,6 +199,8 @@ class FormationAgent:
         self.traffic: dict[int, tuple[float, tuple[float, ...], tuple[float, ...] | None]] = {}
         # the failsafe sense predicted for a silent vehicle, per (uid, its entry state)
         self._sense_memo: dict[tuple[int, tuple[float, ...]], int] = {}
+        # each sender's newest plan (t0_s, view): the place its agent last set its sense by
+        self._placed: dict[int, tuple[float, FormationView]] = {}
         self.alive_ids: frozenset[int] | None = None  # the transport's alive set, if any
         self.seq = 0
         self.prev_u: NDArray[np.float64] | None = None
@@ -224,43 +234,52 @@ class FormationAgent:
         scenario turns stations on)."""
         return stationed(view.jammers) if self.scenario.fsm.jammer_stations else set()
 
+    def _reshaped(self, view: FormationView) -> bool:
+        """Whether a cooperative task moves anyone off their slot (`_task_places`)."""
+        return self.scenario.fsm.jammer_stations and (
+            bool(stationed(view.jammers)) or strobe_task(view.jammers) is not None)
+
+    def _task_places(self, view: FormationView, r: NDArray[np.float64]
+                     ) -> dict[int, NDArray[np.float64]]:
+        """(north_m, east_m) at the reference samples `r` (T, 4) of every member with a
+        place under `view`'s tasks (`formation_core.jamming`): an ADR task puts everyone in
+        its strobe behind its jammer (`strobe_places`), then each EWR's jammer takes its
+        station ahead of the others (`jammer_stations`); the rest fly their slots."""
+        sc = self.scenario
+        jamming = self._stationed(view)
+        ne = slot_positions(sc, r)
+        places = {i: ne[:, s, :] for i, s in view.slots
+                  if i not in jamming and i in view.members}
+        task = strobe_task(view.jammers)
+        if task is not None and task[1] in places:
+            places = strobe_places(sc, r, places, *task)
+        if jamming:
+            places.update(jammer_stations(sc, r, places, view.jammers, sc.fsm.jammer_lead_m))
+        return places
+
     def _desired(self, view: FormationView, uid: int, times: NDArray[np.float64]
                  ) -> NDArray[np.float64]:
         """Desired states (len(times), 4) of `uid` under `view`: its slot (MODEL.md §3), or,
-        for a jammer, its interference station (`formation_core.jamming`)."""
-        sc = self.scenario
-        ref = self.reference(view)
-        jamming = self._stationed(view)
-        if uid not in jamming:
-            slot = view.slot_of(uid)
-            if slot is None:
-                return np.full((len(np.atleast_1d(times)), 4), np.nan)
-            return desired_states(sc, ref, slot, times)
-        r = ref.at(np.asarray(times, float)).reshape(-1, 4)
-        ne = slot_positions(sc, r)
-        slots = {i: ne[:, s, :] for i, s in view.slots
-                 if i not in jamming and i in view.members}
-        out = r.copy()
-        out[:, :2] = jammer_stations(sc, r, slots, view.jammers, sc.fsm.jammer_lead_m)[uid]
-        return out
+        under a cooperative task, its place in the reshaped formation (`_task_places`)."""
+        return self._desired_of(view, [uid], times)[uid]
 
     def _desired_of(self, view: FormationView, uids: Sequence[int],
                     times: NDArray[np.float64]) -> dict[int, NDArray[np.float64]]:
-        """`_desired` of several UAVs at the same times: the reference and the slot map
-        are computed once (`desired_states`' own operations, so the same values)."""
-        jamming = self._stationed(view)
+        """`_desired` of several UAVs at the same times: the reference and the slot map (or
+        the reshaped formation) are computed once. NaN for a UAV without a place."""
+        r = self.reference(view).at(np.asarray(times, float)).reshape(-1, 4)
         out: dict[int, NDArray[np.float64]] = {}
-        flying_slots = [(i, view.slot_of(i)) for i in uids if i not in jamming]
-        if any(s is not None for _, s in flying_slots):
-            r = self.reference(view).at(np.asarray(times, float))
-            ne = slot_positions(self.scenario, r)
-            for i, s in flying_slots:
-                if s is not None:
-                    out[i] = r.copy()
-                    out[i][:, :2] = ne[:, s, :]
+        if self._reshaped(view):
+            places = self._task_places(view, r)
+        else:
+            ne = slot_positions(self.scenario, r)  # `desired_states`' own operations
+            places = {i: ne[:, s, :] for i in uids if (s := view.slot_of(i)) is not None}
         for i in uids:
-            if i not in out:
-                out[i] = self._desired(view, i, times)
+            if i in places:
+                out[i] = r.copy()
+                out[i][:, :2] = places[i]
+            else:
+                out[i] = np.full((len(r), 4), np.nan)
         return out
 
     def _assign(
@@ -368,6 +387,8 @@ class FormationAgent:
         self.known[self.id] = (t_s, *map(float, own))
         timeout_s = self.scenario.fsm.plan_timeout_s
         for p in plans.values():
+            if p.sender not in self._placed or p.t0_s > self._placed[p.sender][0]:
+                self._placed[p.sender] = (p.t0_s, p.view)
             entries = [(p.sender, p.t0_s, *map(float, p.state0)), *list(p.view.known)]
             for uid, tk, n, e, v, chi in entries:
                 if uid == self.id:
@@ -623,7 +644,25 @@ class FormationAgent:
                     state0=own.copy(), states=states, view=view)
         self.seq += 1
         return AgentOutput(t_s=t_s, command=np.array([u[0], u[n]]), plan=plan, view=view,
-                           steps=steps, desired=desired_now, **out_kw)
+                           steps=steps, desired=desired_now,
+                           loiter_sense=self.failsafe_sense(view, self.id, t_s), **out_kw)
+
+    def failsafe_sense(self, view: FormationView, uid: int, t_s: float) -> int | None:
+        """The failsafe loiter sense that turns `uid` away from the formation from the place
+        `view` gives it at `t_s` (its slot or its jammer station): counter-clockwise (-1)
+        left of the reference course, clockwise (+1) on or right of it - the scenario's
+        rule for the start (`scenario.loiter_sense_away`). None when it has no place.
+
+        The agent sets it on its vehicle (FS_LOIT_DIR) whenever it changes, and the others
+        predict a vehicle whose agent is gone by the sense of its newest plan's view, so a
+        UAV that moved to another side (a jammer station, slots reassigned) still turns
+        away from the others."""
+        desired = self._desired(view, uid, np.array([t_s]))[0]
+        if math.isnan(desired[0]):
+            return None
+        ref = self.reference(view).at(t_s)
+        return loiter_sense_away(float(desired[0]), float(desired[1]), float(ref[0]),
+                                 float(ref[1]), float(ref[3]))
 
     def _alive(self, uid: int) -> bool:
         """Its agent is alive as far as the transport tells (no alive set: assumed)."""
@@ -727,10 +766,15 @@ class FormationAgent:
         out of the no-fly zones longer."""
         key = (uid, tuple(float(x) for x in entry))
         if key not in self._sense_memo:
-            try:
-                preferred = self.scenario.vehicle(uid).loiter_direction
-            except KeyError:
-                preferred = 1
+            placed = self._placed.get(uid)
+            sense = None if placed is None else self.failsafe_sense(placed[1], uid, placed[0])
+            if sense is not None:
+                preferred = sense  # what its agent set last, as far as this one heard
+            else:
+                try:
+                    preferred = self.scenario.vehicle(uid).loiter_direction
+                except KeyError:
+                    preferred = 1
             zones = np.array([[z.north_m, z.east_m, z.radius_m] for z in self.scenario.nfz])
             self._sense_memo[key] = loiter_direction_clear_of(
                 entry, (float(entry[0]), float(entry[1])), radius, speed, self.vehicle,

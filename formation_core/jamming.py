@@ -139,3 +139,72 @@ def jammer_stations(
             if excess.any():
                 stations[q] = within_reach(ref, stations[q] - excess[:, None] * u, reach)
     return stations
+
+
+def strobe_task(jammers: Sequence[tuple[str, int]]) -> tuple[str, int] | None:
+    """The ADR task that reshapes the formation into its strobe: the first by radar key."""
+    adr = sorted(kj for kj in jammers if kj[0][:3] == "adr")
+    return adr[0] if adr else None
+
+
+def strobe_places(
+    scenario: Scenario,
+    ref_states: NDArray[np.float64],
+    slot_ne: Mapping[int, NDArray[np.float64]],
+    key: str,
+    jammer: int,
+) -> dict[int, NDArray[np.float64]]:
+    """The formation inside an air-defence radar's jamming strobe (8): (north_m, east_m) of
+    every UAV of `slot_ne` (its slot positions, (T, 2) at each reference sample) and of the
+    jammer.
+
+    The jammer leads towards the radar; the others fly two abreast in rows behind it along
+    the radar's line of sight through it - the first row R_adr plus the planning margin
+    farther from the radar than the jammer, each next row one spacing (d_safe plus twice
+    the margin) farther, the two of a row one spacing apart across the line. A UAV there
+    is rho_J + R_adr + margin or more from the radar and within atan(spacing / 2 / rho) of
+    the jammer's bearing, which is inside beta/2 from a few kilometres out (5 deg: 3.5 km
+    at the paper's 620 m spacing). The layout's centroid is the reference point and the
+    jammer stays within the reach the detours keep clear (`within_reach`).
+
+    Who flies where keeps the formation's order across the line of sight: the leftmost
+    half of the others (by their slots, at the first sample) take the left column, the
+    rest the right, each nearest the radar first; with an odd count the left column's last
+    UAV flies on the line.
+    """
+    r = radar_of(scenario, key)
+    fm = scenario.formation
+    margin = scenario.dmpc.margin_m
+    spacing = fm.d_safe_m + 2.0 * margin
+    ref = np.asarray(ref_states, float).reshape(-1, 4)[:, :2]
+    radar = np.array([r.north_m, r.east_m])
+    others = sorted(i for i in slot_ne if i != jammer)
+    n_rows = (len(others) + 1) // 2
+    behind = r.jam_m + margin + spacing * np.arange(n_rows)  # each row's distance behind J
+    along = [0.0, *(behind[k // 2] for k in range(len(others)))]
+    lead = float(np.mean(along))
+    u = radar - ref
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
+    reach = fm.radius_m + fm.d_safe_m
+    jam = within_reach(ref, ref + lead * u, reach)
+    w = radar - jam  # the line of sight through the jammer, towards the radar
+    w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-9)
+    left = np.stack([w[:, 1], -w[:, 0]], axis=1)  # left of w, seen from behind: (e, -n)
+    out = {jammer: jam}
+    if not others:
+        return out
+    # sides and order from the slots, judged at the first sample
+    side = {i: float((np.asarray(slot_ne[i], float).reshape(-1, 2)[0] - ref[0]) @ left[0])
+            for i in others}
+    depth = {i: float(-(np.asarray(slot_ne[i], float).reshape(-1, 2)[0] - ref[0]) @ u[0])
+             for i in others}
+    by_side = sorted(others, key=lambda i: (-side[i], i))  # leftmost first
+    half = (len(others) + 1) // 2
+    columns = [sorted(by_side[:half], key=lambda i: (depth[i], i)),
+               sorted(by_side[half:], key=lambda i: (depth[i], i))]
+    for c, column in enumerate(columns):
+        across = 0.5 * spacing * (1.0 if c == 0 else -1.0)
+        for row, i in enumerate(column):
+            lone = len(others) % 2 == 1 and c == 0 and row == len(column) - 1
+            out[i] = jam - behind[row] * w + (0.0 if lone else across) * left
+    return out

@@ -435,14 +435,21 @@ def _check_pattern(t: _Reader, slots: list[Slot], d_safe: float, d_com: float,
         t.fail("spacing_m", f"slots out of radio range of each other at d_com_m ({d_com:g})")
 
 
-def _default_loiter(north_m: float, east_m: float, reference: ReferenceConfig) -> int:
-    """The failsafe loiter's default sense: turn away from the formation - a vehicle starting
-    left of the reference course loiters counter-clockwise (-1), one on or right of it
-    clockwise (+1)."""
-    chi0 = math.radians(reference.heading_deg)
-    right_m = (-(north_m - reference.north_m) * math.sin(chi0)
-               + (east_m - reference.east_m) * math.cos(chi0))
+def loiter_sense_away(north_m: float, east_m: float, ref_north_m: float, ref_east_m: float,
+                      ref_heading_rad: float) -> int:
+    """The failsafe loiter sense that turns a UAV at (north_m, east_m) away from the
+    formation about the reference point: counter-clockwise (-1) left of the reference
+    course, clockwise (+1) on or right of it (MODEL.md frames)."""
+    right_m = (-(north_m - ref_north_m) * math.sin(ref_heading_rad)
+               + (east_m - ref_east_m) * math.cos(ref_heading_rad))
     return -1 if right_m < -1e-6 else 1
+
+
+def _default_loiter(north_m: float, east_m: float, reference: ReferenceConfig) -> int:
+    """The failsafe loiter's default sense: `loiter_sense_away` from the start position about
+    the reference start."""
+    return loiter_sense_away(north_m, east_m, reference.north_m, reference.east_m,
+                             math.radians(reference.heading_deg))
 
 
 def _pattern_vehicles(formation: FormationConfig, reference: ReferenceConfig,

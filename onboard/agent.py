@@ -47,7 +47,15 @@ from wire.cli import print_line
 from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
 from wire.lockstep import AgentStep
-from wire.mavlink import FAILSAFE, GUIDED, MASK_VELOCITY_YAW, MAV_CMD_FORMATION, Decoder, Encoder
+from wire.mavlink import (
+    FAILSAFE,
+    GUIDED,
+    MASK_VELOCITY_YAW,
+    MAV_CMD_FORMATION,
+    Decoder,
+    Encoder,
+    param_name,
+)
 from wire.telemetry import (
     FLOAT_NAMES,
     HEARD_ARRAY,
@@ -64,6 +72,7 @@ COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 # GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD, SYS_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE,
 # POSITION_TARGET_LOCAL_NED, HOME_POSITION (LOCAL_POSITION_NED and HEARTBEAT stay)
 UNUSED_STREAMS = (33, 30, 74, 1, 24, 245, 85, 242)
+LOITER_SENSE_RETRY_S = 2.0  # an unconfirmed FS_LOIT_DIR is set again after this (simulated s)
 
 
 @dataclass(frozen=True)
@@ -149,6 +158,7 @@ class _Stats:
     late_s: list[float] = field(default_factory=list)
     commands: int = 0
     manifest_timeouts: int = 0  # lockstep: a plan a tick named never came (not deterministic)
+    loiter_sense_sets: int = 0  # PARAM_SETs of FS_LOIT_DIR sent (its place changed sides)
 
 
 @dataclass
@@ -190,6 +200,11 @@ class OnboardAgent:
         self.last_setpoint_t = -math.inf
         self.last_heartbeat_t = -math.inf
         self.command: tuple[float, float] | None = None  # (speed, heading) being flown
+        # FS_LOIT_DIR as last set (the vehicle boots with the scenario's), when, and whether
+        # the vehicle's PARAM_VALUE has confirmed it
+        self.loiter_sense = sc.vehicle(cfg.uav_id).loiter_direction
+        self.loiter_sense_t = -math.inf
+        self.loiter_sense_confirmed = True
         self.last_out: AgentOutput | None = None
         self.handshake_done = False
         self.last_handshake_wall = -math.inf
@@ -320,6 +335,8 @@ class OnboardAgent:
                 speed = math.hypot(m.vx, m.vy)
                 heading = math.atan2(m.vy, m.vx)
                 self.tel.state = np.array([m.x, m.y, speed, heading])
+            elif kind == "PARAM_VALUE" and param_name(m.param_id) == "FS_LOIT_DIR":
+                self.loiter_sense_confirmed = (m.param_value < 0) == (self.loiter_sense < 0)
             elif (kind == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_DO_SET_MODE
                   and m.result == mavlink2.MAV_RESULT_ACCEPTED):
                 self.handshake_done = True
@@ -413,6 +430,8 @@ class OnboardAgent:
         solve_ms = ((self.wall() - p.w0) if p.begin_s is None
                     else p.begin_s + solve_s + (self.wall() - w1)) * 1000.0
         self.command = (float(out.command[0]), float(out.command[1]))
+        self._set_loiter_sense(out.loiter_sense, t_step)  # before the setpoint: a vehicle
+        # that applies this step's setpoint has this step's sense
         self._send_setpoint(t_step if self.gate is not None else t_now)
         # CLOCK_MONOTONIC is one clock for every process of a machine, as is the mesh's
         # rx_monotonic_s: the jsonl's pub_mono_s and rx give publish -> receive latency
@@ -465,6 +484,22 @@ class OnboardAgent:
             missed = int((t_s - self.next_step_t) // dt)
             self.stats.deadline_misses += missed
             self.next_step_t += missed * dt
+
+    def _set_loiter_sense(self, sense: int | None, t_s: float) -> None:
+        """FS_LOIT_DIR follows the UAV's place (`FormationAgent.failsafe_sense`, which the
+        others predict a vehicle whose agent is gone by): PARAM_SET when it changes, again
+        every LOITER_SENSE_RETRY_S of simulated time until a PARAM_VALUE confirms it (the
+        parameter protocol's retry; a value someone else sets later is left alone)."""
+        if sense is None or not self.handshake_done:
+            return
+        if sense == self.loiter_sense and (
+                self.loiter_sense_confirmed or t_s - self.loiter_sense_t < LOITER_SENSE_RETRY_S):
+            return
+        self.link.send(mavlink2.MAVLink_param_set_message(
+            self.cfg.uav_id, 1, b"FS_LOIT_DIR", float(sense), mavlink2.MAV_PARAM_TYPE_INT32))
+        self.loiter_sense, self.loiter_sense_t = sense, t_s
+        self.loiter_sense_confirmed = False
+        self.stats.loiter_sense_sets += 1
 
     def _send_setpoint(self, t_s: float) -> None:
         if self.command is None or not self.handshake_done:

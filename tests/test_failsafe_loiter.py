@@ -324,3 +324,37 @@ def test_the_loiter_turns_away_from_a_no_fly_zone() -> None:
         assert loiter_direction_clear_of(x, (0.0, 0.0), radius, 150.0, VP, far, pref) == pref
         assert loiter_direction_clear_of(x, (0.0, 0.0), radius, 150.0, VP, np.zeros((0, 3)),
                                          pref) == pref
+
+
+def test_the_sense_follows_the_place_its_agent_last_gave_it() -> None:
+    """A UAV moved to the other side (slots reassigned, a jammer station) must loiter away
+    from the formation from there: its agent sets FS_LOIT_DIR by its place, and the others
+    predict it by the place in its newest plan's view."""
+    from formation_core.plan import S3, FormationView, Plan
+
+    agent = FormationAgent(SC, 1)
+    members = frozenset(SC.ids)
+    declared = FormationView(state=S3, members=members,
+                             slots=((1, 0), (2, 1), (3, 2), (4, 3), (5, 4)))
+    swapped = FormationView(state=S3, members=members,
+                            slots=((1, 0), (2, 2), (3, 1), (4, 3), (5, 4)))
+    # slot 1 is right of the course (cw), slot 2 left (ccw); the lead's slot is on it (cw)
+    assert [agent.failsafe_sense(declared, i, 10.0) for i in (1, 2, 3)] == [1, 1, -1]
+    assert [agent.failsafe_sense(swapped, i, 10.0) for i in (2, 3)] == [-1, 1]
+    assert agent.failsafe_sense(FormationView(state=S3, members=members), 2, 10.0) is None
+    # UAV 2's newest plan put it in the left-hand slot; then its agent went silent
+    x2 = np.array([8700.0, 5000.0, 150.0, math.pi / 2])
+    plan = Plan(sender=2, seq=9, t0_s=10.0, dt_s=SC.dt_s, state0=x2,
+                states=np.tile(x2, (SC.dmpc.horizon, 1)), view=swapped)
+    agent._merge(10.0, np.array([8200.0, 5000.0, 150.0, math.pi / 2]), {2: plan})
+    agent.alive_ids = frozenset({1, 3, 4, 5})
+    times = 10.0 + SC.dt_s * np.arange(1, 41)
+    track = agent._neighbour_track(2, 10.0, times, {})
+    assert track[-1, 0] > x2[0] + 300.0, "counter-clockwise from an easterly course: north"
+    # the vehicle takes the same sense from its FS_LOIT_DIR
+    ap = Autopilot(AutopilotConfig.from_scenario(SC, 2))
+    assert ap.params.fs_loiter_direction == 1
+    assert ap.params.set("FS_LOIT_DIR", -1.0) is None
+    ap.mode = GUIDED
+    ap.advance_to(1.05)
+    assert ap.mode == FAILSAFE and ap.loiter_direction == -1

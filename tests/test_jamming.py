@@ -76,3 +76,44 @@ def test_a_second_ewrs_jammer_falls_back_behind_the_first() -> None:
     u = np.array([1.0, 0.0])
     room = SCENARIO.formation.d_safe_m + SCENARIO.dmpc.margin_m
     assert float(st[2][0] @ u) <= float(st[1][0] @ u) - room + 1e-6
+
+
+def test_the_strobe_hides_everyone_behind_the_adrs_jammer_by_formula_8() -> None:
+    """An ADR task puts the formation in the strobe behind its jammer: within the radar's
+    range the radar sees nobody there, while the slots it left are seen; the places keep
+    d_safe plus the margins apart, the formation's sides and its centroid."""
+    from formation_core.jamming import strobe_places
+
+    sc = SCENARIO
+    adr = sc.adr[0]
+    # the reference 9 km from the radar (inside its 12 km), flying east past it to the south
+    ref = np.array([[adr.north_m - 9000.0, adr.east_m - 2000.0, 150.0, np.pi / 2]])
+    ne = {i: body for i, body in zip((1, 2, 3, 4, 5), (
+        [0.0, 1154.7], [500.0, 1000.0], [-500.0, 1000.0], [1000.0, -577.4], [-1000.0, -577.4]),
+        strict=True)}
+    chi = ref[0, 3]
+    slots = {i: np.array([[ref[0, 0] + f * np.cos(chi) - r * np.sin(chi),
+                           ref[0, 1] + f * np.sin(chi) + r * np.cos(chi)]])
+             for i, (r, f) in ne.items()}
+    ids = np.array(sorted(slots))
+    for jammer in (1, 4):
+        places = strobe_places(sc, ref, slots, "adr0", jammer)
+        assert set(places) == set(slots)
+        flown = np.vstack([places[i] for i in ids])
+        assert not radar_hits(sc, "adr0", flown, ids, jammer).any()
+        assert radar_hits(sc, "adr0", np.vstack([slots[i] for i in ids]), ids, jammer).any()
+        d = np.hypot(*(flown[:, None, :] - flown[None, :, :]).transpose(2, 0, 1))
+        assert d[np.triu_indices(len(ids), 1)].min() >= sc.formation.d_safe_m + \
+            2 * sc.dmpc.margin_m - 1e-6
+        np.testing.assert_allclose(flown.mean(axis=0), ref[0, :2], atol=1e-6)
+        # the jammer nearest the radar; the leftmost half of the others by their slots
+        # (across the line of sight) fly on its left
+        rho = np.hypot(flown[:, 0] - adr.north_m, flown[:, 1] - adr.east_m)
+        assert rho[list(ids).index(jammer)] == rho.min()
+        def across(origin: np.ndarray, p: np.ndarray) -> float:
+            w = np.array([adr.north_m, adr.east_m]) - origin
+            return float((p - origin) @ np.array([w[1], -w[0]]) / np.linalg.norm(w))
+        others = [int(i) for i in ids if i != jammer]
+        by_slot = sorted(others, key=lambda i: -across(ref[0, :2], slots[i][0]))
+        on_left = {i for i in others if across(places[jammer][0], places[i][0]) > 1.0}
+        assert on_left == set(by_slot[:2]), (jammer, on_left, by_slot)

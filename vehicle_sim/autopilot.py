@@ -39,7 +39,7 @@ from vehicle_sim.messages import FAILSAFE, GUIDED, HOLD, Snapshot, ftp_nak, mavl
 from vehicle_sim.mission import MISSION_MSG_IDS, MissionStore
 from vehicle_sim.params import DEFAULT_FS_TIMEOUT_S, ParamTable
 from vehicle_sim.streams import StreamSchedule
-from wire.mavlink import MASK_VELOCITY_YAW
+from wire.mavlink import MASK_VELOCITY_YAW, param_name
 
 __all__ = ["Autopilot", "AutopilotConfig", "Counters", "advance_fleet"]
 
@@ -618,16 +618,10 @@ class Autopilot:
             param_type=spec.ptype, param_count=len(self.params), param_index=index,
         )
 
-    @staticmethod
-    def _param_name(raw: str | bytes) -> str:
-        if isinstance(raw, bytes):
-            raw = raw.decode("ascii", "replace")
-        return raw.rstrip("\x00")
-
     def _on_param_read(self, msg: mavlink.MAVLink_message) -> list[mavlink.MAVLink_message]:
         index = int(msg.param_index)
         if index < 0:
-            found = self.params.index(self._param_name(msg.param_id))
+            found = self.params.index(param_name(msg.param_id))
             index = -1 if found is None else found
         if not 0 <= index < len(self.params):
             self.counters.param_unknown += 1
@@ -635,7 +629,7 @@ class Autopilot:
         return [self._param_value(index)]
 
     def _on_param_set(self, msg: mavlink.MAVLink_message) -> None:
-        name = self._param_name(msg.param_id)
+        name = param_name(msg.param_id)
         index = self.params.index(name)
         if index is None:
             self.counters.param_unknown += 1

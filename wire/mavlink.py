@@ -91,6 +91,13 @@ class Encoder:
         return buf
 
 
+def param_name(raw: str | bytes) -> str:
+    """A PARAM_* message's param_id as text: pymavlink gives str or bytes, NUL-padded to 16."""
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return raw.rstrip("\x00")
+
+
 # --------------------------------------------------------------------------- decoding
 
 
