@@ -66,14 +66,24 @@ def stationed(jammers: Sequence[tuple[str, int]]) -> set[int]:
     return {j for _, j in station_order(jammers)}
 
 
+def station_reach(scenario: Scenario) -> float:
+    """How far from the reference point a task may place a UAV: the formation's radius, the
+    farthest a slot goes. The detours keep radius + d_safe of every no-fly zone clear of the
+    reference, so a place within it keeps d_safe off a zone, as a slot does. (With radius +
+    d_safe, a station on the line towards a radar beyond a zone sat on the zone's edge: in
+    the paper scenario with the lead's agent lost at 80 s, the EWR's jammer, lagging its
+    station under the 110 deg heading bound, flew 16 steps into zone 2.)"""
+    return scenario.formation.radius_m
+
+
 def within_reach(ref_ne: NDArray[np.float64], points_ne: NDArray[np.float64],
                  reach_m: float) -> NDArray[np.float64]:
     """`points_ne` (T, 2) pulled towards the reference point `ref_ne` (T, 2) to at most
-    `reach_m` from it.
+    `reach_m` from it (`station_reach`).
 
     The reference keeps the formation's radius plus d_safe clear of every no-fly zone
-    (I3's inflation, and each detour's), so a station within that reach never asks a
-    jammer into a zone, and it moves with the reference instead of sliding along a zone's
+    (I3's inflation, and each detour's), so a station within the radius keeps d_safe off
+    every zone, and it moves with the reference instead of sliding along a zone's
     edge: a point held on a circle hugging a zone would have to turn with it, which the
     heading bounds need not allow (in the paper's scenario a station 620 m off zone 2,
     south-west of it, needed more than the 110 deg bound, and its jammer drifted 24 m in).
@@ -118,7 +128,7 @@ def jammer_stations(
         else:
             stations[j] = ref + need[:, None] * u
         placed[j] = stations[j]
-    reach = scenario.formation.radius_m + scenario.formation.d_safe_m
+    reach = station_reach(scenario)
     stations = {j: within_reach(ref, p, reach) for j, p in stations.items()}
     # the reach can hold an EWR's station back: then no later EWR's jammer may lead it
     # (towards that radar) - it is not exempt from it - so it falls back, with room to pass
@@ -185,7 +195,7 @@ def strobe_places(
     lead = float(np.mean(along))
     u = radar - ref
     u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
-    reach = fm.radius_m + fm.d_safe_m
+    reach = station_reach(scenario)
     jam = within_reach(ref, ref + lead * u, reach)
     w = radar - jam  # the line of sight through the jammer, towards the radar
     w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-9)

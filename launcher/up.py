@@ -47,6 +47,7 @@ from launcher import (
 from launcher.live import LiveView
 from wire.ports import MAX_UAVS, api_port
 from wire.runfile import load_record, save_record
+from wire.session import LOCKSTEP_LEASE_MS
 
 WARMUP_TIMEOUT_S = 1800.0  # wall: the solver's first compilation on a cold cache
 REPO = Path(__file__).resolve().parents[1]
@@ -325,9 +326,10 @@ class Launcher:
             self._warm = warm
             warm.start(env)
             if not c.zenoh_connect:
-                router = Child("router", cli_argv(
-                    "router", "--listen", f"tcp/127.0.0.1:{c.zenoh_port}"),
-                    self.logs / "router.log")
+                rargv = ["router", "--listen", f"tcp/127.0.0.1:{c.zenoh_port}"]
+                if not c.realtime:  # a starved router must not take everyone's tokens
+                    rargv += ["--lease-ms", str(LOCKSTEP_LEASE_MS)]
+                router = Child("router", cli_argv(*rargv), self.logs / "router.log")
                 self._start(router, env)
                 if not _wait_ready(router, "router", deadline):
                     raise ConfigError(f"the zenoh router did not start (see {router.log_path})")

@@ -41,7 +41,7 @@ from formation_core.radio import RadioModel
 from onboard.payload import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
 from wire.link import WakePipe
 from wire.lockstep import VehicleStep, decode_vehicle_step
-from wire.session import SessionLifetime
+from wire.session import LOCKSTEP_LEASE_MS, SessionLifetime
 from wire.telemetry import MAX_ID
 
 __all__ = [
@@ -144,7 +144,8 @@ class MeshConfig:
     """How an agent joins the mesh.
 
     Without ``config_file``: ``mode`` None means "peer", ``lease_s`` None means
-    :data:`DEFAULT_LEASE_S` (2 s, for fast leave detection; zenoh's own default is 10 s),
+    :data:`DEFAULT_LEASE_S` (2 s, for fast leave detection; zenoh's own default is 10 s), or
+    in lockstep ``wire.session.LOCKSTEP_LEASE_MS`` (30 s: presence follows the clock there),
     multicast scouting is off unless ``multicast_scouting`` is True. With ``config_file`` (a
     zenoh JSON5 file) the file is the base and only the fields given here (not None, not
     empty) are written over it. ``connect``/``listen`` are zenoh endpoints
@@ -208,7 +209,8 @@ def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
     else:
         conf = zenoh.Config()
         mode = cfg.mode or "peer"
-        lease_s = DEFAULT_LEASE_S if cfg.lease_s is None else cfg.lease_s
+        lease_s = cfg.lease_s if cfg.lease_s is not None else (
+            LOCKSTEP_LEASE_MS / 1000.0 if cfg.lockstep else DEFAULT_LEASE_S)
         multicast = bool(cfg.multicast_scouting)
     if mode is not None:
         _put(conf, "mode", mode)

@@ -358,3 +358,43 @@ def test_the_sense_follows_the_place_its_agent_last_gave_it() -> None:
     ap.mode = GUIDED
     ap.advance_to(1.05)
     assert ap.mode == FAILSAFE and ap.loiter_direction == -1
+
+
+def test_the_agent_keeps_fs_loit_dir_on_its_vehicle() -> None:
+    """PARAM_SET FS_LOIT_DIR when the sense changes, before the setpoint; again every 2
+    simulated seconds until the vehicle's PARAM_VALUE confirms it; then nothing more."""
+    from clock.core import LockstepClock
+    from launcher.sim import build_uavs
+    from vehicle_sim.host import API
+
+    uavs = build_uavs(SC, LockstepClock(SC), optimizer="rqpso", seed=1, compiled=True,
+                      capture=False, timer=lambda: 0.0)
+    u = uavs[2]
+    agent = u.agent
+    agent.handshake_done = True  # as after GUIDED
+
+    def param_sets() -> list[float]:
+        """What reached the vehicle (which then handles it): the PARAM_SET values."""
+        batch = u.vehicle_end.recv_batch(1 << 30)
+        got = [fr.msg.param_value for data, _ in batch
+               for fr in split_datagram(data, mavlink.MAVLink(None))
+               if fr.msg is not None and fr.msg.get_type() == "PARAM_SET"]
+        u.fleet.on_datagrams(u.node, API, batch)
+        return got
+
+    assert agent.loiter_sense == 1  # UAV 2 starts right of the course
+    agent._set_loiter_sense(1, 10.0)
+    assert param_sets() == []  # unchanged: nothing to say
+    agent._set_loiter_sense(-1, 11.0)
+    u.vehicle_end._inbox.clear()  # that PARAM_SET is lost
+    assert u.node.autopilot.params.fs_loiter_direction == 1
+    agent._set_loiter_sense(-1, 12.0)
+    assert param_sets() == []  # unconfirmed, but within the retry interval
+    agent._set_loiter_sense(-1, 13.0)
+    assert param_sets() == [-1.0]  # the retry
+    assert u.node.autopilot.params.fs_loiter_direction == -1
+    agent.feed()  # the vehicle's PARAM_VALUE
+    assert agent.loiter_sense_confirmed
+    agent._set_loiter_sense(-1, 20.0)
+    assert param_sets() == []
+    assert agent.stats.loiter_sense_sets == 2

@@ -1,8 +1,8 @@
 """A zenoh session for the lockstep participants that are not agents (vehicles, the clock).
 
 Client of the given routers (the embedded one of `up`, or `zenohd`), multicast scouting off,
-a short lease so that a dead process's tokens go within ~2 s even when its TCP connection
-lingers, and reconnects while the router is away. Agents build their own (onboard.mesh).
+the lockstep lease, and reconnects while the router is away. Agents build their own
+(onboard.mesh).
 """
 
 from __future__ import annotations
@@ -12,17 +12,24 @@ from collections.abc import Sequence
 
 import zenoh
 
-__all__ = ["LEASE_MS", "SessionLifetime", "client_config"]
+__all__ = ["LEASE_MS", "LOCKSTEP_LEASE_MS", "SessionLifetime", "client_config"]
 
-LEASE_MS = 2000
+LEASE_MS = 2000  # free-running: a lost process's tokens go within ~2 s
+# Lockstep: nothing but the clock's hang grace (60 s) waits on wall time, so a session is not
+# given up for seconds of silence. A process that dies still goes at once, with its TCP
+# connection; the lease only judges one that is alive but starved (or a lost host). With
+# 2 s, a 100-UAV lockstep `up` on 2 cores (120 processes) lost every token at step 0: the
+# router's and the clock's keep-alives starved, and the clock counted everyone dead.
+LOCKSTEP_LEASE_MS = 30000
 
 
-def client_config(connect: Sequence[str], config_file: str | None = None) -> zenoh.Config:
+def client_config(connect: Sequence[str], config_file: str | None = None,
+                  lease_ms: int = LOCKSTEP_LEASE_MS) -> zenoh.Config:
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     for key, value in (
         ("mode", "client"),
         ("scouting/multicast/enabled", False),
-        ("transport/link/tx/lease", LEASE_MS),
+        ("transport/link/tx/lease", lease_ms),
         ("transport/link/tx/keep_alive", 4),
         ("connect/timeout_ms", 10000),
         ("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000,
