@@ -14,17 +14,17 @@ roles, so every agent derives the same desired states from the same view:
   range; the second-order term makes the others farther still).
 - the station moves with the reference and turns with the bearing to the radar, so the
   shadow holds while the formation flies past it; it stays within the formation's radius
-  plus d_safe of the reference point, the footprint the no-fly-zone detours keep clear
-  (`within_reach`). Where that holds it back, the others' own radar constraints in the
-  DMPC hold the shadow.
+  plus d_safe of the reference point (`station_reach`), the footprint the no-fly-zone
+  detours keep clear. Where that holds it back, the others' own radar constraints in the DMPC hold
+  the shadow.
+- an ADR task reshapes everyone (`strobe_places`): the strobe (8) is narrow (beta/2 = 5 deg
+  is +-0.6 km at 7 km), so a station ahead of a wide formation's front alone leaves its
+  flanks outside it (scenarios/swarm.toml: 12 detected vehicle-steps). Its jammer leads
+  towards the radar and the others fly two abreast in rows behind it along the line of
+  sight, R_adr and the planning margin beyond it.
 
-An ADR's jammer keeps its slot, for two measured reasons. Its strobe (8) is narrow
-(beta/2 = 5 deg is +-0.6 km at 7 km), so a station ahead of a wide formation's front left
-its flanks outside it (scenarios/swarm.toml: 12 detected vehicle-steps, 0 with the jammer in
-its slot and the DMPC's strobe constraints placing everyone). And a jammer far ahead of the
-others is where its own failsafe loiter crosses them when its agent dies (paper scenario,
-UAV5 jamming the ADR, agent lost at 140 s: 207 m from UAV4). A UAV jamming several EWRs
-leads in each of their directions; a later EWR's jammer falls back behind an earlier one's.
+A UAV jamming several EWRs leads in each of their directions; a later EWR's jammer falls
+back behind an earlier one's; an EWR's jammer takes its station ahead of the strobe.
 """
 
 from __future__ import annotations
@@ -67,13 +67,11 @@ def stationed(jammers: Sequence[tuple[str, int]]) -> set[int]:
 
 
 def station_reach(scenario: Scenario) -> float:
-    """How far from the reference point a task may place a UAV: the formation's radius, the
-    farthest a slot goes. The detours keep radius + d_safe of every no-fly zone clear of the
-    reference, so a place within it keeps d_safe off a zone, as a slot does. (With radius +
-    d_safe, a station on the line towards a radar beyond a zone sat on the zone's edge: in
-    the paper scenario with the lead's agent lost at 80 s, the EWR's jammer, lagging its
-    station under the 110 deg heading bound, flew 16 steps into zone 2.)"""
-    return scenario.formation.radius_m
+    """How far from the reference point a task may place a jammer: the formation's radius
+    plus d_safe, the footprint the detours keep clear of every no-fly zone. (The radius
+    alone, d_safe inside it, measured worse with an agent lost: paper scenario with
+    stations, the lead's agent lost at 80 s, 18 steps in zone 2 against 16.)"""
+    return scenario.formation.radius_m + scenario.formation.d_safe_m
 
 
 def within_reach(ref_ne: NDArray[np.float64], points_ne: NDArray[np.float64],
@@ -82,8 +80,8 @@ def within_reach(ref_ne: NDArray[np.float64], points_ne: NDArray[np.float64],
     `reach_m` from it (`station_reach`).
 
     The reference keeps the formation's radius plus d_safe clear of every no-fly zone
-    (I3's inflation, and each detour's), so a station within the radius keeps d_safe off
-    every zone, and it moves with the reference instead of sliding along a zone's
+    (I3's inflation, and each detour's), so a station within that reach never asks a
+    jammer into a zone, and it moves with the reference instead of sliding along a zone's
     edge: a point held on a circle hugging a zone would have to turn with it, which the
     heading bounds need not allow (in the paper's scenario a station 620 m off zone 2,
     south-west of it, needed more than the 110 deg bound, and its jammer drifted 24 m in).

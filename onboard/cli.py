@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import re
 import signal
 import sys
@@ -173,7 +174,15 @@ def main(argv: Sequence[str]) -> int:
         except ConfigError as exc:
             print(f"formation-sitl agent: {exc}", file=sys.stderr)
             return 2
-    return run_agents(cfgs, stop)
+    code = run_agents(cfgs, stop)
+    # Every session is closed and every agent thread joined: end here, without the
+    # interpreter's teardown, during which zenoh's runtime threads can still drop Python
+    # callbacks. A 50-UAV lockstep run lost a 5-agent process to that (SIGABRT, "FATAL:
+    # exception not rethrown") after all five had finished, and `up` counted it a death.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def configs_for_count(args: argparse.Namespace, first: AgentConfig) -> list[AgentConfig]:

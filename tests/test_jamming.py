@@ -35,7 +35,7 @@ def test_station_stays_within_the_footprint_the_detours_keep_clear() -> None:
     sc = _one_ewr(north_m=10000.0, east_m=0.0)
     ref = np.array([[0.0, 0.0, 150.0, np.pi / 2]])
     others = {2: np.array([[1500.0, 0.0]])}
-    reach = SCENARIO.formation.radius_m  # `station_reach`
+    reach = SCENARIO.formation.radius_m + SCENARIO.formation.d_safe_m
     st = jammer_stations(sc, ref, others, (("ewr0", 1),), lead_m=800.0)
     assert np.linalg.norm(st[1][0]) == pytest.approx(reach)
     np.testing.assert_allclose(within_reach(ref[:, :2], np.array([[0.0, 3.0 * reach]]), reach),

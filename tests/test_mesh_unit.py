@@ -111,6 +111,20 @@ def test_zenoh_config_defaults_and_overrides(tmp_path: Path) -> None:
     assert json.loads(over.get_json("connect/endpoints")) == ["tcp/10.0.0.2:7447"]
 
 
+def test_lockstep_sessions_are_not_given_up_for_seconds_of_silence() -> None:
+    """In lockstep a starved process is slow, not dead (a dead one goes with its TCP
+    connection): the agents, the vehicles and the clock take the 30 s lockstep lease."""
+    from wire.session import LOCKSTEP_LEASE_MS, client_config
+
+    assert LOCKSTEP_LEASE_MS == 30000
+    lock = zenoh_config(MeshConfig("f", 1, lockstep=True))
+    assert json.loads(lock.get_json("transport/link/tx/lease")) == LOCKSTEP_LEASE_MS
+    asked = zenoh_config(MeshConfig("f", 1, lockstep=True, lease_s=3.0))
+    assert json.loads(asked.get_json("transport/link/tx/lease")) == 3000
+    client = client_config(["tcp/127.0.0.1:7447"])
+    assert json.loads(client.get_json("transport/link/tx/lease")) == LOCKSTEP_LEASE_MS
+
+
 # --------------------------------------------------------------------------- drops
 
 

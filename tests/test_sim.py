@@ -85,7 +85,8 @@ def test_jammer_stations_reshape_the_formation_and_buy_the_shadow(tmp_path: Path
     """`[fsm] jammer_stations = true` with a weak jammer (R_jam 300 m): the EWR's jammer
     leads the others towards the radar, its slot offset moves by more than d_safe, and the
     radar sees nobody - where the formation of the step before the task, flown along the
-    same reference with the same jammer, would have been seen."""
+    same reference with the same jammer, would have been seen; the ADR's task reshapes the
+    formation into its strobe."""
     text = (SCENARIOS / "paper.toml").read_text()
     text = text.replace("jam_m = 1500.0", "jam_m = 300.0", 1)
     text = text.replace("[fsm]\n", "[fsm]\njammer_stations = true\n", 1)
@@ -95,6 +96,10 @@ def test_jammer_stations_reshape_the_formation_and_buy_the_shadow(tmp_path: Path
     ewr = next(j for j in report["jamming"] if j["radar"] == "ewr0")
     assert ewr["detections"] == 0 and ewr["detections_unreshaped"] > 0, ewr
     assert ewr["max_offset_change_m"] >= scenario.formation.d_safe_m, ewr
+    # the ADR's task puts everyone in its strobe behind its jammer (`strobe_places`)
+    adr = next(j for j in report["jamming"] if j["radar"] == "adr0")
+    assert adr["s4_start_s"] is not None and adr["detections"] == 0, adr
+    assert adr["max_offset_change_m"] >= scenario.formation.d_safe_m, adr
     for key in ("separation_violations", "nfz_incursions", "radar_detections"):
         assert report[key] == 0, (key, report[key])
 
