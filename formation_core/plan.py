@@ -9,6 +9,7 @@ content, so that `sim` and the SITL exchange exactly the same information.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -96,19 +97,25 @@ class Plan:
         Beyond the published horizon the tail is extended at constant speed and heading
         (Izadi et al.: extend the missing tail of a delayed prediction).
         """
-        full = np.vstack([self.state0[None, :], self.states])
-        times = self.t0_s + self.dt_s * np.arange(len(full))
+        times, full = self._samples
         want = t_s + self.dt_s * np.arange(1, n_steps + 1)
         out = np.empty((n_steps, 4))
-        last_t = times[-1]
-        last = full[-1]
         for c in range(4):
             out[:, c] = np.interp(want, times, full[:, c])
-        beyond = want > last_t
-        if beyond.any():
-            dt = want[beyond] - last_t
-            out[beyond, 0] = last[0] + last[2] * np.cos(last[3]) * dt
-            out[beyond, 1] = last[1] + last[2] * np.sin(last[3]) * dt
-            out[beyond, 2] = last[2]
-            out[beyond, 3] = last[3]
+        last_t = times[-1]
+        m = int(np.searchsorted(want, last_t, side="right"))  # `want` rises: want[m:] > last_t
+        if m < n_steps:
+            last = full[-1]
+            dt = want[m:] - last_t
+            out[m:, 0] = last[0] + last[2] * np.cos(last[3]) * dt
+            out[m:, 1] = last[1] + last[2] * np.sin(last[3]) * dt
+            out[m:, 2] = last[2]
+            out[m:, 3] = last[3]
         return out
+
+    @cached_property
+    def _samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(times (N+1,), states (N+1, 4)) from t0_s on: every receiver re-samples the same
+        plan (shared, read-only) several times, so once is enough."""
+        full = np.vstack([self.state0[None, :], self.states])
+        return self.t0_s + self.dt_s * np.arange(len(full)), full

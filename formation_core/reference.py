@@ -41,11 +41,21 @@ class ReferenceSamples:
     turn_rate_rps: NDArray[np.float64]  # (K,)
 
     def at(self, t_s: float | NDArray[np.float64]) -> NDArray[np.float64]:
-        """Reference state(s) at t_s by linear interpolation (clamped to the sampled span)."""
+        """Reference state(s) at t_s by linear interpolation (clamped to the sampled span).
+
+        One time in Python floats, several as arrays: the same operations either way, bit
+        for bit (minimum/maximum for np.clip, whose dispatch alone cost more than the rest).
+        """
+        last = len(self.states) - 2
+        if isinstance(t_s, float | int):
+            x = (float(t_s) - self.t0_s) / self.dt_s
+            i = min(max(math.floor(x), 0), last)
+            f = min(max(x - i, 0.0), 1.0)
+            return self.states[i] * (1.0 - f) + self.states[i + 1] * f
         t = np.atleast_1d(np.asarray(t_s, float))
         x = (t - self.t0_s) / self.dt_s
-        k = np.clip(np.floor(x).astype(int), 0, len(self.states) - 2)
-        w = np.clip(x - k, 0.0, 1.0)[:, None]
+        k = np.minimum(np.maximum(np.floor(x).astype(int), 0), last)
+        w = np.minimum(np.maximum(x - k, 0.0), 1.0)[:, None]
         out = self.states[k] * (1.0 - w) + self.states[k + 1] * w
         return out[0] if np.ndim(t_s) == 0 else out
 

@@ -62,6 +62,16 @@ HEADING_WIRE_TOL_RAD = 1e-5
 EPS = 1e-9
 
 
+# the messages `Autopilot.handle` acts on (any other is counted unhandled)
+HANDLED_IDS = frozenset({
+    M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT,
+    M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT,
+    M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+    M.MAVLINK_MSG_ID_PARAM_SET, *MISSION_MSG_IDS, M.MAVLINK_MSG_ID_TIMESYNC,
+    M.MAVLINK_MSG_ID_SET_MODE, M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
+    M.MAVLINK_MSG_ID_HEARTBEAT,
+})
+
 @dataclass(frozen=True)
 class AutopilotConfig:
     sysid: int
@@ -316,7 +326,7 @@ class Autopilot:
     # ------------------------------------------------------------------ input
 
     def handle(self, msg: mavlink.MAVLink_message, link: int, t_s: float,
-               ) -> list[mavlink.MAVLink_message]:
+               ) -> list[mavlink.MAVLink_message]:  # the ids it answers: HANDLED_IDS
         """Replies (for the sender) to one message addressed to this vehicle."""
         mid = msg.get_msgId()
         src = (msg.get_srcSystem(), msg.get_srcComponent())

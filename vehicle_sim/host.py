@@ -18,9 +18,16 @@ import selectors
 import time
 from collections.abc import Callable, Sequence
 
-from vehicle_sim.autopilot import Autopilot, advance_fleet
+from vehicle_sim.autopilot import HANDLED_IDS, Autopilot, advance_fleet
 from vehicle_sim.clock import SimClock
-from vehicle_sim.messages import Encoder, decode_frame, mavlink, scan_datagram, target_of
+from vehicle_sim.messages import (
+    TARGETED_IDS,
+    Encoder,
+    decode_frame,
+    mavlink,
+    scan_datagram,
+    target_of,
+)
 from vehicle_sim.router import Router
 from vehicle_sim.signing import SigningVerifier, signing_timestamp
 from wire.link import Addr, UdpLink
@@ -37,6 +44,11 @@ MAX_BATCH = 64  # datagrams per socket per loop turn: floods cannot starve the s
 MAX_SLEEP_S = 0.2  # wall; bounds how late a stop request is noticed
 MAX_CATCHUP_S = 2.0  # simulated; a loop later than this skips stream samples
 
+
+# Decoded: what the autopilot handles and what carries a target to route by. Any other frame
+# (a companion's NAMED_VALUE_*, DEBUG_FLOAT_ARRAY, STATUSTEXT: most of an agent's traffic)
+# is routed by its header alone, as MAVLink routers do, and forwarded as its bytes.
+DECODED_IDS = HANDLED_IDS | TARGETED_IDS
 
 class VehicleNode:
     def __init__(self, autopilot: Autopilot, links: Sequence[UdpLink], key: bytes | None = None,
@@ -121,10 +133,11 @@ class VehicleNode:
                 if why is not None and not (why == "unsigned" and fr.msgid in UNSIGNED_OK):
                     c.add(why)
                     continue
-            fr = decode_frame(fr, self._decoder)
-            if fr.error is not None:
-                c.add(fr.error)
-                continue
+            if fr.msgid in DECODED_IDS:
+                fr = decode_frame(fr, self._decoder)
+                if fr.error is not None:
+                    c.add(fr.error)
+                    continue
             c.rx_frames += 1
             if fr.sysid == self.sysid and fr.compid == COMPID:
                 c.own_echo += 1  # our own frames coming back: a loop somewhere
@@ -132,9 +145,7 @@ class VehicleNode:
             self.links[li].learn(addr, now)
             self.router.learn(li, fr.sysid, fr.compid)
             msg = fr.msg
-            if msg is None:
-                continue
-            route = self.router.route(li, target_of(msg))
+            route = self.router.route(li, None if msg is None else target_of(msg))
             for out in route.forward:
                 dests = self.links[out].destinations(now)
                 if dests:
@@ -143,6 +154,9 @@ class VehicleNode:
             if route.wrong_target:
                 c.wrong_target += 1
             if not route.local:
+                continue
+            if msg is None:
+                c.unhandled += 1  # what handle() would have said
                 continue
             try:
                 replies = ap.handle(msg, li, t_s)

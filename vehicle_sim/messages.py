@@ -34,6 +34,7 @@ __all__ = [
     "GUIDED",
     "HOLD",
     "STREAM_IDS",
+    "TARGETED_IDS",
     "Encoder",
     "Frame",
     "Snapshot",
@@ -108,6 +109,10 @@ def target_of(msg: mavlink.MAVLink_message) -> tuple[int, int] | None:
 
 
 _TARGET_ONLY = frozenset({mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL})
+# the messages `target_of` finds a target in
+TARGETED_IDS = frozenset(
+    mid for mid, cls in mavlink.mavlink_map.items()
+    if "target_system" in cls.fieldnames or mid in _TARGET_ONLY)
 
 
 # --------------------------------------------------------------------------- building
