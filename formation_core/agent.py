@@ -251,6 +251,8 @@ class FormationAgent:
         places = {i: ne[:, s, :] for i, s in view.slots
                   if i not in jamming and i in view.members}
         task = strobe_task(view.jammers)
+        # an ADR jammer that also flies an EWR station leaves the strobe out (everyone keeps
+        # the slots, the DMPC's strobe constraints alone place them)
         if task is not None and task[1] in places:
             places = strobe_places(sc, r, places, *task)
         if jamming:
@@ -269,11 +271,11 @@ class FormationAgent:
         the reshaped formation) are computed once. NaN for a UAV without a place."""
         r = self.reference(view).at(np.asarray(times, float)).reshape(-1, 4)
         out: dict[int, NDArray[np.float64]] = {}
-        if self._reshaped(view):
-            places = self._task_places(view, r)
-        else:
-            ne = slot_positions(self.scenario, r)  # `desired_states`' own operations
-            places = {i: ne[:, s, :] for i in uids if (s := view.slot_of(i)) is not None}
+        ne = slot_positions(self.scenario, r)  # `desired_states`' own operations
+        places = {i: ne[:, s, :] for i in uids if (s := view.slot_of(i)) is not None
+                  and i not in self._stationed(view)}
+        if self._reshaped(view):  # a task's places over the slots (members only)
+            places.update(self._task_places(view, r))
         for i in uids:
             if i in places:
                 out[i] = r.copy()
@@ -387,7 +389,10 @@ class FormationAgent:
         self.known[self.id] = (t_s, *map(float, own))
         timeout_s = self.scenario.fsm.plan_timeout_s
         for p in plans.values():
-            if p.sender not in self._placed or p.t0_s > self._placed[p.sender][0]:
+            # only a view that gives it a place: without one its agent sets nothing, and its
+            # vehicle keeps the sense it was given last
+            if p.view.slot_of(p.sender) is not None and (
+                    p.sender not in self._placed or p.t0_s > self._placed[p.sender][0]):
                 self._placed[p.sender] = (p.t0_s, p.view)
             entries = [(p.sender, p.t0_s, *map(float, p.state0)), *list(p.view.known)]
             for uid, tk, n, e, v, chi in entries:
@@ -649,14 +654,17 @@ class FormationAgent:
 
     def failsafe_sense(self, view: FormationView, uid: int, t_s: float) -> int | None:
         """The failsafe loiter sense that turns `uid` away from the formation from the place
-        `view` gives it at `t_s` (its slot or its jammer station): counter-clockwise (-1)
-        left of the reference course, clockwise (+1) on or right of it - the scenario's
-        rule for the start (`scenario.loiter_sense_away`). None when it has no place.
+        `view` gives it at `t_s` (its slot, its jammer station or its place in the strobe):
+        counter-clockwise (-1) left of the reference course, clockwise (+1) on or right of
+        it - the scenario's rule for the start (`scenario.loiter_sense_away`). None when it
+        has no place.
 
         The agent sets it on its vehicle (FS_LOIT_DIR) whenever it changes, and the others
-        predict a vehicle whose agent is gone by the sense of its newest plan's view, so a
-        UAV that moved to another side (a jammer station, slots reassigned) still turns
-        away from the others."""
+        predict a vehicle whose agent is gone by the sense of its newest plan's view that
+        gave it a place, so a UAV that moved to another side (slots reassigned, a jammer
+        station, the ADR strobe) still turns away from the others. No hysteresis: a place
+        on the course line itself can flip it from step to step (each flip is one
+        PARAM_SET, and the prediction follows)."""
         desired = self._desired(view, uid, np.array([t_s]))[0]
         if math.isnan(desired[0]):
             return None

@@ -5,7 +5,7 @@ formation "transforms based on this UAV and the reference trajectory point". Thi
 that transformation, as a pure function of the reference, the slot table and the jammer
 roles, so every agent derives the same desired states from the same view:
 
-- every UAV that jams no early-warning radar keeps its slot;
+- without an ADR task, every UAV that jams no early-warning radar keeps its slot;
 - an EWR's jammer leaves its slot for its *interference station*: on the line from the reference
   point towards its radar, `lead_m` beyond the most radar-ward of the others, so that
   every other UAV is behind it as the radar sees it. Under (7) a UAV i != J is seen while

@@ -118,4 +118,6 @@ class Plan:
         """(times (N+1,), states (N+1, 4)) from t0_s on: every receiver re-samples the same
         plan (shared, read-only) several times, so once is enough."""
         full = np.vstack([self.state0[None, :], self.states])
-        return self.t0_s + self.dt_s * np.arange(len(full)), full
+        times = self.t0_s + self.dt_s * np.arange(len(full))
+        full.flags.writeable = times.flags.writeable = False  # shared, as the plan is
+        return times, full

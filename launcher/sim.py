@@ -136,8 +136,9 @@ def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor
         vehicle_takes(u)
 
     if tick is not None:
+        active = set(acting)
         for i, u in uavs.items():
-            if i not in acting:  # a vehicle whose agent is gone flies on
+            if i not in active:  # a vehicle whose agent is gone flies on
                 u.fleet.release(tick)
     while True:
         moved = False

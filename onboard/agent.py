@@ -73,6 +73,7 @@ COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 # POSITION_TARGET_LOCAL_NED, HOME_POSITION (LOCAL_POSITION_NED and HEARTBEAT stay)
 UNUSED_STREAMS = (33, 30, 74, 1, 24, 245, 85, 242)
 LOITER_SENSE_RETRY_S = 2.0  # an unconfirmed FS_LOIT_DIR is set again after this (simulated s)
+LOITER_SENSE_TRIES = 5  # ... at most this many times for one value
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,7 @@ class OnboardAgent:
         self.loiter_sense = sc.vehicle(cfg.uav_id).loiter_direction
         self.loiter_sense_t = -math.inf
         self.loiter_sense_confirmed = True
+        self.loiter_sense_tries = 0
         self.last_out: AgentOutput | None = None
         self.handshake_done = False
         self.last_handshake_wall = -math.inf
@@ -335,8 +337,10 @@ class OnboardAgent:
                 speed = math.hypot(m.vx, m.vy)
                 heading = math.atan2(m.vy, m.vx)
                 self.tel.state = np.array([m.x, m.y, speed, heading])
-            elif kind == "PARAM_VALUE" and param_name(m.param_id) == "FS_LOIT_DIR":
-                self.loiter_sense_confirmed = (m.param_value < 0) == (self.loiter_sense < 0)
+            elif (kind == "PARAM_VALUE" and not self.loiter_sense_confirmed
+                  and param_name(m.param_id) == "FS_LOIT_DIR"
+                  and (m.param_value < 0) == (self.loiter_sense < 0)):
+                self.loiter_sense_confirmed = True  # an outstanding set took (only that)
             elif (kind == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_DO_SET_MODE
                   and m.result == mavlink2.MAV_RESULT_ACCEPTED):
                 self.handshake_done = True
@@ -489,16 +493,22 @@ class OnboardAgent:
         """FS_LOIT_DIR follows the UAV's place (`FormationAgent.failsafe_sense`, which the
         others predict a vehicle whose agent is gone by): PARAM_SET when it changes, again
         every LOITER_SENSE_RETRY_S of simulated time until a PARAM_VALUE confirms it (the
-        parameter protocol's retry; a value someone else sets later is left alone)."""
+        parameter protocol's retry, at most LOITER_SENSE_TRIES sends for one value); only the
+        echo of an outstanding set confirms it, so a value someone else sets later is left
+        alone."""
         if sense is None or not self.handshake_done:
             return
-        if sense == self.loiter_sense and (
-                self.loiter_sense_confirmed or t_s - self.loiter_sense_t < LOITER_SENSE_RETRY_S):
-            return
+        if sense == self.loiter_sense:
+            if (self.loiter_sense_confirmed or t_s - self.loiter_sense_t < LOITER_SENSE_RETRY_S
+                    or self.loiter_sense_tries >= LOITER_SENSE_TRIES):
+                return
+        else:
+            self.loiter_sense_tries = 0
         self.link.send(mavlink2.MAVLink_param_set_message(
             self.cfg.uav_id, 1, b"FS_LOIT_DIR", float(sense), mavlink2.MAV_PARAM_TYPE_INT32))
         self.loiter_sense, self.loiter_sense_t = sense, t_s
         self.loiter_sense_confirmed = False
+        self.loiter_sense_tries += 1
         self.stats.loiter_sense_sets += 1
 
     def _send_setpoint(self, t_s: float) -> None:

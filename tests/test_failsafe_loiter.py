@@ -398,3 +398,11 @@ def test_the_agent_keeps_fs_loit_dir_on_its_vehicle() -> None:
     agent._set_loiter_sense(-1, 20.0)
     assert param_sets() == []
     assert agent.stats.loiter_sense_sets == 2
+    # someone else (a ground station) sets it later: its PARAM_VALUE is not fought
+    ap = u.node.autopilot
+    assert ap.params.set("FS_LOIT_DIR", 1.0) is None
+    ap._announce.append(ap._param_value(ap.params.index("FS_LOIT_DIR")))
+    u.node.flush_announcements()
+    agent.feed()
+    agent._set_loiter_sense(-1, 30.0)
+    assert param_sets() == [] and ap.params.fs_loiter_direction == 1
