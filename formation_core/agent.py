@@ -239,15 +239,15 @@ class FormationAgent:
         return self.scenario.fsm.jammer_stations and (
             bool(stationed(view.jammers)) or strobe_task(view.jammers) is not None)
 
-    def _task_places(self, view: FormationView, r: NDArray[np.float64]
-                     ) -> dict[int, NDArray[np.float64]]:
+    def _task_places(self, view: FormationView, r: NDArray[np.float64],
+                     ne: NDArray[np.float64]) -> dict[int, NDArray[np.float64]]:
         """(north_m, east_m) at the reference samples `r` (T, 4) of every member with a
         place under `view`'s tasks (`formation_core.jamming`): an ADR task puts everyone in
         its strobe behind its jammer (`strobe_places`), then each EWR's jammer takes its
-        station ahead of the others (`jammer_stations`); the rest fly their slots."""
+        station ahead of the others (`jammer_stations`); the rest fly their slots (`ne`: the
+        slot positions at `r`)."""
         sc = self.scenario
         jamming = self._stationed(view)
-        ne = slot_positions(sc, r)
         places = {i: ne[:, s, :] for i, s in view.slots
                   if i not in jamming and i in view.members}
         task = strobe_task(view.jammers)
@@ -272,10 +272,11 @@ class FormationAgent:
         r = self.reference(view).at(np.asarray(times, float)).reshape(-1, 4)
         out: dict[int, NDArray[np.float64]] = {}
         ne = slot_positions(self.scenario, r)  # `desired_states`' own operations
+        jamming = self._stationed(view)
         places = {i: ne[:, s, :] for i in uids if (s := view.slot_of(i)) is not None
-                  and i not in self._stationed(view)}
+                  and i not in jamming}
         if self._reshaped(view):  # a task's places over the slots (members only)
-            places.update(self._task_places(view, r))
+            places.update(self._task_places(view, r, ne))
         for i in uids:
             if i in places:
                 out[i] = r.copy()
@@ -650,7 +651,7 @@ class FormationAgent:
         self.seq += 1
         return AgentOutput(t_s=t_s, command=np.array([u[0], u[n]]), plan=plan, view=view,
                            steps=steps, desired=desired_now,
-                           loiter_sense=self.failsafe_sense(view, self.id, t_s), **out_kw)
+                           loiter_sense=self._sense_from(desired_now, view, t_s), **out_kw)
 
     def failsafe_sense(self, view: FormationView, uid: int, t_s: float) -> int | None:
         """The failsafe loiter sense that turns `uid` away from the formation from the place
@@ -665,7 +666,11 @@ class FormationAgent:
         station, the ADR strobe) still turns away from the others. No hysteresis: a place
         on the course line itself can flip it from step to step (each flip is one
         PARAM_SET, and the prediction follows)."""
-        desired = self._desired(view, uid, np.array([t_s]))[0]
+        return self._sense_from(self._desired(view, uid, np.array([t_s]))[0], view, t_s)
+
+    def _sense_from(self, desired: NDArray[np.float64], view: FormationView,
+                    t_s: float) -> int | None:
+        """`failsafe_sense` from the desired state at t_s (a step has it already)."""
         if math.isnan(desired[0]):
             return None
         ref = self.reference(view).at(t_s)
