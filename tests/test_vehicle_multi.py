@@ -122,12 +122,21 @@ def test_count_50_keeps_heartbeat_and_streams_on_schedule(tmp_path: Path) -> Non
         arrival_times(sock, 2.0)  # start-up
         times = arrival_times(sock, 5.0)
     finally:
-        proc.stop()
+        result = proc.stop()
         sock.close()
+    assert result is not None, proc.stderr()
+    late = result["send_lateness"]  # the host's own account of how late it sent
+    # every position sample heard was one due turn the host accounted for
+    assert late["sends"] >= period_stats(times, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0.1)["n"]
     for mid, nominal in ((M.MAVLINK_MSG_ID_HEARTBEAT, 1.0),
                          (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0.1),
                          (M.MAVLINK_MSG_ID_ATTITUDE, 0.1), (M.MAVLINK_MSG_ID_SYS_STATUS, 0.5)):
         st = period_stats(times, mid, nominal)
         assert st["senders"] == 50, (mid, st)
+        # no drift and no lost samples: the schedule itself, whatever the host's load
         assert abs(st["mean"] - 1) <= 0.1 and abs(st["median"] - 1) <= 0.1, (mid, st)
-        assert st["within10"] >= 0.75, (mid, st)  # tails: scheduling latency of the machine
+        # Tails are the machine's scheduling latency. Lateness is >= 0, so a period is off
+        # by more than 10 ms only when one of its two sends went out >= 10 ms late: the tails
+        # may not exceed what the host says of itself (slack: its account spans start-up
+        # and stop, the window does not). Idle, late_share ~0 and this is within10 >= 0.9.
+        assert 1 - st["within10"] <= 2 * late["late_share"] * 1.2 + 0.1, (mid, st, late)

@@ -23,7 +23,7 @@ from formation_core.errors import FormationError
 from formation_core.scenario import load_scenario
 from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.clock import SimClock
-from vehicle_sim.host import VehicleNode, run
+from vehicle_sim.host import SendLateness, VehicleNode, run
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
 from vehicle_sim.signing import load_key
 from wire.cli import OneLineParser, UsageError, print_line
@@ -207,13 +207,14 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
     if epoch is not None:
         clock.anchor_wall(epoch, time.time())
     wall0 = time.monotonic()
+    lateness = None if clock_link is not None else SendLateness(clock.now_s, speedup)
     try:
         if clock_link is not None:
             from vehicle_sim.lockstep import run_lockstep
 
             t_end = run_lockstep(nodes, clock_link, should_stop=stop.is_set)
         else:
-            t_end = run(nodes, clock, duration, should_stop=stop.is_set)
+            t_end = run(nodes, clock, duration, should_stop=stop.is_set, lateness=lateness)
     finally:
         if clock_link is not None:
             clock_link.close()
@@ -226,6 +227,7 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
     wall = time.monotonic() - wall0
     report = {
         "event": "vehicle_exit", "t_s": round(t_end, 3), "wall_s": round(wall, 3),
+        **({} if lateness is None else {"send_lateness": lateness.summary()}),
         "vehicles": {
             str(n.sysid): {
                 "mode": CUSTOM_MODE_NAMES.get(n.autopilot.mode, "?"),

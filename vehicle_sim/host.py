@@ -32,7 +32,7 @@ from vehicle_sim.router import Router
 from vehicle_sim.signing import SigningVerifier, signing_timestamp
 from wire.link import Addr, UdpLink
 
-__all__ = ["API", "GCS", "DueQueue", "VehicleNode", "catch_up", "run"]
+__all__ = ["API", "GCS", "DueQueue", "SendLateness", "VehicleNode", "catch_up", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -208,13 +208,55 @@ class DueQueue:
         return out
 
 
-def catch_up(nodes: Sequence[VehicleNode], queue: DueQueue, t_s: float) -> None:
+class SendLateness:
+    """How late (wall ms) each due stream sample went out: the host's own account of its
+    schedule, so a reader of its telemetry can tell a late host from a wrong schedule.
+    A histogram (0.5 ms bins to 1 s), so an hour-long run keeps a few kB."""
+
+    LATE_MS = 10.0  # a 10 Hz stream's ±10 % tolerance
+    BIN_MS = 0.5
+    N_BINS = 2000  # the last bin holds everything later than 1 s
+
+    def __init__(self, now_s: Callable[[], float], speedup: float) -> None:
+        self._now_s = now_s
+        self._wall_per_sim_ms = 1000.0 / speedup
+        self.counts = [0] * (self.N_BINS + 1)
+        self.max_ms = 0.0
+
+    def record(self, due_s: float, n_nodes: int) -> None:
+        late_ms = max(self._now_s() - due_s, 0.0) * self._wall_per_sim_ms
+        self.counts[min(int(late_ms / self.BIN_MS), self.N_BINS)] += n_nodes
+        self.max_ms = max(self.max_ms, late_ms)
+
+    def _quantile_ms(self, q: float) -> float:
+        """Upper edge of the bin holding quantile `q` (an upper bound, within 0.5 ms)."""
+        need, seen = q * sum(self.counts), 0
+        for i, c in enumerate(self.counts):
+            seen += c
+            if seen >= need:
+                return min((i + 1) * self.BIN_MS, self.max_ms)
+        return self.max_ms
+
+    def summary(self) -> dict[str, float | int]:
+        n = sum(self.counts)
+        if n == 0:
+            return {"sends": 0}
+        late = sum(self.counts[int(self.LATE_MS / self.BIN_MS):])  # bins starting at >= 10 ms
+        return {"sends": n, "p50_ms": round(self._quantile_ms(0.5), 3),
+                "p95_ms": round(self._quantile_ms(0.95), 3), "max_ms": round(self.max_ms, 3),
+                "late_share": round(late / n, 4)}
+
+
+def catch_up(nodes: Sequence[VehicleNode], queue: DueQueue, t_s: float,
+             lateness: SendLateness | None = None) -> None:
     """Send every stream sample due up to `t_s`, each with the state at its own due time
     (far behind, at most MAX_CATCHUP_S of them), then integrate every plant up to `t_s`."""
     aps = [n.autopilot for n in nodes]
     while (due := queue.peek()) <= t_s:
         due = max(due, t_s - MAX_CATCHUP_S)
         batch = queue.pop_due(due)
+        if lateness is not None:
+            lateness.record(due, len(batch))
         advance_fleet(aps, due)
         for i in batch:  # fast streams first: they set the jitter
             nodes[i].pump(due, fast=True)
@@ -228,14 +270,16 @@ def catch_up(nodes: Sequence[VehicleNode], queue: DueQueue, t_s: float) -> None:
 
 
 def run(nodes: Sequence[VehicleNode], clock: SimClock, duration_s: float | None = None,
-        should_stop: Callable[[], bool] = lambda: False) -> float:
+        should_stop: Callable[[], bool] = lambda: False,
+        lateness: SendLateness | None = None) -> float:
     """Serve `nodes` until `should_stop()` or simulated `duration_s`; returns the final time.
 
     Each turn sends what fell due since the last one at its own simulated time (state and
     stamp on the grid even when the loop wakes late; far behind, it collapses into one send
     now), integrates every plant up to now, then sleeps until the next due time or a datagram.
     Only the nodes that are due are visited, so a host's cost grows with its traffic, not
-    with the number of wake-ups times the number of vehicles.
+    with the number of wake-ups times the number of vehicles. `lateness`, if given, records
+    how late each due sample went out after the first turn (start-up is not the schedule's).
     """
     gc.freeze()  # start-up objects out of the collector's reach: no full-collection stalls
     aps = [n.autopilot for n in nodes]
@@ -246,10 +290,12 @@ def run(nodes: Sequence[VehicleNode], clock: SimClock, duration_s: float | None 
             sel.register(link.sock, selectors.EVENT_READ, (i, li))
     end = math.inf if duration_s is None else duration_s
     t = 0.0
+    first = True
     try:
         while not should_stop():
             t = min(clock.now_s(), end)
-            catch_up(nodes, queue, t)
+            catch_up(nodes, queue, t, None if first else lateness)
+            first = False
             if t >= end:
                 break
             timeout = min(max(clock.wall_until(min(queue.peek(), end)), 0.0), MAX_SLEEP_S)
