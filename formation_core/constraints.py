@@ -49,14 +49,32 @@ def components(adjacency: np.ndarray) -> np.ndarray:
     return label
 
 
+def _closure_labels(adjacency: np.ndarray) -> np.ndarray:
+    """(K, N) labels from N (K, K) symmetric adjacencies with self-loops: each step's
+    reachability by repeated squaring (at most log2 K products), then every point labelled
+    by the rank of its component's lowest point - `components`' numbering."""
+    reach = adjacency
+    while True:
+        nxt = reach @ reach  # boolean: reachable in twice the hops
+        if np.array_equal(nxt, reach):
+            break
+        reach = nxt
+    k = reach.shape[1]
+    root = reach.argmax(axis=1)  # (N, K): lowest point each point reaches
+    rank = np.cumsum(root == np.arange(k), axis=1) - 1
+    return np.take_along_axis(rank, root, axis=1).T.astype(np.int64)
+
+
 def link_components(points_ne: np.ndarray, d_com_m: float) -> np.ndarray:
     """(K, N) component label of each of K points at each of N steps, points linked when at
     most `d_com_m` apart (the same labels as `components` of each step's adjacency).
 
-    All steps in one graph (no edge joins two steps, so each step's labels are consecutive
-    and only shifted); from KD_TREE_FROM points a k-d tree finds the candidate pairs instead
-    of the all-pairs matrix. Either way a pair is linked by the same test, np.hypot <= d_com,
-    so the labels do not depend on the method.
+    Below KD_TREE_FROM points, every step's all-pairs matrix closed by squaring (a few
+    small matrix products: no graph object, no per-call validation). From KD_TREE_FROM
+    points a k-d tree finds the candidate pairs, and all steps go in one sparse graph (no
+    edge joins two steps, so each step's labels are consecutive and only shifted). Either
+    way a pair is linked by the same test, np.hypot <= d_com, so the labels do not depend
+    on the method.
     """
     pts = np.asarray(points_ne, dtype=float)
     k, n = pts.shape[0], pts.shape[1]
@@ -65,22 +83,22 @@ def link_components(points_ne: np.ndarray, d_com_m: float) -> np.ndarray:
     if k < KD_TREE_FROM:
         d = np.hypot(pts[:, None, :, 0] - pts[None, :, :, 0],
                      pts[:, None, :, 1] - pts[None, :, :, 1])  # (K, K, N)
-        i, j, s = np.nonzero(d <= d_com_m)
-    else:
-        ii, jj, ss = [], [], []
-        for step in range(n):
-            cand = cKDTree(pts[:, step]).query_pairs(d_com_m * (1 + 1e-9) + 1e-6,
-                                                     output_type="ndarray")
-            if len(cand):
-                a, b = cand[:, 0], cand[:, 1]
-                ok = np.hypot(pts[a, step, 0] - pts[b, step, 0],
-                              pts[a, step, 1] - pts[b, step, 1]) <= d_com_m
-                ii.append(a[ok])
-                jj.append(b[ok])
-                ss.append(np.full(int(ok.sum()), step))
-        i = np.concatenate(ii) if ii else np.zeros(0, dtype=np.int64)
-        j = np.concatenate(jj) if jj else np.zeros(0, dtype=np.int64)
-        s = np.concatenate(ss) if ss else np.zeros(0, dtype=np.int64)
+        # every point its own neighbour, even one whose distances are NaN
+        return _closure_labels(np.moveaxis(d <= d_com_m, 2, 0) | np.eye(k, dtype=bool))
+    ii, jj, ss = [], [], []
+    for step in range(n):
+        cand = cKDTree(pts[:, step]).query_pairs(d_com_m * (1 + 1e-9) + 1e-6,
+                                                 output_type="ndarray")
+        if len(cand):
+            a, b = cand[:, 0], cand[:, 1]
+            ok = np.hypot(pts[a, step, 0] - pts[b, step, 0],
+                          pts[a, step, 1] - pts[b, step, 1]) <= d_com_m
+            ii.append(a[ok])
+            jj.append(b[ok])
+            ss.append(np.full(int(ok.sum()), step))
+    i = np.concatenate(ii) if ii else np.zeros(0, dtype=np.int64)
+    j = np.concatenate(jj) if jj else np.zeros(0, dtype=np.int64)
+    s = np.concatenate(ss) if ss else np.zeros(0, dtype=np.int64)
     node_i, node_j = s * k + i, s * k + j  # node of point q at step t: t * K + q
     graph = coo_matrix((np.ones(len(node_i), dtype=np.int8), (node_i, node_j)),
                        shape=(n * k, n * k))

@@ -1,5 +1,4 @@
-"""formation-sitl mc: a Monte Carlo safety certificate of a scenario, on every local core or a
-Dask cluster.
+"""`formation-sitl mc`: a Monte Carlo safety certificate, on every local core or a Dask cluster.
 
     formation-sitl mc SCENARIO --runs N --out DIR [--workers K] [--scheduler tcp://HOST:PORT]
                       [--seed S] [--no-figures]
