@@ -449,7 +449,7 @@ class FormationAgent:
     ) -> tuple[set[int], int | None]:
         v = self.view
         ev = set(commands)
-        if members - v.members:
+        if members - v.members or self._unplaced(v, members):
             ev.add(I5)
         if v.members - members:
             ev.add(I6)
@@ -481,6 +481,16 @@ class FormationAgent:
                 and not ev & {I5, I6, I7, I8}:
             ev.add(I2)
         return ev, zone
+
+    def _unplaced(self, view: FormationView, members: frozenset[int]) -> bool:
+        """A member without a slot while a slot is free: a view adopted from an agent that
+        saw it leave (and re-planned without it), kept by one that never did. Its join is
+        this agent's to raise, or the UAV would fly on with no place and no solve."""
+        if not view.slots or self.id in self.removed:
+            return False  # S1: nobody has a slot; a UAV told to leave flies alone
+        held = sum(1 for i, _ in view.slots if i in members)
+        return held < len(self.scenario.formation.slots) and any(
+            view.slot_of(i) is None for i in members)
 
     def _closed_up(self, t_s: float, members: frozenset[int]) -> bool:
         """I4's last condition: every member that jams nothing is back within the position

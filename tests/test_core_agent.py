@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
+
 import numpy as np
 
-from formation_core.agent import present_ids
-from formation_core.plan import FormationView, Plan
+from formation_core.agent import FormationAgent, present_ids
+from formation_core.plan import I5, S1, S2, S3, S5, FormationView, Plan
+from formation_core.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
 
 T = 5.0  # plan_timeout_s
 
@@ -57,3 +63,49 @@ def test_a_silent_uav_is_gone_everywhere_within_two_timeouts() -> None:
                    if 3 not in present_ids(float(t), table(u1=float(t), u3=last),
                                            {2: stale}, T))
     assert gone_at == 10.0 and gone_at <= last + 2 * T
+
+
+# --------------------------------------------------------------------------- unplaced members
+
+def _paper_agent(uid: int) -> FormationAgent:
+    sc = load_scenario(ROOT / "scenarios" / "paper.toml")
+    return FormationAgent(sc, uid)
+
+
+def test_a_member_left_without_a_slot_is_a_join() -> None:
+    """A view adopted from an agent that saw UAV5 leave (and re-planned without it) is kept
+    by one that never saw it go: UAV5 is a member with no slot, and a slot is free. That is
+    a join to raise (the FSM re-plans the slots on it), not a UAV left to fly with no place."""
+    agent = _paper_agent(1)
+    members = frozenset({1, 2, 3, 4, 5})
+    agent.view = FormationView(state=S5, members=members,
+                               slots=((1, 0), (2, 1), (3, 2), (4, 3)))
+    events, _ = agent._raise_events(40.0, members, set(), set())
+    assert I5 in events
+    # every member placed: nothing to raise
+    agent.view = replace(agent.view, slots=((1, 0), (2, 1), (3, 2), (4, 3), (5, 4)))
+    assert I5 not in agent._raise_events(40.0, members, set(), set())[0]
+    # S1 has no slots at all; and a UAV told to leave flies alone, without a slot
+    agent.view = FormationView(state=S1, members=members)
+    assert I5 not in agent._raise_events(40.0, members, set(), set())[0]
+    alone = _paper_agent(5)
+    alone.removed.add(5)
+    alone.view = FormationView(state=S3, members=members,
+                               slots=((1, 0), (2, 1), (3, 2), (4, 3)))
+    assert I5 not in alone._raise_events(40.0, frozenset({5}), set(), set())[0]
+
+
+def test_the_lossy_run_that_left_a_member_without_a_slot_stays_clean() -> None:
+    """The Monte Carlo run that found it (tests/data/paper_unplaced_member.toml): every
+    member keeps a place from S2 on, and the run is clean."""
+    from launcher.sim import run_sim
+
+    sc = load_scenario(ROOT / "tests" / "data" / "paper_unplaced_member.toml")
+    result = run_sim(sc, threads=1)
+    rec, rep = result.record, result.report
+    formed = ((rec.fsm_state >= S2) & rec.acting)[:-1]  # the end sample has no step
+    assert np.isfinite(rec.desired[:-1, :, 0])[formed].all(), "a member without a place"
+    assert {k: rep[k] for k in ("separation_violations", "nfz_incursions", "radar_detections",
+                                "comm_violations", "disconnected_steps")} == dict.fromkeys(
+        ("separation_violations", "nfz_incursions", "radar_detections", "comm_violations",
+         "disconnected_steps"), 0)
