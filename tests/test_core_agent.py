@@ -105,7 +105,6 @@ def test_the_lossy_run_that_left_a_member_without_a_slot_stays_clean() -> None:
     rec, rep = result.record, result.report
     formed = ((rec.fsm_state >= S2) & rec.acting)[:-1]  # the end sample has no step
     assert np.isfinite(rec.desired[:-1, :, 0])[formed].all(), "a member without a place"
-    assert {k: rep[k] for k in ("separation_violations", "nfz_incursions", "radar_detections",
-                                "comm_violations", "disconnected_steps")} == dict.fromkeys(
-        ("separation_violations", "nfz_incursions", "radar_detections", "comm_violations",
-         "disconnected_steps"), 0)
+    keys = ("separation_violations", "nfz_incursions", "radar_detections", "comm_violations",
+            "disconnected_steps")
+    assert {k: rep[k] for k in keys} == dict.fromkeys(keys, 0)

@@ -207,7 +207,7 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
     if epoch is not None:
         clock.anchor_wall(epoch, time.time())
     wall0 = time.monotonic()
-    lateness = None if clock_link is not None else SendLateness(clock.now_s, speedup)
+    lateness = None if clock_link is not None else SendLateness(clock)
     try:
         if clock_link is not None:
             from vehicle_sim.lockstep import run_lockstep

@@ -217,14 +217,13 @@ class SendLateness:
     BIN_MS = 0.5
     N_BINS = 2000  # the last bin holds everything later than 1 s
 
-    def __init__(self, now_s: Callable[[], float], speedup: float) -> None:
-        self._now_s = now_s
-        self._wall_per_sim_ms = 1000.0 / speedup
+    def __init__(self, clock: SimClock) -> None:
+        self.clock = clock
         self.counts = [0] * (self.N_BINS + 1)
         self.max_ms = 0.0
 
     def record(self, due_s: float, n_nodes: int) -> None:
-        late_ms = max(self._now_s() - due_s, 0.0) * self._wall_per_sim_ms
+        late_ms = max(-self.clock.wall_until(due_s), 0.0) * 1000.0
         self.counts[min(int(late_ms / self.BIN_MS), self.N_BINS)] += n_nodes
         self.max_ms = max(self.max_ms, late_ms)
 
