@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 # subcommand -> (module, help). Each module has `main(argv: list[str]) -> int`.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("launcher.sim", "the whole formation in one process, stepped deterministically"),
+    "sim": ("launcher.sim", "the whole formation stepped deterministically in memory"),
     "check": ("launcher.check", "validate a scenario; show its UAVs, slots, ports, layout"),
     "mc": ("launcher.mc", "a Monte Carlo safety certificate: many perturbed sim runs"),
     "bench": ("launcher.bench", "solver benchmark on DMPC instances captured from a sim run"),

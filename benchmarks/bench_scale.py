@@ -3,16 +3,18 @@
 Formations are generated (scenarios/grid100.toml's sky: a no-fly zone, an early-warning
 radar; a grid 600 m apart of N UAVs). For each N, printed:
 
-- `sim` (one process, a thread per core): wall seconds per simulated second, the agents'
-  step compute p50 (report `solve_ms`), the mean number of neighbours a solve kept
-  (`DmpcProblem.interacting`), the process's peak resident memory;
+- `sim` (its UAVs shared over a process per core): wall seconds per simulated second, the
+  agents' step compute p50 (report `solve_ms`), the mean number of neighbours a solve kept
+  (`DmpcProblem.interacting`), the peak resident memory of the first process plus the
+  largest of the other shards' (forked: shared pages count in each);
 - lockstep `up` (agents 5 per process, no port flag): wall seconds per simulated second of
   the run (start-up excluded), the peak PSS of all its processes together, and whether its
   safety results and FSM timeline are `sim`'s;
 - the same-neighbourhood comparison: a line abreast 1.5 km apart (about 4 neighbours within
   reach) of 5 and of 100 UAVs, step compute p50 and compiled-solve p50, and their ratio;
-- `sim` of the 20-UAV grid on 1 thread and on every core: wall and the ratio, and whether
-  the two reports are the same (wall-clock fields aside).
+- `sim` of the 20-UAV grid in one process on one thread, in a process per core, and in one
+  process with a thread per core: wall and the ratios to the first, and whether the reports
+  are the same (wall-clock fields aside).
 
 Each measurement runs in its own process, one after another.
 
@@ -64,7 +66,7 @@ def write(tmp: Path, name: str, text: str) -> Path:
 # --------------------------------------------------------------------------- children
 
 
-def child_sim(path: Path, threads: int, solve_sample: int) -> dict[str, Any]:
+def child_sim(path: Path, threads: int, jobs: int, solve_sample: int) -> dict[str, Any]:
     import numpy as np
 
     from formation_core import dmpc
@@ -73,11 +75,13 @@ def child_sim(path: Path, threads: int, solve_sample: int) -> dict[str, Any]:
 
     sc = load_scenario(path)
     t0 = time.perf_counter()
-    res = run_sim(sc, threads=threads, capture=solve_sample > 0)
+    res = run_sim(sc, threads=threads, jobs=jobs, capture=solve_sample > 0)
     wall = time.perf_counter() - t0
+    rss_kb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+              + resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
     out: dict[str, Any] = {
         "wall_s": wall, "sim_s": sc.duration_s, "solve_p50_ms": res.report["solve_ms"]["p50"],
-        "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "maxrss_mb": rss_kb / 1024,
         "report": {k: v for k, v in res.report.items() if k not in WALL_KEYS},
     }
     if res.problems:
@@ -135,12 +139,12 @@ def main() -> int:
     ap.add_argument("--sim-s", type=float, default=20.0)
     ap.add_argument("--up-s", type=float, default=10.0)
     ap.add_argument("--no-up", action="store_true")
-    ap.add_argument("--parts", default="sim,neighbours,threads,up",
+    ap.add_argument("--parts", default="sim,neighbours,cores,up",
                     help="which measurements (default: all)")
     args = ap.parse_args()
     if args.child is not None:
-        path, threads, sample = args.child
-        print(json.dumps(child_sim(Path(path), int(threads), int(sample))))
+        path, threads, jobs, sample = args.child
+        print(json.dumps(child_sim(Path(path), int(threads), int(jobs), int(sample))))
         return 0
     cores = available_cores()
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -155,8 +159,8 @@ def main() -> int:
         sim_table(tmp, sizes, args.sim_s, cores)
     if "neighbours" in parts:
         neighbour_table(tmp, args.sim_s)
-    if "threads" in parts:
-        threads_line(tmp, args.sim_s, cores)
+    if "cores" in parts:
+        cores_line(tmp, args.sim_s, cores)
     if "up" in parts:
         up_table(tmp, sizes, args.up_s, cores)
     return 0
@@ -164,9 +168,9 @@ def main() -> int:
 
 def sim_table(tmp: Path, sizes: list[int], sim_s: float, cores: int) -> None:
     sims = {n: run_child(str(write(tmp, f"grid{n}", scenario_text(n, sim_s))),
-                         str(cores), "0") for n in sizes}
+                         "1", str(cores), "0") for n in sizes}
     base = sims[sizes[0]]
-    print(f"\nsim, {cores} threads")
+    print(f"\nsim, {cores} processes")
     print(f"{'UAVs':>5} {'wall s/sim s':>13} {'x 5-UAV':>8} {'step p50 ms':>12} "
           f"{'x 5-UAV':>8} {'RSS MB':>7} {'S3':>4} {'viol':>5}")
     for n, r in sims.items():
@@ -187,7 +191,7 @@ def neighbour_table(tmp: Path, sim_s: float) -> None:
         "5 line 1.5 km": scenario_text(5, dur, pattern="line", spacing_m=1500.0),
         "100 line 1.5 km": scenario_text(100, dur, pattern="line", spacing_m=1500.0),
     }
-    rows = {name: run_child(str(write(tmp, name.replace(" ", "_"), text)), "1", "200")
+    rows = {name: run_child(str(write(tmp, name.replace(" ", "_"), text)), "1", "1", "200")
             for name, text in cases.items()}
     print("\nsame neighbourhood, 1 thread: neighbours a solve kept (mean), the agents' step "
           "compute p50, the compiled solve alone p50")
@@ -202,13 +206,16 @@ def neighbour_table(tmp: Path, sim_s: float) -> None:
               f"solve {big['kernel_p50_ms'] / small['kernel_p50_ms']:.2f}x")
 
 
-def threads_line(tmp: Path, sim_s: float, cores: int) -> None:
+def cores_line(tmp: Path, sim_s: float, cores: int) -> None:
     g20 = write(tmp, "grid20t", scenario_text(20, sim_s))
-    one, many = run_child(str(g20), "1", "0"), run_child(str(g20), str(cores), "0")
-    same = one["report"] == many["report"]
-    print(f"\nsim of 20 UAVs: 1 thread {one['wall_s']:.1f} s, {cores} threads "
-          f"{many['wall_s']:.1f} s: {many['wall_s'] / one['wall_s']:.2f}x; "
-          f"reports {'the same' if same else 'DIFFER'}")
+    one = run_child(str(g20), "1", "1", "0")
+    jobs = run_child(str(g20), "1", str(cores), "0")
+    threads = run_child(str(g20), str(cores), "1", "0")
+    same = one["report"] == jobs["report"] == threads["report"]
+    print(f"\nsim of 20 UAVs: one process {one['wall_s']:.1f} s; {cores} processes "
+          f"{jobs['wall_s']:.1f} s ({jobs['wall_s'] / one['wall_s']:.2f}x); one process on "
+          f"{cores} threads {threads['wall_s']:.1f} s ({threads['wall_s'] / one['wall_s']:.2f}x)"
+          f"; reports {'the same' if same else 'DIFFER'}")
 
 
 def up_table(tmp: Path, sizes: list[int], up_s: float, cores: int) -> None:
@@ -218,7 +225,7 @@ def up_table(tmp: Path, sizes: list[int], up_s: float, cores: int) -> None:
     for n in sizes:
         path = write(tmp, f"up{n}", scenario_text(n, up_s))
         up = run_up(path, tmp / f"up{n}")
-        sim = run_child(str(path), str(cores), "0")["report"]
+        sim = run_child(str(path), "1", str(cores), "0")["report"]
         rep = up["report"]
         same = all(rep.get(k) == sim[k] for k in ("separation_violations", "nfz_incursions",
                                                  "radar_detections", "comm_violations",

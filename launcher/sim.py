@@ -1,4 +1,4 @@
-"""`formation-sitl sim`: the whole formation in one process, stepped deterministically.
+"""`formation-sitl sim`: the whole formation stepped deterministically in memory, no sockets.
 
 The same shells as `up` - each vehicle (autopilot, MAVLink face, plant) and each onboard
 agent (FSM + DMPC, mesh with the receiver-side radio model, clock gate) - joined by memory
@@ -7,7 +7,8 @@ transports instead of UDP and zenoh, and stepped by the lockstep clock's own log
 the others put in earlier steps through the radio model (range d_com by the two UAVs' own
 positions, the scenario's latency, loss and blackouts), and its setpoint is what the vehicle
 flies. No sockets, no clock: a seed fixes the run bit for bit (timings aside), and lockstep
-`up` with the same seed gives the same run.
+`up` with the same seed gives the same run. With `--jobs 1` it all runs in one process; by
+default the UAVs are shared over one process per core (launcher/shards.py), the same run.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -50,7 +52,7 @@ from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.host import API, VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
 from wire.link import MemoryLink
-from wire.lockstep import Tick, VehicleStep, encode, vehicle_step_key
+from wire.lockstep import AgentStep, Tick, VehicleStep, encode, vehicle_step_key
 
 
 @dataclass
@@ -73,20 +75,34 @@ class _Uav:
     steps_seen: int = 0
 
 
-def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed: int,
-               compiled: bool, capture: bool, timer: Callable[[], float]) -> dict[int, _Uav]:
+class ClockInputs(Protocol):
+    """Where the UAVs' step messages go: the lockstep clock, or a shard's list for it."""
+
+    def on_vehicle(self, vs: VehicleStep) -> None: ...
+
+    def on_agent(self, a: AgentStep) -> None: ...
+
+
+def build_uavs(scenario: Scenario, clock: ClockInputs, *, optimizer: str, seed: int,
+               compiled: bool, capture: bool, timer: Callable[[], float],
+               ids: Sequence[int] | None = None, bus: MemoryBus | None = None,
+               ) -> dict[int, _Uav]:
     """Every UAV as the processes of `up` have it - a VehicleNode under a LockstepFleet and an
-    OnboardAgent with its Mesh and clock gate - over memory transports instead of UDP/zenoh."""
+    OnboardAgent with its Mesh and clock gate - over memory transports instead of UDP/zenoh.
+    `ids` builds only those UAVs (one shard of a run across processes), on `bus`."""
     net = scenario.network
-    bus = MemoryBus()
+    bus = MemoryBus() if bus is None else bus
     uavs: dict[int, _Uav] = {}
+    own = set(scenario.ids if ids is None else ids)
     fid = scenario.name if not formation_id_problem(scenario.name) else "sim"
 
     def vehicle_said(vs: VehicleStep) -> None:  # to the clock, and as the position broadcast
         clock.on_vehicle(vs)
         bus.broadcast(vehicle_step_key(fid, vs.uav), encode(vs))
 
-    for port, i in enumerate(scenario.ids):
+    for port, i in enumerate(scenario.ids):  # ports by place in the scenario, in any shard
+        if i not in own:
+            continue
         vehicle_end, agent_end = MemoryLink.pair(f"vehicle{i}", f"agent{i}", port)
         gcs = MemoryLink("GCS", ("memory", -1 - port))  # nobody listens: nothing is encoded
         node = VehicleNode(Autopilot(AutopilotConfig.from_scenario(scenario, i)),
@@ -108,7 +124,7 @@ def build_uavs(scenario: Scenario, clock: LockstepClock, *, optimizer: str, seed
     return uavs
 
 
-def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor | None,
+def exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor | None,
               timer: Callable[[], float], tick: Tick | None = None) -> None:
     """Let vehicles and agents talk until nobody has anything left to say.
 
@@ -167,6 +183,20 @@ def _exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor
             return
 
 
+def new_problems(uavs: dict[int, _Uav], acting: Sequence[int],
+                 t_s: float) -> list[tuple[int, float, DmpcProblem]]:
+    """The DMPC subproblems the acting agents solved in the step just taken, in their order."""
+    out_list: list[tuple[int, float, DmpcProblem]] = []
+    for i in acting:
+        u = uavs[i]
+        out = u.agent.last_out
+        if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
+                and out.problem is not None:
+            out_list.append((i, t_s, out.problem))
+        u.steps_seen = u.agent.stats.steps
+    return out_list
+
+
 def run_sim(
     scenario: Scenario,
     *,
@@ -177,17 +207,27 @@ def run_sim(
     on_step: Callable[[int, int], None] | None = None,
     timer: Callable[[], float] = time.perf_counter,
     threads: int = 1,
+    jobs: int = 1,
 ) -> SimResult:
     """Run the scenario; `capture` keeps every DMPC subproblem (for `bench`).
 
     The same vehicle and agent code as `up`, stepped by the same lockstep clock logic, with
     memory links instead of UDP and zenoh: lockstep `up` with the same seed gives the same run.
-    `threads` > 1 solves the agents of a step in that many threads, with the same result.
+    `jobs` > 1 steps the UAVs in that many processes (launcher/shards.py), `threads` > 1
+    solves the agents of a step (of each process) in that many threads; the run is the same
+    with any numbers. In processes, `timer` and anything patched must survive a fork.
     """
     if threads < 1:
         raise ValueError(f"threads must be >= 1 (got {threads})")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1 (got {jobs})")
     opt = optimizer or scenario.dmpc.optimizer
     seed = scenario.seed if seed is None else seed
+    if jobs > 1 and len(scenario.ids) > 1:
+        from launcher.shards import run_sharded
+
+        return run_sharded(scenario, jobs, optimizer=opt, seed=seed, compiled=compiled,
+                           capture=capture, on_step=on_step, timer=timer, threads=threads)
     clock = LockstepClock(scenario)
     uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
                       capture=capture, timer=timer)
@@ -202,24 +242,26 @@ def run_sim(
             acting = list(tick.alive)
             for i in acting:
                 uavs[i].gate.add(tick)
-            _exchange(uavs, acting, pool, timer, tick)
+            exchange(uavs, acting, pool, timer, tick)
             if not clock.complete():
                 raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
                                    f"{clock.waiting_for()}")
             if capture:
-                for i in acting:
-                    u = uavs[i]
-                    out = u.agent.last_out
-                    if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
-                            and out.problem is not None:
-                        problems.append((i, tick.t_s, out.problem))
-                    u.steps_seen = u.agent.stats.steps
+                problems += new_problems(uavs, acting, tick.t_s)
             if on_step is not None and not tick.end:
                 on_step(tick.k + 1, scenario.steps)
             clock.advance()
+    return sim_result(clock, scenario, opt, seed,
+                      [u.agent.mesh.radio.counters for u in uavs.values()], problems)
+
+
+def sim_result(clock: LockstepClock, scenario: Scenario, optimizer: str, seed: int,
+               radio_counters: Sequence[dict[str, int]],
+               problems: list[tuple[int, float, DmpcProblem]]) -> SimResult:
+    """The record, the report (the UAVs' radio counters in scenario order) and the deaths."""
     record = clock.record.build()
-    report = compute_report(record, scenario, opt, extra=report_extras(
-        record, seed, [u.agent.mesh.radio.counters for u in uavs.values()]))
+    report = compute_report(record, scenario, optimizer, extra=report_extras(
+        record, seed, radio_counters))
     report["deaths"] = [d.as_dict() for d in clock.deaths]
     return SimResult(record=record, report=report, problems=problems)
 
@@ -265,9 +307,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DMPC solver (default: the scenario's)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--threads", type=int, default=None,
-                   help="threads that solve a step's agents side by side (default: one per "
-                        "core); the run is the same with any number")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="processes that step the UAVs side by side (default: one per core; "
+                        "1: all in this process); the run is the same with any number")
+    p.add_argument("--threads", type=int, default=1,
+                   help="threads that solve a process's agents of a step side by side "
+                        "(default %(default)s); the run is the same with any number")
     return p
 
 
@@ -305,23 +350,26 @@ def main(argv: Sequence[str]) -> int:
     if problem is not None:
         print(f"formation-sitl sim: --out {args.out}: {problem}", file=sys.stderr)
         return 2
-    if args.threads is not None and args.threads < 1:
-        print("formation-sitl sim: --threads: must be >= 1", file=sys.stderr)
-        return 2
-    threads = args.threads if args.threads is not None else available_cores()
+    for flag, value in (("--jobs", args.jobs), ("--threads", args.threads)):
+        if value is not None and value < 1:
+            print(f"formation-sitl sim: {flag}: must be >= 1", file=sys.stderr)
+            return 2
+    jobs = args.jobs if args.jobs is not None else available_cores()
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()
     if sys.stdout.isatty():
         from rich.progress import Progress
 
-        with Progress(transient=True) as bar:
+        # drawn on each step, not by a refresh thread: the shard processes are forked
+        # from a process running one thread (launcher/shards.py)
+        with Progress(transient=True, auto_refresh=False) as bar:
             task = bar.add_task(f"sim {scenario.name}", total=scenario.steps)
             result = run_sim(scenario, optimizer=args.optimizer, seed=seed,
-                             capture=not args.no_figures, threads=threads,
-                             on_step=lambda k, n: bar.update(task, completed=k))
+                             capture=not args.no_figures, threads=args.threads, jobs=jobs,
+                             on_step=lambda k, n: bar.update(task, completed=k, refresh=True))
     else:
         result = run_sim(scenario, optimizer=args.optimizer, seed=seed,
-                         capture=not args.no_figures, threads=threads)
+                         capture=not args.no_figures, threads=args.threads, jobs=jobs)
     traces = None
     if not args.no_figures:
         traces = convergence_traces(result.problems, scenario, seed)

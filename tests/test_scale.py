@@ -1,12 +1,17 @@
-"""Scale (issue 12): `sim` on several cores gives the same run, the memory bus decodes a
-payload once for every receiver, range links found without the all-pairs matrix agree."""
+"""Scale (issue 12): `sim` on several cores (threads, shard processes) gives the same run,
+the memory bus decodes a payload once for every receiver, range links found without the
+all-pairs matrix agree."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import multiprocessing
+import re
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +23,8 @@ from formation_core.dmpc import JAM_SELF, DmpcProblem, DmpcWeights, dmpc_cost_ke
 from formation_core.geometry import pairwise_distances
 from formation_core.plan import FormationView, Plan
 from formation_core.radio import RadioModel
-from formation_core.scenario import load_scenario
+from formation_core.scenario import ScenarioEvent, load_scenario
+from launcher import shards
 from launcher.sim import run_sim
 from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig
 from onboard.payload import encode_plan
@@ -71,15 +77,101 @@ def test_sim_on_three_threads_is_the_serial_run_bit_for_bit() -> None:
     assert _run_key(threaded) == _run_key(serial)
 
 
-def test_threads_below_one_are_refused() -> None:
+@pytest.mark.parametrize("flag", ["threads", "jobs"])
+def test_threads_or_jobs_below_one_are_refused(flag: str) -> None:
     sc = load_scenario(ROOT / "scenarios" / "paper.toml")
-    with pytest.raises(ValueError, match="threads"):
-        run_sim(sc, threads=0)
+    with pytest.raises(ValueError, match=flag):
+        run_sim(sc, **{flag: 0})
     proc = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", "paper",
-                           "--threads", "0", "--out", "/nonexistent/never"], cwd=ROOT,
+                           f"--{flag}", "0", "--out", "/nonexistent/never"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == ["formation-sitl sim: --threads: must be >= 1"]
+    assert proc.stderr.strip().splitlines() == [f"formation-sitl sim: --{flag}: must be >= 1"]
+
+
+# --------------------------------------------------------------------------- shards
+
+
+def test_sim_in_shard_processes_is_the_serial_run_bit_for_bit() -> None:
+    """20 agents with loss in 3 uneven shards (7, 7, 6 UAVs), and in 2 shards solving on 2
+    threads each: every recorded array and the report but its timings are the serial run's."""
+    sc = dataclasses.replace(load_scenario(ROOT / "scenarios" / "grid20.toml"), duration_s=12.0)
+    sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, loss=0.1))
+    serial = run_sim(sc, jobs=1)
+    assert any(t["to"] == "S2" for t in serial.report["fsm_timeline"])
+    assert serial.report["radio"]["loss"] > 0  # the loss model drew
+    before = set(multiprocessing.active_children())
+    assert _run_key(run_sim(sc, jobs=3)) == _run_key(serial)
+    assert _run_key(run_sim(sc, jobs=2, threads=2)) == _run_key(serial)
+    assert set(multiprocessing.active_children()) == before  # every shard process stopped
+
+
+def test_spawned_shards_with_a_crashed_agent_are_the_serial_run() -> None:
+    """With another thread running a fork is not safe: the shards are spawned (the scenario
+    pickled), and an agent the clock takes out mid-run (agent_crash) is the serial run's."""
+    sc = load_scenario(ROOT / "scenarios" / "paper.toml")
+    crash = ScenarioEvent(t_s=20.0, event="agent_crash", id=2)
+    sc = dataclasses.replace(sc, duration_s=40.0, events=(*sc.events, crash))
+    serial = run_sim(sc, jobs=1)
+    assert serial.report["deaths"] == [{"uav": 2, "process": "agent2", "k": 20,
+                                        "at_sim_s": 20.0, "reason": "agent_crash"}]
+    assert shards._context().get_start_method() == "fork"
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)
+    other.start()
+    try:
+        assert shards._context().get_start_method() == "spawn"
+        sharded = run_sim(sc, jobs=2)
+    finally:
+        stop.set()
+        other.join()
+    assert _run_key(sharded) == _run_key(serial)
+
+
+def test_a_failing_shard_fails_the_run_and_leaves_no_process(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    sc = dataclasses.replace(load_scenario(ROOT / "scenarios" / "paper.toml"), duration_s=10.0)
+    step = shards.Shard.step
+
+    def failing(self: shards.Shard, tick, heard):  # type: ignore[no-untyped-def]
+        if tick.k == 3 and 5 in self.uavs:
+            raise ValueError("shard test failure")
+        return step(self, tick, heard)
+
+    monkeypatch.setattr(shards.Shard, "step", failing)  # a forked shard inherits it
+    before = set(multiprocessing.active_children())
+    with pytest.raises(RuntimeError, match=r"(?s)shard 1 failed.*shard test failure"):
+        run_sim(sc, jobs=2)
+    assert set(multiprocessing.active_children()) == before
+
+
+@pytest.mark.parametrize(("n", "jobs", "sizes"), [(20, 3, [7, 7, 6]), (5, 2, [3, 2]),
+                                                  (3, 8, [1, 1, 1]), (4, 1, [4])])
+def test_shards_are_contiguous_and_even(n: int, jobs: int, sizes: list[int]) -> None:
+    ids = list(range(1, n + 1))
+    groups = shards.shard_ids(ids, jobs)
+    assert [len(g) for g in groups] == sizes
+    assert [i for g in groups for i in g] == ids
+
+
+def test_the_sim_command_on_two_jobs_writes_the_one_process_outputs(tmp_path: Path) -> None:
+    text = (ROOT / "scenarios" / "turns.toml").read_text()
+    path = tmp_path / "turns30.toml"
+    path.write_text(re.sub(r"(?m)^duration_s = .*$", "duration_s = 30.0", text, count=1))
+    outs = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        proc = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(path),
+                               "--jobs", str(jobs), "--no-figures", "--out", str(out)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300,
+                              check=False)
+        assert proc.returncode == 0, proc.stderr
+        outs[jobs] = out
+    assert (outs[1] / "trajectories.npz").read_bytes() == \
+        (outs[2] / "trajectories.npz").read_bytes()
+    reports = [{k: v for k, v in json.loads((o / "report.json").read_text()).items()
+                if k not in ("solve_ms", "wall_s")} for o in outs.values()]
+    assert reports[0] == reports[1]
 
 
 def _plan(sender: int) -> Plan:

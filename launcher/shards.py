@@ -1,0 +1,229 @@
+"""`sim` across processes: the UAVs in contiguous shards, one shard per process, joined at
+each tick by the lockstep clock in the first process.
+
+Nothing one UAV says in a tick (its vehicle's position broadcast, its plan) reaches another's
+step before a later tick (the mesh's lockstep poll), so a shard steps its UAVs alone and hands
+what they said - the bus messages and the clock's inputs - to the first process, which feeds
+the clock and sends every message to every shard before the next tick, in scenario order.
+A shard's own UAVs hear one another the same way (at the tick's end, not at once), so the run
+is the one of a single process bit for bit, whatever the number of shards.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack, suppress
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from clock.core import LockstepClock
+from formation_core.dmpc import DmpcProblem
+from formation_core.scenario import Scenario
+from launcher.sim import SimResult, build_uavs, exchange, new_problems, sim_result
+from onboard.mesh import MemoryBus
+from wire.lockstep import AgentStep, Tick, VehicleStep
+
+__all__ = ["Shard", "ShardBus", "run_sharded", "shard_ids"]
+
+# (key, payload, sender): a plan has its sender's id (not delivered back to it), a vehicle's
+# position broadcast None (every mesh hears it; the sender's own drops its own vehicle)
+Message = tuple[str, bytes, int | None]
+Problems = list[tuple[int, float, DmpcProblem]]
+
+JOIN_TIMEOUT_S = 10.0  # a shard process that does not stop by then is terminated
+
+
+class ShardBus(MemoryBus):
+    """A shard's bus: what its meshes put waits in `outbox` for the tick's end; `deliver`
+    hands a tick's messages (every shard's) to the meshes as MemoryBus would have."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.outbox: list[Message] = []
+
+    def put(self, key: str, data: bytes, sender: Any) -> None:
+        self.outbox.append((key, data, sender.config.uav_id))
+
+    def broadcast(self, key: str, data: bytes) -> None:
+        self.outbox.append((key, data, None))
+
+    def take(self) -> list[Message]:
+        out, self.outbox = self.outbox, []
+        return out
+
+    def deliver(self, messages: Sequence[Message]) -> None:
+        for key, data, sender in messages:
+            if sender is None:
+                MemoryBus.broadcast(self, key, data)
+                continue
+            for mesh in self.meshes:
+                if mesh.config.uav_id != sender:
+                    mesh.handle_plan_bytes(key, data)
+
+
+class _Inputs:
+    """The clock's inputs a shard's UAVs gave in a tick, kept in order for the clock."""
+
+    def __init__(self) -> None:
+        self.items: list[VehicleStep | AgentStep] = []
+
+    def on_vehicle(self, vs: VehicleStep) -> None:
+        self.items.append(vs)
+
+    def on_agent(self, a: AgentStep) -> None:
+        self.items.append(a)
+
+    def take(self) -> list[VehicleStep | AgentStep]:
+        out, self.items = self.items, []
+        return out
+
+
+class Shard:
+    """Some UAVs of a run, built and stepped as `sim` does, without the clock."""
+
+    def __init__(self, scenario: Scenario, ids: Sequence[int], *, optimizer: str, seed: int,
+                 compiled: bool, capture: bool, timer: Callable[[], float],
+                 threads: int = 1) -> None:
+        self.bus = ShardBus()
+        self._inputs = _Inputs()
+        self._capture = capture
+        self._timer = timer
+        self.uavs = build_uavs(scenario, self._inputs, optimizer=optimizer, seed=seed,
+                               compiled=compiled, capture=capture, timer=timer, ids=ids,
+                               bus=self.bus)
+        self._stack = ExitStack()
+        self._pool: ThreadPoolExecutor | None = None
+        if threads > 1 and len(self.uavs) > 1:
+            self._pool = self._stack.enter_context(
+                ThreadPoolExecutor(threads, thread_name_prefix="solve"))
+            for u in self.uavs.values():
+                u.agent.defer_solves = True
+
+    def step(self, tick: Tick, heard: Sequence[Message],
+             ) -> tuple[list[Message], list[VehicleStep | AgentStep], Problems]:
+        """Hear the last tick's messages, take step `tick.k`; what the UAVs said in it."""
+        self.bus.deliver(heard)
+        acting = [i for i in tick.alive if i in self.uavs]
+        for i in acting:
+            self.uavs[i].gate.add(tick)
+        exchange(self.uavs, acting, self._pool, self._timer, tick)
+        problems = new_problems(self.uavs, acting, tick.t_s) if self._capture else []
+        return self.bus.take(), self._inputs.take(), problems
+
+    def finish(self, heard: Sequence[Message]) -> list[dict[str, int]]:
+        """Hear the last tick's messages; the UAVs' radio counters, in scenario order."""
+        self.bus.deliver(heard)
+        self._stack.close()
+        return [dict(u.agent.mesh.radio.counters) for u in self.uavs.values()]
+
+
+def shard_ids(ids: Sequence[int], shards: int) -> list[list[int]]:
+    """`ids` in `shards` contiguous groups as even as can be (none empty)."""
+    n = min(shards, len(ids))
+    return [[int(i) for i in part] for part in np.array_split(np.asarray(ids), n)]
+
+
+def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[str, Any]) -> None:
+    """A shard process: build the shard, then answer ("step", tick, heard) and ("finish",
+    heard) until finished; an error goes back as ("error", its traceback)."""
+    try:
+        shard = Shard(scenario, ids, **options)
+        while True:
+            msg = conn.recv()
+            if msg[0] == "step":
+                conn.send(("ok", shard.step(msg[1], msg[2])))
+            else:
+                conn.send(("ok", shard.finish(msg[1])))
+                return
+    except (EOFError, KeyboardInterrupt):
+        return  # the first process is gone or stopping us: nothing to answer
+    except BaseException:
+        with suppress(OSError):  # the first process is gone: nobody to tell
+            conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def _answer(conn: Connection, index: int) -> Any:
+    try:
+        kind, value = conn.recv()
+    except EOFError:
+        raise RuntimeError(f"sim: shard {index} ended without an answer") from None
+    if kind == "error":
+        raise RuntimeError(f"sim: shard {index} failed:\n{value}")
+    return value
+
+
+def _context() -> multiprocessing.context.BaseContext:
+    # fork shares the compiled solvers and starts in milliseconds; it is safe only while
+    # this process runs one thread (a lock held by another thread would stay held)
+    if "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
+        return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
+def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, compiled: bool,
+                capture: bool, on_step: Callable[[int, int], None] | None = None,
+                timer: Callable[[], float] = time.perf_counter, threads: int = 1) -> SimResult:
+    """`run_sim` with the UAVs in `jobs` shards: the first in this process, the others each
+    in a process of its own, stopped when the run ends or fails."""
+    groups = shard_ids(list(scenario.ids), jobs)
+    options: dict[str, Any] = {"optimizer": optimizer, "seed": seed, "compiled": compiled,
+                               "capture": capture, "timer": timer, "threads": threads}
+    clock = LockstepClock(scenario)
+    ctx = _context()
+    conns: list[Connection] = []
+    procs: list[multiprocessing.process.BaseProcess] = []
+    try:
+        for ids in groups[1:]:
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(theirs, scenario, ids, options),
+                               name=f"sim-shard-{ids[0]}", daemon=True)
+            proc.start()
+            theirs.close()
+            conns.append(mine)
+            procs.append(proc)
+        first = Shard(scenario, groups[0], **options)
+        heard: list[Message] = []
+        problems: Problems = []
+        while not clock.done:
+            tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
+            for conn in conns:
+                conn.send(("step", tick, heard))
+            answers = [first.step(tick, heard)]
+            answers += [_answer(conn, j + 1) for j, conn in enumerate(conns)]
+            heard = [m for said, _, _ in answers for m in said]
+            for _, inputs, found in answers:
+                for msg in inputs:
+                    if isinstance(msg, VehicleStep):
+                        clock.on_vehicle(msg)
+                    else:
+                        clock.on_agent(msg)
+                problems += found
+            if not clock.complete():
+                raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
+                                   f"{clock.waiting_for()}")
+            if on_step is not None and not tick.end:
+                on_step(tick.k + 1, scenario.steps)
+            clock.advance()
+        for conn in conns:
+            conn.send(("finish", heard))
+        counters = first.finish(heard)
+        for j, conn in enumerate(conns):
+            counters += _answer(conn, j + 1)
+    finally:
+        for conn in conns:
+            conn.close()  # a shard still waiting for a tick sees EOF and ends
+        for proc in procs:
+            proc.join(JOIN_TIMEOUT_S)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+    return sim_result(clock, scenario, optimizer, seed, counters, problems)
