@@ -12,6 +12,7 @@ is the one of a single process bit for bit, whatever the number of shards.
 from __future__ import annotations
 
 import multiprocessing
+import signal
 import threading
 import time
 import traceback
@@ -130,9 +131,14 @@ def shard_ids(ids: Sequence[int], shards: int) -> list[list[int]]:
     return [[int(i) for i in part] for part in np.array_split(np.asarray(ids), n)]
 
 
-def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[str, Any]) -> None:
+def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[str, Any],
+           theirs: Sequence[Connection] = ()) -> None:
     """A shard process: build the shard, then answer ("step", tick, heard) and ("finish",
-    heard) until finished; an error goes back as ("error", its traceback)."""
+    heard) until finished; an error goes back as ("error", its traceback). `theirs` are the
+    first process's ends a fork copied here: closed, so that its death is an EOF here."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the first process's to act on
+    for end in theirs:
+        end.close()
     try:
         shard = Shard(scenario, ids, **options)
         while True:
@@ -142,7 +148,7 @@ def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[s
             else:
                 conn.send(("ok", shard.finish(msg[1])))
                 return
-    except (EOFError, KeyboardInterrupt):
+    except EOFError:
         return  # the first process is gone or stopping us: nothing to answer
     except BaseException:
         with suppress(OSError):  # the first process is gone: nobody to tell
@@ -183,11 +189,12 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
     procs: list[multiprocessing.process.BaseProcess] = []
     try:
         for ids in groups[1:]:
-            mine, theirs = ctx.Pipe()
-            proc = ctx.Process(target=_serve, args=(theirs, scenario, ids, options),
+            mine, its = ctx.Pipe()
+            inherited = [*conns, mine] if ctx.get_start_method() == "fork" else []
+            proc = ctx.Process(target=_serve, args=(its, scenario, ids, options, inherited),
                                name=f"sim-shard-{ids[0]}", daemon=True)
             proc.start()
-            theirs.close()
+            its.close()
             conns.append(mine)
             procs.append(proc)
         first = Shard(scenario, groups[0], **options)

@@ -18,6 +18,7 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
 import sys
 import time
 from collections import deque
@@ -335,6 +336,43 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
         render_figures(result.record, scenario, out)
 
 
+def _run_with_progress(scenario: Scenario, args: argparse.Namespace, seed: int,
+                       jobs: int) -> SimResult:
+    """run_sim with a progress bar on a terminal. Ctrl-C stops the run at the end of a step
+    (KeyboardInterrupt): one inside the compiled solver would surface as a SystemError. A
+    second Ctrl-C interrupts at once."""
+    kwargs = {"optimizer": args.optimizer, "seed": seed, "capture": not args.no_figures,
+              "threads": args.threads, "jobs": jobs}
+    interrupted: list[int] = []
+
+    def on_sigint(signum: int, frame: object) -> None:
+        interrupted.append(signum)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def check(k: int, n: int) -> None:
+        if interrupted:
+            raise KeyboardInterrupt
+
+    before = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        if not sys.stdout.isatty():
+            return run_sim(scenario, **kwargs, on_step=check)
+        from rich.progress import Progress
+
+        # drawn on each step, not by a refresh thread: the shard processes are forked from
+        # a process running one thread (launcher/shards.py)
+        with Progress(transient=True, auto_refresh=False) as bar:
+            task = bar.add_task(f"sim {scenario.name}", total=scenario.steps)
+
+            def step(k: int, n: int) -> None:
+                check(k, n)
+                bar.update(task, completed=k, refresh=True)
+
+            return run_sim(scenario, **kwargs, on_step=step)
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(list(argv))
     args.scenario = resolve_scenario(args.scenario)
@@ -357,19 +395,11 @@ def main(argv: Sequence[str]) -> int:
     jobs = args.jobs if args.jobs is not None else available_cores()
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()
-    if sys.stdout.isatty():
-        from rich.progress import Progress
-
-        # drawn on each step, not by a refresh thread: the shard processes are forked
-        # from a process running one thread (launcher/shards.py)
-        with Progress(transient=True, auto_refresh=False) as bar:
-            task = bar.add_task(f"sim {scenario.name}", total=scenario.steps)
-            result = run_sim(scenario, optimizer=args.optimizer, seed=seed,
-                             capture=not args.no_figures, threads=args.threads, jobs=jobs,
-                             on_step=lambda k, n: bar.update(task, completed=k, refresh=True))
-    else:
-        result = run_sim(scenario, optimizer=args.optimizer, seed=seed,
-                         capture=not args.no_figures, threads=args.threads, jobs=jobs)
+    try:
+        result = _run_with_progress(scenario, args, seed, jobs)
+    except KeyboardInterrupt:  # every shard process is stopped by then
+        print("formation-sitl sim: interrupted; nothing written", file=sys.stderr)
+        return 130
     traces = None
     if not args.no_figures:
         traces = convergence_traces(result.problems, scenario, seed)

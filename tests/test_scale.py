@@ -4,14 +4,18 @@ all-pairs matrix agree."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import multiprocessing
+import os
 import re
+import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -386,3 +390,74 @@ def test_only_vehicles_that_may_come_near_get_a_track() -> None:
     assert 7 in agent._may_interact(10.0, own, others)  # the jammer, 64 km off
     agent.view = dataclasses.replace(agent.view, jammers=(("ewr0", 50),))
     assert agent._may_interact(10.0, own, others) == others  # it jams: all of them
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except FileNotFoundError:
+        return set()
+    return {int(x) for x in text.split()}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
+
+
+def _start_sim(tmp_path: Path) -> tuple[subprocess.Popen[str], int]:
+    """`sim grid20 --jobs 2` in a session of its own, with SIGINT handled as at a terminal
+    (a shell's background job would ignore it); returns it and its shard process."""
+    code = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
+            " sys.argv[0] = 'formation-sitl'; from formation_sitl_cli import main;"
+            " sys.exit(main())")
+    proc = subprocess.Popen([sys.executable, "-c", code, "sim", "grid20", "--jobs", "2",
+                             "--no-figures", "--out", str(tmp_path / "out")], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 60.0
+    while not _children(proc.pid):
+        assert proc.poll() is None and time.monotonic() < deadline, "no shard started"
+        time.sleep(0.05)
+    (shard,) = _children(proc.pid)
+    time.sleep(1.0)  # well into the run
+    return proc, shard
+
+
+def _wait_gone(pid: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while _alive(pid):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def test_ctrl_c_stops_sim_and_its_shards(tmp_path: Path) -> None:
+    proc, shard = _start_sim(tmp_path)
+    try:
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole foreground group
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130
+        assert err.strip().splitlines() == ["formation-sitl sim: interrupted; nothing written"]
+        assert _wait_gone(shard, 10.0)
+        assert not (tmp_path / "out" / "report.json").exists()
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+
+
+def test_a_shard_ends_when_sim_is_killed(tmp_path: Path) -> None:
+    """SIGKILL leaves sim no say: its shard sees its pipe close and ends by itself."""
+    proc, shard = _start_sim(tmp_path)
+    try:
+        proc.kill()
+        proc.communicate(timeout=30)
+        assert _wait_gone(shard, 10.0), "the shard outlived sim"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
