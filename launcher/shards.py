@@ -121,8 +121,12 @@ class Shard:
     def finish(self, heard: Sequence[Message]) -> list[dict[str, int]]:
         """Hear the last tick's messages; the UAVs' radio counters, in scenario order."""
         self.bus.deliver(heard)
-        self._stack.close()
+        self.close()
         return [dict(u.agent.mesh.radio.counters) for u in self.uavs.values()]
+
+    def close(self) -> None:
+        """Stop the solve threads (if any); idempotent."""
+        self._stack.close()
 
 
 def shard_ids(ids: Sequence[int], shards: int) -> list[list[int]]:
@@ -139,6 +143,7 @@ def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[s
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the first process's to act on
     for end in theirs:
         end.close()
+    shard: Shard | None = None
     try:
         shard = Shard(scenario, ids, **options)
         while True:
@@ -154,6 +159,8 @@ def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[s
         with suppress(OSError):  # the first process is gone: nobody to tell
             conn.send(("error", traceback.format_exc()))
     finally:
+        if shard is not None:
+            shard.close()
         conn.close()
 
 
@@ -187,6 +194,7 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
     ctx = _context()
     conns: list[Connection] = []
     procs: list[multiprocessing.process.BaseProcess] = []
+    first: Shard | None = None
     try:
         for ids in groups[1:]:
             mine, its = ctx.Pipe()
@@ -226,6 +234,8 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
         for j, conn in enumerate(conns):
             counters += _answer(conn, j + 1)
     finally:
+        if first is not None:
+            first.close()
         for conn in conns:
             conn.close()  # a shard still waiting for a tick sees EOF and ends
         for proc in procs:

@@ -145,8 +145,9 @@ def test_a_failing_shard_fails_the_run_and_leaves_no_process(
     monkeypatch.setattr(shards.Shard, "step", failing)  # a forked shard inherits it
     before = set(multiprocessing.active_children())
     with pytest.raises(RuntimeError, match=r"(?s)shard 1 failed.*shard test failure"):
-        run_sim(sc, jobs=2)
+        run_sim(sc, jobs=2, threads=2)
     assert set(multiprocessing.active_children()) == before
+    assert not [t for t in threading.enumerate() if t.name.startswith("solve")]
 
 
 @pytest.mark.parametrize(("n", "jobs", "sizes"), [(20, 3, [7, 7, 6]), (5, 2, [3, 2]),
