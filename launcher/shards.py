@@ -16,9 +16,9 @@ import signal
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import ExitStack, suppress
+from contextlib import ExitStack, contextmanager, suppress
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -31,12 +31,16 @@ from launcher.sim import SimResult, build_uavs, exchange, new_problems, sim_resu
 from onboard.mesh import MemoryBus
 from wire.lockstep import AgentStep, Tick, VehicleStep
 
-__all__ = ["Shard", "ShardBus", "run_sharded", "shard_ids"]
+__all__ = ["Shard", "ShardBus", "ShardError", "run_sharded", "shard_ids"]
 
 # (key, payload, sender): a plan has its sender's id (not delivered back to it), a vehicle's
 # position broadcast None (every mesh hears it; the sender's own drops its own vehicle)
 Message = tuple[str, bytes, int | None]
 Problems = list[tuple[int, float, DmpcProblem]]
+
+class ShardError(RuntimeError):
+    """A shard process failed (its traceback in the message) or died."""
+
 
 JOIN_TIMEOUT_S = 10.0  # a shard process that does not stop by then is terminated
 
@@ -164,19 +168,40 @@ def _serve(conn: Connection, scenario: Scenario, ids: list[int], options: dict[s
         conn.close()
 
 
+def _ask(conn: Connection, index: int, msg: tuple[Any, ...]) -> None:
+    try:
+        conn.send(msg)
+    except OSError:  # a shard that died: its pipe is broken
+        raise ShardError(f"shard {index} ended without an answer") from None
+
+
 def _answer(conn: Connection, index: int) -> Any:
     try:
         kind, value = conn.recv()
-    except EOFError:
-        raise RuntimeError(f"sim: shard {index} ended without an answer") from None
+    except (EOFError, OSError):  # a socket pair: a shard dying unread resets it
+        raise ShardError(f"shard {index} ended without an answer") from None
     if kind == "error":
-        raise RuntimeError(f"sim: shard {index} failed:\n{value}")
+        raise ShardError(f"shard {index} failed:\n{value}")
     return value
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored meanwhile (a child started now inherits that), where it can be set."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _context() -> multiprocessing.context.BaseContext:
     # fork shares the compiled solvers and starts in milliseconds; it is safe only while
-    # this process runs one thread (a lock held by another thread would stay held)
+    # this process runs one Python thread (a lock held by another thread would stay held;
+    # the BLAS pool's native threads are fork-aware)
     if "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
         return multiprocessing.get_context("fork")
     return multiprocessing.get_context("spawn")
@@ -201,7 +226,8 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
             inherited = [*conns, mine] if ctx.get_start_method() == "fork" else []
             proc = ctx.Process(target=_serve, args=(its, scenario, ids, options, inherited),
                                name=f"sim-shard-{ids[0]}", daemon=True)
-            proc.start()
+            with _sigint_ignored():  # until _serve ignores it itself (a spawn imports first)
+                proc.start()
             its.close()
             conns.append(mine)
             procs.append(proc)
@@ -210,8 +236,8 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
         problems: Problems = []
         while not clock.done:
             tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
-            for conn in conns:
-                conn.send(("step", tick, heard))
+            for j, conn in enumerate(conns):
+                _ask(conn, j + 1, ("step", tick, heard))
             answers = [first.step(tick, heard)]
             answers += [_answer(conn, j + 1) for j, conn in enumerate(conns)]
             heard = [m for said, _, _ in answers for m in said]
@@ -228,8 +254,8 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
             if on_step is not None and not tick.end:
                 on_step(tick.k + 1, scenario.steps)
             clock.advance()
-        for conn in conns:
-            conn.send(("finish", heard))
+        for j, conn in enumerate(conns):
+            _ask(conn, j + 1, ("finish", heard))
         counters = first.finish(heard)
         for j, conn in enumerate(conns):
             counters += _answer(conn, j + 1)

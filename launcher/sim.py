@@ -20,6 +20,7 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -27,7 +28,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -336,41 +337,55 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
         render_figures(result.record, scenario, out)
 
 
-def _run_with_progress(scenario: Scenario, args: argparse.Namespace, seed: int,
-                       jobs: int) -> SimResult:
-    """run_sim with a progress bar on a terminal. Ctrl-C stops the run at the end of a step
-    (KeyboardInterrupt): one inside the compiled solver would surface as a SystemError. A
-    second Ctrl-C interrupts at once."""
-    kwargs = {"optimizer": args.optimizer, "seed": seed, "capture": not args.no_figures,
-              "threads": args.threads, "jobs": jobs}
-    interrupted: list[int] = []
+class _CtrlC:
+    """SIGINT for `sim`: the first asks the run to stop where it can (at the end of a step,
+    or before the outputs are written; `check` raises KeyboardInterrupt there), a second one
+    ends the process at once (exit 130). The handler itself never raises: an exception raised
+    inside the compiled solver would surface as a SystemError."""
 
-    def on_sigint(signum: int, frame: object) -> None:
-        interrupted.append(signum)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+    def __init__(self) -> None:
+        self.seen = False
+        self._before: Any = None
 
-    def check(k: int, n: int) -> None:
-        if interrupted:
+    def __enter__(self) -> _CtrlC:
+        if threading.current_thread() is threading.main_thread():  # else: Python's own
+            self._before = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._before is not None:
+            signal.signal(signal.SIGINT, self._before)
+
+    def _on_sigint(self, signum: int, frame: object) -> None:
+        if self.seen:  # the shard processes end when their pipes close
+            os.write(2, b"formation-sitl sim: interrupted\n")
+            os._exit(130)
+        self.seen = True
+
+    def check(self, *_: object) -> None:
+        if self.seen:
             raise KeyboardInterrupt
 
-    before = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        if not sys.stdout.isatty():
-            return run_sim(scenario, **kwargs, on_step=check)
-        from rich.progress import Progress
 
-        # drawn on each step, not by a refresh thread: the shard processes are forked from
-        # a process running one thread (launcher/shards.py)
-        with Progress(transient=True, auto_refresh=False) as bar:
-            task = bar.add_task(f"sim {scenario.name}", total=scenario.steps)
+def _run_with_progress(scenario: Scenario, args: argparse.Namespace, seed: int, jobs: int,
+                       check: Callable[[int, int], None]) -> SimResult:
+    """run_sim, calling `check` after each step, with a progress bar on a terminal."""
+    kwargs = {"optimizer": args.optimizer, "seed": seed, "capture": not args.no_figures,
+              "threads": args.threads, "jobs": jobs}
+    if not sys.stdout.isatty():
+        return run_sim(scenario, **kwargs, on_step=check)
+    from rich.progress import Progress
 
-            def step(k: int, n: int) -> None:
-                check(k, n)
-                bar.update(task, completed=k, refresh=True)
+    # drawn on each step, not by a refresh thread: the shard processes are forked from a
+    # process running one Python thread (launcher/shards.py)
+    with Progress(transient=True, auto_refresh=False) as bar:
+        task = bar.add_task(f"sim {scenario.name}", total=scenario.steps)
 
-            return run_sim(scenario, **kwargs, on_step=step)
-    finally:
-        signal.signal(signal.SIGINT, before)
+        def step(k: int, n: int) -> None:
+            check(k, n)
+            bar.update(task, completed=k, refresh=True)
+
+        return run_sim(scenario, **kwargs, on_step=step)
 
 
 def main(argv: Sequence[str]) -> int:
@@ -395,16 +410,29 @@ def main(argv: Sequence[str]) -> int:
     jobs = args.jobs if args.jobs is not None else available_cores()
     seed = scenario.seed if args.seed is None else args.seed
     wall0 = time.perf_counter()
-    try:
-        result = _run_with_progress(scenario, args, seed, jobs)
-    except KeyboardInterrupt:  # every shard process is stopped by then
-        print("formation-sitl sim: interrupted; nothing written", file=sys.stderr)
-        return 130
-    traces = None
-    if not args.no_figures:
-        traces = convergence_traces(result.problems, scenario, seed)
-    result.report["wall_s"] = round(time.perf_counter() - wall0, 3)
-    write_outputs(result, scenario, args.scenario, args.out, not args.no_figures, traces)
-    write_provenance(args.out, ["sim", *argv])
+    with _CtrlC() as ctrl_c:
+        try:
+            result = _run_with_progress(scenario, args, seed, jobs, ctrl_c.check)
+            traces = None
+            if not args.no_figures:
+                traces = convergence_traces(result.problems, scenario, seed)
+            ctrl_c.check()
+        except KeyboardInterrupt:  # every shard process is stopped by then
+            print("formation-sitl sim: interrupted; nothing written", file=sys.stderr)
+            return 130
+        except RuntimeError as exc:
+            from launcher.shards import ShardError
+
+            if not isinstance(exc, ShardError):
+                raise
+            print(f"formation-sitl sim: {exc}; nothing written", file=sys.stderr)
+            return 1
+        result.report["wall_s"] = round(time.perf_counter() - wall0, 3)
+        write_outputs(result, scenario, args.scenario, args.out, not args.no_figures, traces)
+        write_provenance(args.out, ["sim", *argv])
+        if ctrl_c.seen:  # while writing: the outputs were finished first
+            print(f"formation-sitl sim: interrupted; {args.out} was written in full",
+                  file=sys.stderr)
+            return 130
     print(summary_line(scenario.name, result.report, args.out))
     return exit_status(result.report)

@@ -144,7 +144,7 @@ def test_a_failing_shard_fails_the_run_and_leaves_no_process(
 
     monkeypatch.setattr(shards.Shard, "step", failing)  # a forked shard inherits it
     before = set(multiprocessing.active_children())
-    with pytest.raises(RuntimeError, match=r"(?s)shard 1 failed.*shard test failure"):
+    with pytest.raises(RuntimeError, match=r"(?s)^shard 1 failed.*shard test failure"):
         run_sim(sc, jobs=2, threads=2)
     assert set(multiprocessing.active_children()) == before
     assert not [t for t in threading.enumerate() if t.name.startswith("solve")]
@@ -462,3 +462,38 @@ def test_a_shard_ends_when_sim_is_killed(tmp_path: Path) -> None:
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_a_second_ctrl_c_ends_sim_at_once_and_cleanly(tmp_path: Path) -> None:
+    """Two SIGINTs a few ms apart: the second may land inside the compiled solver, and
+    still no traceback, exit 130, no shard left."""
+    for trial in range(6):  # the old handler failed about half of such pairs
+        proc, shard = _start_sim(tmp_path / str(trial))
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+            time.sleep(0.003 * trial)
+            os.killpg(proc.pid, signal.SIGINT)
+            _, err = proc.communicate(timeout=30)
+            assert proc.returncode == 130, err
+            lines = err.strip().splitlines()
+            assert lines and all(x.startswith("formation-sitl sim: interrupted") for x in lines)
+            assert _wait_gone(shard, 10.0)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+
+
+def test_a_shard_that_dies_fails_sim_in_one_line(tmp_path: Path) -> None:
+    proc, shard = _start_sim(tmp_path)
+    try:
+        os.kill(shard, signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1
+        assert err.strip().splitlines() == [
+            "formation-sitl sim: shard 1 ended without an answer; nothing written"]
+        assert not (tmp_path / "out" / "report.json").exists()
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
