@@ -353,8 +353,8 @@ class _CtrlC:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._before is not None:
-            signal.signal(signal.SIGINT, self._before)
+        if self._before is not None:  # once interrupted, a late one must not raise on exit
+            signal.signal(signal.SIGINT, signal.SIG_IGN if self.seen else self._before)
 
     def _on_sigint(self, signum: int, frame: object) -> None:
         if self.seen:  # the shard processes end when their pipes close

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -409,9 +410,11 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
 
 
-def _start_sim(tmp_path: Path) -> tuple[subprocess.Popen[str], int]:
+@contextlib.contextmanager
+def _sim_session(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int]]:
     """`sim grid20 --jobs 2` in a session of its own, with SIGINT handled as at a terminal
-    (a shell's background job would ignore it); returns it and its shard process."""
+    (a shell's background job would ignore it), well into its run: it and its shard
+    process. Whatever is left of the session is killed afterwards."""
     code = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
             " sys.argv[0] = 'formation-sitl'; from formation_sitl_cli import main;"
             " sys.exit(main())")
@@ -419,13 +422,18 @@ def _start_sim(tmp_path: Path) -> tuple[subprocess.Popen[str], int]:
                              "--no-figures", "--out", str(tmp_path / "out")], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    deadline = time.monotonic() + 60.0
-    while not _children(proc.pid):
-        assert proc.poll() is None and time.monotonic() < deadline, "no shard started"
-        time.sleep(0.05)
-    (shard,) = _children(proc.pid)
-    time.sleep(1.0)  # well into the run
-    return proc, shard
+    try:
+        deadline = time.monotonic() + 60.0
+        while not _children(proc.pid):
+            assert proc.poll() is None and time.monotonic() < deadline, "no shard started"
+            time.sleep(0.05)
+        (shard,) = _children(proc.pid)
+        time.sleep(1.0)  # well into the run
+        yield proc, shard
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
 
 
 def _wait_gone(pid: int, timeout_s: float) -> bool:
@@ -438,38 +446,20 @@ def _wait_gone(pid: int, timeout_s: float) -> bool:
 
 
 def test_ctrl_c_stops_sim_and_its_shards(tmp_path: Path) -> None:
-    proc, shard = _start_sim(tmp_path)
-    try:
+    with _sim_session(tmp_path) as (proc, shard):
         os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole foreground group
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 130
         assert err.strip().splitlines() == ["formation-sitl sim: interrupted; nothing written"]
         assert _wait_gone(shard, 10.0)
         assert not (tmp_path / "out" / "report.json").exists()
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-
-
-def test_a_shard_ends_when_sim_is_killed(tmp_path: Path) -> None:
-    """SIGKILL leaves sim no say: its shard sees its pipe close and ends by itself."""
-    proc, shard = _start_sim(tmp_path)
-    try:
-        proc.kill()
-        proc.communicate(timeout=30)
-        assert _wait_gone(shard, 10.0), "the shard outlived sim"
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def test_a_second_ctrl_c_ends_sim_at_once_and_cleanly(tmp_path: Path) -> None:
-    """Two SIGINTs a few ms apart: the second may land inside the compiled solver, and
-    still no traceback, exit 130, no shard left."""
-    for trial in range(6):  # the old handler failed about half of such pairs
-        proc, shard = _start_sim(tmp_path / str(trial))
-        try:
+    """Two SIGINTs a few ms apart: the second may land inside the compiled solver, or as
+    sim exits, and still no traceback, exit 130, no shard left."""
+    for trial in range(6):  # the first handler failed about half of such pairs
+        with _sim_session(tmp_path / str(trial)) as (proc, shard):
             os.killpg(proc.pid, signal.SIGINT)
             time.sleep(0.003 * trial)
             os.killpg(proc.pid, signal.SIGINT)
@@ -478,22 +468,21 @@ def test_a_second_ctrl_c_ends_sim_at_once_and_cleanly(tmp_path: Path) -> None:
             lines = err.strip().splitlines()
             assert lines and all(x.startswith("formation-sitl sim: interrupted") for x in lines)
             assert _wait_gone(shard, 10.0)
-        finally:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+
+
+def test_a_shard_ends_when_sim_is_killed(tmp_path: Path) -> None:
+    """SIGKILL leaves sim no say: its shard sees its pipe close and ends by itself."""
+    with _sim_session(tmp_path) as (proc, shard):
+        proc.kill()
+        proc.communicate(timeout=30)
+        assert _wait_gone(shard, 10.0), "the shard outlived sim"
 
 
 def test_a_shard_that_dies_fails_sim_in_one_line(tmp_path: Path) -> None:
-    proc, shard = _start_sim(tmp_path)
-    try:
+    with _sim_session(tmp_path) as (proc, shard):
         os.kill(shard, signal.SIGKILL)
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 1
         assert err.strip().splitlines() == [
             "formation-sitl sim: shard 1 ended without an answer; nothing written"]
         assert not (tmp_path / "out" / "report.json").exists()
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
