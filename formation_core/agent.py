@@ -126,6 +126,16 @@ def _straight(x0: Sequence[float], t0: float, times: NDArray[np.float64]
                      np.full(len(times), v), np.full(len(times), chi)], axis=1)
 
 
+def _straight_many(x0: NDArray[np.float64], t0: NDArray[np.float64],
+                   times: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`_straight` of each row of `x0` (m, 4) from its `t0` (m,), (m, n, 4): the same
+    operations in the same order, so the same numbers."""
+    dt = times[None, :] - t0[:, None]
+    v, chi = x0[:, 2:3], x0[:, 3:4]
+    return np.stack([x0[:, 0:1] + v * np.cos(chi) * dt, x0[:, 1:2] + v * np.sin(chi) * dt,
+                     np.broadcast_to(v, dt.shape), np.broadcast_to(chi, dt.shape)], axis=2)
+
+
 def radar_position(scenario: Scenario, key: str) -> tuple[float, float, float]:
     """(north_m, east_m, sense_range_m) of a radar key."""
     r = radar_of(scenario, key)
@@ -782,6 +792,30 @@ class FormationAgent:
         return self._loiter_at(entry, t_fs, center, radius, float(x0[2]), times,
                                self._loiter_direction(uid, entry, radius, float(x0[2])))
 
+    def _neighbour_tracks(self, uids: Sequence[int], t_s: float, times: NDArray[np.float64],
+                          plans: Mapping[int, Plan]) -> NDArray[np.float64]:
+        """`_neighbour_track` of each of `uids`, (len(uids), n, 4). The straight
+        extrapolations (case 2: most of a large formation's far members) are computed
+        together."""
+        out = np.empty((len(uids), len(times), 4))
+        rows: list[int] = []
+        x0s: list[Sequence[float]] = []
+        t0s: list[float] = []
+        for k, uid in enumerate(uids):
+            kn = self.known.get(uid)
+            if self._alive(uid) and not (uid in plans and kn is not None
+                                         and plans[uid].t0_s >= kn[0] - 1e-9):
+                t0, x0 = self._newest(uid)  # type: ignore[misc]
+                rows.append(k)
+                x0s.append(x0)
+                t0s.append(t0)
+            else:
+                out[k] = self._neighbour_track(uid, t_s, times, plans)
+        if rows:
+            out[rows] = _straight_many(np.array(x0s, dtype=float), np.array(t0s, dtype=float),
+                                       times)
+        return out
+
     def _loiter_direction(self, uid: int, entry: NDArray[np.float64], radius: float,
                           speed: float) -> int:
         """The sense `uid`'s vehicle chooses for its failsafe loiter, as the vehicle does
@@ -834,8 +868,7 @@ class FormationAgent:
                 not self._alive(i) or t_s - self._news_t(i) <= memory + 1e-9)))
         heard_ids = {i for i in others if i in self.known
                      and t_s - self.known[i][0] <= sc.fsm.plan_timeout_s + 1e-9}
-        trajs = [self._neighbour_track(i, t_s, times, plans) for i in others]
-        nb = np.array(trajs).reshape(len(others), n, 4)
+        nb = self._neighbour_tracks(others, t_s, times, plans)
         comp = np.full((len(others), n), -1, dtype=np.int64)
         mem = [k for k, i in enumerate(others) if i in view.members and i in heard_ids]
         if mem:

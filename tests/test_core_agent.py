@@ -108,3 +108,32 @@ def test_the_lossy_run_that_left_a_member_without_a_slot_stays_clean() -> None:
     keys = ("separation_violations", "nfz_incursions", "radar_detections", "comm_violations",
             "disconnected_steps")
     assert {k: rep[k] for k in keys} == dict.fromkeys(keys, 0)
+
+
+# --------------------------------------------------------------------------- tracks
+
+
+def test_the_batched_tracks_are_each_neighbours_own_track() -> None:
+    """`_neighbour_tracks` computes the straight extrapolations together: the same numbers
+    as `_neighbour_track` one by one, for news from relays and broadcasts, fresh plans,
+    and a UAV whose agent is gone (its loiter)."""
+    agent = _paper_agent(1)
+    rng = np.random.default_rng(5)
+    t_s = 20.0
+    times = t_s + np.arange(1, 9, dtype=float)
+    for uid in (2, 3, 4, 5):
+        x = (float(rng.uniform(-5e3, 5e3)), float(rng.uniform(-5e3, 5e3)),
+             float(rng.uniform(100.0, 200.0)), float(rng.uniform(-3.0, 3.0)))
+        agent.known[uid] = (t_s - float(rng.uniform(0.0, 4.0)), *x)
+    agent.traffic[3] = (t_s - 0.5, (1000.0, -200.0, 150.0, 0.3), None)  # newer: a broadcast
+    agent.traffic[5] = (t_s - 1.0, (-800.0, 900.0, 140.0, 1.2), None)
+    own = agent.known[4]
+    fresh = Plan(sender=4, seq=3, t0_s=own[0], dt_s=1.0, state0=np.array(own[1:]),
+                 states=np.tile(np.array(own[1:]), (8, 1)), view=FormationView())
+    agent.alive_ids = frozenset({1, 2, 3, 4})  # 5's agent is gone: its failsafe loiter
+    uids = [2, 3, 4, 5]
+    got = agent._neighbour_tracks(uids, t_s, times, {4: fresh})
+    one_by_one = np.stack([agent._neighbour_track(u, t_s, times, {4: fresh}) for u in uids])
+    assert got.shape == (4, 8, 4)
+    assert np.array_equal(got, one_by_one)
+    assert not np.array_equal(got[0], got[1])  # not one track four times
