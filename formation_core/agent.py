@@ -120,16 +120,12 @@ def present_ids(t_s: float, known: Mapping[int, tuple[float, ...]],
 def _straight(x0: Sequence[float], t0: float, times: NDArray[np.float64]
               ) -> NDArray[np.float64]:
     """State `x0` at `t0` extrapolated at constant speed and heading to `times`, (n, 4)."""
-    pn, pe, v, chi = (float(x) for x in x0)
-    dt = times - t0
-    return np.stack([pn + v * np.cos(chi) * dt, pe + v * np.sin(chi) * dt,
-                     np.full(len(times), v), np.full(len(times), chi)], axis=1)
+    return _straight_many(np.array([x0], dtype=float), np.array([t0], dtype=float), times)[0]
 
 
 def _straight_many(x0: NDArray[np.float64], t0: NDArray[np.float64],
                    times: NDArray[np.float64]) -> NDArray[np.float64]:
-    """`_straight` of each row of `x0` (m, 4) from its `t0` (m,), (m, n, 4): the same
-    operations in the same order, so the same numbers."""
+    """`_straight` of each row of `x0` (m, 4) from its `t0` (m,), (m, n, 4)."""
     dt = times[None, :] - t0[:, None]
     v, chi = x0[:, 2:3], x0[:, 3:4]
     return np.stack([x0[:, 0:1] + v * np.cos(chi) * dt, x0[:, 1:2] + v * np.sin(chi) * dt,
@@ -775,7 +771,7 @@ class FormationAgent:
         tr = self.traffic.get(uid)
         newest_is_broadcast = tr is not None and (kn is None or tr[0] >= kn[0])
         if self._alive(uid):
-            if uid in plans and kn is not None and plans[uid].t0_s >= kn[0] - 1e-9:
+            if self._fresh_plan(uid, plans):
                 return plans[uid].shifted(t_s, len(times))
             t0, x0 = self._newest(uid)  # type: ignore[misc]
             return _straight(x0, t0, times)
@@ -792,6 +788,11 @@ class FormationAgent:
         return self._loiter_at(entry, t_fs, center, radius, float(x0[2]), times,
                                self._loiter_direction(uid, entry, radius, float(x0[2])))
 
+    def _fresh_plan(self, uid: int, plans: Mapping[int, Plan]) -> bool:
+        """`uid`'s plan heard this step is its newest news (case 1 of `_neighbour_track`)."""
+        kn = self.known.get(uid)
+        return uid in plans and kn is not None and plans[uid].t0_s >= kn[0] - 1e-9
+
     def _neighbour_tracks(self, uids: Sequence[int], t_s: float, times: NDArray[np.float64],
                           plans: Mapping[int, Plan]) -> NDArray[np.float64]:
         """`_neighbour_track` of each of `uids`, (len(uids), n, 4). The straight
@@ -802,9 +803,7 @@ class FormationAgent:
         x0s: list[Sequence[float]] = []
         t0s: list[float] = []
         for k, uid in enumerate(uids):
-            kn = self.known.get(uid)
-            if self._alive(uid) and not (uid in plans and kn is not None
-                                         and plans[uid].t0_s >= kn[0] - 1e-9):
+            if self._alive(uid) and not self._fresh_plan(uid, plans):
                 t0, x0 = self._newest(uid)  # type: ignore[misc]
                 rows.append(k)
                 x0s.append(x0)

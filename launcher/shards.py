@@ -1,5 +1,5 @@
-"""`sim` across processes: the UAVs in contiguous shards, one shard per process, joined at
-each tick by the lockstep clock in the first process.
+"""How `sim` steps its UAVs: in contiguous shards, one shard per process (one shard, in the
+`sim` process alone, with `--jobs 1`), joined at each tick by the lockstep clock in the first.
 
 Nothing one UAV says in a tick (its vehicle's position broadcast, its plan) reaches another's
 step before a later tick (the mesh's lockstep poll), so a shard steps its UAVs alone and hands
@@ -18,7 +18,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import ExitStack, contextmanager, suppress
+from contextlib import contextmanager, suppress
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -26,12 +26,13 @@ import numpy as np
 
 from clock.core import LockstepClock
 from formation_core.dmpc import DmpcProblem
+from formation_core.metrics import compute_report, report_extras
 from formation_core.scenario import Scenario
-from launcher.sim import SimResult, build_uavs, exchange, new_problems, sim_result
+from launcher.sim import SimResult, build_uavs, exchange
 from onboard.mesh import MemoryBus
 from wire.lockstep import AgentStep, Tick, VehicleStep
 
-__all__ = ["Shard", "ShardBus", "ShardError", "run_sharded", "shard_ids"]
+__all__ = ["Shard", "ShardBus", "ShardError", "run_shards", "shard_ids"]
 
 # (key, payload, sender): a plan has its sender's id (not delivered back to it), a vehicle's
 # position broadcast None (every mesh hears it; the sender's own drops its own vehicle)
@@ -103,11 +104,9 @@ class Shard:
         self.uavs = build_uavs(scenario, self._inputs, optimizer=optimizer, seed=seed,
                                compiled=compiled, capture=capture, timer=timer, ids=ids,
                                bus=self.bus)
-        self._stack = ExitStack()
         self._pool: ThreadPoolExecutor | None = None
         if threads > 1 and len(self.uavs) > 1:
-            self._pool = self._stack.enter_context(
-                ThreadPoolExecutor(threads, thread_name_prefix="solve"))
+            self._pool = ThreadPoolExecutor(threads, thread_name_prefix="solve")
             for u in self.uavs.values():
                 u.agent.defer_solves = True
 
@@ -119,8 +118,20 @@ class Shard:
         for i in acting:
             self.uavs[i].gate.add(tick)
         exchange(self.uavs, acting, self._pool, self._timer, tick)
-        problems = new_problems(self.uavs, acting, tick.t_s) if self._capture else []
+        problems = self._new_problems(acting, tick.t_s) if self._capture else []
         return self.bus.take(), self._inputs.take(), problems
+
+    def _new_problems(self, acting: Sequence[int], t_s: float) -> Problems:
+        """The DMPC subproblems the acting agents solved in the step just taken, in order."""
+        found: Problems = []
+        for i in acting:
+            u = self.uavs[i]
+            out = u.agent.last_out
+            if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
+                    and out.problem is not None:
+                found.append((i, t_s, out.problem))
+            u.steps_seen = u.agent.stats.steps
+        return found
 
     def finish(self, heard: Sequence[Message]) -> list[dict[str, int]]:
         """Hear the last tick's messages; the UAVs' radio counters, in scenario order."""
@@ -130,7 +141,9 @@ class Shard:
 
     def close(self) -> None:
         """Stop the solve threads (if any); idempotent."""
-        self._stack.close()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
 
 def shard_ids(ids: Sequence[int], shards: int) -> list[list[int]]:
@@ -207,16 +220,16 @@ def _context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context("spawn")
 
 
-def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, compiled: bool,
-                capture: bool, on_step: Callable[[int, int], None] | None = None,
-                timer: Callable[[], float] = time.perf_counter, threads: int = 1) -> SimResult:
-    """`run_sim` with the UAVs in `jobs` shards: the first in this process, the others each
-    in a process of its own, stopped when the run ends or fails."""
+def run_shards(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, compiled: bool,
+               capture: bool, on_step: Callable[[int, int], None] | None = None,
+               timer: Callable[[], float] = time.perf_counter, threads: int = 1) -> SimResult:
+    """`run_sim`: the UAVs in `jobs` shards (at most one per UAV), the first in this process,
+    the others each in a process of its own, stopped when the run ends or fails."""
     groups = shard_ids(list(scenario.ids), jobs)
     options: dict[str, Any] = {"optimizer": optimizer, "seed": seed, "compiled": compiled,
                                "capture": capture, "timer": timer, "threads": threads}
     clock = LockstepClock(scenario)
-    ctx = _context()
+    ctx = _context() if len(groups) > 1 else None
     conns: list[Connection] = []
     procs: list[multiprocessing.process.BaseProcess] = []
     first: Shard | None = None
@@ -270,3 +283,13 @@ def run_sharded(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, com
                 proc.terminate()
                 proc.join()
     return sim_result(clock, scenario, optimizer, seed, counters, problems)
+
+
+def sim_result(clock: LockstepClock, scenario: Scenario, optimizer: str, seed: int,
+               radio_counters: Sequence[dict[str, int]], problems: Problems) -> SimResult:
+    """The record, the report (the UAVs' radio counters in scenario order) and the deaths."""
+    record = clock.record.build()
+    report = compute_report(record, scenario, optimizer, extra=report_extras(
+        record, seed, radio_counters))
+    report["deaths"] = [d.as_dict() for d in clock.deaths]
+    return SimResult(record=record, report=report, problems=problems)

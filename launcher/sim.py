@@ -25,17 +25,15 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from clock.core import LockstepClock
 from formation_core.dmpc import DmpcProblem, DmpcSolution
 from formation_core.errors import ScenarioError
-from formation_core.metrics import compute_report, json_ready, report_extras
+from formation_core.metrics import json_ready
 from formation_core.radio import RadioModel
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
@@ -185,20 +183,6 @@ def exchange(uavs: dict[int, _Uav], acting: list[int], pool: ThreadPoolExecutor 
             return
 
 
-def new_problems(uavs: dict[int, _Uav], acting: Sequence[int],
-                 t_s: float) -> list[tuple[int, float, DmpcProblem]]:
-    """The DMPC subproblems the acting agents solved in the step just taken, in their order."""
-    out_list: list[tuple[int, float, DmpcProblem]] = []
-    for i in acting:
-        u = uavs[i]
-        out = u.agent.last_out
-        if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
-                and out.problem is not None:
-            out_list.append((i, t_s, out.problem))
-        u.steps_seen = u.agent.stats.steps
-    return out_list
-
-
 def run_sim(
     scenario: Scenario,
     *,
@@ -215,9 +199,10 @@ def run_sim(
 
     The same vehicle and agent code as `up`, stepped by the same lockstep clock logic, with
     memory links instead of UDP and zenoh: lockstep `up` with the same seed gives the same run.
-    `jobs` > 1 steps the UAVs in that many processes (launcher/shards.py), `threads` > 1
-    solves the agents of a step (of each process) in that many threads; the run is the same
-    with any numbers. In processes, `timer` and anything patched must survive a fork.
+    The UAVs are stepped in `jobs` shards (launcher/shards.py: the first in this process, the
+    others in a process each); `threads` > 1 solves a shard's agents of a step in that many
+    threads. The run is the same with any numbers. In other processes, `timer` and anything
+    patched must survive a fork.
     """
     if threads < 1:
         raise ValueError(f"threads must be >= 1 (got {threads})")
@@ -225,47 +210,10 @@ def run_sim(
         raise ValueError(f"jobs must be >= 1 (got {jobs})")
     opt = optimizer or scenario.dmpc.optimizer
     seed = scenario.seed if seed is None else seed
-    if jobs > 1 and len(scenario.ids) > 1:
-        from launcher.shards import run_sharded
+    from launcher.shards import run_shards  # it builds on this module
 
-        return run_sharded(scenario, jobs, optimizer=opt, seed=seed, compiled=compiled,
-                           capture=capture, on_step=on_step, timer=timer, threads=threads)
-    clock = LockstepClock(scenario)
-    uavs = build_uavs(scenario, clock, optimizer=opt, seed=seed, compiled=compiled,
-                      capture=capture, timer=timer)
-    parallel = threads > 1 and len(uavs) > 1
-    for u in uavs.values():
-        u.agent.defer_solves = parallel
-    problems: list[tuple[int, float, DmpcProblem]] = []
-    with (ThreadPoolExecutor(threads, thread_name_prefix="solve") if parallel
-          else nullcontext()) as pool:
-        while not clock.done:
-            tick = clock.tick()  # a scenario's agent_crash is the clock's to enact
-            acting = list(tick.alive)
-            for i in acting:
-                uavs[i].gate.add(tick)
-            exchange(uavs, acting, pool, timer, tick)
-            if not clock.complete():
-                raise RuntimeError(f"sim: step {tick.k} did not complete, waiting for "
-                                   f"{clock.waiting_for()}")
-            if capture:
-                problems += new_problems(uavs, acting, tick.t_s)
-            if on_step is not None and not tick.end:
-                on_step(tick.k + 1, scenario.steps)
-            clock.advance()
-    return sim_result(clock, scenario, opt, seed,
-                      [u.agent.mesh.radio.counters for u in uavs.values()], problems)
-
-
-def sim_result(clock: LockstepClock, scenario: Scenario, optimizer: str, seed: int,
-               radio_counters: Sequence[dict[str, int]],
-               problems: list[tuple[int, float, DmpcProblem]]) -> SimResult:
-    """The record, the report (the UAVs' radio counters in scenario order) and the deaths."""
-    record = clock.record.build()
-    report = compute_report(record, scenario, optimizer, extra=report_extras(
-        record, seed, radio_counters))
-    report["deaths"] = [d.as_dict() for d in clock.deaths]
-    return SimResult(record=record, report=report, problems=problems)
+    return run_shards(scenario, jobs, optimizer=opt, seed=seed, compiled=compiled,
+                      capture=capture, on_step=on_step, timer=timer, threads=threads)
 
 
 def convergence_traces(

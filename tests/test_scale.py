@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from proc_support import alive, children_of
 
 from formation_core import constraints
 from formation_core.constraints import COMM_ALL_PAIRS, COMM_CONNECTED, COMM_NONE
@@ -394,22 +395,6 @@ def test_only_vehicles_that_may_come_near_get_a_track() -> None:
     assert agent._may_interact(10.0, own, others) == others  # it jams: all of them
 
 
-def _children(pid: int) -> set[int]:
-    try:
-        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
-    except FileNotFoundError:
-        return set()
-    return {int(x) for x in text.split()}
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
-
-
 @contextlib.contextmanager
 def _sim_session(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int]]:
     """`sim grid20 --jobs 2` in a session of its own, with SIGINT handled as at a terminal
@@ -424,10 +409,10 @@ def _sim_session(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int]]:
                             start_new_session=True)
     try:
         deadline = time.monotonic() + 60.0
-        while not _children(proc.pid):
+        while not children_of(proc.pid):
             assert proc.poll() is None and time.monotonic() < deadline, "no shard started"
             time.sleep(0.05)
-        (shard,) = _children(proc.pid)
+        (shard,) = children_of(proc.pid)
         time.sleep(1.0)  # well into the run
         yield proc, shard
     finally:
@@ -438,7 +423,7 @@ def _sim_session(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int]]:
 
 def _wait_gone(pid: int, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
-    while _alive(pid):
+    while alive(pid):
         if time.monotonic() > deadline:
             return False
         time.sleep(0.05)

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from proc_support import alive, all_pids, children_of, proc_cmdline
 from pymavlink import mavutil
 
 from formation_core.scenario import load_scenario
@@ -96,48 +97,13 @@ class Ports:
 # --------------------------------------------------------------------------- /proc
 
 
-def _proc_cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(
-            errors="replace")
-    except OSError:
-        return ""
-
-
-def _proc_ppid_state(pid: int) -> tuple[int, str] | None:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    rest = stat[stat.rindex(")") + 2:].split()
-    return int(rest[1]), rest[0]
-
-
-def _all_pids() -> list[int]:
-    return [int(p) for p in os.listdir("/proc") if p.isdigit()]
-
-
-def _children_of(pid: int) -> set[int]:
-    out = set()
-    for p in _all_pids():
-        st = _proc_ppid_state(p)
-        if st is not None and st[0] == pid:
-            out.add(p)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    st = _proc_ppid_state(pid)
-    return st is not None and st[1] != "Z"
-
-
 def _processes_matching(markers: list[str], exclude: set[int]) -> list[tuple[int, str]]:
     """Live formation_sitl_cli processes whose command line holds one of the markers."""
     out = []
-    for p in _all_pids():
-        if p in exclude or not _alive(p):
+    for p in all_pids():
+        if p in exclude or not alive(p):
             continue
-        cmd = _proc_cmdline(p)
+        cmd = proc_cmdline(p)
         if "formation_sitl_cli" in cmd and any(m in cmd for m in markers):
             out.append((p, cmd[:160]))
     return out
@@ -199,7 +165,7 @@ class SitlRun:
         """Record up's children and the live snapshot; True while up runs."""
         running = self.proc.poll() is None
         if running:
-            self.children |= _children_of(self.proc.pid)
+            self.children |= children_of(self.proc.pid)
             snap = read_snapshot(self.out / "gcs_snapshot.json")
             if snap is not None and snap.get("uavs"):
                 self.live_snapshots.append({
@@ -235,9 +201,9 @@ class SitlRun:
         self.wall_s = time.monotonic() - self.wall0
         # what `up` left behind: its own children, or anything else of this run
         markers = [str(self.out), f"127.0.0.1:{self.ports.gcs}"]
-        left = {p for p in self.children if _alive(p) and "formation_sitl_cli" in
-                _proc_cmdline(p)}
-        self.leftovers = sorted({*((p, _proc_cmdline(p)[:160]) for p in left),
+        left = {p for p in self.children if alive(p) and "formation_sitl_cli" in
+                proc_cmdline(p)}
+        self.leftovers = sorted({*((p, proc_cmdline(p)[:160]) for p in left),
                                  *_processes_matching(markers, {os.getpid()})})
         self.busy_ports = self.ports.busy(self.n)
 
@@ -455,7 +421,7 @@ def run_dropout(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
 
 def _agent_pid(run: SitlRun, vid: int) -> int:
     for pid in run.children:
-        cmd = _proc_cmdline(pid)
+        cmd = proc_cmdline(pid)
         if " agent " in f" {cmd} " and f"--id {vid} " in f"{cmd} ":
             return pid
     raise AssertionError(f"no agent {vid} among up's children")
