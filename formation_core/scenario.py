@@ -3,7 +3,8 @@
 Every error is a :class:`ScenarioError` whose message is one line naming the
 file, the dotted key and what is wrong, e.g.
 ``paper.toml: limits.v_min_mps: must be > 0 (got -1)``.
-Unknown keys are errors so that typos never pass silently.
+Unknown keys are errors so that typos never pass silently. The typed reads are
+`formation_core.tomlreader`'s; `parse_scenario` reads one table per function.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import is_connected, min_enclosing_circle, pairwise_distances
 from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
+from formation_core.tomlreader import Reader, dataclass_from, optional_table, table, tables
 
 __all__ = [
     "ADR",
@@ -283,143 +285,7 @@ class Scenario:
 # --------------------------------------------------------------------------- parsing
 
 
-class _Reader:
-    """Pulls typed values out of one TOML table, remembering the dotted path."""
-
-    def __init__(self, src: str, path: str, table: Any) -> None:
-        self.src = src
-        self.path = path
-        if not isinstance(table, Mapping):
-            self.fail("", f"must be a table (got {type(table).__name__})")
-        self.table = table
-        self.used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.path}.{name}" if self.path else name
-
-    def fail(self, name: str, what: str) -> None:
-        where = self.key(name) if name else self.path
-        # keys may hold any character in TOML: escape them so the message stays one line
-        where = where.encode("unicode_escape").decode("ascii")
-        what = what.replace("\n", " ").replace("\r", " ")
-        raise ScenarioError(f"{self.src}: {where}: {what}")
-
-    def has(self, name: str) -> bool:
-        return name in self.table
-
-    def raw(self, name: str, default: Any = ..., required: bool = True) -> Any:
-        self.used.add(name)
-        if name not in self.table:
-            if default is ...:
-                self.fail(name, "missing required key")
-            return default
-        return self.table[name]
-
-    def number(
-        self,
-        name: str,
-        default: Any = ...,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        le: float | None = None,
-        lt: float | None = None,
-    ) -> float:
-        value = self.raw(name, default)
-        if value is None or (value is default and default is not ...):
-            return value
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            self.fail(name, f"must be a number (got {type(value).__name__} {value!r})")
-        value = float(value)
-        if not math.isfinite(value):
-            self.fail(name, f"must be finite (got {value})")
-        if gt is not None and not value > gt:
-            self.fail(name, f"must be > {gt:g} (got {value:g})")
-        if ge is not None and not value >= ge:
-            self.fail(name, f"must be >= {ge:g} (got {value:g})")
-        if lt is not None and not value < lt:
-            self.fail(name, f"must be < {lt:g} (got {value:g})")
-        if le is not None and not value <= le:
-            self.fail(name, f"must be <= {le:g} (got {value:g})")
-        return value
-
-    def integer(self, name: str, default: Any = ..., *, ge: int | None = None) -> int:
-        value = self.raw(name, default)
-        if value is None or (value is default and default is not ...):
-            return value
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(name, f"must be an integer (got {type(value).__name__} {value!r})")
-        if ge is not None and value < ge:
-            self.fail(name, f"must be >= {ge} (got {value})")
-        return int(value)
-
-    def string(self, name: str, default: Any = ..., *, choices: tuple[str, ...] = ()) -> str:
-        value = self.raw(name, default)
-        if not isinstance(value, str):
-            self.fail(name, f"must be a string (got {type(value).__name__} {value!r})")
-        if choices and value not in choices:
-            self.fail(name, f"must be one of {', '.join(choices)} (got {value!r})")
-        return value
-
-    def boolean(self, name: str, default: Any = ...) -> bool:
-        value = self.raw(name, default)
-        if not isinstance(value, bool):
-            self.fail(name, f"must be true or false (got {value!r})")
-        return value
-
-    def array(self, name: str, default: Any = ...) -> list[Any]:
-        value = self.raw(name, default)
-        if not isinstance(value, list):
-            self.fail(name, f"must be an array (got {type(value).__name__})")
-        return value
-
-    def sub(self, name: str, index: int | None = None, value: Any = None) -> _Reader:
-        path = self.key(name) + (f"[{index}]" if index is not None else "")
-        return _Reader(self.src, path, value)
-
-    def done(self) -> None:
-        extra = sorted(set(self.table) - self.used)
-        if extra:
-            self.fail(extra[0], "unknown key")
-
-
-def _table(root: _Reader, name: str) -> _Reader:
-    if not root.has(name):
-        root.fail(name, "missing required table")
-    return root.sub(name, value=root.raw(name))
-
-
-def _optional_table(root: _Reader, name: str) -> _Reader | None:
-    root.used.add(name)
-    return _table(root, name) if root.has(name) else None
-
-
-def _tables(root: _Reader, name: str) -> list[_Reader]:
-    items = root.array(name, [])
-    out = []
-    for i, item in enumerate(items):
-        out.append(root.sub(name, i, item))
-    return out
-
-
-def _dataclass_from(reader: _Reader, cls: type, defaults: Any) -> Any:
-    """Optional tables whose keys mirror a dataclass with defaults."""
-    values: dict[str, Any] = {}
-    for f in fields(cls):
-        default = getattr(defaults, f.name)
-        if isinstance(default, bool):
-            values[f.name] = reader.boolean(f.name, default)
-        elif isinstance(default, int):
-            values[f.name] = reader.integer(f.name, default, ge=1)
-        elif isinstance(default, float):
-            values[f.name] = reader.number(f.name, default, ge=0.0)
-        elif isinstance(default, str):
-            values[f.name] = reader.string(f.name, default)
-    reader.done()
-    return cls(**values)
-
-
-def _check_pattern(t: _Reader, slots: list[Slot], d_safe: float, d_com: float,
+def _check_pattern(t: Reader, slots: list[Slot], d_safe: float, d_com: float,
                    comm: str) -> None:
     """A generated formation must itself be safe and connected."""
     if len(slots) < 2:
@@ -468,10 +334,36 @@ def _pattern_vehicles(formation: FormationConfig, reference: ReferenceConfig,
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
-    """Validate a parsed TOML document and build the :class:`Scenario`."""
-    root = _Reader(source, "", data)
+    """Validate a parsed TOML document and build the :class:`Scenario`.
 
-    t = _table(root, "scenario")
+    The tables are read in this order, and the first problem found is the error."""
+    root = Reader(source, "", data)
+    name, duration_s, dt_s, seed = _scenario_table(root)
+    origin = _origin(root)
+    limits = _limits(root)
+    formation = _formation(root)
+    reference = _reference(root, limits)
+    vehicles, seen = _vehicles(root, limits, formation, reference, seed)
+    ewr, adr, nfz = _threats(root)
+    events = _events(root, seen)
+    dmpc = _dmpc(root, source, dt_s)
+    fsm = _fsm(root, source, dt_s)
+    network = _network(root, seen, dt_s)
+    mc_r = optional_table(root, "montecarlo")
+    montecarlo = MonteCarloConfig() if mc_r is None else _montecarlo(mc_r, duration_s)
+
+    root.done()
+    return Scenario(
+        name=name, duration_s=duration_s, dt_s=dt_s, seed=seed, origin=origin,
+        limits=limits, formation=formation, reference=reference, vehicles=tuple(vehicles),
+        ewr=tuple(ewr), adr=tuple(adr), nfz=tuple(nfz), events=tuple(events),
+        dmpc=dmpc, fsm=fsm, network=network, montecarlo=montecarlo, source=source,
+    )
+
+
+def _scenario_table(root: Reader) -> tuple[str, float, float, int]:
+    """`[scenario]`: (name, duration_s, dt_s, seed)."""
+    t = table(root, "scenario")
     name = t.string("name")
     duration_s = t.number("duration_s", gt=0, le=MAX_DURATION_S)
     dt_s = t.number("dt_s", ge=MIN_DT_S, le=10)
@@ -481,16 +373,20 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
                              f"steps (got {duration_s:g})")
     seed = t.integer("seed", 1, ge=0)
     t.done()
+    return name, duration_s, dt_s, seed
 
-    t = _table(root, "origin")
-    origin = Origin(
-        lat_deg=t.number("lat_deg", ge=-90, le=90),
-        lon_deg=t.number("lon_deg", ge=-180, le=180),
-        alt_m=t.number("alt_m", ge=-500, le=20000),
-    )
+
+def _origin(root: Reader) -> Origin:
+    t = table(root, "origin")
+    origin = Origin(lat_deg=t.number("lat_deg", ge=-90, le=90),
+                    lon_deg=t.number("lon_deg", ge=-180, le=180),
+                    alt_m=t.number("alt_m", ge=-500, le=20000))
     t.done()
+    return origin
 
-    t = _table(root, "limits")
+
+def _limits(root: Reader) -> Limits:
+    t = table(root, "limits")
     v_min = t.number("v_min_mps", gt=0)
     v_max = t.number("v_max_mps", gt=0)
     if v_max < v_min:
@@ -503,18 +399,17 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     if h_min is not None and h_max is not None and not 0 < (h_max - h_min) < 360:
         t.fail("heading_max_deg", "must exceed heading_min_deg by less than 360")
     limits = Limits(
-        v_min_mps=v_min,
-        v_max_mps=v_max,
-        dv_max_mps2=t.number("dv_max_mps2", gt=0),
+        v_min_mps=v_min, v_max_mps=v_max, dv_max_mps2=t.number("dv_max_mps2", gt=0),
         dheading_max_dps=t.number("dheading_max_dps", gt=0),
-        alpha_v=t.number("alpha_v", ge=1.0),
-        alpha_heading=t.number("alpha_heading", ge=1.0),
-        heading_min_deg=h_min,
-        heading_max_deg=h_max,
-    )
+        alpha_v=t.number("alpha_v", ge=1.0), alpha_heading=t.number("alpha_heading", ge=1.0),
+        heading_min_deg=h_min, heading_max_deg=h_max)
     t.done()
+    return limits
 
-    t = _table(root, "formation")
+
+def _formation(root: Reader) -> FormationConfig:
+    """`[formation]`: its slots given, or generated from a pattern (then checked)."""
+    t = table(root, "formation")
     d_safe = t.number("d_safe_m", gt=0)
     d_com = t.number("d_com_m", gt=0)
     if d_com <= d_safe:
@@ -539,7 +434,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             if t.has(key):
                 t.fail(key, "only with pattern")
         slots = []
-        for s in _tables(t, "slots"):
+        for s in tables(t, "slots"):
             slots.append(Slot(right_m=s.number("right_m"), forward_m=s.number("forward_m")))
             s.done()
         if not slots:
@@ -549,35 +444,38 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         spacing_m=spacing, start_scatter_m=scatter,
     )
     t.done()
+    return formation
 
-    t = _table(root, "reference")
+
+def _reference(root: Reader, limits: Limits) -> ReferenceConfig:
+    t = table(root, "reference")
     segments = []
     last = 0.0
-    for i, s in enumerate(_tables(t, "segments")):
-        seg = Segment(
-            until_s=s.number("until_s", gt=last),
-            speed_mps=s.number("speed_mps", gt=0),
-            turn_rate_dps=s.number("turn_rate_dps", ge=-90, le=90),
-        )
+    for s in tables(t, "segments"):
+        seg = Segment(until_s=s.number("until_s", gt=last),
+                      speed_mps=s.number("speed_mps", gt=0),
+                      turn_rate_dps=s.number("turn_rate_dps", ge=-90, le=90))
         if not limits.v_min_mps <= seg.speed_mps <= limits.v_max_mps:
             s.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {seg.speed_mps:g})")
-        del i
         last = seg.until_s
         segments.append(seg)
         s.done()
     if not segments:
         t.fail("segments", "needs at least one segment")
-    reference = ReferenceConfig(
-        east_m=t.number("east_m"),
-        north_m=t.number("north_m"),
-        heading_deg=t.number("heading_deg", ge=-360, le=360),
-        segments=tuple(segments),
-    )
+    reference = ReferenceConfig(east_m=t.number("east_m"), north_m=t.number("north_m"),
+                                heading_deg=t.number("heading_deg", ge=-360, le=360),
+                                segments=tuple(segments))
     t.done()
+    return reference
 
+
+def _vehicles(root: Reader, limits: Limits, formation: FormationConfig,
+              reference: ReferenceConfig, seed: int) -> tuple[list[VehicleInit], set[int]]:
+    """`[[vehicles]]`, or the pattern's when there are none; and the ids of those given
+    (the ids events and blackouts may name)."""
     vehicles = []
     seen: set[int] = set()
-    for v in _tables(root, "vehicles"):
+    for v in tables(root, "vehicles"):
         vid = v.integer("id", ge=1)
         if vid > MAX_ID:
             v.fail("id", f"must be a MAVLink system id 1..{MAX_ID} (got {vid})")
@@ -590,16 +488,10 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         east_m, north_m = v.number("east_m"), v.number("north_m")
         side = "cw" if _default_loiter(north_m, east_m, reference) > 0 else "ccw"
         loiter = v.string("loiter", side, choices=("cw", "ccw"))
-        vehicles.append(
-            VehicleInit(
-                id=vid,
-                east_m=east_m,
-                north_m=north_m,
-                speed_mps=speed,
-                heading_deg=v.number("heading_deg", ge=-360, le=360),
-                loiter_direction=1 if loiter == "cw" else -1,
-            )
-        )
+        vehicles.append(VehicleInit(
+            id=vid, east_m=east_m, north_m=north_m, speed_mps=speed,
+            heading_deg=v.number("heading_deg", ge=-360, le=360),
+            loiter_direction=1 if loiter == "cw" else -1))
         v.done()
     if vehicles and formation.start_scatter_m > 0:
         root.fail("formation.start_scatter_m", "only when the pattern places the vehicles "
@@ -608,77 +500,91 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         vehicles = _pattern_vehicles(formation, reference, seed)
     if not vehicles:
         root.fail("vehicles", "needs at least one [[vehicles]] entry (or a formation pattern)")
+    slots = formation.slots
     if len(vehicles) > len(slots):
         root.fail("vehicles", f"{len(vehicles)} vehicles but only {len(slots)} formation slots")
+    return vehicles, seen
 
+
+def _threats(root: Reader) -> tuple[list[EWR], list[ADR], list[NFZ]]:
+    """`[threats]`: its radars and no-fly zones (none when absent)."""
     ewr: list[EWR] = []
     adr: list[ADR] = []
     nfz: list[NFZ] = []
-    threats = _optional_table(root, "threats")
-    if threats is not None:
-        for r in _tables(threats, "ewr"):
-            rng = r.number("range_m", gt=0)
-            ewr.append(EWR(
-                east_m=r.number("east_m"), north_m=r.number("north_m"), range_m=rng,
-                jam_m=r.number("jam_m", ge=0),
-                sense_range_m=r.number("sense_range_m", ge=rng),
-            ))
-            r.done()
-        for r in _tables(threats, "adr"):
-            rng = r.number("range_m", gt=0)
-            adr.append(ADR(
-                east_m=r.number("east_m"), north_m=r.number("north_m"), range_m=rng,
-                beam_deg=r.number("beam_deg", gt=0, lt=360),
-                jam_m=r.number("jam_m", ge=0),
-                sense_range_m=r.number("sense_range_m", ge=rng),
-            ))
-            r.done()
-        for r in _tables(threats, "nfz"):
-            if r.has("polygon_m"):
-                for k in ("east_m", "north_m", "radius_m"):
-                    if r.has(k):
-                        r.fail(k, "give either polygon_m or east_m/north_m/radius_m, not both")
-                pts = r.array("polygon_m")
-                poly: list[tuple[float, float]] = []
-                for j, p in enumerate(pts):
-                    if (
-                        not isinstance(p, list)
-                        or len(p) != 2
-                        or not all(isinstance(c, int | float) and not isinstance(c, bool)
-                                   and math.isfinite(c) for c in p)
-                    ):
-                        r.fail(f"polygon_m[{j}]", "must be [east_m, north_m] of finite numbers")
-                    poly.append((float(p[0]), float(p[1])))
-                if len(poly) < 3:
-                    r.fail("polygon_m", f"needs at least 3 vertices (got {len(poly)})")
-                ce, cn, rad = min_enclosing_circle(poly)
-                if not rad > 0:
-                    r.fail("polygon_m", "vertices must span an area (enclosing radius is 0)")
-                nfz.append(NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=tuple(poly)))
-            else:
-                nfz.append(NFZ(
-                    east_m=r.number("east_m"), north_m=r.number("north_m"),
-                    radius_m=r.number("radius_m", gt=0),
-                ))
-            r.done()
-        threats.done()
+    threats = optional_table(root, "threats")
+    if threats is None:
+        return ewr, adr, nfz
+    for r in tables(threats, "ewr"):
+        rng = r.number("range_m", gt=0)
+        ewr.append(EWR(
+            east_m=r.number("east_m"), north_m=r.number("north_m"), range_m=rng,
+            jam_m=r.number("jam_m", ge=0),
+            sense_range_m=r.number("sense_range_m", ge=rng),
+        ))
+        r.done()
+    for r in tables(threats, "adr"):
+        rng = r.number("range_m", gt=0)
+        adr.append(ADR(
+            east_m=r.number("east_m"), north_m=r.number("north_m"), range_m=rng,
+            beam_deg=r.number("beam_deg", gt=0, lt=360),
+            jam_m=r.number("jam_m", ge=0),
+            sense_range_m=r.number("sense_range_m", ge=rng),
+        ))
+        r.done()
+    for r in tables(threats, "nfz"):
+        nfz.append(_nfz(r))
+        r.done()
+    threats.done()
+    return ewr, adr, nfz
 
+
+def _nfz(r: Reader) -> NFZ:
+    """One `[[threats.nfz]]`: a circle, or a polygon within its enclosing circle."""
+    if not r.has("polygon_m"):
+        return NFZ(east_m=r.number("east_m"), north_m=r.number("north_m"),
+                   radius_m=r.number("radius_m", gt=0))
+    for k in ("east_m", "north_m", "radius_m"):
+        if r.has(k):
+            r.fail(k, "give either polygon_m or east_m/north_m/radius_m, not both")
+    pts = r.array("polygon_m")
+    poly: list[tuple[float, float]] = []
+    for j, p in enumerate(pts):
+        if (
+            not isinstance(p, list)
+            or len(p) != 2
+            or not all(isinstance(c, int | float) and not isinstance(c, bool)
+                       and math.isfinite(c) for c in p)
+        ):
+            r.fail(f"polygon_m[{j}]", "must be [east_m, north_m] of finite numbers")
+        poly.append((float(p[0]), float(p[1])))
+    if len(poly) < 3:
+        r.fail("polygon_m", f"needs at least 3 vertices (got {len(poly)})")
+    ce, cn, rad = min_enclosing_circle(poly)
+    if not rad > 0:
+        r.fail("polygon_m", "vertices must span an area (enclosing radius is 0)")
+    return NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=tuple(poly))
+
+
+def _events(root: Reader, seen: set[int]) -> list[ScenarioEvent]:
+    """`[[events]]`, each of a vehicle in `seen` when it names one."""
     events = []
-    for e in _tables(root, "events"):
-        ev = ScenarioEvent(
-            t_s=e.number("t_s", ge=0),
-            event=e.string("event", choices=EVENT_NAMES),
-            id=e.integer("id", None, ge=1),
-        )
+    for e in tables(root, "events"):
+        ev = ScenarioEvent(t_s=e.number("t_s", ge=0),
+                           event=e.string("event", choices=EVENT_NAMES),
+                           id=e.integer("id", None, ge=1))
         if ev.event in ("leave", "join", "agent_crash") and ev.id is None:
             e.fail("id", f"event {ev.event!r} needs the vehicle id")
         if ev.id is not None and ev.id not in seen:
             e.fail("id", f"no vehicle with id {ev.id}")
         events.append(ev)
         e.done()
+    return events
 
-    dmpc_r = _optional_table(root, "dmpc")
-    dmpc = DmpcConfig() if dmpc_r is None else _dataclass_from(dmpc_r, DmpcConfig, DmpcConfig())
+
+def _dmpc(root: Reader, source: str, dt_s: float) -> DmpcConfig:
+    """`[dmpc]` (defaults when absent), within the bounds that keep a run finite."""
+    dmpc_r = optional_table(root, "dmpc")
+    dmpc = DmpcConfig() if dmpc_r is None else dataclass_from(dmpc_r, DmpcConfig, DmpcConfig())
     if dmpc.optimizer not in ("rqpso", "qpso", "pso"):
         raise ScenarioError(f"{source}: dmpc.optimizer: must be one of rqpso, qpso, pso "
                             f"(got {dmpc.optimizer!r})")
@@ -700,73 +606,54 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         raise ScenarioError(f"{source}: dmpc.physics_dt_s: must be in [dt_s/{MAX_SUBSTEPS}, "
                             f"dt_s] = [{dt_s / MAX_SUBSTEPS:g}, {dt_s:g}] "
                             f"(got {dmpc.physics_dt_s:g})")
+    return dmpc
 
-    fsm_r = _optional_table(root, "fsm")
-    fsm = FsmConfig() if fsm_r is None else _dataclass_from(fsm_r, FsmConfig, FsmConfig())
+
+def _fsm(root: Reader, source: str, dt_s: float) -> FsmConfig:
+    fsm_r = optional_table(root, "fsm")
+    fsm = FsmConfig() if fsm_r is None else dataclass_from(fsm_r, FsmConfig, FsmConfig())
     if fsm.plan_timeout_s < dt_s:
         # a UAV publishes once per control step: a shorter timeout loses everyone every step
         raise ScenarioError(f"{source}: fsm.plan_timeout_s: must be >= dt_s = {dt_s:g} "
                             f"(got {fsm.plan_timeout_s:g})")
+    return fsm
 
-    net_r = _optional_table(root, "network")
-    network = NetworkConfig()
-    if net_r is not None:
-        blackouts = []
-        for b in _tables(net_r, "blackouts"):
-            bo = Blackout(
-                start_s=b.number("start_s", ge=0),
-                end_s=b.number("end_s", ge=0),
-                id=b.integer("id", None, ge=1),
-                peer=b.integer("peer", None, ge=1),
-            )
-            if bo.end_s <= bo.start_s:
-                b.fail("end_s", f"must be > start_s ({bo.end_s:g} <= {bo.start_s:g})")
-            if bo.peer is not None and bo.id is None:
-                b.fail("peer", "needs id (a link is id <-> peer)")
-            for k, val in (("id", bo.id), ("peer", bo.peer)):
-                if val is not None and val not in seen:
-                    b.fail(k, f"no vehicle with id {val}")
-            blackouts.append(bo)
-            b.done()
-        network = NetworkConfig(
-            latency_ms=net_r.number("latency_ms", 0.0, ge=0, le=60000),
-            loss=net_r.number("loss", 0.0, ge=0, le=1),
-            blackouts=tuple(blackouts),
-            compute_delay_ms=net_r.number("compute_delay_ms", 0.0, ge=0, le=60000),
-        )
-        if network.compute_delay_ms >= dt_s * 1000.0:
-            net_r.fail("compute_delay_ms", f"must be < dt_s = {dt_s * 1000.0:g} ms "
-                       f"(got {network.compute_delay_ms:g})")
-        net_r.done()
 
-    mc_r = _optional_table(root, "montecarlo")
-    montecarlo = MonteCarloConfig() if mc_r is None else _montecarlo(mc_r, duration_s)
-
-    root.done()
-    return Scenario(
-        name=name, duration_s=duration_s, dt_s=dt_s, seed=seed, origin=origin,
-        limits=limits, formation=formation, reference=reference, vehicles=tuple(vehicles),
-        ewr=tuple(ewr), adr=tuple(adr), nfz=tuple(nfz), events=tuple(events),
-        dmpc=dmpc, fsm=fsm, network=network, montecarlo=montecarlo, source=source,
+def _network(root: Reader, seen: set[int], dt_s: float) -> NetworkConfig:
+    """`[network]` (a perfect one when absent), its blackouts of vehicles in `seen`."""
+    net_r = optional_table(root, "network")
+    if net_r is None:
+        return NetworkConfig()
+    blackouts = []
+    for b in tables(net_r, "blackouts"):
+        bo = Blackout(start_s=b.number("start_s", ge=0), end_s=b.number("end_s", ge=0),
+                      id=b.integer("id", None, ge=1), peer=b.integer("peer", None, ge=1))
+        if bo.end_s <= bo.start_s:
+            b.fail("end_s", f"must be > start_s ({bo.end_s:g} <= {bo.start_s:g})")
+        if bo.peer is not None and bo.id is None:
+            b.fail("peer", "needs id (a link is id <-> peer)")
+        for k, val in (("id", bo.id), ("peer", bo.peer)):
+            if val is not None and val not in seen:
+                b.fail(k, f"no vehicle with id {val}")
+        blackouts.append(bo)
+        b.done()
+    network = NetworkConfig(
+        latency_ms=net_r.number("latency_ms", 0.0, ge=0, le=60000),
+        loss=net_r.number("loss", 0.0, ge=0, le=1),
+        blackouts=tuple(blackouts),
+        compute_delay_ms=net_r.number("compute_delay_ms", 0.0, ge=0, le=60000),
     )
+    if network.compute_delay_ms >= dt_s * 1000.0:
+        net_r.fail("compute_delay_ms", f"must be < dt_s = {dt_s * 1000.0:g} ms "
+                   f"(got {network.compute_delay_ms:g})")
+    net_r.done()
+    return network
 
 
-def _montecarlo(t: _Reader, duration_s: float) -> MonteCarloConfig:
+def _montecarlo(t: Reader, duration_s: float) -> MonteCarloConfig:
+    """`[montecarlo]`: what each run draws, within bounds."""
     d = MonteCarloConfig()
-
-    def span(name: str, default: tuple[float, float] | None, lo: float, hi: float
-             ) -> tuple[float, float] | None:
-        if not t.has(name):
-            return default
-        value = t.array(name)
-        if (len(value) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool)
-                                       for x in value)):
-            t.fail(name, f"must be [low, high] (got {value!r})")
-        a, b = float(value[0]), float(value[1])
-        if not (math.isfinite(a) and math.isfinite(b) and lo <= a <= b <= hi):
-            t.fail(name, f"must satisfy {lo:g} <= low <= high <= {hi:g} (got {value!r})")
-        return a, b
-
+    span = t.span
     cfg = MonteCarloConfig(
         position_sigma_m=t.number("position_sigma_m", d.position_sigma_m, ge=0, le=1e5),
         speed_sigma_mps=t.number("speed_sigma_mps", d.speed_sigma_mps, ge=0, le=1e3),
