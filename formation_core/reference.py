@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_core.geometry import body_to_map
-from formation_core.scenario import NFZ, Scenario
+from formation_core.scenario import NFZ, Limits, Scenario
 from formation_core.vehicle import clamp_heading, clamp_heading_float, wrap, wrap_float
 
 SUBSTEPS = 5  # leader integration steps per control step (detour guidance)
@@ -143,12 +143,7 @@ def _detour(
     lim = scenario.limits
     radius = inflated_radius_m(scenario, zone, 2.0 * scenario.dmpc.margin_m)
     cn, ce = zone.north_m, zone.east_m
-    lo = math.radians(lim.heading_min_deg) if lim.heading_min_deg is not None else math.nan
-    hi = math.radians(lim.heading_max_deg) if lim.heading_max_deg is not None else math.nan
-    lo_full, hi_full = lo, hi
-    if not math.isnan(lo):
-        reserve = min(HEADING_RESERVE_RAD, 0.25 * (hi - lo))
-        lo, hi = lo + reserve, hi - reserve
+    lo, hi, lo_full, hi_full = _heading_bounds(lim)
     mission = mission_reference(scenario, extra_s)
     mpts = mission.states[:, :2]
     carrot_m = 3.0 * scenario.formation.radius_m + 2000.0
@@ -180,12 +175,7 @@ def _detour(
 
     i_proj = int(np.argmin(np.hypot(mpts[:, 0] - north, mpts[:, 1] - east)))
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(mpts, axis=0).T))])
-    # rejoin target: the mission point a carrot's length beyond the last one inside the zone
-    inside = np.flatnonzero(np.hypot(mpts[:, 0] - cn, mpts[:, 1] - ce) < radius)
-    inside = inside[inside >= i_proj]
-    j_rejoin = -1
-    if inside.size:
-        j_rejoin = min(int(np.searchsorted(arc, arc[inside[-1]] + carrot_m)) + 1, len(mpts) - 1)
+    j_rejoin = _rejoin_index(mpts, arc, (cn, ce, radius), i_proj, carrot_m)
     # plain floats in this inner loop: it runs ~1,400 times per detour, in every agent at the
     # same control step, and numpy's per-call overhead there made a stall of every agent
     mn, me = mpts[:, 0].tolist(), mpts[:, 1].tolist()
@@ -230,6 +220,31 @@ def _detour(
         states[k + 1] = (north, east, v, chi)
         rates[k] = (chi - chi_start) / dt
     return ReferenceSamples(base.t0_s, dt, states, rates)
+
+
+def _heading_bounds(lim: Limits) -> tuple[float, float, float, float]:
+    """(lo, hi, lo_full, hi_full) in rad: the heading bounds less the detour's reserve, then
+    the whole bounds (NaN: unbounded)."""
+    lo = math.radians(lim.heading_min_deg) if lim.heading_min_deg is not None else math.nan
+    hi = math.radians(lim.heading_max_deg) if lim.heading_max_deg is not None else math.nan
+    lo_full, hi_full = lo, hi
+    if not math.isnan(lo):
+        reserve = min(HEADING_RESERVE_RAD, 0.25 * (hi - lo))
+        lo, hi = lo + reserve, hi - reserve
+    return lo, hi, lo_full, hi_full
+
+
+def _rejoin_index(mpts: NDArray[np.float64], arc: NDArray[np.float64],
+                  circle: tuple[float, float, float], i_proj: int, carrot_m: float) -> int:
+    """The detour's rejoin target on the mission path `mpts` (arc length `arc`): the point a
+    carrot's length beyond the last one inside the inflated zone `circle` (north, east,
+    radius) from `i_proj` on; -1 when none is inside."""
+    cn, ce, radius = circle
+    inside = np.flatnonzero(np.hypot(mpts[:, 0] - cn, mpts[:, 1] - ce) < radius)
+    inside = inside[inside >= i_proj]
+    if not inside.size:
+        return -1
+    return min(int(np.searchsorted(arc, arc[inside[-1]] + carrot_m)) + 1, len(mpts) - 1)
 
 
 def _segment_hits_circle(
