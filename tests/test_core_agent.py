@@ -1,4 +1,5 @@
-"""formation_core.agent.present_ids: who an agent counts as present (I5/I6), hand-built cases."""
+"""formation_core.membership.present_ids: who an agent counts as present (I5/I6), hand-built
+cases; and the agent's own checks of unplaced members and neighbour tracks."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_core.agent import FormationAgent, present_ids
+from formation_core.agent import FormationAgent
+from formation_core.membership import KnownState, Traffic, present_ids
 from formation_core.plan import I5, S1, S2, S3, S5, FormationView, Plan
 from formation_core.scenario import load_scenario
 
@@ -25,8 +27,8 @@ def plan(sender: int, t0_s: float, *known: tuple[int, float]) -> Plan:
     return Plan(sender, 1, t0_s, 1.0, np.zeros(4), np.zeros((0, 4)), view)
 
 
-def table(**ages: float) -> dict[int, tuple[float, ...]]:
-    return {int(k[1:]): (t, 0.0, 0.0, 150.0, 0.0) for k, t in ages.items()}
+def table(**ages: float) -> dict[int, KnownState]:
+    return {int(k[1:]): KnownState(t, 0.0, 0.0, 150.0, 0.0) for k, t in ages.items()}
 
 
 def test_news_at_most_one_timeout_old_is_presence() -> None:
@@ -114,8 +116,8 @@ def test_the_lossy_run_that_left_a_member_without_a_slot_stays_clean() -> None:
 
 
 def test_the_batched_tracks_are_each_neighbours_own_track() -> None:
-    """`_neighbour_tracks` computes the straight extrapolations together: the same numbers
-    as `_neighbour_track` one by one, for news from relays and broadcasts, fresh plans,
+    """`NeighbourPrediction.tracks` computes the straight extrapolations together: the same
+    numbers as `track` one by one, for news from relays and broadcasts, fresh plans,
     and a UAV whose agent is gone (its loiter)."""
     agent = _paper_agent(1)
     rng = np.random.default_rng(5)
@@ -124,16 +126,16 @@ def test_the_batched_tracks_are_each_neighbours_own_track() -> None:
     for uid in (2, 3, 4, 5):
         x = (float(rng.uniform(-5e3, 5e3)), float(rng.uniform(-5e3, 5e3)),
              float(rng.uniform(100.0, 200.0)), float(rng.uniform(-3.0, 3.0)))
-        agent.known[uid] = (t_s - float(rng.uniform(0.0, 4.0)), *x)
-    agent.traffic[3] = (t_s - 0.5, (1000.0, -200.0, 150.0, 0.3), None)  # newer: a broadcast
-    agent.traffic[5] = (t_s - 1.0, (-800.0, 900.0, 140.0, 1.2), None)
+        agent.known[uid] = KnownState(t_s - float(rng.uniform(0.0, 4.0)), *x)
+    agent.traffic[3] = Traffic(t_s - 0.5, (1000.0, -200.0, 150.0, 0.3), None)  # newer: a broadcast
+    agent.traffic[5] = Traffic(t_s - 1.0, (-800.0, 900.0, 140.0, 1.2), None)
     own = agent.known[4]
-    fresh = Plan(sender=4, seq=3, t0_s=own[0], dt_s=1.0, state0=np.array(own[1:]),
-                 states=np.tile(np.array(own[1:]), (8, 1)), view=FormationView())
+    fresh = Plan(sender=4, seq=3, t0_s=own.t_s, dt_s=1.0, state0=np.array(own.state),
+                 states=np.tile(np.array(own.state), (8, 1)), view=FormationView())
     agent.alive_ids = frozenset({1, 2, 3, 4})  # 5's agent is gone: its failsafe loiter
     uids = [2, 3, 4, 5]
-    got = agent._neighbour_tracks(uids, t_s, times, {4: fresh})
-    one_by_one = np.stack([agent._neighbour_track(u, t_s, times, {4: fresh}) for u in uids])
+    got = agent.prediction.tracks(uids, t_s, times, {4: fresh})
+    one_by_one = np.stack([agent.prediction.track(u, t_s, times, {4: fresh}) for u in uids])
     assert got.shape == (4, 8, 4)
     assert np.array_equal(got, one_by_one)
     assert not np.array_equal(got[0], got[1])  # not one track four times

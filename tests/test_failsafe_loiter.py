@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation_core.agent import FAILSAFE_ASSUMED_S, FormationAgent
+from formation_core.agent import FormationAgent
+from formation_core.membership import KnownState, LoiterCircle, Traffic
+from formation_core.prediction import FAILSAFE_ASSUMED_S
 from formation_core.scenario import load_scenario
 from formation_core.vehicle import (
     VehicleParams,
@@ -170,22 +172,22 @@ def test_an_agent_never_forgets_a_silent_vehicle_whose_agent_is_gone() -> None:
     agent = FormationAgent(SC, 1)
     sc = SC
     x2 = (5000.0, 0.0, 150.0, 0.0)  # last news of UAV 2, at t = 10 s
-    agent.known[2] = (10.0, *x2)
+    agent.known[2] = KnownState(10.0, *x2)
     agent.alive_ids = frozenset({3, 4, 5})  # its agent is gone
     times = 200.0 + sc.dt_s * np.arange(1, sc.dmpc.horizon + 1)
-    track = agent._neighbour_track(2, 200.0, times, {})
+    track = agent.prediction.track(2, 200.0, times, {})
     entry_n = x2[0] + x2[2] * FAILSAFE_ASSUMED_S  # it held its heading for the timeout
     radius = loiter_radius_m(VP, x2[2])
     d = np.hypot(track[:, 0] - entry_n, track[:, 1] - x2[1])
     assert np.all(np.abs(d - radius) < 0.1 * radius), d  # on its loiter, 190 s later
     # while its agent is alive, a silent UAV is extrapolated, then forgotten after the memory
     agent.alive_ids = frozenset({2, 3, 4, 5})
-    straight = agent._neighbour_track(2, 12.0, 12.0 + np.arange(1, 3.0), {})
+    straight = agent.prediction.track(2, 12.0, 12.0 + np.arange(1, 3.0), {})
     assert straight[0, 0] == pytest.approx(x2[0] + 150.0 * 3.0)
     # and a broadcast newer than the relayed news wins, with the loiter it announces
-    agent.traffic[2] = (30.0, (100.0, 100.0, 150.0, 1.0), (0.0, 0.0, 2578.0))
+    agent.traffic[2] = Traffic(30.0, (100.0, 100.0, 150.0, 1.0), LoiterCircle(0.0, 0.0, 2578.0))
     agent.alive_ids = frozenset({3, 4, 5})
-    flown = agent._neighbour_track(2, 30.0, 30.0 + np.arange(1, 9.0), {})
+    flown = agent.prediction.track(2, 30.0, 30.0 + np.arange(1, 9.0), {})
     expect = loiter_track(np.array([100.0, 100.0, 150.0, 1.0]), (0.0, 0.0), 2578.0, 150.0,
                           VP, 8)
     np.testing.assert_allclose(flown, expect)
@@ -283,17 +285,17 @@ def test_a_left_hand_vehicle_loiters_counter_clockwise_and_says_so() -> None:
 def test_the_agents_predict_a_silent_vehicle_in_its_declared_sense() -> None:
     agent = FormationAgent(SC, 1)
     x3 = (8700.0, 5000.0, 150.0, math.pi / 2)  # UAV 3, heading east, at t = 10 s
-    agent.known[3] = (10.0, *x3)
+    agent.known[3] = KnownState(10.0, *x3)
     agent.alive_ids = frozenset({1, 2, 4, 5})
     times = 10.0 + SC.dt_s * np.arange(1, 41)
-    track = agent._neighbour_track(3, 10.0, times, {})
+    track = agent.prediction.track(3, 10.0, times, {})
     assert track[-1, 0] > x3[0] + 300.0, "counter-clockwise from an easterly course: north"
-    agent.known[2] = (10.0, 7700.0, 5000.0, 150.0, math.pi / 2)
+    agent.known[2] = KnownState(10.0, 7700.0, 5000.0, 150.0, math.pi / 2)
     agent.alive_ids = frozenset({1, 4, 5})
-    assert agent._neighbour_track(2, 10.0, times, {})[-1, 0] < 7700.0 - 300.0  # cw: south
+    assert agent.prediction.track(2, 10.0, times, {})[-1, 0] < 7700.0 - 300.0  # cw: south
     # a broadcast's negative radius is counter-clockwise too
-    agent.traffic[2] = (30.0, (100.0, 100.0, 150.0, 1.0), (0.0, 0.0, -2578.0))
-    flown = agent._neighbour_track(2, 30.0, 30.0 + np.arange(1, 9.0), {})
+    agent.traffic[2] = Traffic(30.0, (100.0, 100.0, 150.0, 1.0), LoiterCircle(0.0, 0.0, -2578.0))
+    flown = agent.prediction.track(2, 30.0, 30.0 + np.arange(1, 9.0), {})
     expect = loiter_track(np.array([100.0, 100.0, 150.0, 1.0]), (0.0, 0.0), 2578.0, 150.0,
                           VP, 8, -1)
     np.testing.assert_allclose(flown, expect)
@@ -301,8 +303,8 @@ def test_the_agents_predict_a_silent_vehicle_in_its_declared_sense() -> None:
 
 def test_a_dead_agents_vehicle_is_planned_against_well_clear() -> None:
     agent = FormationAgent(SC, 1)
-    agent.known[2] = (10.0, 7700.0, 5000.0, 150.0, math.pi / 2)
-    agent.known[3] = (10.0, 8700.0, 5000.0, 150.0, math.pi / 2)
+    agent.known[2] = KnownState(10.0, 7700.0, 5000.0, 150.0, math.pi / 2)
+    agent.known[3] = KnownState(10.0, 8700.0, 5000.0, 150.0, math.pi / 2)
     agent.alive_ids = frozenset({1, 3, 4, 5})
     own = np.array([8200.0, 5000.0, 150.0, math.pi / 2])
     desired = np.tile(own, (SC.dmpc.horizon, 1))
@@ -349,7 +351,7 @@ def test_the_sense_follows_the_place_its_agent_last_gave_it() -> None:
     agent._merge(10.0, np.array([8200.0, 5000.0, 150.0, math.pi / 2]), {2: plan})
     agent.alive_ids = frozenset({1, 3, 4, 5})
     times = 10.0 + SC.dt_s * np.arange(1, 41)
-    track = agent._neighbour_track(2, 10.0, times, {})
+    track = agent.prediction.track(2, 10.0, times, {})
     assert track[-1, 0] > x2[0] + 300.0, "counter-clockwise from an easterly course: north"
     # the vehicle takes the same sense from its FS_LOIT_DIR
     ap = Autopilot(AutopilotConfig.from_scenario(SC, 2))

@@ -349,10 +349,11 @@ def test_a_long_line_keeps_its_members_across_many_hops(
 
 
 def test_news_counts_while_it_advances_and_only_when_too_old_for_its_stamp() -> None:
-    from formation_core.agent import FormationAgent, present_ids
+    from formation_core.agent import FormationAgent
+    from formation_core.membership import KnownState, present_ids
     from formation_core.scenario import load_scenario
 
-    known = {1: (100.0, 0.0, 0.0, 150.0, 0.0), 9: (90.0, 0.0, 0.0, 150.0, 0.0)}
+    known = {1: KnownState(100.0, 0.0, 0.0, 150.0, 0.0), 9: KnownState(90.0, 0.0, 0.0, 150.0, 0.0)}
     assert 9 not in present_ids(100.0, known, {}, 5.0)  # its stamp is 10 s old
     assert 9 in present_ids(100.0, known, {}, 5.0, {9: 96.0})  # but it moved on 4 s ago
     assert 9 not in present_ids(100.0, known, {}, 5.0, {9: 94.0})  # not for 6 s: gone
@@ -365,7 +366,7 @@ def test_news_counts_while_it_advances_and_only_when_too_old_for_its_stamp() -> 
                     states=np.tile(x, (8, 1)), view=FormationView(known=entries))
 
     agent._merge(50.0, x, {2: relay(49.0, ((3, 47.0, 0.0, 0.0, 150.0, 0.0),))})
-    assert agent.known[3][0] == 47.0 and 3 not in agent.advanced  # 3 s old: its stamp says
+    assert agent.known[3].t_s == 47.0 and 3 not in agent.advanced  # 3 s old: its stamp says
     agent._merge(51.0, x, {2: relay(50.0, ((4, 40.0, 0.0, 0.0, 150.0, 0.0),))})
     assert agent.advanced == {4: 51.0}  # 11 s old news of 4, newer than any before
     agent._merge(52.0, x, {2: relay(51.0, ((4, 40.0, 0.0, 0.0, 150.0, 0.0),))})
@@ -374,25 +375,28 @@ def test_news_counts_while_it_advances_and_only_when_too_old_for_its_stamp() -> 
 
 def test_only_vehicles_that_may_come_near_get_a_track() -> None:
     from formation_core.agent import FormationAgent
+    from formation_core.membership import KnownState
 
     sc = _line_scenario(100, 1500.0, 10.0)
     agent = FormationAgent(sc, 50)
     own = np.array([0.0, 0.0, 150.0, 0.0])
     for i in range(1, 101):  # abreast on the east axis, 1.5 km apart, news of now
-        agent.known[i] = (10.0, 0.0, (i - 50) * 1500.0, 150.0, 0.0)
-    agent.known[90] = (-30.0, 0.0, 9000.0, 150.0, 0.0)  # 40 s old news, 9 km off: may be here
+        agent.known[i] = KnownState(10.0, 0.0, (i - 50) * 1500.0, 150.0, 0.0)
+    # 40 s old news, 9 km off: may be here
+    agent.known[90] = KnownState(-30.0, 0.0, 9000.0, 150.0, 0.0)
     others = [i for i in range(1, 101) if i != 50]
-    kept = agent._may_interact(10.0, own, others)
+    kept = agent.problems.may_interact(10.0, own, agent.view, others)
     # 8 s at 210 m/s each, plus d_com + margin + 100 m: within 5.58 km, so 4.5 km in, 6 km out
     assert set(kept) == {47, 48, 49, 51, 52, 53, 90}, kept
     # a member heard within the plan timeout is a node of the link graph: kept however far
     agent.view = dataclasses.replace(agent.view, members=frozenset({50, 80}))
-    assert 80 in agent._may_interact(10.0, own, others)
+    assert 80 in agent.problems.may_interact(10.0, own, agent.view, others)
     agent.view = dataclasses.replace(agent.view, members=frozenset({50}),
                                      sensed=frozenset({"ewr0"}), jammers=(("ewr0", 7),))
-    assert 7 in agent._may_interact(10.0, own, others)  # the jammer, 64 km off
+    assert 7 in agent.problems.may_interact(10.0, own, agent.view, others)  # the jammer, 64 km off
     agent.view = dataclasses.replace(agent.view, jammers=(("ewr0", 50),))
-    assert agent._may_interact(10.0, own, others) == others  # it jams: all of them
+    # it jams: all of them
+    assert agent.problems.may_interact(10.0, own, agent.view, others) == others
 
 
 @contextlib.contextmanager
