@@ -662,9 +662,8 @@ def _montecarlo(t: Reader, duration_s: float) -> MonteCarloConfig:
                                          ge=0, le=1e6),
         nfz_position_sigma_m=t.number("nfz_position_sigma_m", d.nfz_position_sigma_m,
                                       ge=0, le=1e6),
-        loss_range=span("loss_range", d.loss_range, 0.0, 1.0),  # type: ignore[arg-type]
-        latency_ms_range=span("latency_ms_range", d.latency_ms_range,  # type: ignore[arg-type]
-                              0.0, 60000.0),
+        loss_range=span("loss_range", d.loss_range, 0.0, 1.0),
+        latency_ms_range=span("latency_ms_range", d.latency_ms_range, 0.0, 60000.0),
         blackout_probability=t.number("blackout_probability", d.blackout_probability,
                                       ge=0, le=1),
         blackout_duration_s=t.number("blackout_duration_s", d.blackout_duration_s, gt=0,

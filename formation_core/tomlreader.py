@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import fields
-from typing import Any
+from typing import Any, overload
 
 from formation_core.errors import ScenarioError
 
@@ -101,6 +101,14 @@ class Reader:
         if not isinstance(value, list):
             self.fail(name, f"must be an array (got {type(value).__name__})")
         return value
+
+    @overload
+    def span(self, name: str, default: tuple[float, float], lo: float, hi: float
+             ) -> tuple[float, float]: ...
+
+    @overload
+    def span(self, name: str, default: None, lo: float, hi: float
+             ) -> tuple[float, float] | None: ...
 
     def span(self, name: str, default: tuple[float, float] | None, lo: float, hi: float
              ) -> tuple[float, float] | None:
