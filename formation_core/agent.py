@@ -61,8 +61,8 @@ from formation_core.reference import ReferenceSamples, path_conflict
 from formation_core.scenario import Scenario
 from formation_core.vehicle import VehicleParams, predict, wrap
 
-__all__ = ["AgentOutput", "FormationAgent", "KnownState", "PendingStep", "Traffic",
-           "radar_keys"]
+# radar_keys: the shells take the radar keys from here, with the agent
+__all__ = ["AgentOutput", "FormationAgent", "PendingStep", "radar_keys"]
 
 TURN_DONE_RPS = math.radians(0.1)  # I4 waits until the detour's turn is flown
 
