@@ -1,8 +1,8 @@
 """What one agent knows of the others (MODEL.md §7): the gossip table of UAV states, the
 position broadcasts heard, the transport's alive set, and the membership derived from them.
 
-The records are small NamedTuples: built for every entry of every plan heard, each step,
-where a dataclass would cost more than the merge itself.
+The records are small NamedTuples (named fields on a plain tuple): the merge builds one for
+each UAV whose news moved on, in every plan heard, every step.
 """
 
 from __future__ import annotations
