@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from formation_core.agent import radar_keys
+from formation_core.metrics import views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
 from wire.lockstep import AgentStep, Tick, VehicleStep
@@ -104,7 +105,8 @@ class RecordBuilder:
                 roles = dict(lead.jammers)
                 jam[k] = [roles.get(r, 0) for r in radars]
                 reference[k] = lead.reference
-                agree[k] = all(a.fsm == lead.fsm and dict(a.jammers) == roles for a in live)
+                agree[k] = views_agree([a.fsm for a in live],
+                                       [[dict(a.jammers).get(r, 0) for r in radars] for a in live])
         return RunRecord(
             t_s=np.arange(T) * sc.dt_s, ids=np.array(ids), states=states, commands=commands,
             desired=desired, fsm_state=fsm, jammer=jam, agree=agree, alive=alive,

@@ -211,14 +211,24 @@ def command_changes(record: RunRecord, states: tuple[int, ...] = (S3, S4)
 
 
 def formation_timeline(record: RunRecord) -> list[Transition]:
-    """The formation-level FSM timeline: the majority state over live agents, and for each
-    change the chain of transitions an agent made to get there (e.g. S5 -I4-> S2 -I2-> S3)."""
+    """The formation-level FSM timeline (uav = 0) of a run: the record's own if it carries
+    one, else :func:`majority_timeline` of its agents' states. The one definition behind
+    the report, the figures, the summary and the map."""
     if record.timeline:
         return list(record.timeline)
-    T = len(record.t_s)
+    return majority_timeline(record.t_s, record.fsm_state, record.members, record.transitions)
+
+
+def majority_timeline(t_s: NDArray[np.float64], fsm_state: NDArray[np.int64],
+                      members: NDArray[np.bool_], transitions: Sequence[Transition]
+                      ) -> list[Transition]:
+    """The majority FSM state over the members at each sample (`fsm_state`, `members`
+    (T, n)); at each change of it, the chain of transitions an agent made to get there
+    (e.g. S5 -I4-> S2 -I2-> S3), or a "merge" entry (event 0) if no agent's chain did."""
+    T = len(t_s)
     fs = []
     for k in range(T):
-        states = record.fsm_state[k][record.members[k]]
+        states = fsm_state[k][members[k]]
         if states.size == 0:
             fs.append(0)
             continue
@@ -226,9 +236,9 @@ def formation_timeline(record: RunRecord) -> list[Transition]:
         fs.append(int(vals[np.argmax(counts)]))
     out: list[Transition] = []
     by_time: dict[float, list[Transition]] = {}
-    for tr in record.transitions:
+    for tr in transitions:
         by_time.setdefault(round(tr.t_s, 6), []).append(tr)
-    dt = float(np.median(np.diff(record.t_s))) if T > 1 else 1.0
+    dt = float(np.median(np.diff(t_s))) if T > 1 else 1.0
     fs = [S1, *fs]  # every agent starts in S1 (free flight)
     for k in range(0, T):
         a, b = fs[k], fs[k + 1]
@@ -236,7 +246,7 @@ def formation_timeline(record: RunRecord) -> list[Transition]:
             continue
         chain: list[Transition] = []
         for back in range(0, 3):  # the agent that moved first, up to two steps earlier
-            t = round(float(record.t_s[k]) - back * dt, 6)
+            t = round(float(t_s[k]) - back * dt, 6)
             for uav in sorted({tr.uav for tr in by_time.get(t, [])}):
                 steps = [tr for tr in by_time[t] if tr.uav == uav]
                 if steps and steps[0].from_state == a and steps[-1].to_state == b:
@@ -245,12 +255,56 @@ def formation_timeline(record: RunRecord) -> list[Transition]:
                 break
         if chain:
             # a self-transition (S5 -I7-> S5: a task seen during a detour, kept for later) does
-            # not change the formation's state: left out, as the tlog's timeline leaves it out
-            out.extend(Transition(float(record.t_s[k]), 0, s.from_state, s.to_state, s.event)
+            # not change the formation's state: left out
+            out.extend(Transition(float(t_s[k]), 0, s.from_state, s.to_state, s.event)
                        for s in chain if s.from_state != s.to_state)
         else:
-            out.append(Transition(float(record.t_s[k]), 0, a, b, 0))
+            out.append(Transition(float(t_s[k]), 0, a, b, 0))
     return out
+
+
+def transitions_timeline(transitions: Sequence[Transition]) -> list[Transition]:
+    """:func:`majority_timeline` for a view that holds only the agents' transitions (the
+    live map). The samples are the transition times, each agent in the `to` state of its
+    latest transition so far; a first sample at the first time holds the states the agents
+    left (each its first transition's `from`), so a formation first heard outside S1 shows
+    a "merge" into that state there. The agents that made a transition vote."""
+    ordered = sorted(transitions, key=lambda tr: (tr.t_s, tr.uav))
+    if not ordered:
+        return []
+    agents = sorted({tr.uav for tr in ordered})
+    times = sorted({round(tr.t_s, 6) for tr in ordered})
+    fsm_state = np.zeros((len(times) + 1, len(agents)), dtype=np.int64)
+    for c, uav in enumerate(agents):
+        own = [tr for tr in ordered if tr.uav == uav]
+        fsm_state[:, c] = own[0].from_state
+        for tr in own:
+            fsm_state[1 + times.index(round(tr.t_s, 6)):, c] = tr.to_state
+    return majority_timeline(np.asarray([times[0], *times]), fsm_state,
+                             np.ones(fsm_state.shape, dtype=bool), ordered)
+
+
+def views_agree(states: Sequence[int], jammers: Sequence[Sequence[int | None]]) -> bool:
+    """One step's agreement of the live agents (MODEL.md §7, `report["agreement"]`): all in
+    the same FSM state, and for every radar one jammer (0: none) in all the views that name
+    one. `jammers[i][r]` is agent i's jammer of radar r, None where its view is not known:
+    a tlog carries each agent's own role only (its id where it jams, None elsewhere), so
+    there this reads "the same state and no radar claimed twice"."""
+    if any(s != states[0] for s in states):
+        return False
+    return all(len({j for j in column if j is not None}) <= 1
+               for column in zip(*jammers, strict=True))
+
+
+def agreement_report(agree: NDArray[np.bool_]) -> dict[str, int]:
+    """`report["agreement"]`: the steps in which the live agents' views disagreed
+    (:func:`views_agree`), and the longest run of such steps."""
+    agree = np.asarray(agree, bool)
+    longest = run = 0
+    for a in agree:
+        run = 0 if a else run + 1
+        longest = max(longest, run)
+    return {"disagree_steps": int((~agree).sum()), "max_disagreement_steps": int(longest)}
 
 
 def compute_report(
@@ -300,11 +354,6 @@ def compute_report(
         ok = np.isfinite(des[:, 0]) & members_all[k]
         if ok.any():
             track.extend(np.hypot(pos[k][ok, 0] - des[ok, 0], pos[k][ok, 1] - des[ok, 1]))
-    agree = np.asarray(record.agree, bool)
-    longest = run = 0
-    for a in agree:
-        run = 0 if a else run + 1
-        longest = max(longest, run)
     report: dict[str, Any] = {
         "scenario": scenario.name,
         "vehicles": int(n),
@@ -322,10 +371,7 @@ def compute_report(
         "solve_ms": _stats(record.solve_ms, ("p50", "p95", "max")),
         "solve_cost": _stats(record.solve_cost, ("p50", "p95", "max", "mean")),
         "solves": len(record.solve_ms),
-        "agreement": {
-            "disagree_steps": int((~agree).sum()),
-            "max_disagreement_steps": int(longest),
-        },
+        "agreement": agreement_report(record.agree),
         "fsm_timeline": [
             {"t_s": tr.t_s, "from": STATE_NAMES.get(tr.from_state, "?"),
              "to": STATE_NAMES.get(tr.to_state, "?"),

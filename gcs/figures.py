@@ -18,10 +18,10 @@ from numpy.typing import NDArray
 
 from formation_core.geometry import wrap_pi
 from formation_core.jamming import radar_keys, radar_north_east
+from formation_core.metrics import formation_timeline
 from formation_core.plan import S4, S5, STATE_NAMES
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
-from gcs.tlog import timeline_of
 
 DPI = 120
 
@@ -42,7 +42,7 @@ def _save(fig: Figure, path: Path) -> Path:
 def _timeline_marks(ax: Axes, record: RunRecord) -> None:
     """Dotted vertical lines at the formation's FSM transitions, labelled at the top."""
     # labels alternate in height, so that close transitions stay legible
-    for k, tr in enumerate(timeline_of(record)):
+    for k, tr in enumerate(formation_timeline(record)):
         ax.axvline(tr.t_s, color="0.6", linestyle=":", linewidth=0.8)
         ax.annotate(
             f"{STATE_NAMES.get(tr.to_state, tr.to_state)}", (tr.t_s, 1.0),
@@ -60,7 +60,7 @@ def phase_spans(record: RunRecord) -> list[tuple[int, float, float]]:
     spans: list[tuple[int, float, float]] = []
     end = float(record.t_s[-1]) if len(record.t_s) else 0.0
     current, since = None, 0.0
-    for tr in timeline_of(record):
+    for tr in formation_timeline(record):
         if current in PHASE_COLOURS and tr.t_s > since:
             spans.append((current, since, tr.t_s))
         current, since = tr.to_state, tr.t_s

@@ -28,11 +28,14 @@ from typing import Any
 import numpy as np
 
 from formation_core.jamming import radar_keys, radar_of
+from formation_core.metrics import formation_timeline, transitions_timeline
 from formation_core.plan import STATE_NAMES
 from formation_core.record import RunRecord, Transition
 from formation_core.reference import mission_reference
 from formation_core.scenario import Scenario
+from gcs.decode import FloatArray, decode
 from gcs.model import GcsModel
+from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
 
 __all__ = ["live_frame", "record_frames", "scene_of", "tlog_plans"]
 
@@ -107,8 +110,6 @@ def _jammers(radars: Sequence[str], ids_roles: Sequence[tuple[int, int | None]]
 
 def live_frame(model: GcsModel, now_s: float) -> dict[str, Any]:
     """The ground station's model now, as one frame."""
-    from gcs.tlog import formation_timeline  # the tlog reader's rule, not a second one
-
     uavs = []
     roles = []
     t_sim = None
@@ -134,7 +135,7 @@ def live_frame(model: GcsModel, now_s: float) -> dict[str, Any]:
     return {"t_s": t_sim, "uavs": uavs, "reference": reference,
             "jammers": _jammers(radars, roles),
             "links": _links(uavs, model.d_com_m, know_heard=True),
-            "timeline": _timeline(formation_timeline(list(model.transitions)))}
+            "timeline": _timeline(transitions_timeline(model.transitions))}
 
 
 PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
@@ -143,30 +144,21 @@ PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
 def tlog_plans(path: Path) -> tuple[dict[PlanKey, list[list[float]]], dict[PlanKey, list[int]]]:
     """The agents' PLAN and HEARD arrays in a tlog, by (UAV, simulated ms)."""
     from gcs.tlog import iter_tlog
-    from wire.telemetry import (
-        HEARD_ARRAY,
-        PLAN_ARRAY,
-        ArrayAssembler,
-        heard_ids,
-        plan_points,
-        text_of,
-    )
 
     plans: dict[PlanKey, list[list[float]]] = {}
     heard: dict[PlanKey, list[int]] = {}
     asm: dict[tuple[int, str], ArrayAssembler] = {}
     for _, msg in iter_tlog(path):
-        if msg.get_type() != "DEBUG_FLOAT_ARRAY":
+        d = decode(msg)
+        s = d.sample
+        if not isinstance(s, FloatArray) or s.name not in (PLAN_ARRAY, HEARD_ARRAY):
             continue
-        name, uid = text_of(msg.name), int(msg.get_srcSystem())
-        if name not in (PLAN_ARRAY, HEARD_ARRAY):
-            continue
-        flat = asm.setdefault((uid, name), ArrayAssembler()).add(
-            int(msg.time_usec), int(msg.array_id), list(msg.data))
+        flat = asm.setdefault((d.sysid, s.name), ArrayAssembler()).add(
+            s.time_usec, s.array_id, s.data)
         if flat is None:
             continue
-        key = (uid, round(msg.time_usec / 1000))
-        if name == PLAN_ARRAY:
+        key = (d.sysid, round(s.time_usec / 1000))
+        if s.name == PLAN_ARRAY:
             plans[key] = [[round(n, 2), round(e, 2)] for n, e in plan_points(flat)]
         else:
             heard[key] = heard_ids(flat)
@@ -178,11 +170,9 @@ def record_frames(record: RunRecord, scenario: Scenario,
                   heard: dict[PlanKey, list[int]] | None = None) -> list[dict[str, Any]]:
     """One frame per sample of a finished run (positions exactly as the record has them);
     with `plans`/`heard` (from its tlog, :func:`tlog_plans`), those of each step too."""
-    from gcs.tlog import timeline_of
-
     radars = radar_keys(scenario)
     ids = [int(v) for v in record.ids]
-    timeline = timeline_of(record)
+    timeline = formation_timeline(record)
     frames = []
     for k, t in enumerate(record.t_s):
         jam = record.jammer[k] if record.jammer.size else np.zeros(0, int)

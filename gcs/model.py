@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -37,25 +37,28 @@ from formation_core.geometry import geodetic_to_ned, is_connected, pairwise_dist
 from formation_core.plan import STATE_NAMES
 from formation_core.record import Transition
 from formation_core.scenario import Scenario
-from wire.mavlink import MAV_CMD_FORMATION
-from wire.telemetry import (
-    HEARD_ARRAY,
-    PLAN_ARRAY,
-    ArrayAssembler,
-    heard_ids,
-    named_value,
-    parse_fsm_text,
-    plan_points,
-    text_of,
+from gcs.decode import (
+    AGENT_COMPID,
+    Attitude,
+    CommandAck,
+    FloatArray,
+    GlobalPosition,
+    Heartbeat,
+    HomePosition,
+    Hud,
+    LocalPosition,
+    NamedFloat,
+    NamedInt,
+    StatusText,
+    VehicleTarget,
+    decode,
 )
+from wire.mavlink import MAV_CMD_FORMATION
+from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
 
 STALE_S = 1.5
 LOST_S = 3.5
 SETPOINT_FRESH_S = 3.0  # an agent command older than this yields to the vehicle's target
-AGENT_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
-AUTOPILOT_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
-UINT16_UNKNOWN = 65535
-POSITION_TARGET_YAW_IGNORE = 1024
 
 
 SEVERITY_NAMES = {
@@ -240,36 +243,33 @@ class GcsModel:
     def feed(self, msg: mavlink2.MAVLink_message, now_s: float) -> list[ModelEvent]:
         """Apply one decoded message; returns the events worth a log line."""
         self.messages += 1
-        kind = msg.get_type()
-        sysid = int(msg.get_srcSystem())
-        compid = int(msg.get_srcComponent())
-        if kind == "HEARTBEAT" and (msg.type == mavlink2.MAV_TYPE_GCS or sysid == self.own_sysid):
-            self.other_gcs[(sysid, compid)] = now_s
+        d = decode(msg)
+        s = d.sample
+        if isinstance(s, Heartbeat) and (s.source == "gcs" or d.sysid == self.own_sysid):
+            self.other_gcs[(d.sysid, d.compid)] = now_s
             return []
-        if sysid == self.own_sysid or not 1 <= sysid <= 254:
+        if d.sysid == self.own_sysid or not 1 <= d.sysid <= 254 or s is None:
             return []
-        handler = getattr(self, "_on_" + kind.lower(), None)
-        if handler is None:
-            return []
-        u = self._uav(sysid)
-        if hasattr(msg, "time_boot_ms"):
-            u.sim_time_s = msg.time_boot_ms / 1000.0
-        return handler(u, msg, compid, now_s) or []
+        u = self._uav(d.sysid)
+        if d.t_boot_s is not None:
+            u.sim_time_s = d.t_boot_s
+        return self._HANDLERS[type(s)](self, u, s, d.compid, now_s) or []
 
-    def _on_heartbeat(self, u: _Uav, msg: Any, compid: int, now_s: float) -> list[ModelEvent]:
+    def _on_heartbeat(self, u: _Uav, s: Heartbeat, compid: int, now_s: float
+                      ) -> list[ModelEvent]:
         events: list[ModelEvent] = []
-        if compid == AGENT_COMPID or msg.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER:
+        if s.source == "agent":
             if u.agent_hb_s is None:
                 events.append(ModelEvent("agent", u.id, f"UAV {u.id}: agent discovered"))
             u.agent_hb_s = now_s
-            if 1 <= msg.custom_mode <= 5:
-                u.fsm = int(msg.custom_mode)
-        elif compid == AUTOPILOT_COMPID:
+            if s.fsm_state is not None:
+                u.fsm = s.fsm_state
+        elif s.source == "vehicle":
             if u.vehicle_hb_s is None:
                 events.append(ModelEvent("vehicle", u.id, f"UAV {u.id}: vehicle discovered"))
             u.vehicle_hb_s = now_s
-            u.vehicle_mode = int(msg.custom_mode)
-            u.vehicle_status = int(msg.system_status)
+            u.vehicle_mode = s.custom_mode
+            u.vehicle_status = s.system_status
         else:
             return []
         self._listed.add(u.id)
@@ -278,47 +278,44 @@ class GcsModel:
     def _set_position(self, u: _Uav, north: float, east: float, from_global: bool) -> None:
         u.north_m, u.east_m, u.pos_from_global = float(north), float(east), from_global
 
-    def _on_global_position_int(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
+    def _on_global_position(self, u: _Uav, s: GlobalPosition, compid: int, now_s: float
+                            ) -> None:
         origin = self._origin or u.home
         if origin is None:
             # no scenario and no HOME_POSITION: the first fix heard anchors the frame
-            origin = self._origin = (lat, lon)
+            origin = self._origin = (s.lat_deg, s.lon_deg)
         scenario_frame = self._origin is not None and self.scenario is not None
         if scenario_frame or not (u.north_m is not None and not u.pos_from_global):
-            n, e = geodetic_to_ned(origin[0], origin[1], lat, lon)
+            n, e = geodetic_to_ned(origin[0], origin[1], s.lat_deg, s.lon_deg)
             self._set_position(u, float(n), float(e), True)
-        u.speed_mps = math.hypot(msg.vx, msg.vy) / 100.0
-        if msg.hdg != UINT16_UNKNOWN:
-            u.heading_rad = math.radians(msg.hdg / 100.0)
+        u.speed_mps = s.speed_mps
+        if s.heading_rad is not None:
+            u.heading_rad = s.heading_rad
 
-    def _on_local_position_ned(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
+    def _on_local_position(self, u: _Uav, s: LocalPosition, compid: int, now_s: float) -> None:
         if not (self.scenario is not None and u.pos_from_global):
-            self._set_position(u, msg.x, msg.y, False)
+            self._set_position(u, s.north_m, s.east_m, False)
         if not u.pos_from_global:
-            u.speed_mps = math.hypot(msg.vx, msg.vy)
+            u.speed_mps = s.speed_mps
 
-    def _on_home_position(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        u.home = (msg.latitude * 1e-7, msg.longitude * 1e-7)
+    def _on_home_position(self, u: _Uav, s: HomePosition, compid: int, now_s: float) -> None:
+        u.home = (s.lat_deg, s.lon_deg)
 
-    def _on_vfr_hud(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        u.speed_mps = float(msg.groundspeed)
-        u.heading_rad = math.radians(msg.heading)
+    def _on_hud(self, u: _Uav, s: Hud, compid: int, now_s: float) -> None:
+        u.speed_mps = s.groundspeed_mps
+        u.heading_rad = s.heading_rad
 
-    def _on_attitude(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        u.heading_rad = float(msg.yaw) % (2 * math.pi)
+    def _on_attitude(self, u: _Uav, s: Attitude, compid: int, now_s: float) -> None:
+        u.heading_rad = s.yaw_rad % (2 * math.pi)
 
-    def _on_position_target_local_ned(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        u.target_speed = math.hypot(msg.vx, msg.vy)
-        if msg.type_mask & POSITION_TARGET_YAW_IGNORE:
-            u.target_heading = math.atan2(msg.vy, msg.vx) % (2 * math.pi)
-        else:
-            u.target_heading = float(msg.yaw) % (2 * math.pi)
+    def _on_vehicle_target(self, u: _Uav, s: VehicleTarget, compid: int, now_s: float) -> None:
+        u.target_speed = s.speed_mps
+        u.target_heading = s.heading_rad % (2 * math.pi)
 
-    def _on_named_value_int(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        name, value = named_value(msg)
-        if name == "FSM" and 1 <= value <= 5:
-            u.fsm = value
+    def _on_named_int(self, u: _Uav, s: NamedInt, compid: int, now_s: float) -> None:
+        name, value = s.name, s.value
+        if s.fsm_state is not None:
+            u.fsm = s.fsm_state
         elif name == "ROLE":
             u.role = value
         elif name == "SLOT":
@@ -329,48 +326,54 @@ class GcsModel:
             u.members = value
         u.values[name] = float(value)
 
-    def _on_named_value_float(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        name, value = named_value(msg)
-        if name == "VCMD":
-            u.agent_speed_cmd, u.agent_cmd_s = value, now_s
-        elif name == "HDGCMD":
-            u.agent_heading_cmd, u.agent_cmd_s = math.radians(value), now_s
-        elif name == "SOLVE_MS":
-            u.solve_ms = value
-        u.values[name] = value
+    def _on_named_float(self, u: _Uav, s: NamedFloat, compid: int, now_s: float) -> None:
+        if s.name == "VCMD":
+            u.agent_speed_cmd, u.agent_cmd_s = s.value_si, now_s
+        elif s.name == "HDGCMD":
+            u.agent_heading_cmd, u.agent_cmd_s = s.value_si, now_s
+        elif s.name == "SOLVE_MS":
+            u.solve_ms = s.value
+        u.values[s.name] = s.value
 
-    def _on_debug_float_array(self, u: _Uav, msg: Any, compid: int, now_s: float) -> None:
-        name = text_of(msg.name)
-        if compid != AGENT_COMPID or name not in (PLAN_ARRAY, HEARD_ARRAY):
+    def _on_float_array(self, u: _Uav, s: FloatArray, compid: int, now_s: float) -> None:
+        if compid != AGENT_COMPID or s.name not in (PLAN_ARRAY, HEARD_ARRAY):
             return
-        flat = u.arrays.setdefault(name, ArrayAssembler()).add(
-            int(msg.time_usec), int(msg.array_id), list(msg.data))
+        flat = u.arrays.setdefault(s.name, ArrayAssembler()).add(
+            s.time_usec, s.array_id, s.data)
         if flat is None:
             return
-        if name == PLAN_ARRAY:
+        if s.name == PLAN_ARRAY:
             u.plan = tuple(plan_points(flat))
         else:
             u.heard = tuple(heard_ids(flat))
 
-    def _on_statustext(self, u: _Uav, msg: Any, compid: int, now_s: float) -> list[ModelEvent]:
-        text = text_of(msg.text)
-        self.statustexts.append(StatusLine(now_s, u.id, compid, int(msg.severity), text))
-        parsed = parse_fsm_text(text)
-        if parsed is None:
+    def _on_status_text(self, u: _Uav, s: StatusText, compid: int, now_s: float
+                        ) -> list[ModelEvent]:
+        self.statustexts.append(StatusLine(now_s, u.id, compid, s.severity, s.text))
+        if s.fsm is None:
             return [ModelEvent("statustext", u.id, f"[{u.id}/{compid}] "
-                               f"{SEVERITY_NAMES.get(msg.severity, msg.severity)} {text}")]
-        a, b, ev, t = parsed
-        self.transitions.append(Transition(t, u.id, a, b, ev))
-        u.fsm = b
-        return [ModelEvent("transition", u.id, f"UAV {u.id}: {text}")]
+                               f"{SEVERITY_NAMES.get(s.severity, s.severity)} {s.text}")]
+        f = s.fsm
+        self.transitions.append(Transition(f.t_s, u.id, f.from_state, f.to_state, f.event))
+        u.fsm = f.to_state
+        return [ModelEvent("transition", u.id, f"UAV {u.id}: {s.text}")]
 
-    def _on_command_ack(self, u: _Uav, msg: Any, compid: int, now_s: float) -> list[ModelEvent]:
-        if msg.command != MAV_CMD_FORMATION:
+    def _on_command_ack(self, u: _Uav, s: CommandAck, compid: int, now_s: float
+                        ) -> list[ModelEvent]:
+        if s.command != MAV_CMD_FORMATION:
             return []
-        rec = AckRecord(now_s, u.id, compid, int(msg.result))
+        rec = AckRecord(now_s, u.id, compid, s.result)
         self.acks.append(rec)
         return [ModelEvent("ack", u.id, f"UAV {u.id}/{compid}: formation command "
                            f"{rec.result_name}")]
+
+    _HANDLERS: ClassVar[dict[type, Any]] = {
+        Heartbeat: _on_heartbeat, GlobalPosition: _on_global_position,
+        LocalPosition: _on_local_position, HomePosition: _on_home_position, Hud: _on_hud,
+        Attitude: _on_attitude, VehicleTarget: _on_vehicle_target, NamedInt: _on_named_int,
+        NamedFloat: _on_named_float, FloatArray: _on_float_array,
+        StatusText: _on_status_text, CommandAck: _on_command_ack,
+    }
 
     # ------------------------------------------------------------------ reading
     def uav_ids(self) -> list[int]:

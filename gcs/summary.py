@@ -9,11 +9,11 @@ from typing import Any
 import numpy as np
 
 from formation_core.geometry import is_connected
+from formation_core.metrics import formation_timeline
 from formation_core.plan import S3, STATE_NAMES
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
 from gcs.figures import pair_distances, tracking_errors
-from gcs.tlog import timeline_of
 
 
 def _pct(values: list[float] | np.ndarray) -> dict[str, float] | None:
@@ -136,7 +136,7 @@ def summary_markdown(record: RunRecord, scenario: Scenario, *, source: str = "",
                 lines.append(f"| {key} | " + ", ".join(
                     f"{a} {b:.4g}" for a, b in value.items()) + " |")
     lines += ["", "## FSM timeline (formation)", ""]
-    timeline = timeline_of(record)
+    timeline = formation_timeline(record)
     if timeline:
         lines += ["| t (s) | from | to | event |", "|---|---|---|---|"]
         for tr in timeline:

@@ -39,16 +39,21 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import PayloadError
 from formation_core.geometry import geodetic_to_ned
+from formation_core.metrics import majority_timeline, views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
-from gcs.model import (
-    AGENT_COMPID,
-    POSITION_TARGET_YAW_IGNORE,
-    UINT16_UNKNOWN,
-    text_of,
+from gcs.decode import (
+    GlobalPosition,
+    Heartbeat,
+    LocalPosition,
+    NamedFloat,
+    NamedInt,
+    Sample,
+    StatusText,
+    VehicleTarget,
+    decode,
 )
 from wire.mavlink import split_datagram
-from wire.telemetry import named_value, parse_fsm_text
 
 HOLD_STEPS = 2.5
 LOST_S = 3.5
@@ -143,6 +148,175 @@ class _Uav:
     ref_e: _Series = field(default_factory=_Series)
 
 
+# an agent's named floats held per UAV (their `_Uav` series, values in SI units)
+_HELD_FLOATS = {"VCMD": "agent_v", "HDGCMD": "agent_h", "DES_N": "des_n", "DES_E": "des_e",
+                "FCOST": "fcost", "REF_N": "ref_n", "REF_E": "ref_e"}
+
+
+@dataclass
+class _Samples:
+    """Everything a tlog says, per UAV on its simulated clock, and the run-wide lists."""
+
+    uavs: dict[int, _Uav] = field(default_factory=lambda: defaultdict(_Uav))
+    solve_ms: list[float] = field(default_factory=list)
+    solve_cost: list[float] = field(default_factory=list)
+    solve_violation: list[float] = field(default_factory=list)
+    transitions: list[Transition] = field(default_factory=list)
+    stats: TlogStats = field(default_factory=TlogStats)
+
+    def add(self, u: _Uav, sysid: int, s: Sample, t: float, origin: tuple[float, float]
+            ) -> None:
+        """File one sample of UAV `sysid` taken at simulated time `t`."""
+        if isinstance(s, GlobalPosition):
+            n, e = geodetic_to_ned(origin[0], origin[1], s.lat_deg, s.lon_deg)
+            hdg = s.heading_rad if s.heading_rad is not None else s.course_rad
+            u.glob.add(t, float(n), float(e), s.speed_mps, hdg)
+        elif isinstance(s, LocalPosition):
+            u.local.add(t, s.north_m, s.east_m, s.speed_mps, s.course_rad)
+        elif isinstance(s, VehicleTarget):
+            u.target.add(t, s.speed_mps, s.heading_rad)
+        elif isinstance(s, NamedFloat):
+            held = _HELD_FLOATS.get(s.name)
+            if held is not None:
+                getattr(u, held).add(t, s.value_si)
+            elif s.name == "SOLVE_MS":
+                self.solve_ms.append(s.value)
+            elif s.name == "COST":
+                self.solve_cost.append(s.value)
+            elif s.name == "VIOL":
+                self.solve_violation.append(s.value)
+        elif isinstance(s, NamedInt):
+            if s.fsm_state is not None:
+                u.fsm.add(t, s.fsm_state)
+            elif s.name == "ROLE":
+                u.role.add(t, s.value)
+        elif isinstance(s, Heartbeat) and s.fsm_state is not None:
+            u.fsm.add(t, s.fsm_state)
+        elif isinstance(s, StatusText) and s.fsm is not None:
+            f = s.fsm  # at its own simulated time
+            self.transitions.append(Transition(f.t_s, sysid, f.from_state, f.to_state, f.event))
+            u.fsm.add(f.t_s, f.to_state)
+
+
+def _read_samples(path: str | Path, scenario: Scenario) -> _Samples:
+    """The tlog's samples; a message without a time of its own takes the latest simulated
+    time of its sysid."""
+    out = _Samples()
+    origin = (scenario.origin.lat_deg, scenario.origin.lon_deg)
+    sim_now: dict[int, float] = {}
+    for _, msg in iter_tlog(path, out.stats):
+        d = decode(msg)
+        if not 1 <= d.sysid <= 254:
+            continue
+        if isinstance(d.sample, Heartbeat) and d.sample.source == "gcs":
+            continue
+        if d.t_boot_s is not None:
+            sim_now[d.sysid] = d.t_boot_s
+        u = out.uavs[d.sysid]
+        if d.sample is not None:
+            out.add(u, d.sysid, d.sample, sim_now.get(d.sysid, math.nan), origin)
+    return out
+
+
+@dataclass
+class _Columns:
+    """The per-UAV arrays of the record, (T, n, ...) at the control times."""
+
+    states: NDArray[np.float64]
+    commands: NDArray[np.float64]
+    desired: NDArray[np.float64]
+    fsm_state: NDArray[np.int64]
+    alive: NDArray[np.bool_]
+    role_masks: NDArray[np.int64]
+    formation_cost: NDArray[np.float64]
+
+
+def _hold_uavs(samples: _Samples, ids: list[int], pos: dict[int, _Series],
+               grid: NDArray[np.float64], dt: float) -> _Columns:
+    """Sample-and-hold of every UAV's series at the control times (module docstring)."""
+    T, n = len(grid), len(ids)
+    hold_s = HOLD_STEPS * dt
+    c = _Columns(states=np.full((T, n, 4), np.nan), commands=np.full((T, n, 2), np.nan),
+                 desired=np.full((T, n, 4), np.nan), fsm_state=np.zeros((T, n), dtype=np.int64),
+                 alive=np.zeros((T, n), dtype=bool),
+                 role_masks=np.zeros((T, n), dtype=np.int64),
+                 formation_cost=np.full((T, n), np.nan))
+    for j, vid in enumerate(ids):
+        u = samples.uavs[vid]
+        st, age = pos[vid].hold(grid, 4)
+        live = age <= max(LOST_S, 3 * dt)
+        c.states[live, j] = st[live]
+        c.alive[:, j] = live
+        if u.agent_v.t:
+            v, _ = u.agent_v.hold(grid, 1, hold_s)
+            h, _ = u.agent_h.hold(grid, 1, hold_s)
+            c.commands[:, j, 0], c.commands[:, j, 1] = v[:, 0], h[:, 0]
+        else:
+            target, _ = u.target.hold(grid, 2, hold_s)
+            c.commands[:, j] = target
+        dn, _ = u.des_n.hold(grid, 1, hold_s)
+        de, _ = u.des_e.hold(grid, 1, hold_s)
+        c.desired[:, j, 0], c.desired[:, j, 1] = dn[:, 0], de[:, 0]
+        if u.fcost.t:
+            fc, _ = u.fcost.hold(grid, 1, hold_s)
+            c.formation_cost[:, j] = fc[:, 0]
+        f, _ = u.fsm.hold(grid, 1)
+        c.fsm_state[:, j] = np.where(np.isfinite(f[:, 0]), f[:, 0], 0).astype(np.int64)
+        r, _ = u.role.hold(grid, 1)
+        c.role_masks[:, j] = np.where(np.isfinite(r[:, 0]), r[:, 0], 0).astype(np.int64)
+    return c
+
+
+def _reference(samples: _Samples, ids: list[int], grid: NDArray[np.float64], dt: float
+               ) -> NDArray[np.float64] | None:
+    """(T, 4) the virtual leader's north/east from the lowest id whose agent reports it at
+    each time (speed and heading NaN); None if no agent does."""
+    reference = None
+    for vid in ids:
+        u = samples.uavs[vid]
+        if not u.ref_n.t:
+            continue
+        rn, _ = u.ref_n.hold(grid, 1, HOLD_STEPS * dt)
+        re_, _ = u.ref_e.hold(grid, 1, HOLD_STEPS * dt)
+        if reference is None:
+            reference = np.full((len(grid), 4), np.nan)
+        fill = np.isnan(reference[:, 0]) & np.isfinite(rn[:, 0]) & np.isfinite(re_[:, 0])
+        reference[fill, 0], reference[fill, 1] = rn[fill, 0], re_[fill, 0]
+    return reference
+
+
+def _claims(c: _Columns, n_radars: int) -> NDArray[np.bool_]:
+    """(T, n, max(n_radars, 1)): UAV j claims radar r (bit r of its ROLE)."""
+    bits = np.arange(max(n_radars, 1))
+    return ((c.role_masks[:, :, None] >> bits) & 1).astype(bool)
+
+
+def _jammers(c: _Columns, ids: list[int], n_radars: int) -> NDArray[np.int64]:
+    """(T, n_radars) the jammer of each radar: the lowest live id claiming it (0: none)."""
+    jammer = np.zeros((len(c.alive), n_radars), dtype=np.int64)
+    claims = _claims(c, n_radars)
+    for k in range(n_radars):
+        live_claims = claims[:, :, k] & c.alive
+        first = np.argmax(live_claims, axis=1)
+        has = live_claims.any(axis=1)
+        jammer[has, k] = np.asarray(ids)[first[has]]
+    return jammer
+
+
+def _agreement(c: _Columns, ids: list[int], n_radars: int) -> NDArray[np.bool_]:
+    """(T,) `views_agree` of the live agents with an FSM state: a tlog carries each agent's
+    own role only, so each names itself for the radars it claims and nothing else."""
+    agree = np.ones(len(c.alive), dtype=bool)
+    claims = _claims(c, n_radars)
+    for k in range(len(agree)):
+        live = np.flatnonzero(c.alive[k] & (c.fsm_state[k] > 0))
+        if live.size:
+            agree[k] = views_agree(
+                [int(s) for s in c.fsm_state[k, live]],
+                [[ids[j] if claimed else None for claimed in claims[k, j]] for j in live])
+    return agree
+
+
 def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = None
                      ) -> RunRecord:
     """Rebuild the run's :class:`RunRecord` from a ground-station tlog (module docstring).
@@ -152,184 +326,36 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
     dt = float(dt_s if dt_s is not None else scenario.dt_s)
     if not dt > 0:
         raise PayloadError(f"{path}: dt_s must be > 0 (got {dt})")
-    lat0, lon0 = scenario.origin.lat_deg, scenario.origin.lon_deg
-    uavs: dict[int, _Uav] = defaultdict(_Uav)
-    sim_now: dict[int, float] = {}
-    solve_ms: list[float] = []
-    solve_cost: list[float] = []
-    solve_viol: list[float] = []
-    transitions: list[Transition] = []
-    stats = TlogStats()
-    for _, msg in iter_tlog(path, stats):
-        sysid, compid = int(msg.get_srcSystem()), int(msg.get_srcComponent())
-        if not 1 <= sysid <= 254:
-            continue
-        kind = msg.get_type()
-        if kind == "HEARTBEAT" and msg.type == mavlink2.MAV_TYPE_GCS:
-            continue
-        if hasattr(msg, "time_boot_ms"):
-            sim_now[sysid] = msg.time_boot_ms / 1000.0
-        t = sim_now.get(sysid, math.nan)
-        u = uavs[sysid]
-        if kind == "GLOBAL_POSITION_INT":
-            n, e = geodetic_to_ned(lat0, lon0, msg.lat * 1e-7, msg.lon * 1e-7)
-            if msg.hdg != UINT16_UNKNOWN:
-                hdg = math.radians(msg.hdg / 100.0)
-            else:
-                hdg = math.atan2(msg.vy, msg.vx)
-            u.glob.add(t, float(n), float(e), math.hypot(msg.vx, msg.vy) / 100.0, hdg)
-        elif kind == "LOCAL_POSITION_NED":
-            u.local.add(t, msg.x, msg.y, math.hypot(msg.vx, msg.vy), math.atan2(msg.vy, msg.vx))
-        elif kind == "POSITION_TARGET_LOCAL_NED":
-            if msg.type_mask & POSITION_TARGET_YAW_IGNORE:
-                hdg = math.atan2(msg.vy, msg.vx)
-            else:
-                hdg = float(msg.yaw)
-            u.target.add(t, math.hypot(msg.vx, msg.vy), hdg)
-        elif kind == "NAMED_VALUE_FLOAT":
-            name, value = named_value(msg)
-            if name == "VCMD":
-                u.agent_v.add(t, value)
-            elif name == "HDGCMD":
-                u.agent_h.add(t, math.radians(value))
-            elif name == "DES_N":
-                u.des_n.add(t, value)
-            elif name == "DES_E":
-                u.des_e.add(t, value)
-            elif name == "FCOST":
-                u.fcost.add(t, value)
-            elif name == "REF_N":
-                u.ref_n.add(t, value)
-            elif name == "REF_E":
-                u.ref_e.add(t, value)
-            elif name == "SOLVE_MS":
-                solve_ms.append(value)
-            elif name == "COST":
-                solve_cost.append(value)
-            elif name == "VIOL":
-                solve_viol.append(value)
-        elif kind == "NAMED_VALUE_INT":
-            name, value = named_value(msg)
-            if name == "FSM" and 1 <= value <= 5:
-                u.fsm.add(t, value)
-            elif name == "ROLE":
-                u.role.add(t, value)
-        elif kind == "HEARTBEAT" and compid == AGENT_COMPID and 1 <= msg.custom_mode <= 5:
-            u.fsm.add(t, msg.custom_mode)
-        elif kind == "STATUSTEXT":
-            parsed = parse_fsm_text(text_of(msg.text))
-            if parsed is not None:
-                a, b, ev, t_fsm = parsed
-                transitions.append(Transition(t_fsm, sysid, a, b, ev))
-                u.fsm.add(t_fsm, b)
-
+    samples = _read_samples(path, scenario)
+    uavs = samples.uavs
     ids = sorted(v for v, u in uavs.items() if u.glob.t or u.local.t)
     if not ids:
         raise PayloadError(f"{path}: no vehicle position (GLOBAL_POSITION_INT or "
-                           f"LOCAL_POSITION_NED) in {stats.records} records")
-    pos_series = {v: (uavs[v].glob if uavs[v].glob.t else uavs[v].local) for v in ids}
-    t_first = min(min(s.t) for s in pos_series.values())
-    t_last = max(max(s.t) for s in pos_series.values())
+                           f"LOCAL_POSITION_NED) in {samples.stats.records} records")
+    pos = {v: (uavs[v].glob if uavs[v].glob.t else uavs[v].local) for v in ids}
+    t_first = min(min(s.t) for s in pos.values())
+    t_last = max(max(s.t) for s in pos.values())
     k0, k1 = math.ceil(t_first / dt - 1e-9), math.floor(t_last / dt + 1e-9)
     grid = np.arange(k0, k1 + 1, dtype=float) * dt
-    T, n = len(grid), len(ids)
-    hold_s = HOLD_STEPS * dt
-    states = np.full((T, n, 4), np.nan)
-    commands = np.full((T, n, 2), np.nan)
-    desired = np.full((T, n, 4), np.nan)
-    fsm_state = np.zeros((T, n), dtype=np.int64)
-    alive = np.zeros((T, n), dtype=bool)
+    c = _hold_uavs(samples, ids, pos, grid, dt)
     n_radars = len(scenario.ewr) + len(scenario.adr)
-    jammer = np.zeros((T, n_radars), dtype=np.int64)
-    role_masks = np.zeros((T, n), dtype=np.int64)
-    fcost = np.full((T, n), np.nan)
-    for j, vid in enumerate(ids):
-        u = uavs[vid]
-        st, age = pos_series[vid].hold(grid, 4)
-        live = age <= max(LOST_S, 3 * dt)
-        states[live, j] = st[live]
-        alive[:, j] = live
-        if u.agent_v.t:
-            v, _ = u.agent_v.hold(grid, 1, hold_s)
-            h, _ = u.agent_h.hold(grid, 1, hold_s)
-            commands[:, j, 0], commands[:, j, 1] = v[:, 0], h[:, 0]
-        else:
-            c, _ = u.target.hold(grid, 2, hold_s)
-            commands[:, j] = c
-        dn, _ = u.des_n.hold(grid, 1, hold_s)
-        de, _ = u.des_e.hold(grid, 1, hold_s)
-        desired[:, j, 0], desired[:, j, 1] = dn[:, 0], de[:, 0]
-        if u.fcost.t:
-            fc, _ = u.fcost.hold(grid, 1, hold_s)
-            fcost[:, j] = fc[:, 0]
-        f, _ = u.fsm.hold(grid, 1)
-        fsm_state[:, j] = np.where(np.isfinite(f[:, 0]), f[:, 0], 0).astype(np.int64)
-        r, _ = u.role.hold(grid, 1)
-        role_masks[:, j] = np.where(np.isfinite(r[:, 0]), r[:, 0], 0).astype(np.int64)
-    reference = None
-    for vid in ids:  # the lowest id whose agent reports the virtual leader, at each time
-        u = uavs[vid]
-        if not u.ref_n.t:
-            continue
-        rn, _ = u.ref_n.hold(grid, 1, hold_s)
-        re_, _ = u.ref_e.hold(grid, 1, hold_s)
-        if reference is None:
-            reference = np.full((T, 4), np.nan)
-        fill = np.isnan(reference[:, 0]) & np.isfinite(rn[:, 0]) & np.isfinite(re_[:, 0])
-        reference[fill, 0], reference[fill, 1] = rn[fill, 0], re_[fill, 0]
-    for k in range(n_radars):  # lowest id claiming radar k (ids are sorted)
-        claims = ((role_masks >> k) & 1).astype(bool) & alive
-        first = np.argmax(claims, axis=1)
-        has = claims.any(axis=1)
-        jammer[has, k] = np.asarray(ids)[first[has]]
-    agree = np.ones(T, dtype=bool)
-    for k in range(T):
-        live = alive[k] & (fsm_state[k] > 0)
-        if live.any():
-            s = fsm_state[k, live]
-            claims = ((role_masks[k, live, None] >> np.arange(max(n_radars, 1))) & 1)
-            agree[k] = bool((s == s[0]).all() and (claims.sum(axis=0) <= 1).all())
-    transitions.sort(key=lambda tr: (tr.t_s, tr.uav))
+    transitions = sorted(samples.transitions, key=lambda tr: (tr.t_s, tr.uav))
     return RunRecord(
         t_s=grid,
         ids=np.asarray(ids, dtype=np.int64),
-        states=states,
-        commands=commands,
-        desired=desired,
-        fsm_state=fsm_state,
-        jammer=jammer,
-        agree=agree,
-        alive=alive,
-        solve_ms=solve_ms,
-        solve_cost=solve_cost,
-        solve_violation=solve_viol,
+        states=c.states,
+        commands=c.commands,
+        desired=c.desired,
+        fsm_state=c.fsm_state,
+        jammer=_jammers(c, ids, n_radars),
+        agree=_agreement(c, ids, n_radars),
+        alive=c.alive,
+        solve_ms=samples.solve_ms,
+        solve_cost=samples.solve_cost,
+        solve_violation=samples.solve_violation,
         transitions=transitions,
-        timeline=formation_timeline(transitions),
-        reference=reference,
-        formation_cost=fcost,
+        # the one timeline rule (the report's), on the states as held here
+        timeline=majority_timeline(grid, c.fsm_state, c.alive, transitions),
+        reference=_reference(samples, ids, grid, dt),
+        formation_cost=c.formation_cost,
     )
-
-
-def formation_timeline(transitions: list[Transition]) -> list[Transition]:
-    """The formation-level timeline from every agent's transitions (uav = 0).
-
-    Walking the transitions in time order, one whose `from` state is the formation's
-    current state moves the formation on; the same transition made by the other agents
-    afterwards is then a repeat and skipped. The formation starts in the first
-    transition's `from` state.
-    """
-    out: list[Transition] = []
-    ordered = sorted(transitions, key=lambda tr: (tr.t_s, tr.uav))
-    if not ordered:
-        return out
-    current = ordered[0].from_state
-    for tr in ordered:
-        if tr.from_state == current and tr.to_state != current:
-            out.append(Transition(tr.t_s, 0, tr.from_state, tr.to_state, tr.event))
-            current = tr.to_state
-    return out
-
-
-def timeline_of(record: RunRecord) -> list[Transition]:
-    """The record's formation timeline, or one derived from its agents' transitions."""
-    return list(record.timeline) if record.timeline else formation_timeline(record.transitions)
