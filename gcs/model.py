@@ -5,7 +5,8 @@ clock the link-state ages are measured in, as in QGroundControl). A UAV appears 
 HEARTBEAT from its vehicle (compid 1) or its agent (compid 191) arrives; data that arrive
 before are kept.
 
-What each column comes from (docs/WIRE.md):
+What each column comes from (docs/WIRE.md; every message is read through `gcs.decode`,
+as the tlog replay reads it):
 
 - FSM state: the agent's HEARTBEAT `custom_mode`, NAMED_VALUE_INT ``FSM``, or the ``to``
   state of its last ``FSM Sa>Sb Ik t=..`` STATUSTEXT, whichever came last.

@@ -17,7 +17,11 @@ At each control time ``t_k = k * dt`` the latest sample at or before ``t_k`` is 
 - desired slot position: the agent's optional ``DES_N`` / ``DES_E`` (m), NaN otherwise;
 - reference (virtual leader) north/east: the optional ``REF_N`` / ``REF_E`` (m) of the
   lowest-id agent that sends them at that time; no reference without them;
-- `solve_ms`, `solve_cost`, `solve_violation`: every ``SOLVE_MS`` / ``COST`` / ``VIOL``.
+- `solve_ms`, `solve_cost`, `solve_violation`: every ``SOLVE_MS`` / ``COST`` / ``VIOL``;
+- agreement: `formation_core.metrics.views_agree` of each agent's state and own role;
+  timeline: the report's rule (`metrics.majority_timeline`) on the held FSM states.
+
+Messages are read through `gcs.decode`, as the live model reads them.
 
 Commands and desired positions older than `HOLD_STEPS` control steps count as absent
 (NaN); a vehicle is alive at ``t_k`` while its last state sample is at most
