@@ -263,27 +263,6 @@ def majority_timeline(t_s: NDArray[np.float64], fsm_state: NDArray[np.int64],
     return out
 
 
-def transitions_timeline(transitions: Sequence[Transition]) -> list[Transition]:
-    """:func:`majority_timeline` for a view that holds only the agents' transitions (the
-    live map). The samples are the transition times, each agent in the `to` state of its
-    latest transition so far; a first sample at the first time holds the states the agents
-    left (each its first transition's `from`), so a formation first heard outside S1 shows
-    a "merge" into that state there. The agents that made a transition vote."""
-    ordered = sorted(transitions, key=lambda tr: (tr.t_s, tr.uav))
-    if not ordered:
-        return []
-    agents = sorted({tr.uav for tr in ordered})
-    times = sorted({round(tr.t_s, 6) for tr in ordered})
-    fsm_state = np.zeros((len(times) + 1, len(agents)), dtype=np.int64)
-    for c, uav in enumerate(agents):
-        own = [tr for tr in ordered if tr.uav == uav]
-        fsm_state[:, c] = own[0].from_state
-        for tr in own:
-            fsm_state[1 + times.index(round(tr.t_s, 6)):, c] = tr.to_state
-    return majority_timeline(np.asarray([times[0], *times]), fsm_state,
-                             np.ones(fsm_state.shape, dtype=bool), ordered)
-
-
 def views_agree(states: Sequence[int], jammers: Sequence[Sequence[int | None]]) -> bool:
     """One step's agreement of the live agents (MODEL.md §7, `report["agreement"]`): all in
     the same FSM state, and for every radar one jammer (0: none) in all the views that name

@@ -28,16 +28,17 @@ from typing import Any
 import numpy as np
 
 from formation_core.jamming import radar_keys, radar_of
-from formation_core.metrics import formation_timeline, transitions_timeline
+from formation_core.metrics import formation_timeline, majority_timeline
 from formation_core.plan import STATE_NAMES
 from formation_core.record import RunRecord, Transition
 from formation_core.reference import mission_reference
 from formation_core.scenario import Scenario
 from gcs.decode import FloatArray, decode
 from gcs.model import GcsModel
+from gcs.series import held_fsm_states
 from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
 
-__all__ = ["live_frame", "record_frames", "scene_of", "tlog_plans"]
+__all__ = ["live_frame", "live_timeline", "record_frames", "scene_of", "tlog_plans"]
 
 REFERENCE_POINTS = 400  # the nominal path, drawn: enough for its turns
 
@@ -95,7 +96,7 @@ def _links(uavs: Sequence[dict[str, Any]], d_com_m: float | None, know_heard: bo
 
 def _timeline(timeline: Sequence[Transition]) -> list[dict[str, Any]]:
     return [{"t_s": tr.t_s, "from": _fsm(tr.from_state), "to": _fsm(tr.to_state),
-             "event": f"I{tr.event}"} for tr in timeline]
+             "event": f"I{tr.event}" if tr.event else "merge"} for tr in timeline]
 
 
 def _jammers(radars: Sequence[str], ids_roles: Sequence[tuple[int, int | None]]
@@ -135,7 +136,19 @@ def live_frame(model: GcsModel, now_s: float) -> dict[str, Any]:
     return {"t_s": t_sim, "uavs": uavs, "reference": reference,
             "jammers": _jammers(radars, roles),
             "links": _links(uavs, model.d_com_m, know_heard=True),
-            "timeline": _timeline(transitions_timeline(model.transitions))}
+            "timeline": _timeline(live_timeline(model))}
+
+
+def live_timeline(model: GcsModel) -> list[Transition]:
+    """The formation timeline of what the station has heard: the report's rule
+    (`majority_timeline`) on the agents' FSM states held at the control times, an agent a
+    member while it still reports (its FSM samples at most 3.5 s old), as a tlog replay."""
+    uavs = sorted(model.fsm_samples)
+    dt_s = model.scenario.dt_s if model.scenario else 1.0
+    grid, states, fresh = held_fsm_states([model.fsm_samples[v] for v in uavs], dt_s,
+                                          model.lost_s)
+    transitions = sorted(model.transitions, key=lambda tr: (tr.t_s, tr.uav))
+    return majority_timeline(grid, states, fresh, transitions)
 
 
 PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)

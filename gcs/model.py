@@ -54,6 +54,7 @@ from gcs.decode import (
     VehicleTarget,
     decode,
 )
+from gcs.series import Series
 from wire.mavlink import MAV_CMD_FORMATION
 from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
 
@@ -228,6 +229,7 @@ class GcsModel:
         self._listed: set[int] = set(scenario.ids) if scenario else set()
         self.statustexts: deque[StatusLine] = deque(maxlen=max_statustexts)
         self.transitions: list[Transition] = []
+        self.fsm_samples: dict[int, Series] = {}  # per UAV, on its simulated clock
         self.acks: deque[AckRecord] = deque(maxlen=50)
         self.other_gcs: dict[tuple[int, int], float] = {}
         self.messages = 0
@@ -264,7 +266,7 @@ class GcsModel:
                 events.append(ModelEvent("agent", u.id, f"UAV {u.id}: agent discovered"))
             u.agent_hb_s = now_s
             if s.fsm_state is not None:
-                u.fsm = s.fsm_state
+                self._set_fsm(u, s.fsm_state, u.sim_time_s)
         elif s.source == "vehicle":
             if u.vehicle_hb_s is None:
                 events.append(ModelEvent("vehicle", u.id, f"UAV {u.id}: vehicle discovered"))
@@ -275,6 +277,13 @@ class GcsModel:
             return []
         self._listed.add(u.id)
         return events
+
+    def _set_fsm(self, u: _Uav, state: int, t_s: float | None) -> None:
+        """The agent's FSM state now, and as a sample at simulated time `t_s` (the map's
+        timeline holds them as the tlog replay does)."""
+        u.fsm = state
+        self.fsm_samples.setdefault(u.id, Series()).add(
+            math.nan if t_s is None else t_s, state)
 
     def _set_position(self, u: _Uav, north: float, east: float, from_global: bool) -> None:
         u.north_m, u.east_m, u.pos_from_global = float(north), float(east), from_global
@@ -316,7 +325,7 @@ class GcsModel:
     def _on_named_int(self, u: _Uav, s: NamedInt, compid: int, now_s: float) -> None:
         name, value = s.name, s.value
         if s.fsm_state is not None:
-            u.fsm = s.fsm_state
+            self._set_fsm(u, s.fsm_state, u.sim_time_s)
         elif name == "ROLE":
             u.role = value
         elif name == "SLOT":
@@ -356,7 +365,7 @@ class GcsModel:
                                f"{SEVERITY_NAMES.get(s.severity, s.severity)} {s.text}")]
         f = s.fsm
         self.transitions.append(Transition(f.t_s, u.id, f.from_state, f.to_state, f.event))
-        u.fsm = f.to_state
+        self._set_fsm(u, f.to_state, f.t_s)
         return [ModelEvent("transition", u.id, f"UAV {u.id}: {s.text}")]
 
     def _on_command_ack(self, u: _Uav, s: CommandAck, compid: int, now_s: float

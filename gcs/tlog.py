@@ -57,6 +57,7 @@ from gcs.decode import (
     VehicleTarget,
     decode,
 )
+from gcs.series import Series, control_grid, held_states
 from wire.mavlink import split_datagram
 
 HOLD_STEPS = 2.5
@@ -103,53 +104,20 @@ def iter_tlog(path: str | Path, stats: TlogStats | None = None
         pos = end
 
 
-# --------------------------------------------------------------------------- series
-
-
-@dataclass
-class _Series:
-    """Time-stamped samples of one quantity, appended in any order."""
-
-    t: list[float] = field(default_factory=list)
-    v: list[tuple[float, ...]] = field(default_factory=list)
-
-    def add(self, t_s: float, *values: float) -> None:
-        if math.isfinite(t_s):
-            self.t.append(t_s)
-            self.v.append(tuple(float(x) for x in values))
-
-    def hold(self, grid: NDArray[np.float64], width: int, max_age_s: float = math.inf
-             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(values (T, width), age of each held sample (T,)); NaN where absent or too old."""
-        out = np.full((len(grid), width), np.nan)
-        age = np.full(len(grid), np.inf)
-        if not self.t:
-            return out, age
-        order = np.argsort(np.asarray(self.t), kind="stable")
-        ts = np.asarray(self.t)[order]
-        vs = np.asarray(self.v, dtype=float)[order]
-        idx = np.searchsorted(ts, grid + 1e-9, side="right") - 1
-        ok = idx >= 0
-        age[ok] = grid[ok] - ts[idx[ok]]
-        ok &= age <= max_age_s
-        out[ok] = vs[idx[ok]]
-        return out, age
-
-
 @dataclass
 class _Uav:
-    glob: _Series = field(default_factory=_Series)  # north, east, speed, heading
-    local: _Series = field(default_factory=_Series)
-    agent_v: _Series = field(default_factory=_Series)
-    agent_h: _Series = field(default_factory=_Series)
-    target: _Series = field(default_factory=_Series)  # speed, heading
-    fsm: _Series = field(default_factory=_Series)
-    role: _Series = field(default_factory=_Series)
-    des_n: _Series = field(default_factory=_Series)
-    fcost: _Series = field(default_factory=_Series)
-    des_e: _Series = field(default_factory=_Series)
-    ref_n: _Series = field(default_factory=_Series)
-    ref_e: _Series = field(default_factory=_Series)
+    glob: Series = field(default_factory=Series)  # north, east, speed, heading
+    local: Series = field(default_factory=Series)
+    agent_v: Series = field(default_factory=Series)
+    agent_h: Series = field(default_factory=Series)
+    target: Series = field(default_factory=Series)  # speed, heading
+    fsm: Series = field(default_factory=Series)
+    role: Series = field(default_factory=Series)
+    des_n: Series = field(default_factory=Series)
+    fcost: Series = field(default_factory=Series)
+    des_e: Series = field(default_factory=Series)
+    ref_n: Series = field(default_factory=Series)
+    ref_e: Series = field(default_factory=Series)
 
 
 # an agent's named floats held per UAV (their `_Uav` series, values in SI units)
@@ -235,7 +203,7 @@ class _Columns:
     formation_cost: NDArray[np.float64]
 
 
-def _hold_uavs(samples: _Samples, ids: list[int], pos: dict[int, _Series],
+def _hold_uavs(samples: _Samples, ids: list[int], pos: dict[int, Series],
                grid: NDArray[np.float64], dt: float) -> _Columns:
     """Sample-and-hold of every UAV's series at the control times (module docstring)."""
     T, n = len(grid), len(ids)
@@ -264,10 +232,8 @@ def _hold_uavs(samples: _Samples, ids: list[int], pos: dict[int, _Series],
         if u.fcost.t:
             fc, _ = u.fcost.hold(grid, 1, hold_s)
             c.formation_cost[:, j] = fc[:, 0]
-        f, _ = u.fsm.hold(grid, 1)
-        c.fsm_state[:, j] = np.where(np.isfinite(f[:, 0]), f[:, 0], 0).astype(np.int64)
-        r, _ = u.role.hold(grid, 1)
-        c.role_masks[:, j] = np.where(np.isfinite(r[:, 0]), r[:, 0], 0).astype(np.int64)
+        c.fsm_state[:, j] = held_states(u.fsm, grid)
+        c.role_masks[:, j] = held_states(u.role, grid)
     return c
 
 
@@ -339,8 +305,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
     pos = {v: (uavs[v].glob if uavs[v].glob.t else uavs[v].local) for v in ids}
     t_first = min(min(s.t) for s in pos.values())
     t_last = max(max(s.t) for s in pos.values())
-    k0, k1 = math.ceil(t_first / dt - 1e-9), math.floor(t_last / dt + 1e-9)
-    grid = np.arange(k0, k1 + 1, dtype=float) * dt
+    grid = control_grid(t_first, t_last, dt)
     c = _hold_uavs(samples, ids, pos, grid, dt)
     n_radars = len(scenario.ewr) + len(scenario.adr)
     transitions = sorted(samples.transitions, key=lambda tr: (tr.t_s, tr.uav))

@@ -11,10 +11,10 @@ from gcs_fakes import FakeRouter, FakeVehicle, wait_for
 from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import ConfigError
-from formation_core.metrics import transitions_timeline
 from gcs import cli
 from gcs.commands import COMMANDS, command_message, encode_command, parse_command
 from gcs.link import Codec, parse_url
+from gcs.livemap import live_timeline
 from gcs.model import GcsModel
 from gcs.station import GroundStation
 
@@ -168,8 +168,7 @@ def test_dissolve_then_form_through_the_monitor_relay(fakes, capsys) -> None:
         station.close()
     out = capsys.readouterr().out
     assert out.count("acknowledged by 3/3") == 2
-    timeline = transitions_timeline(station.model.transitions)
-    # first heard in S3: a merge into it (a formation starts in S1), then the commands
+    timeline = live_timeline(station.model)
     assert [(t.from_state, t.to_state, t.event) for t in timeline] == [
         (1, 3, 0), (3, 1, 9), (1, 2, 1), (2, 3, 2)]
     assert all(a.result_name == "ACCEPTED" for a in station.model.acks)

@@ -11,10 +11,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import PayloadError
 from formation_core.geometry import ned_to_geodetic
-from formation_core.metrics import transitions_timeline
 from formation_core.record import Transition
 from formation_core.scenario import load_scenario
 from gcs.link import Codec, TlogWriter
+from gcs.livemap import live_timeline
+from gcs.model import GcsModel
 from gcs.tlog import iter_tlog, record_from_tlog
 from wire.runfile import load_record, save_record
 from wire.telemetry import format_fsm_text
@@ -167,14 +168,14 @@ def test_tlog_without_positions_is_an_error(tmp_path, paper) -> None:
         record_from_tlog(path, paper)
 
 
-def test_transitions_timeline_is_the_majority_of_the_agents() -> None:
-    tr = [Transition(12.0, 2, 2, 3, 2), Transition(12.0, 1, 2, 3, 2), Transition(30.0, 1, 3, 1, 9),
-          Transition(30.5, 2, 3, 1, 9), Transition(31.0, 1, 1, 2, 1), Transition(31.0, 2, 1, 2, 1)]
-    tl = transitions_timeline(tr)
-    # first heard in S2 (not S1, where a formation starts): a merge; the other agent's same
-    # transition is no change; at 30.0 the two are split S1/S3: the tie goes to the lower
-    assert [(t.t_s, t.uav, t.from_state, t.to_state, t.event) for t in tl] == [
-        (12.0, 0, 1, 2, 0), (12.0, 0, 2, 3, 2), (30.0, 0, 3, 1, 9), (31.0, 0, 1, 2, 1)]
+def test_live_map_timeline_is_the_replays(tmp_path, paper) -> None:
+    """The live model fed the tlog gives the map the timeline the replay's record has."""
+    path = tmp_path / "run.tlog"
+    write_run(path, paper)
+    model = GcsModel(paper)
+    for t, msg in iter_tlog(path):
+        model.feed(msg, t)
+    assert live_timeline(model) == record_from_tlog(path, paper).timeline
 
 
 def test_reference_from_the_lowest_agent_that_reports_it(tmp_path, paper) -> None:
