@@ -14,7 +14,6 @@ from formation_core.errors import ConfigError
 from gcs import cli
 from gcs.commands import COMMANDS, command_message, encode_command, parse_command
 from gcs.link import Codec, parse_url
-from gcs.livemap import live_timeline
 from gcs.model import GcsModel
 from gcs.station import GroundStation
 
@@ -168,7 +167,9 @@ def test_dissolve_then_form_through_the_monitor_relay(fakes, capsys) -> None:
         station.close()
     out = capsys.readouterr().out
     assert out.count("acknowledged by 3/3") == 2
-    timeline = live_timeline(station.model)
-    assert [(t.from_state, t.to_state, t.event) for t in timeline] == [
-        (1, 3, 0), (3, 1, 9), (1, 2, 1), (2, 3, 2)]
+    # each step made by all three agents (the map's timeline needs their timed FSM reports,
+    # which these fakes do not send: tests/test_gcs_tlog.py checks it against a replay)
+    heard = sorted(station.model.transitions, key=lambda t: (t.t_s, t.uav))
+    assert [(t.from_state, t.to_state, t.event) for t in heard[::3]] == [
+        (3, 1, 9), (1, 2, 1), (2, 3, 2)]
     assert all(a.result_name == "ACCEPTED" for a in station.model.acks)
