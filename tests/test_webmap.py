@@ -153,8 +153,10 @@ def test_replay_frames_hold_the_records_positions_and_timeline() -> None:
                 continue
             assert math.hypot(u["north_m"] - states[k, j, 0], u["east_m"] - states[k, j, 1]) < 0.01
     assert frames[2]["jammers"] == [["ewr0", 1]] and frames[2]["uavs"][0]["role"] == "jam ewr0"
-    assert [x["to"] for x in frames[3]["timeline"]] == ["S3", "S4"]
-    assert frames[0]["timeline"] == []
+    # the report's timeline: the record starts in S2 with no transition there (a merge), and
+    # at 3 s the one member left (UAV 1) is the majority
+    assert [x["to"] for x in frames[3]["timeline"]] == ["S2", "S3", "S4"]
+    assert frames[0]["timeline"] == [{"t_s": 0.0, "from": "S1", "to": "S2", "event": "merge"}]
 
 
 # --------------------------------------------------------------------------- the server
