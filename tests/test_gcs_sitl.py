@@ -80,4 +80,7 @@ def test_commands_routed_through_a_real_vehicle(tmp_path, capsys) -> None:
     k = 0
     assert abs(rec.states[k, 0, 0] - 8200.0) < 50.0
     assert abs(rec.states[k, 0, 1] - (3800.0 + 152.0 * rec.t_s[k])) < 200.0
-    assert [(t.from_state, t.to_state, t.event) for t in rec.timeline] == [(3, 1, 9), (1, 2, 1)]
+    # the agent's transitions as it announced them (its `t=` is its own clock, not the
+    # vehicle's: the formation timeline, from the held states, is not checked here)
+    assert [(t.from_state, t.to_state, t.event) for t in rec.transitions] == [
+        (3, 1, 9), (1, 2, 1)]
