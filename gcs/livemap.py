@@ -28,13 +28,17 @@ from typing import Any
 import numpy as np
 
 from formation_core.jamming import radar_keys, radar_of
+from formation_core.metrics import formation_timeline, majority_timeline
 from formation_core.plan import STATE_NAMES
 from formation_core.record import RunRecord, Transition
 from formation_core.reference import mission_reference
 from formation_core.scenario import Scenario
+from gcs.decode import FloatArray, decode
 from gcs.model import GcsModel
+from gcs.series import held_fsm_states
+from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
 
-__all__ = ["live_frame", "record_frames", "scene_of", "tlog_plans"]
+__all__ = ["live_frame", "live_timeline", "record_frames", "scene_of", "tlog_plans"]
 
 REFERENCE_POINTS = 400  # the nominal path, drawn: enough for its turns
 
@@ -92,7 +96,7 @@ def _links(uavs: Sequence[dict[str, Any]], d_com_m: float | None, know_heard: bo
 
 def _timeline(timeline: Sequence[Transition]) -> list[dict[str, Any]]:
     return [{"t_s": tr.t_s, "from": _fsm(tr.from_state), "to": _fsm(tr.to_state),
-             "event": f"I{tr.event}"} for tr in timeline]
+             "event": f"I{tr.event}" if tr.event else "merge"} for tr in timeline]
 
 
 def _jammers(radars: Sequence[str], ids_roles: Sequence[tuple[int, int | None]]
@@ -107,8 +111,6 @@ def _jammers(radars: Sequence[str], ids_roles: Sequence[tuple[int, int | None]]
 
 def live_frame(model: GcsModel, now_s: float) -> dict[str, Any]:
     """The ground station's model now, as one frame."""
-    from gcs.tlog import formation_timeline  # the tlog reader's rule, not a second one
-
     uavs = []
     roles = []
     t_sim = None
@@ -134,7 +136,19 @@ def live_frame(model: GcsModel, now_s: float) -> dict[str, Any]:
     return {"t_s": t_sim, "uavs": uavs, "reference": reference,
             "jammers": _jammers(radars, roles),
             "links": _links(uavs, model.d_com_m, know_heard=True),
-            "timeline": _timeline(formation_timeline(list(model.transitions)))}
+            "timeline": _timeline(live_timeline(model))}
+
+
+def live_timeline(model: GcsModel) -> list[Transition]:
+    """The formation timeline of what the station has heard: the report's rule
+    (`majority_timeline`) on the agents' FSM states held at the control times, an agent a
+    member while it still reports (its FSM samples at most 3.5 s old), as a tlog replay."""
+    uavs = sorted(model.fsm_samples)
+    dt_s = model.scenario.dt_s if model.scenario else 1.0
+    grid, states, fresh = held_fsm_states([model.fsm_samples[v] for v in uavs], dt_s,
+                                          model.lost_s)
+    transitions = sorted(model.transitions, key=lambda tr: (tr.t_s, tr.uav))
+    return majority_timeline(grid, states, fresh, transitions)
 
 
 PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
@@ -143,30 +157,21 @@ PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
 def tlog_plans(path: Path) -> tuple[dict[PlanKey, list[list[float]]], dict[PlanKey, list[int]]]:
     """The agents' PLAN and HEARD arrays in a tlog, by (UAV, simulated ms)."""
     from gcs.tlog import iter_tlog
-    from wire.telemetry import (
-        HEARD_ARRAY,
-        PLAN_ARRAY,
-        ArrayAssembler,
-        heard_ids,
-        plan_points,
-        text_of,
-    )
 
     plans: dict[PlanKey, list[list[float]]] = {}
     heard: dict[PlanKey, list[int]] = {}
     asm: dict[tuple[int, str], ArrayAssembler] = {}
     for _, msg in iter_tlog(path):
-        if msg.get_type() != "DEBUG_FLOAT_ARRAY":
+        d = decode(msg)
+        s = d.sample
+        if not isinstance(s, FloatArray) or s.name not in (PLAN_ARRAY, HEARD_ARRAY):
             continue
-        name, uid = text_of(msg.name), int(msg.get_srcSystem())
-        if name not in (PLAN_ARRAY, HEARD_ARRAY):
-            continue
-        flat = asm.setdefault((uid, name), ArrayAssembler()).add(
-            int(msg.time_usec), int(msg.array_id), list(msg.data))
+        flat = asm.setdefault((d.sysid, s.name), ArrayAssembler()).add(
+            s.time_usec, s.array_id, s.data)
         if flat is None:
             continue
-        key = (uid, round(msg.time_usec / 1000))
-        if name == PLAN_ARRAY:
+        key = (d.sysid, round(s.time_usec / 1000))
+        if s.name == PLAN_ARRAY:
             plans[key] = [[round(n, 2), round(e, 2)] for n, e in plan_points(flat)]
         else:
             heard[key] = heard_ids(flat)
@@ -178,11 +183,9 @@ def record_frames(record: RunRecord, scenario: Scenario,
                   heard: dict[PlanKey, list[int]] | None = None) -> list[dict[str, Any]]:
     """One frame per sample of a finished run (positions exactly as the record has them);
     with `plans`/`heard` (from its tlog, :func:`tlog_plans`), those of each step too."""
-    from gcs.tlog import timeline_of
-
     radars = radar_keys(scenario)
     ids = [int(v) for v in record.ids]
-    timeline = timeline_of(record)
+    timeline = formation_timeline(record)
     frames = []
     for k, t in enumerate(record.t_s):
         jam = record.jammer[k] if record.jammer.size else np.zeros(0, int)
