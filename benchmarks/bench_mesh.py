@@ -37,9 +37,11 @@ import numpy as np
 import zenoh
 
 from formation_core.plan import FormationView, Plan
-from onboard.mesh import Mesh, MeshConfig, alive_key, plan_key
-from onboard.payload import decode_plan, encode_plan
+from onboard.mesh import Mesh, MeshConfig
 from onboard.router import EmbeddedRouter
+from wire.keys import ANY, alive_key, plan_key
+from wire.plan_codec import decode_plan, encode_plan
+from wire.session import session_config, undeclare_all
 
 ROOT = Path(__file__).resolve().parent.parent
 READY_TIMEOUT_S = 60.0
@@ -126,10 +128,8 @@ def _worker_mesh(args: argparse.Namespace) -> dict:
 
 
 def _worker_raw(args: argparse.Namespace) -> dict:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([args.endpoint]))
+    # zenoh's defaults but for the client of the router (no lease, no deeper plan queue)
+    conf = session_config("client", connect=[args.endpoint], plan_queue=False)
     samples: list[tuple[int, float]] = []
     lock = threading.Lock()
     present: set[str] = set()
@@ -150,9 +150,9 @@ def _worker_raw(args: argparse.Namespace) -> dict:
             return len(present - {alive_key(args.fid, args.id)}) >= args.n - 1
 
     with zenoh.open(conf) as session:
-        sub = session.declare_subscriber(f"formation/{args.fid}/uav/*/plan", on_sample,
+        sub = session.declare_subscriber(plan_key(args.fid, ANY), on_sample,
                                          allowed_origin=zenoh.Locality.REMOTE)
-        live = session.liveliness().declare_subscriber(f"formation/{args.fid}/uav/*/alive",
+        live = session.liveliness().declare_subscriber(alive_key(args.fid, ANY),
                                                        on_alive, history=True)
         pub = session.declare_publisher(plan_key(args.fid, args.id))
         token = session.liveliness().declare_token(alive_key(args.fid, args.id))
@@ -162,8 +162,7 @@ def _worker_raw(args: argparse.Namespace) -> dict:
             put=lambda seq: pub.put(encode_plan(_plan(args.id, seq, args.n))),
             idle=lambda: None,
         )
-        for entity in (token, pub, live, sub):
-            entity.undeclare()
+        undeclare_all((token, pub, live, sub))
         with lock:
             got = list(samples)
     return {"ready": ready, "published": published, "samples": got}

@@ -47,9 +47,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from formation_core.errors import PayloadError
 from formation_core.scenario import load_scenario
-from onboard.payload import PayloadError, decode_plan
 from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
+from wire.keys import ANY, plan_key
+from wire.plan_codec import decode_plan
+from wire.session import session_config, undeclare_all
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -80,17 +83,13 @@ class SideSubscriber:
             self.rx.setdefault(key, rx)
 
     def _run(self) -> None:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
-        conf.insert_json5("connect/timeout_ms", "30000")
+        conf = session_config("client", connect=[self.endpoint], plan_queue=False,
+                              connect_timeout_ms=30000)
         try:
             with zenoh.open(conf) as session:
-                sub = session.declare_subscriber(f"formation/{self.fid}/uav/*/plan",
-                                                 self._on_sample)
+                sub = session.declare_subscriber(plan_key(self.fid, ANY), self._on_sample)
                 self._stop.wait()
-                sub.undeclare()
+                undeclare_all([sub])
         except Exception as exc:  # reported, never fatal: the baseline is then missing
             self.error = str(exc)
 

@@ -39,15 +39,20 @@ from formation_core.errors import FormationError
 from formation_core.metrics import compute_report, json_ready, report_extras
 from formation_core.scenario import Scenario, load_scenario
 from wire.cli import OneLineParser, print_line
-from wire.lockstep import (
+from wire.keys import (
+    ALIVE,
+    ANY,
+    VEHICLE_ALIVE,
+    agent_step_key,
     clock_alive_key,
-    decode_agent_step,
-    decode_vehicle_step,
-    encode,
+    parse_uav_key,
     tick_key,
+    uav_liveliness_key,
+    vehicle_step_key,
 )
+from wire.lockstep import decode_agent_step, decode_vehicle_step, encode
 from wire.runfile import save_record
-from wire.session import client_config
+from wire.session import client_config, declare_publisher, undeclare_all
 
 __all__ = ["main"]
 
@@ -86,13 +91,6 @@ class _Inbox:
         self.vehicles: set[int] = set()
         self.dropped = 0
 
-    def _uav(self, key: str, tail: str) -> int | None:
-        prefix = f"formation/{self.fid}/uav/"
-        if not key.startswith(prefix) or not key.endswith(tail):
-            return None
-        chunk = key[len(prefix):len(key) - len(tail)]
-        return int(chunk) if chunk.isdigit() and int(chunk) in self.ids else None
-
     def _push(self, kind: str, value: Any) -> None:
         with self.cond:
             self.items.append((kind, value))
@@ -112,20 +110,19 @@ class _Inbox:
                 self.dropped += 1
 
     def on_alive(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        put = sample.kind == zenoh.SampleKind.PUT
-        for kind, tail, live in (("vehicle", "/vehicle/alive", self.vehicles),
-                                 ("agent", "/alive", self.agents)):
-            uav = self._uav(key, tail)
-            if uav is None:
-                continue
-            with self.cond:
-                (live.add if put else live.discard)(uav)
-            if not put:
-                self._push("dead", (kind, uav))
-            with self.cond:
-                self.cond.notify()
+        parsed = parse_uav_key(str(sample.key_expr))
+        if (parsed is None or parsed.formation_id != self.fid or parsed.uav_id not in self.ids
+                or parsed.leaf not in (VEHICLE_ALIVE, ALIVE)):
             return
+        kind, live = (("vehicle", self.vehicles) if parsed.leaf == VEHICLE_ALIVE
+                      else ("agent", self.agents))
+        put = sample.kind == zenoh.SampleKind.PUT
+        with self.cond:
+            (live.add if put else live.discard)(parsed.uav_id)
+        if not put:
+            self._push("dead", (kind, parsed.uav_id))
+        with self.cond:
+            self.cond.notify()
 
     def take(self, timeout_s: float) -> list[tuple[str, Any]]:
         with self.cond:
@@ -140,13 +137,12 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
               ) -> dict[str, Any]:
     inbox = _Inbox(fid, clock.ids)
     ents: list[Any] = [
-        session.declare_subscriber(f"formation/{fid}/uav/*/vehicle/step", inbox.on_vehicle),
-        session.declare_subscriber(f"formation/{fid}/uav/*/step", inbox.on_agent),
-        session.liveliness().declare_subscriber(f"formation/{fid}/uav/**", inbox.on_alive,
+        session.declare_subscriber(vehicle_step_key(fid, ANY), inbox.on_vehicle),
+        session.declare_subscriber(agent_step_key(fid, ANY), inbox.on_agent),
+        session.liveliness().declare_subscriber(uav_liveliness_key(fid), inbox.on_alive,
                                                 history=True),
     ]
-    pub = session.declare_publisher(tick_key(fid), congestion_control=zenoh.CongestionControl.BLOCK,
-                                    priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+    pub = declare_publisher(session, tick_key(fid))
     ents.append(pub)
     ents.append(session.liveliness().declare_token(clock_alive_key(fid)))
     out: dict[str, Any] = {"clock": True}
@@ -200,9 +196,7 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
             tick = clock.advance()
         out["wall_s"] = round(time.monotonic() - wall0, 3)
     finally:
-        for e in reversed(ents):
-            with contextlib.suppress(zenoh.ZError):
-                e.undeclare()
+        undeclare_all(reversed(ents))
     out.update(clock.summary())
     out["dropped_payloads"] = inbox.dropped
     if step_wall:

@@ -1,8 +1,8 @@
 """What agents tell each other: the formation view and the published plan (pure data).
 
-A :class:`Plan` is what an agent publishes every control step (zenoh key
-``formation/<fid>/uav/<id>/plan``; in `sim` it is handed over in memory with the same
-one-step delay). The wire codec lives in ``onboard.payload``; this module only defines the
+A :class:`Plan` is what an agent publishes every control step (on its zenoh plan key,
+wire/keys.py; in `sim` it is handed over in memory with the same one-step delay). The wire
+codec lives in ``wire.plan_codec``; this module only defines the
 content, so that `sim` and the SITL exchange exactly the same information.
 """
 

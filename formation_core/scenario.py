@@ -21,6 +21,7 @@ from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import is_connected, min_enclosing_circle, pairwise_distances
+from formation_core.limits import MAX_UAV_ID
 from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
 
 __all__ = [
@@ -57,7 +58,6 @@ MIN_DT_S = 0.01  # control period
 MAX_PARTICLES = 10_000
 MAX_ITERATIONS = 100_000
 MAX_SUBSTEPS = 1000  # plant integration steps per control step
-MAX_ID = 254  # MAVLink system ids 1..254: the ids a UAV may have
 
 
 @dataclass(frozen=True)
@@ -527,8 +527,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             t.fail("slots", "give either slots or pattern, not both")
         pattern = t.string("pattern", choices=PATTERNS)
         count = t.integer("count", ge=1)
-        if count > MAX_ID:
-            t.fail("count", f"must be <= {MAX_ID} (MAVLink system ids; got {count})")
+        if count > MAX_UAV_ID:
+            t.fail("count", f"must be <= {MAX_UAV_ID} (MAVLink system ids; got {count})")
         spacing = t.number("spacing_m", gt=0)
         scatter = t.number("start_scatter_m", 0.0, ge=0)
         slots = [Slot(right_m=float(r), forward_m=float(f))
@@ -579,8 +579,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     seen: set[int] = set()
     for v in _tables(root, "vehicles"):
         vid = v.integer("id", ge=1)
-        if vid > MAX_ID:
-            v.fail("id", f"must be a MAVLink system id 1..{MAX_ID} (got {vid})")
+        if vid > MAX_UAV_ID:
+            v.fail("id", f"must be a MAVLink system id 1..{MAX_UAV_ID} (got {vid})")
         if vid in seen:
             v.fail("id", f"duplicate vehicle id {vid}")
         seen.add(vid)

@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from rich.live import Live
 
 from formation_core.errors import ConfigError, ScenarioError
+from formation_core.limits import MAX_UAV_ID
 from formation_core.scenario import Scenario, load_scenario
 from gcs.commands import COMMANDS, discover, send_formation_command
 from gcs.link import Codec, Endpoint, UdpLink, parse_url
@@ -360,8 +361,8 @@ def send_main(argv: Sequence[str]) -> int:
             raise UsageError(f"gcs send {cmd.name}: needs a UAV id (gcs send {cmd.name} ID)")
         if not cmd.needs_id and args.uav is not None:
             raise UsageError(f"gcs send {cmd.name}: takes no UAV id (got {args.uav})")
-        if args.uav is not None and not 1 <= args.uav <= 254:
-            raise UsageError(f"gcs send: ID: must be in 1..254 (got {args.uav})")
+        if args.uav is not None and not 1 <= args.uav <= MAX_UAV_ID:
+            raise UsageError(f"gcs send: ID: must be in 1..{MAX_UAV_ID} (got {args.uav})")
         for flag, v in (("--timeout", args.timeout), ("--retry", args.retry),
                         ("--discover", args.discover)):
             _positive(flag, v)
@@ -375,8 +376,8 @@ def send_main(argv: Sequence[str]) -> int:
             except ValueError:
                 raise UsageError(f"gcs send: --target: a UAV id or 'all' "
                                   f"(got {args.target!r})") from None
-            if not 1 <= target <= 254:
-                raise UsageError(f"gcs send: --target: must be in 1..254 (got {target})")
+            if not 1 <= target <= MAX_UAV_ID:
+                raise UsageError(f"gcs send: --target: must be in 1..{MAX_UAV_ID} (got {target})")
         scenario = _scenario(args.scenario)
     except UsageError as exc:
         print(exc, file=sys.stderr)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import ConfigError
+from formation_core.limits import MAX_UAV_ID
 from gcs.link import AGENT_COMPID, AUTOPILOT_COMPID, Codec, Received, UdpLink
 from gcs.model import RESULT_NAMES
 from wire.commands import COMMANDS, EVENTS_WITH_ID
@@ -43,8 +44,8 @@ def command_message(
     if (event in EVENTS_WITH_ID) != (uav_id is not None):
         raise ConfigError(f"formation command: event I{event} "
                           f"{'needs' if event in EVENTS_WITH_ID else 'takes no'} UAV id")
-    if uav_id is not None and not 1 <= uav_id <= 254:
-        raise ConfigError(f"formation command: UAV id must be in 1..254 (got {uav_id})")
+    if uav_id is not None and not 1 <= uav_id <= MAX_UAV_ID:
+        raise ConfigError(f"formation command: UAV id must be in 1..{MAX_UAV_ID} (got {uav_id})")
     return mavlink2.MAVLink_command_long_message(
         target_system, AGENT_COMPID, MAV_CMD_FORMATION, min(confirmation, 255),
         float(event), float(uav_id or 0), 0.0, 0.0, 0.0, 0.0, 0.0,
@@ -149,7 +150,7 @@ def discover(
             m = rx.msg
             sysid, compid = m.get_srcSystem(), m.get_srcComponent()
             if (m.get_type() == "HEARTBEAT" and m.type != mavlink2.MAV_TYPE_GCS
-                    and compid in (AUTOPILOT_COMPID, AGENT_COMPID) and 1 <= sysid <= 254):
+                    and compid in (AUTOPILOT_COMPID, AGENT_COMPID) and 1 <= sysid <= MAX_UAV_ID):
                 heard.add(int(sysid))
                 if first is None:
                     first = clock()

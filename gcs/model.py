@@ -34,6 +34,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.geometry import geodetic_to_ned, is_connected, pairwise_distances
+from formation_core.limits import MAX_UAV_ID
 from formation_core.plan import STATE_NAMES
 from formation_core.record import Transition
 from formation_core.scenario import Scenario
@@ -246,7 +247,7 @@ class GcsModel:
         if kind == "HEARTBEAT" and (msg.type == mavlink2.MAV_TYPE_GCS or sysid == self.own_sysid):
             self.other_gcs[(sysid, compid)] = now_s
             return []
-        if sysid == self.own_sysid or not 1 <= sysid <= 254:
+        if sysid == self.own_sysid or not 1 <= sysid <= MAX_UAV_ID:
             return []
         handler = getattr(self, "_on_" + kind.lower(), None)
         if handler is None:

@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import PayloadError
 from formation_core.geometry import geodetic_to_ned
+from formation_core.limits import MAX_UAV_ID
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
 from gcs.model import (
@@ -162,7 +163,7 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
     stats = TlogStats()
     for _, msg in iter_tlog(path, stats):
         sysid, compid = int(msg.get_srcSystem()), int(msg.get_srcComponent())
-        if not 1 <= sysid <= 254:
+        if not 1 <= sysid <= MAX_UAV_ID:
             continue
         kind = msg.get_type()
         if kind == "HEARTBEAT" and msg.type == mavlink2.MAV_TYPE_GCS:

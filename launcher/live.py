@@ -18,7 +18,8 @@ import zenoh
 
 from formation_core.plan import STATE_NAMES
 from formation_core.scenario import Scenario
-from wire.lockstep import Tick, TickBox, tick_key
+from wire.keys import tick_key
+from wire.lockstep import Tick, TickBox
 from wire.session import client_config
 
 __all__ = ["LiveView"]

@@ -29,7 +29,7 @@ from formation_core.dmpc import DmpcProblem
 from formation_core.metrics import compute_report, report_extras
 from formation_core.scenario import Scenario
 from launcher.sim import SimResult, build_uavs, exchange
-from onboard.mesh import MemoryBus
+from onboard.mesh_memory import MemoryBus
 from wire.lockstep import AgentStep, Tick, VehicleStep
 
 __all__ = ["Shard", "ShardBus", "ShardError", "run_shards", "shard_ids"]

@@ -47,12 +47,14 @@ from launcher import (
 )
 from onboard.agent import AgentConfig, OnboardAgent, VehicleLink
 from onboard.gate import MemoryGate
-from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig, formation_id_problem
+from onboard.mesh import MeshConfig
+from onboard.mesh_memory import MemoryBus, MemoryMesh
 from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.host import API, VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
+from wire.keys import formation_id_problem, vehicle_step_key
 from wire.link import MemoryLink
-from wire.lockstep import AgentStep, Tick, VehicleStep, encode, vehicle_step_key
+from wire.lockstep import AgentStep, Tick, VehicleStep, encode
 
 
 @dataclass

@@ -844,8 +844,8 @@ def config_from_args(args: argparse.Namespace) -> UpConfig:
     if len(scenario.ids) > MAX_UAVS or max(scenario.ids) > MAX_UAVS:
         raise ConfigError(f"{args.scenario}: up runs UAV ids 1..{MAX_UAVS}")
     from formation_core.radio import merge_network
-    from onboard.mesh import formation_id_problem
     from wire.flags import parse_blackout
+    from wire.keys import formation_id_problem
     from wire.link import parse_url
 
     # the agents' formation id (their zenoh key chunk) is the scenario's name

@@ -7,13 +7,14 @@ and calls ``report(step)`` after its setpoint left and its plan was put.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-from wire.lockstep import AgentStep, TickBox, agent_step_key, encode, tick_key
+from wire.keys import agent_step_key, tick_key
+from wire.lockstep import AgentStep, TickBox, encode
+from wire.session import declare_publisher, undeclare_all
 
 __all__ = ["ClockGate", "MemoryGate"]
 
@@ -40,9 +41,7 @@ class ClockGate(TickBox):
         self._wake = wake
         self._entities: list[Any] = []
         self._entities.append(session.declare_subscriber(tick_key(formation_id), self._on_tick))
-        self._publisher = session.declare_publisher(
-            agent_step_key(formation_id, uav_id), congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+        self._publisher = declare_publisher(session, agent_step_key(formation_id, uav_id))
         self._entities.append(self._publisher)
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
@@ -57,7 +56,5 @@ class ClockGate(TickBox):
         self.counters["reports"] += 1
 
     def close(self) -> None:
-        for entity in self._entities:
-            with contextlib.suppress(zenoh.ZError):
-                entity.undeclare()
+        undeclare_all(self._entities)
         self._entities = []

@@ -1,8 +1,9 @@
 """The agent's zenoh mesh: publish own plans, hear the others', track who is there.
 
 One :class:`Mesh` per agent, with an explicit lifetime (``with Mesh(cfg, radio) as mesh``).
-It publishes plans on ``formation/<fid>/uav/<id>/plan``, declares the liveliness token
-``formation/<fid>/uav/<id>/alive`` and subscribes to both for every UAV of the formation.
+It publishes plans on its plan key, declares its liveliness token (wire/keys.py) and
+subscribes to both for every UAV of the formation. `sim` runs it on a memory bus instead
+(onboard/mesh_memory.py); its counters and the inbox a poll returns are onboard/mesh_inbox.py.
 
 Two sides:
 
@@ -21,11 +22,8 @@ token or a silent sender is a leave; a token appearing or fresh plans returning 
 
 from __future__ import annotations
 
-import contextlib
 import heapq
-import json
 import math
-import re
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -36,107 +34,46 @@ from typing import Any
 import zenoh
 
 from formation_core.errors import ConfigError, PayloadError
+from formation_core.limits import MAX_UAV_ID
 from formation_core.plan import Plan
 from formation_core.radio import RadioModel
-from onboard.payload import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
+from onboard.mesh_inbox import (
+    COUNTER_KEYS,
+    MAX_QUEUED,
+    TRAFFIC_STREAM,
+    MeshEvent,
+    MeshInbox,
+    PeerState,
+    PendingPlan,
+    ReceivedPlan,
+    SeqState,
+    sent_at,
+)
+from wire.keys import (
+    ALIVE,
+    ANY,
+    PLAN,
+    VEHICLE_STEP,
+    alive_key,
+    formation_id_problem,
+    formation_of,
+    parse_uav_key,
+    plan_key,
+    vehicle_step_key,
+)
 from wire.link import WakePipe
 from wire.lockstep import VehicleStep, decode_vehicle_step
-from wire.session import LOCKSTEP_LEASE_MS, SessionLifetime
-from wire.telemetry import MAX_ID
-
-__all__ = [
-    "COUNTER_KEYS",
-    "DEFAULT_LEASE_S",
-    "MAX_QUEUED",
-    "PLAN_CONGESTION",
-    "PLAN_PRIORITY",
-    "PLAN_QUEUE_BATCHES",
-    "MemoryBus",
-    "MemoryMesh",
-    "Mesh",
-    "MeshConfig",
-    "MeshEvent",
-    "MeshInbox",
-    "ReceivedPlan",
-    "alive_key",
-    "parse_uav_key",
-    "plan_key",
-    "zenoh_config",
-]
-
-DEFAULT_LEASE_S = 2.0
-KEEP_ALIVES_PER_LEASE = 4  # zenoh's transport.link.tx.keep_alive: keep-alives per lease
-# Plans get their own priority so that Block traffic elsewhere cannot stall them
-# (REFERENCES.md, zenoh 1.x); stale plans are worthless, so Drop and no batching.
-PLAN_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
-PLAN_CONGESTION = zenoh.CongestionControl.DROP
-# Queue depth (batches) of the plan priority on every link, zenoh's default is 2: with
-# express (one batch per plan) and a busy CPU, 2 slots dropped 0.1-2 % of plans at 5 x 50 Hz
-# (benchmarks/bench_mesh.py); 16 dropped none. Always set, a config file notwithstanding.
-PLAN_QUEUE_BATCHES = 16
-MAX_QUEUED = 4096  # samples waiting for a poll; beyond this the oldest plan is dropped
-
-COUNTER_KEYS = (
-    "published",  # plans this mesh put
-    "received",  # samples on a plan key, before any check
-    "decoded",  # of which decoded to a valid plan
-    "dropped_oversize",  # > 4096 bytes
-    "dropped_malformed",  # any other decode failure (or a DELETE on a plan key)
-    "dropped_version",  # another payload version
-    "dropped_formation",  # key of another formation
-    "dropped_key_mismatch",  # key id not an id, or not the payload's sender
-    "dropped_self",  # another session publishing under this mesh's own id
-    "dropped_old_seq",  # not newer than the last plan accepted from that sender
-    "dropped_range",  # radio model: sender farther than d_com_m
-    "dropped_loss",  # radio model: random loss
-    "dropped_blackout",  # radio model: blackout on the link
-    "delayed",  # admitted with a delivery time after the poll that admitted it
-    "delivered",  # became visible to the agent
-    "liveliness_put",
-    "liveliness_delete",
-    "joins",
-    "leaves",
-    "timeouts",  # leaves because the latest plan grew older than plan_timeout_s
-    "restarts",  # sender seq went back with a newer t0_s: taken as a restarted sender
-    "dropped_overflow",  # more than MAX_QUEUED samples waiting for a poll
-    "callback_errors",  # unexpected exceptions inside a zenoh callback (should stay 0)
-    "traffic_received",  # position broadcasts of vehicles (lockstep: their step messages)
-    "traffic_dropped_malformed",  # not a valid broadcast, or not its key's vehicle
-    "traffic_dropped_radio",  # the radio model: blackout, range or loss
-    "traffic_delivered",
+from wire.plan_codec import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
+from wire.session import (
+    DEFAULT_LEASE_S,
+    LOCKSTEP_LEASE_MS,
+    SessionLifetime,
+    declare_publisher,
+    session_config,
+    undeclare_all,
 )
-TRAFFIC_STREAM = 1  # the radio model's loss draws for broadcasts, apart from the plans' draws
 
-_BAD_CHUNK = re.compile(r"[/*$?#\s]")
-_ID_CHUNK = re.compile(r"[1-9][0-9]{0,2}")
-
-
-def formation_id_problem(formation_id: object) -> str | None:
-    """Why `formation_id` cannot be the <fid> chunk of the mesh's keys, or None."""
-    if not isinstance(formation_id, str) or not formation_id or _BAD_CHUNK.search(formation_id):
-        return f"must be one key chunk without / * $ ? # or spaces (got {formation_id!r})"
-    return None
-
-
-def plan_key(formation_id: str, uav_id: int) -> str:
-    return f"formation/{formation_id}/uav/{uav_id}/plan"
-
-
-def alive_key(formation_id: str, uav_id: int) -> str:
-    return f"formation/{formation_id}/uav/{uav_id}/alive"
-
-
-def parse_uav_key(key: str, leaf: str) -> tuple[str, int] | None:
-    """(formation_id, uav id) of ``formation/<fid>/uav/<id>/<leaf>``, or None if not one.
-
-    The id must be written canonically (``3``, not ``03``) and lie in 1..254.
-    """
-    parts = key.split("/")
-    if len(parts) != 5 or parts[0] != "formation" or parts[2] != "uav" or parts[4] != leaf:
-        return None
-    if not _ID_CHUNK.fullmatch(parts[3]) or int(parts[3]) > MAX_ID:
-        return None
-    return parts[1], int(parts[3])
+__all__ = ["Mesh", "MeshConfig", "zenoh_config"]
 
 
 @dataclass(frozen=True)
@@ -177,9 +114,9 @@ class MeshConfig:
         if problem is not None:
             raise ConfigError(f"mesh: formation_id {problem}")
         if isinstance(self.uav_id, bool) or not isinstance(self.uav_id, int) or not (
-            1 <= self.uav_id <= MAX_ID
+            1 <= self.uav_id <= MAX_UAV_ID
         ):
-            raise ConfigError(f"mesh: uav_id must be 1..{MAX_ID} (got {self.uav_id!r})")
+            raise ConfigError(f"mesh: uav_id must be 1..{MAX_UAV_ID} (got {self.uav_id!r})")
         if self.mode not in (None, "peer", "client"):
             raise ConfigError(f"mesh: mode must be 'peer' or 'client' (got {self.mode!r})")
         if self.mode == "client" and not self.connect and self.config_file is None:
@@ -197,111 +134,20 @@ class MeshConfig:
             raise ConfigError(f"mesh: plan_timeout_s must be > 0 (got {self.plan_timeout_s:g})")
 
 
-def _put(conf: zenoh.Config, key: str, value: Any) -> None:
-    conf.insert_json5(key, json.dumps(value))
-
 
 def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
     """The zenoh Config of ``cfg`` (see :class:`MeshConfig` for the precedence rules)."""
     if cfg.config_file is not None:
-        conf = zenoh.Config.from_file(str(cfg.config_file))
         mode, lease_s, multicast = cfg.mode, cfg.lease_s, cfg.multicast_scouting
     else:
-        conf = zenoh.Config()
         mode = cfg.mode or "peer"
         lease_s = cfg.lease_s if cfg.lease_s is not None else (
             LOCKSTEP_LEASE_MS / 1000.0 if cfg.lockstep else DEFAULT_LEASE_S)
         multicast = bool(cfg.multicast_scouting)
-    if mode is not None:
-        _put(conf, "mode", mode)
-    if multicast is not None:
-        _put(conf, "scouting/multicast/enabled", multicast)
-    if lease_s is not None:
-        _put(conf, "transport/link/tx/lease", round(lease_s * 1000))
-        _put(conf, "transport/link/tx/keep_alive", KEEP_ALIVES_PER_LEASE)
-    _put(conf, "transport/link/tx/queue/size/interactive_high", PLAN_QUEUE_BATCHES)
-    if cfg.connect:
-        _put(conf, "connect/endpoints", list(cfg.connect))
-    if cfg.listen:
-        _put(conf, "listen/endpoints", list(cfg.listen))
-    if (mode or json.loads(conf.get_json("mode"))) == "client":
-        # wait for the router at open, then keep retrying if it goes away
-        _put(conf, "connect/timeout_ms", round(cfg.connect_timeout_s * 1000))
-        _put(conf, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000,
-                                     "period_increase_factor": 2})
-    return conf
-
-
-# --------------------------------------------------------------------------- inbox
-
-
-@dataclass(frozen=True)
-class ReceivedPlan:
-    """A sender's latest admitted plan as seen at one poll."""
-
-    plan: Plan
-    age_s: float  # t_s - plan.t0_s at this poll (simulated)
-    delivered_t_s: float  # receiver's simulated time at which it became visible
-    rx_monotonic_s: float  # time.monotonic() when zenoh handed the sample over
-
-
-@dataclass(frozen=True)
-class MeshEvent:
-    """A sender joined or left (I5 / I6 material for the agent's FSM)."""
-
-    kind: str  # "join" | "leave"
-    uav_id: int
-    t_s: float  # the poll's simulated time
-    reason: str  # join: "liveliness" | "plan"; leave: "liveliness" | "timeout"
-    rx_monotonic_s: float | None = None  # when the liveliness sample arrived, if any
-
-
-@dataclass(frozen=True)
-class MeshInbox:
-    """What one poll returns."""
-
-    t_s: float
-    plans: dict[int, ReceivedPlan]  # latest admitted plan of each present sender
-    events: tuple[MeshEvent, ...]  # joins/leaves since the previous poll, in order
-    members: frozenset[int]  # senders present now (never this mesh's own id)
-    updated: frozenset[int] = frozenset()  # senders with a plan delivered in this poll
-    alive: frozenset[int] = frozenset()  # senders whose liveliness token is alive now
-    # newest position broadcast heard of each vehicle (lockstep), member or not
-    traffic: dict[int, VehicleStep] = field(default_factory=dict)
-
-
-@dataclass
-class _Peer:
-    alive: bool = False
-    alive_since_t_s: float = -math.inf
-    alive_rx_s: float | None = None
-    latest: Plan | None = None
-    delivered_t_s: float = -math.inf
-    rx_monotonic_s: float = 0.0
-    present: bool = False
-
-
-@dataclass
-class _SeqState:
-    seq: int
-    t0_s: float
-
-
-@dataclass(order=True)
-class _Pending:
-    delivery_t_s: float
-    order: tuple[int, int]
-    plan: Plan = field(compare=False)
-    rx_monotonic_s: float = field(compare=False)
-
-
-def _sent_at(item: tuple[Any, ...]) -> float:
-    """Simulated time a queued plan or broadcast was sent (-inf for liveliness changes)."""
-    if item[0] == "plan":
-        return item[1].t0_s
-    if item[0] == "traffic":
-        return item[1].t_s
-    return -math.inf
+    return session_config(
+        mode, config_file=cfg.config_file, connect=cfg.connect, listen=cfg.listen,
+        lease_ms=None if lease_s is None else round(lease_s * 1000), multicast=multicast,
+        connect_timeout_ms=round(cfg.connect_timeout_s * 1000))
 
 
 # --------------------------------------------------------------------------- mesh
@@ -332,9 +178,9 @@ class Mesh(SessionLifetime):
         self._lock = threading.Lock()
         self._queue: list[tuple[Any, ...]] = []
         self._counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
-        self._last_seq: dict[int, _SeqState] = {}
-        self._peers: dict[int, _Peer] = {}
-        self._pending: list[_Pending] = []
+        self._last_seq: dict[int, SeqState] = {}
+        self._peers: dict[int, PeerState] = {}
+        self._pending: list[PendingPlan] = []
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._publisher: zenoh.Publisher | None = None
@@ -384,14 +230,14 @@ class Mesh(SessionLifetime):
     def handle_traffic_bytes(self, key: str, data: bytes) -> VehicleStep | None:
         """A vehicle's position broadcast (its lockstep step message): checked, queued."""
         self._count("traffic_received")
-        parts = key.split("/")
         try:
             vs = self._decode_traffic(data)
         except PayloadError:
             self._count("traffic_dropped_malformed")
             return None
-        if (len(parts) != 6 or parts[1] != self.config.formation_id
-                or parts[3] != str(vs.uav) or parts[4:] != ["vehicle", "step"]):
+        parsed = parse_uav_key(key)
+        if (parsed is None or parsed.formation_id != self.config.formation_id
+                or parsed.uav_id != vs.uav or parsed.leaf != VEHICLE_STEP):
             self._count("traffic_dropped_malformed")
             return None
         if vs.uav == self.config.uav_id:
@@ -422,20 +268,15 @@ class Mesh(SessionLifetime):
         try:
             live = self._session.liveliness()
             self._entities.append(live.declare_subscriber(
-                f"formation/{fid}/uav/*/alive", self._on_alive_sample, history=True))
-            plans = "formation/*/uav/*/plan" if cfg.count_foreign else f"formation/{fid}/uav/*/plan"
+                alive_key(fid, ANY), self._on_alive_sample, history=True))
+            plans = plan_key(ANY if cfg.count_foreign else fid, ANY)
             self._entities.append(self._session.declare_subscriber(
                 plans, self._on_plan_sample, allowed_origin=zenoh.Locality.REMOTE))
             if cfg.lockstep:  # the vehicles' position broadcasts are their step messages
                 self._entities.append(self._session.declare_subscriber(
-                    f"formation/{fid}/uav/*/vehicle/step", self._on_traffic_sample))
-            self._publisher = self._session.declare_publisher(
-                plan_key(fid, cfg.uav_id),
-                congestion_control=zenoh.CongestionControl.BLOCK if cfg.lockstep
-                else PLAN_CONGESTION,
-                priority=PLAN_PRIORITY,
-                express=True,
-            )
+                    vehicle_step_key(fid, ANY), self._on_traffic_sample))
+            self._publisher = declare_publisher(self._session, plan_key(fid, cfg.uav_id),
+                                                lockstep=cfg.lockstep)
             self._token = live.declare_token(alive_key(fid, cfg.uav_id))
         except BaseException:
             self.close()
@@ -449,10 +290,7 @@ class Mesh(SessionLifetime):
         token, self._token = self._token, None
         publisher, self._publisher = self._publisher, None
         entities, self._entities = self._entities, []
-        for entity in [token, publisher, *entities]:
-            if entity is not None:
-                with contextlib.suppress(zenoh.ZError):
-                    entity.undeclare()
+        undeclare_all([token, publisher, *entities])
         if session is not None:
             session.close()
 
@@ -526,10 +364,10 @@ class Mesh(SessionLifetime):
             self._count({"version": "dropped_version", "oversize": "dropped_oversize"}.get(
                 exc.reason, "dropped_malformed"))
             return None
-        parsed = parse_uav_key(key, "plan")
+        parsed = parse_uav_key(key)
         with self._lock:
             self._counts["decoded"] += 1
-            if parsed is None or plan.sender != parsed[1]:
+            if parsed is None or plan.sender != parsed.uav_id:
                 self._counts["dropped_key_mismatch"] += 1
                 return None
             if plan.sender == self.config.uav_id:
@@ -541,7 +379,7 @@ class Mesh(SessionLifetime):
                     self._counts["dropped_old_seq"] += 1
                     return None
                 self._counts["restarts"] += 1
-            self._last_seq[plan.sender] = _SeqState(plan.seq, plan.t0_s)
+            self._last_seq[plan.sender] = SeqState(plan.seq, plan.t0_s)
             if len(self._queue) >= MAX_QUEUED:
                 # nobody polls (a stalled agent) or a flood: the oldest plan goes first
                 for i, item in enumerate(self._queue):
@@ -554,10 +392,12 @@ class Mesh(SessionLifetime):
         return plan
 
     def _check_key(self, key: str) -> str | None:
-        parts = key.split("/")
-        if len(parts) == 5 and parts[0] == "formation" and parts[1] != self.config.formation_id:
+        """Why a sample on `key` is no plan of this formation's UAVs, or None."""
+        fid = formation_of(key)
+        if fid is not None and fid != self.config.formation_id:
             return "dropped_formation"
-        if parse_uav_key(key, "plan") is None:
+        parsed = parse_uav_key(key)
+        if parsed is None or parsed.leaf != PLAN:
             return "dropped_key_mismatch"
         return None
 
@@ -583,10 +423,11 @@ class Mesh(SessionLifetime):
         The zenoh callback calls this; public so that tests can drive presence without a
         network. Own token and keys of other formations are ignored.
         """
-        parsed = parse_uav_key(key, "alive")
-        if parsed is None or parsed[0] != self.config.formation_id:
+        parsed = parse_uav_key(key)
+        if (parsed is None or parsed.leaf != ALIVE
+                or parsed.formation_id != self.config.formation_id):
             return None
-        uav = parsed[1]
+        uav = parsed.uav_id
         if uav == self.config.uav_id:
             return None
         with self._lock:
@@ -620,58 +461,87 @@ class Mesh(SessionLifetime):
             if self.config.lockstep:
                 # a plan of this step or later (a faster agent's) waits for a later poll:
                 # what is heard at t_s is exactly what was put before t_s, whatever the timing
-                later = [it for it in items if _sent_at(it) >= t_s - 1e-9]
+                later = [it for it in items if sent_at(it) >= t_s - 1e-9]
                 self._queue = later
-                items = [it for it in items if _sent_at(it) < t_s - 1e-9]
-        own = self.config.uav_id
+                items = [it for it in items if sent_at(it) < t_s - 1e-9]
         counts: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
-        put_now: dict[int, float] = {}
-        bounced: dict[int, float] = {}
+        changes = _Liveliness()
         for item in items:
             if item[0] == "traffic":
-                _, vs, _rx = item
-                delivery, outcome = self.radio.decide(
-                    t_s, vs.uav, own, vs.state[:2], own_pos_ne, vs.k, TRAFFIC_STREAM)
-                if delivery is None:
-                    counts["traffic_dropped_radio"] += 1
-                else:
-                    self._traffic_pending.append((delivery, vs.uav, vs.k, vs))
-                continue
-            if item[0] == "alive":
-                _, uav, put, rx = item
-                peer = self._peers.setdefault(uav, _Peer())
-                if put and not peer.alive:
-                    peer.alive = True
-                    peer.alive_since_t_s = t_s
-                    peer.alive_rx_s = rx
-                    put_now[uav] = rx
-                elif not put and peer.alive:
-                    peer.alive = False
-                    peer.alive_rx_s = rx
-                    peer.latest = None
-                    self._pending = [p for p in self._pending if p.plan.sender != uav]
-                    heapq.heapify(self._pending)
-                    bounced[uav] = rx
-                continue
-            _, plan, rx = item
-            if positions_of is None:
-                sender_pos: Sequence[float] = (float(plan.state0[0]), float(plan.state0[1]))
+                self._admit_traffic(item[1], t_s, own_pos_ne, counts)
+            elif item[0] == "alive":
+                self._apply_liveliness(item, t_s, changes)
             else:
-                sender_pos = positions_of(plan.sender, plan)
-            delivery, outcome = self.radio.decide(t_s, plan.sender, own, sender_pos, own_pos_ne,
-                                                  plan.seq)
-            if delivery is None:
-                counts[f"dropped_{outcome}"] += 1
-                continue
-            if delivery > t_s:
-                counts["delayed"] += 1
-            # ordered by delivery time, then sender and seq: never by arrival
-            heapq.heappush(self._pending, _Pending(delivery, (plan.sender, plan.seq), plan, rx))
+                self._admit_plan(item[1], item[2], t_s, own_pos_ne, positions_of, counts)
+        updated = self._deliver(t_s, counts)
+        events, plans = self._presence(t_s, changes, counts)
+        counts["joins"] = sum(e.kind == "join" for e in events)
+        counts["leaves"] = sum(e.kind == "leave" for e in events)
+        with self._lock:
+            for key, n in counts.items():
+                self._counts[key] += n
+        return MeshInbox(
+            t_s=t_s,
+            plans=plans,
+            events=tuple(events),
+            members=frozenset(uav for uav, p in self._peers.items() if p.present),
+            updated=frozenset(updated & set(plans)),
+            alive=frozenset(uav for uav, p in self._peers.items() if p.alive),
+            traffic=dict(self._traffic),
+        )
 
+    def _admit_traffic(self, vs: VehicleStep, t_s: float, own_pos_ne: Sequence[float],
+                       counts: dict[str, int]) -> None:
+        """The radio model on one position broadcast: dropped, or pending its delivery."""
+        delivery, _outcome = self.radio.decide(
+            t_s, vs.uav, self.config.uav_id, vs.state[:2], own_pos_ne, vs.k, TRAFFIC_STREAM)
+        if delivery is None:
+            counts["traffic_dropped_radio"] += 1
+        else:
+            self._traffic_pending.append((delivery, vs.uav, vs.k, vs))
+
+    def _apply_liveliness(self, item: tuple[Any, ...], t_s: float, changes: _Liveliness,
+                          ) -> None:
+        """One queued token change: a sender's token appeared (put) or went."""
+        _, uav, put, rx = item
+        peer = self._peers.setdefault(uav, PeerState())
+        if put and not peer.alive:
+            peer.alive = True
+            peer.alive_since_t_s = t_s
+            peer.alive_rx_s = rx
+            changes.put[uav] = rx
+        elif not put and peer.alive:
+            peer.alive = False
+            peer.alive_rx_s = rx
+            peer.latest = None
+            self._pending = [p for p in self._pending if p.plan.sender != uav]
+            heapq.heapify(self._pending)
+            changes.bounced[uav] = rx
+
+    def _admit_plan(self, plan: Plan, rx: float, t_s: float, own_pos_ne: Sequence[float],
+                    positions_of: Callable[[int, Plan], Sequence[float]] | None,
+                    counts: dict[str, int]) -> None:
+        """The radio model on one plan: dropped (counted by cause), or pending its delivery."""
+        if positions_of is None:
+            sender_pos: Sequence[float] = (float(plan.state0[0]), float(plan.state0[1]))
+        else:
+            sender_pos = positions_of(plan.sender, plan)
+        delivery, outcome = self.radio.decide(t_s, plan.sender, self.config.uav_id, sender_pos,
+                                              own_pos_ne, plan.seq)
+        if delivery is None:
+            counts[f"dropped_{outcome}"] += 1
+            return
+        if delivery > t_s:
+            counts["delayed"] += 1
+        # ordered by delivery time, then sender and seq: never by arrival
+        heapq.heappush(self._pending, PendingPlan(delivery, (plan.sender, plan.seq), plan, rx))
+
+    def _deliver(self, t_s: float, counts: dict[str, int]) -> set[int]:
+        """Make visible what is due by t_s (plans, then broadcasts); the plans' senders."""
         updated: set[int] = set()
         while self._pending and self._pending[0].delivery_t_s <= t_s:
             p = heapq.heappop(self._pending)
-            peer = self._peers.setdefault(p.plan.sender, _Peer())
+            peer = self._peers.setdefault(p.plan.sender, PeerState())
             peer.latest = p.plan
             peer.delivered_t_s = t_s
             peer.rx_monotonic_s = p.rx_monotonic_s
@@ -685,8 +555,13 @@ class Mesh(SessionLifetime):
             if old is None or k > old.k:
                 self._traffic[uav] = vs
                 counts["traffic_delivered"] += 1
+        return updated
 
+    def _presence(self, t_s: float, changes: _Liveliness, counts: dict[str, int],
+                  ) -> tuple[list[MeshEvent], dict[int, ReceivedPlan]]:
+        """Who is present at t_s: the joins and leaves, and each present sender's plan."""
         timeout = self.config.plan_timeout_s
+        put_now, bounced = changes.put, changes.bounced
         events: list[MeshEvent] = []
         plans: dict[int, ReceivedPlan] = {}
         for uav in sorted(self._peers):
@@ -718,104 +593,12 @@ class Mesh(SessionLifetime):
                     delivered_t_s=peer.delivered_t_s,
                     rx_monotonic_s=peer.rx_monotonic_s,
                 )
-        counts["joins"] = sum(e.kind == "join" for e in events)
-        counts["leaves"] = sum(e.kind == "leave" for e in events)
-        with self._lock:
-            for key, n in counts.items():
-                self._counts[key] += n
-        return MeshInbox(
-            t_s=t_s,
-            plans=plans,
-            events=tuple(events),
-            members=frozenset(uav for uav, p in self._peers.items() if p.present),
-            updated=frozenset(updated & set(plans)),
-            alive=frozenset(uav for uav, p in self._peers.items() if p.alive),
-            traffic=dict(self._traffic),
-        )
+        return events, plans
 
 
+@dataclass
+class _Liveliness:
+    """The token changes one poll applied: uav -> when its sample arrived (monotonic s)."""
 
-# --------------------------------------------------------------------------- in process
-
-
-class _Once:
-    """Decodes the payload the bus hands every mesh once, not once per mesh (at 20 UAVs
-    `sim` spent a quarter of its time decoding the same bytes 19 times). The decoded plan is
-    shared, so its arrays are made read-only: a receiver cannot change another's copy."""
-
-    def __init__(self, decode: Callable[[bytes], Any]) -> None:
-        self._decode = decode
-        self._data: bytes | None = None
-        self._out: Any = None
-        self._error: Exception | None = None
-
-    def __call__(self, data: bytes) -> Any:
-        if data is not self._data:
-            self._data, self._out, self._error = data, None, None
-            try:
-                self._out = _read_only(self._decode(data))
-            except Exception as exc:  # the same drop, counted by every mesh
-                self._error = exc
-        if self._error is not None:
-            raise self._error
-        return self._out
-
-
-def _read_only(obj: Any) -> Any:
-    if isinstance(obj, Plan):
-        obj.state0.flags.writeable = False
-        obj.states.flags.writeable = False
-    return obj
-
-
-class MemoryBus:
-    """zenoh's stand-in for `sim`: a put reaches every other mesh on the bus at once, as the
-    same bytes (the plan payload), in order. Lossless: the radio model does the losing."""
-
-    def __init__(self) -> None:
-        self.meshes: list[MemoryMesh] = []
-        self.decode_plan = _Once(decode_plan)
-        self.decode_traffic = _Once(decode_vehicle_step)
-
-    def put(self, key: str, data: bytes, sender: MemoryMesh) -> None:
-        for mesh in self.meshes:
-            if mesh is not sender:
-                mesh.handle_plan_bytes(key, data)
-
-    def broadcast(self, key: str, data: bytes) -> None:
-        """A vehicle's position broadcast (its step message), to every agent's mesh."""
-        for mesh in self.meshes:
-            mesh.handle_traffic_bytes(key, data)
-
-
-class MemoryMesh(Mesh):
-    """A :class:`Mesh` on a :class:`MemoryBus` instead of a zenoh session; everything past
-    the transport (checks, radio model, presence, counters) is the Mesh's own."""
-
-    def __init__(self, config: MeshConfig, radio: RadioModel | None, bus: MemoryBus) -> None:
-        super().__init__(config, radio, clock=lambda: 0.0)  # no wall clock in sim
-        self.bus = bus
-        self._decode_plan = bus.decode_plan
-        self._decode_traffic = bus.decode_traffic
-        self._on_bus = False
-
-    def open(self) -> MemoryMesh:
-        if not self._on_bus:
-            self.bus.meshes.append(self)
-            self._on_bus = True
-        return self
-
-    def close(self) -> None:
-        if self._on_bus:
-            self.bus.meshes.remove(self)
-            self._on_bus = False
-
-    @property
-    def is_open(self) -> bool:
-        return self._on_bus
-
-    def wake(self) -> None:
-        pass  # nobody waits in sim
-
-    def _put(self, key: str, data: bytes) -> None:
-        self.bus.put(key, data, self)
+    put: dict[int, float] = field(default_factory=dict)  # tokens that appeared
+    bounced: dict[int, float] = field(default_factory=dict)  # tokens that went

@@ -12,7 +12,6 @@ connect to it explicitly (``MeshConfig(mode="client", connect=[...])``).
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import sys
@@ -24,9 +23,8 @@ from types import FrameType
 import zenoh
 
 from formation_core.errors import ConfigError
-from onboard.mesh import DEFAULT_LEASE_S, KEEP_ALIVES_PER_LEASE, PLAN_QUEUE_BATCHES
 from wire.cli import OneLineParser, print_line
-from wire.session import SessionLifetime
+from wire.session import DEFAULT_LEASE_S, SessionLifetime, session_config
 
 __all__ = ["EmbeddedRouter", "main", "router_config"]
 
@@ -38,23 +36,13 @@ def router_config(
     config_file: str | Path | None = None,
 ) -> zenoh.Config:
     """Router-mode zenoh Config: multicast scouting off, the given endpoints and lease, and
-    the plan priority's deeper queue (as :func:`onboard.mesh.zenoh_config`)."""
+    the plan priority's deeper queue (wire.session.session_config, as the agents')."""
     if not listen and config_file is None:
         raise ConfigError("router: needs at least one listen endpoint")
     if not (math.isfinite(lease_s) and 0.1 <= lease_s <= 3600):
         raise ConfigError(f"router: lease_s must be in [0.1, 3600] (got {lease_s:g})")
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps("router"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
-    conf.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES_PER_LEASE))
-    conf.insert_json5("transport/link/tx/queue/size/interactive_high",
-                      json.dumps(PLAN_QUEUE_BATCHES))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
+    return session_config("router", config_file=config_file or None, connect=connect,
+                          listen=listen, lease_ms=round(lease_s * 1000))
 
 
 class EmbeddedRouter(SessionLifetime):

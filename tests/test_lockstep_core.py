@@ -17,7 +17,8 @@ from clock.core import LockstepClock
 from formation_core.plan import FormationView, Plan
 from formation_core.radio import RadioModel, link_uniform
 from formation_core.scenario import load_scenario
-from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig
+from onboard.mesh import MeshConfig
+from onboard.mesh_memory import MemoryBus, MemoryMesh
 from wire.lockstep import (
     AgentStep,
     LockstepPayloadError,

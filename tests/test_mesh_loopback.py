@@ -24,9 +24,11 @@ from mesh_support import (
 )
 
 from formation_core.radio import RadioModel
-from onboard.mesh import Mesh, MeshConfig, MeshInbox, plan_key
-from onboard.payload import encode_plan
+from onboard.mesh import Mesh, MeshConfig
+from onboard.mesh_inbox import MeshInbox
 from onboard.router import EmbeddedRouter
+from wire.keys import plan_key
+from wire.plan_codec import encode_plan
 
 LEASE_S = 2.0
 HERE = (0.0, 0.0)

@@ -15,17 +15,22 @@ from mesh_support import make_plan
 from formation_core.errors import ConfigError
 from formation_core.radio import RadioModel
 from formation_core.scenario import Blackout
-from onboard.mesh import (
-    COUNTER_KEYS,
-    MAX_QUEUED,
-    Mesh,
-    MeshConfig,
+from onboard.mesh import Mesh, MeshConfig, zenoh_config
+from onboard.mesh_inbox import COUNTER_KEYS, MAX_QUEUED
+from wire.keys import (
+    ANY,
+    UavKey,
+    agent_step_key,
     alive_key,
+    clock_alive_key,
     parse_uav_key,
     plan_key,
-    zenoh_config,
+    tick_key,
+    uav_liveliness_key,
+    vehicle_alive_key,
+    vehicle_step_key,
 )
-from onboard.payload import encode_plan
+from wire.plan_codec import encode_plan
 
 FID = "unit"
 HERE = (0.0, 0.0)
@@ -57,13 +62,25 @@ def changed(m: Mesh, before: dict[str, int]) -> dict[str, int]:
 def test_keys() -> None:
     assert plan_key("paper", 3) == "formation/paper/uav/3/plan"
     assert alive_key("paper", 3) == "formation/paper/uav/3/alive"
-    assert parse_uav_key("formation/paper/uav/3/plan", "plan") == ("paper", 3)
-    assert parse_uav_key("formation/paper/uav/254/alive", "alive") == ("paper", 254)
+    assert agent_step_key("paper", 3) == "formation/paper/uav/3/step"
+    assert vehicle_step_key("paper", 3) == "formation/paper/uav/3/vehicle/step"
+    assert vehicle_alive_key("paper", 3) == "formation/paper/uav/3/vehicle/alive"
+    assert tick_key("paper") == "formation/paper/clock/tick"
+    assert clock_alive_key("paper") == "formation/paper/clock/alive"
+    # the subscribers' wildcards
+    assert plan_key(ANY, ANY) == "formation/*/uav/*/plan"
+    assert alive_key("paper", ANY) == "formation/paper/uav/*/alive"
+    assert uav_liveliness_key("paper") == "formation/paper/uav/**"
+    assert parse_uav_key("formation/paper/uav/3/plan") == UavKey("paper", 3, "plan")
+    assert parse_uav_key("formation/paper/uav/254/alive") == UavKey("paper", 254, "alive")
+    assert parse_uav_key(vehicle_step_key("p", 7)) == UavKey("p", 7, "vehicle/step")
     for bad in ("formation/paper/uav/03/plan", "formation/paper/uav/0/plan",
                 "formation/paper/uav/255/plan", "formation/paper/uav/x/plan",
-                "formation/paper/uav/3/alive", "formation/paper/uav/3/plan/x",
-                "formations/paper/uav/3/plan", "formation/paper/ugv/3/plan"):
-        assert parse_uav_key(bad, "plan") is None, bad
+                "formations/paper/uav/3/plan", "formation/paper/ugv/3/plan",
+                "formation/paper/uav/3", "formation/paper/uav/3/"):
+        assert parse_uav_key(bad) is None, bad
+    for other_leaf in ("formation/paper/uav/3/alive", "formation/paper/uav/3/plan/x"):
+        assert parse_uav_key(other_leaf).leaf != "plan"  # type: ignore[union-attr]
 
 
 @pytest.mark.parametrize(

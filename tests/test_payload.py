@@ -10,7 +10,7 @@ import pytest
 
 from formation_core.errors import PayloadError
 from formation_core.plan import S3, FormationView, Plan
-from onboard.payload import (
+from wire.plan_codec import (
     HEADER_SIZE,
     MAX_HORIZON,
     MAX_PAYLOAD_BYTES,

@@ -32,8 +32,9 @@ from formation_core.radio import RadioModel
 from formation_core.scenario import ScenarioEvent, load_scenario
 from launcher import shards
 from launcher.sim import run_sim
-from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig
-from onboard.payload import encode_plan
+from onboard.mesh import MeshConfig
+from onboard.mesh_memory import MemoryBus, MemoryMesh
+from wire.plan_codec import encode_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 

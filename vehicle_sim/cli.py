@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 
 from formation_core.errors import FormationError
+from formation_core.limits import MAX_UAV_ID
 from formation_core.scenario import load_scenario
 from vehicle_sim.autopilot import Autopilot, AutopilotConfig
 from vehicle_sim.clock import SimClock
@@ -105,11 +106,11 @@ def _links_for(k: int, vid: int, gcs: LinkUrl, api: LinkUrl | None) -> list[Link
 def main(argv: list[str]) -> int:
     try:
         args = _parser().parse_args(argv)
-        if not 1 <= args.id <= 254:
-            raise UsageError(f"--id: must be 1..254 (got {args.id})")
-        if args.count < 1 or args.id + args.count - 1 > 254:
+        if not 1 <= args.id <= MAX_UAV_ID:
+            raise UsageError(f"--id: must be 1..{MAX_UAV_ID} (got {args.id})")
+        if args.count < 1 or args.id + args.count - 1 > MAX_UAV_ID:
             raise UsageError(f"--count: ids {args.id}..{args.id + args.count - 1} "
-                              "must stay within 1..254")
+                              f"must stay within 1..{MAX_UAV_ID}")
         if not (math.isfinite(args.speedup) and args.speedup > 0):
             raise UsageError(f"--speedup: must be > 0 (got {args.speedup})")
         if args.duration is not None and not (math.isfinite(args.duration)

@@ -21,18 +21,10 @@ import zenoh
 
 from vehicle_sim.host import API, DueQueue, VehicleNode, catch_up
 from vehicle_sim.messages import FAILSAFE, mavlink, telemetry
+from wire.keys import clock_alive_key, tick_key, vehicle_alive_key, vehicle_step_key
 from wire.link import WakePipe
-from wire.lockstep import (
-    Tick,
-    TickBox,
-    VehicleStep,
-    clock_alive_key,
-    encode,
-    tick_key,
-    vehicle_alive_key,
-    vehicle_step_key,
-)
-from wire.session import client_config
+from wire.lockstep import Tick, TickBox, VehicleStep, encode
+from wire.session import client_config, declare_publisher, undeclare_all
 
 __all__ = ["ClockLink", "LockstepFleet", "run_lockstep"]
 
@@ -100,10 +92,8 @@ class ClockLink:
         try:
             self._entities.append(self.session.declare_subscriber(
                 tick_key(formation_id), self._on_tick))
-            self._pubs = {i: self.session.declare_publisher(
-                vehicle_step_key(formation_id, i),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.INTERACTIVE_HIGH, express=True) for i in ids}
+            self._pubs = {i: declare_publisher(self.session, vehicle_step_key(formation_id, i))
+                          for i in ids}
             self._entities.extend(self._pubs.values())
             live = self.session.liveliness()
             self._entities.append(live.declare_subscriber(
@@ -136,9 +126,7 @@ class ClockLink:
         self.ticks.counters["reports"] += 1
 
     def close(self) -> None:
-        for entity in reversed(self._entities):
-            with contextlib.suppress(zenoh.ZError):
-                entity.undeclare()
+        undeclare_all(reversed(self._entities))
         self._entities = []
         self.session.close()
         self._wake.close()

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from formation_core.limits import MAX_UAV_ID
 from formation_core.vehicle import VehicleParams
 
 __all__ = ["DEFAULT_FS_TIMEOUT_S", "PARAMS", "ParamSpec", "ParamTable"]
@@ -35,7 +36,7 @@ class ParamSpec:
 
 
 PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("SYSID_THISMAV", INT32, 1, 254, "", "MAVLink system id (set by --id)", True),
+    ParamSpec("SYSID_THISMAV", INT32, 1, MAX_UAV_ID, "", "MAVLink system id (set by --id)", True),
     ParamSpec("LIM_V_MIN", REAL32, 0.1, 1000, "m/s", "minimum speed"),
     ParamSpec("LIM_V_MAX", REAL32, 0.1, 1000, "m/s", "maximum speed"),
     ParamSpec("LIM_DV_MAX", REAL32, 0.01, 1000, "m/s^2", "maximum speed rate"),

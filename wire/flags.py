@@ -8,8 +8,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from formation_core.limits import MAX_UAV_ID
 from formation_core.scenario import Blackout
-from wire.telemetry import MAX_ID
 
 __all__ = ["parse_blackout"]
 
@@ -18,10 +18,10 @@ def _vehicle_id(text: str, what: str, flag: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_ID} "
+        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_UAV_ID} "
                          f"(got {text!r})") from None
-    if not 1 <= value <= MAX_ID:
-        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_ID} (got {value})")
+    if not 1 <= value <= MAX_UAV_ID:
+        raise ValueError(f"{flag}: {what} must be a vehicle id 1..{MAX_UAV_ID} (got {value})")
     return value
 
 

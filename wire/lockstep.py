@@ -1,24 +1,23 @@
-"""The lockstep clock protocol: zenoh keys and payloads (docs/SITL.md, "Lockstep").
+"""The lockstep clock protocol: its payloads on zenoh (docs/SITL.md, "Lockstep").
 
 One clock authority releases simulated time one control step at a time; vehicles integrate
 exactly the steps they are released for, agents act on each, and the clock releases the
 next step only when every live UAV has acted. Three messages, all JSON on zenoh:
 
-- :class:`Tick` on ``formation/<fid>/clock/tick``: step ``k`` (t_s = k * dt) is released.
+- :class:`Tick` on the tick key: step ``k`` (t_s = k * dt) is released.
   It names the agents the clock counts as alive and the plans they published in step k-1
   (sender -> seq), so that every agent knows which plans to wait for before it polls.
-- :class:`VehicleStep` on ``formation/<fid>/uav/<id>/vehicle/step``: the vehicle reached t_s
+- :class:`VehicleStep` on the vehicle's step key: the vehicle reached t_s
   (its exact plant state, its mode and, in FAILSAFE, the loiter it flies), and later in the
   same step that it applied the agent's setpoint stamped with that step. It is also the
   vehicle's own position broadcast (as ADS-B is): agents hear it through the radio model
   and avoid every vehicle they have news of, member or not.
-- :class:`AgentStep` on ``formation/<fid>/uav/<id>/step``: the agent acted on step k (its
+- :class:`AgentStep` on the agent's step key: the agent acted on step k (its
   setpoint left, its plan was put before this message) and what it decided, for the record.
 
-Liveliness tokens: the agent's ``formation/<fid>/uav/<id>/alive`` (the mesh's own),
-the vehicle's ``formation/<fid>/uav/<id>/vehicle/alive`` and the clock's
-``formation/<fid>/clock/alive``. Payloads that fail a check raise
-:class:`LockstepPayloadError`; receivers count and drop them.
+Liveliness tokens: the agent's (the mesh's own), the vehicle's and the clock's. The keys
+are wire/keys.py's. Payloads that fail a check raise :class:`LockstepPayloadError`;
+receivers count and drop them.
 """
 
 from __future__ import annotations
@@ -30,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from formation_core.errors import PayloadError
+from formation_core.limits import MAX_UAV_ID
 
 __all__ = [
     "VERSION",
@@ -38,44 +38,18 @@ __all__ = [
     "Tick",
     "TickBox",
     "VehicleStep",
-    "agent_step_key",
-    "clock_alive_key",
     "decode_agent_step",
     "decode_tick",
     "decode_vehicle_step",
     "encode",
-    "tick_key",
-    "vehicle_alive_key",
-    "vehicle_step_key",
 ]
 
 VERSION = 1
-MAX_ID = 254
 MAX_BYTES = 65536
 
 
 class LockstepPayloadError(PayloadError):
     """A lockstep message failed a check (the receiver drops and counts it)."""
-
-
-def tick_key(fid: str) -> str:
-    return f"formation/{fid}/clock/tick"
-
-
-def clock_alive_key(fid: str) -> str:
-    return f"formation/{fid}/clock/alive"
-
-
-def vehicle_step_key(fid: str, uav: int | str) -> str:
-    return f"formation/{fid}/uav/{uav}/vehicle/step"
-
-
-def vehicle_alive_key(fid: str, uav: int | str) -> str:
-    return f"formation/{fid}/uav/{uav}/vehicle/alive"
-
-
-def agent_step_key(fid: str, uav: int | str) -> str:
-    return f"formation/{fid}/uav/{uav}/step"
 
 
 @dataclass(frozen=True)
@@ -188,7 +162,7 @@ def _floats(obj: dict[str, Any], key: str, n: int, finite: bool = True) -> tuple
 
 def _ids(v: Any, key: str) -> tuple[int, ...]:
     if not isinstance(v, list) or not all(
-            isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= MAX_ID for i in v):
+            isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= MAX_UAV_ID for i in v):
         raise LockstepPayloadError(f"{key}: want UAV ids")
     return tuple(v)
 
@@ -223,7 +197,7 @@ def decode_vehicle_step(data: bytes) -> VehicleStep:
     if loiter is not None and not abs(loiter[2]) >= 1.0:  # a circle, signed by its sense
         raise LockstepPayloadError(f"loiter: radius_m must be at least 1 m in size "
                                    f"(got {loiter[2]!r})")
-    return VehicleStep(uav=_int(obj, "id", 1, MAX_ID), k=_int(obj, "k", 0, 2**31),
+    return VehicleStep(uav=_int(obj, "id", 1, MAX_UAV_ID), k=_int(obj, "k", 0, 2**31),
                        state=_floats(obj, "x", 4, finite=False),  # type: ignore[arg-type]
                        applied=_int(obj, "applied", -1, 2**31), mode=_int(obj, "mode", 0, 255),
                        t_s=_float(obj.get("t", 0.0), "t"), loiter=loiter)  # type: ignore[arg-type]
@@ -240,7 +214,7 @@ def decode_agent_step(data: bytes) -> AgentStep:
         if not isinstance(obj.get(name), bool):
             raise LockstepPayloadError(f"{name}: want true or false")
     return AgentStep(
-        uav=_int(obj, "id", 1, MAX_ID), k=_int(obj, "k", 0, 2**31),
+        uav=_int(obj, "id", 1, MAX_UAV_ID), k=_int(obj, "k", 0, 2**31),
         seq=_int(obj, "seq", 0, 2**32 - 1), t_s=_float(obj.get("t"), "t"),
         command=_floats(obj, "cmd", 2, finite=False),  # type: ignore[arg-type]
         desired=_floats(obj, "des", 4, finite=False),  # type: ignore[arg-type]

@@ -12,13 +12,17 @@ With an explicit base (``--api-base-port B``) every UAV uses B + i - 1, as befor
 
 from __future__ import annotations
 
+from formation_core.limits import MAX_UAV_ID
+
 __all__ = ["API_BASE_PORT", "GCS_PORT", "MAX_UAVS", "RELAY_PORT", "api_port"]
 
 API_BASE_PORT = 14540
 HIGH_BASE_PORT = 14600
 GCS_PORT = 14550
 RELAY_PORT = 14551
-MAX_UAVS = 250
+# the layout's limit: a round 250 within the ids a UAV may have (1..MAX_UAV_ID = 254), which
+# is what `up` runs with no --api-base-port
+MAX_UAVS = MAX_UAV_ID - 4
 
 
 def api_port(uav_id: int, base: int | None = None) -> int:

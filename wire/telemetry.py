@@ -14,11 +14,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ARRAY_FLOATS", "FLOAT_NAMES", "HEARD_ARRAY", "INT_NAMES", "MAX_ID", "PLAN_ARRAY",
+from formation_core.limits import MAX_UAV_ID
+
+__all__ = ["ARRAY_FLOATS", "FLOAT_NAMES", "HEARD_ARRAY", "INT_NAMES", "PLAN_ARRAY",
            "ArrayAssembler", "array_chunks", "format_fsm_text", "heard_ids", "named_value",
            "parse_fsm_text", "plan_points", "text_of"]
-
-MAX_ID = 254  # MAVLink system ids 1..254: the ids a UAV may have
 
 # NAMED_VALUE_INT: FSM state 1..5, membership epoch, jammer role bits (k-th radar, EWRs
 # first), every radar's jammer id (8 bits each), slot index (-1: none), members, deadline
@@ -35,7 +35,7 @@ PLAN_ARRAY = "PLAN"
 HEARD_ARRAY = "HEARD"
 ARRAY_FLOATS = 58  # DEBUG_FLOAT_ARRAY.data
 MAX_CHUNKS = 8  # array_id = 8 * (values in the whole array) + chunk index
-MAX_ARRAY_VALUES = 2 * 61  # a 60-step horizon's plan; >= 254 ids is not needed (MAX_ID)
+MAX_ARRAY_VALUES = 2 * 61  # a 60-step horizon's plan; >= 254 ids is not needed (MAX_UAV_ID)
 
 _FSM_TEXT = re.compile(
     r"^FSM S([1-5])>S([1-5]) I([1-9]) t=([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)\s*$"
@@ -122,5 +122,5 @@ def plan_points(flat: Sequence[float]) -> list[tuple[float, float]]:
 
 
 def heard_ids(flat: Sequence[float]) -> list[int]:
-    """A whole `HEARD_ARRAY` as sorted UAV ids (anything not an id 1..MAX_ID dropped)."""
-    return sorted({int(v) for v in flat if math.isfinite(v) and 1 <= v <= MAX_ID})
+    """A whole `HEARD_ARRAY` as sorted UAV ids (anything not an id 1..MAX_UAV_ID dropped)."""
+    return sorted({int(v) for v in flat if math.isfinite(v) and 1 <= v <= MAX_UAV_ID})

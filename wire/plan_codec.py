@@ -23,8 +23,8 @@ import struct
 import numpy as np
 
 from formation_core.errors import PayloadError
+from formation_core.limits import MAX_UAV_ID
 from formation_core.plan import S1, S5, FormationView, Plan
-from wire.telemetry import MAX_ID
 
 __all__ = [
     "HEADER_SIZE",
@@ -77,7 +77,7 @@ REASONS = (
     "magic",
     "version",
     "length",  # total length disagrees with N and L
-    "sender",  # sender id outside 1..254
+    "sender",  # sender id outside 1..MAX_UAV_ID (254)
     "state",  # FSM state outside 1..5
     "horizon",  # N > 60
     "nonfinite",  # NaN or infinity in a float field
@@ -120,9 +120,9 @@ def _int_in(value: object, lo: int, hi: int) -> int | None:
 
 def _check_id(value: object, what: str, *, allow_zero: bool = False) -> int:
     lo = 0 if allow_zero else 1
-    out = _int_in(value, lo, MAX_ID)
+    out = _int_in(value, lo, MAX_UAV_ID)
     if out is None:
-        raise _fail("view", f"{what} must be an id {lo}..{MAX_ID} (got {value!r})")
+        raise _fail("view", f"{what} must be an id {lo}..{MAX_UAV_ID} (got {value!r})")
     return out
 
 
@@ -225,9 +225,9 @@ def encode_plan(plan: Plan) -> bytes:
     1..5, state0 of shape (4,), states of shape (N, 4) with N <= 60, all finite, a view that
     fits (docs/WIRE.md) and a total of at most 4096 bytes.
     """
-    sender = _int_in(plan.sender, 1, MAX_ID)
+    sender = _int_in(plan.sender, 1, MAX_UAV_ID)
     if sender is None:
-        raise _fail("sender", f"sender must be 1..{MAX_ID} (got {plan.sender!r})")
+        raise _fail("sender", f"sender must be 1..{MAX_UAV_ID} (got {plan.sender!r})")
     seq = _int_in(plan.seq, 0, MAX_SEQ)
     if seq is None:
         raise _fail("seq", f"seq must be a uint32 (got {plan.seq!r})")
@@ -286,8 +286,8 @@ class _Cursor:
 
 def _decode_id(value: int, what: str, *, allow_zero: bool = False) -> int:
     lo = 0 if allow_zero else 1
-    if not lo <= value <= MAX_ID:
-        raise _fail("view", f"{what} {value} is not an id {lo}..{MAX_ID}")
+    if not lo <= value <= MAX_UAV_ID:
+        raise _fail("view", f"{what} {value} is not an id {lo}..{MAX_UAV_ID}")
     return value
 
 
@@ -297,18 +297,24 @@ def _decode_threat(kind: int, index: int) -> str:
     return f"{_THREAT_KINDS[kind]}{index}"
 
 
+def _decode_id_set(cur: _Cursor, field: str, what: str) -> list[int]:
+    """A count, then that many ids strictly increasing (members, ready)."""
+    ids: list[int] = []
+    for _ in range(cur.count(field)):
+        (m,) = cur.take(_U8, field)
+        _decode_id(m, what)
+        if ids and m <= ids[-1]:
+            raise _fail("view", f"{what}s not strictly increasing")
+        ids.append(m)
+    return ids
+
+
 def _decode_view(buf: memoryview, state: int, compact: bool = False) -> FormationView:
     cur = _Cursor(buf)
     epoch, author = cur.take(_EPOCH_AUTHOR, "epoch/author")
     _decode_id(author, "author", allow_zero=True)
 
-    members: list[int] = []
-    for _ in range(cur.count("members")):
-        (m,) = cur.take(_U8, "members")
-        _decode_id(m, "member")
-        if members and m <= members[-1]:
-            raise _fail("view", "members not strictly increasing")
-        members.append(m)
+    members = _decode_id_set(cur, "members", "member")
 
     sensed: list[tuple[int, int]] = []
     for _ in range(cur.count("sensed")):
@@ -341,13 +347,7 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
             raise _fail("nonfinite", f"detour t_entry_s is {t_entry_s}")
         detours.append((t_entry_s, zone))
 
-    ready: list[int] = []
-    for _ in range(cur.count("ready")):
-        (m,) = cur.take(_U8, "ready")
-        _decode_id(m, "ready member")
-        if ready and m <= ready[-1]:
-            raise _fail("view", "ready members not strictly increasing")
-        ready.append(m)
+    ready = _decode_id_set(cur, "ready", "ready member")
 
     known: list[tuple[int, float, float, float, float, float]] = []
     entry = _KNOWN_COMPACT if compact else _KNOWN
@@ -397,8 +397,8 @@ def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
     if size < _MIN_SIZE:
         raise _fail("short", f"{size} bytes < {_MIN_SIZE}")
     _, _, sender, seq, t0_s, dt_s, state, n, view_len = _HEADER.unpack_from(buf, 0)
-    if not 1 <= sender <= MAX_ID:
-        raise _fail("sender", f"sender {sender} is not an id 1..{MAX_ID}")
+    if not 1 <= sender <= MAX_UAV_ID:
+        raise _fail("sender", f"sender {sender} is not an id 1..{MAX_UAV_ID}")
     if not S1 <= state <= S5:
         raise _fail("state", f"fsm state {state} (must be {S1}..{S5})")
     if n > MAX_HORIZON:
