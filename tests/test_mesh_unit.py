@@ -342,3 +342,23 @@ def test_queue_is_bounded_when_nobody_polls() -> None:
     inbox = m.poll(float(MAX_QUEUED + 9), HERE)
     assert inbox.members == {2} and inbox.plans[2].plan.seq == MAX_QUEUED + 9
     assert m.counters["delivered"] == MAX_QUEUED - 1
+
+
+def test_undeclare_all_goes_in_order_skipping_none_and_what_is_gone() -> None:
+    import zenoh
+
+    from wire.session import undeclare_all
+
+    done: list[str] = []
+
+    class Entity:
+        def __init__(self, name: str, gone: bool = False) -> None:
+            self.name, self.gone = name, gone
+
+        def undeclare(self) -> None:
+            done.append(self.name)
+            if self.gone:
+                raise zenoh.ZError("already gone with its session")
+
+    undeclare_all([Entity("token"), None, Entity("publisher", gone=True), Entity("sub")])
+    assert done == ["token", "publisher", "sub"]
