@@ -35,6 +35,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.geometry import geodetic_to_ned, is_connected, pairwise_distances
+from formation_core.limits import MAX_UAV_ID
 from formation_core.plan import STATE_NAMES
 from formation_core.record import Transition
 from formation_core.scenario import Scenario
@@ -251,7 +252,7 @@ class GcsModel:
         if isinstance(s, Heartbeat) and (s.source == "gcs" or d.sysid == self.own_sysid):
             self.other_gcs[(d.sysid, d.compid)] = now_s
             return []
-        if d.sysid == self.own_sysid or not 1 <= d.sysid <= 254 or s is None:
+        if d.sysid == self.own_sysid or not 1 <= d.sysid <= MAX_UAV_ID or s is None:
             return []
         u = self._uav(d.sysid)
         if d.t_boot_s is not None:

@@ -43,6 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from formation_core.errors import PayloadError
 from formation_core.geometry import geodetic_to_ned
+from formation_core.limits import MAX_UAV_ID
 from formation_core.metrics import majority_timeline, views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
@@ -178,7 +179,7 @@ def _read_samples(path: str | Path, scenario: Scenario) -> _Samples:
     sim_now: dict[int, float] = {}
     for _, msg in iter_tlog(path, out.stats):
         d = decode(msg)
-        if not 1 <= d.sysid <= 254:
+        if not 1 <= d.sysid <= MAX_UAV_ID:
             continue
         if isinstance(d.sample, Heartbeat) and d.sample.source == "gcs":
             continue
