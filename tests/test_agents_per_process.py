@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from launcher.up import agent_groups
+from engine.up_plan import agent_groups
 from onboard.cli import build_parser, config_from_args, configs_for_count
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,6 +4,7 @@ summary in report.json. All in-process: no SITL run, nothing is started."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import socket
@@ -14,6 +15,7 @@ import pytest
 
 import formation_sitl_cli
 import gcs.cli as gcs_cli
+from engine.up_plan import UpConfig
 from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import load_scenario
 from launcher import up
@@ -118,7 +120,7 @@ def test_up_help_qgc_recipe_and_defaults(capsys: pytest.CaptureFixture[str]) -> 
 # ------------------------------------------------------------------ 4, 5, 6a: up's config
 
 
-def _config(*flags: str) -> up.UpConfig:
+def _config(*flags: str) -> UpConfig:
     return up.config_from_args(up.build_parser().parse_args([str(PAPER), *flags]))
 
 
@@ -242,8 +244,8 @@ def test_vehicle_summaries_from_exit_lines(tmp_path: Path) -> None:
 @pytest.fixture
 def launcher_without_positions(tmp_path: Path) -> Iterator[up.Launcher]:
     """A Launcher whose run produced a tlog without any vehicle position."""
-    cfg = up.UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
-                      out=tmp_path / "out", figures=False, realtime=True)
+    cfg = UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
+                   out=tmp_path / "out", figures=False, realtime=True)
     launcher = up.Launcher(cfg)
     launcher.logs.mkdir(parents=True)
     (cfg.out / "run.tlog").write_bytes(b"")
@@ -320,8 +322,8 @@ def test_gcs_explicit_relay_in_use_names_its_port(
 
 def _bare_launcher(tmp_path: Path, gcs: bool, realtime: bool = True,
                    agents: tuple[int, ...] = ()) -> up.Launcher:
-    cfg = up.UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
-                      out=tmp_path / "out", figures=False, gcs=gcs, realtime=realtime)
+    cfg = UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER),
+                   out=tmp_path / "out", figures=False, gcs=gcs, realtime=realtime)
     launcher = up.Launcher(cfg)
     launcher.logs.mkdir(parents=True)
     for vid in agents:  # the exit summaries of agents that ran to the end in real time
@@ -362,7 +364,7 @@ def test_realtime_up_whose_agents_were_late_exits_3_unless_allowed(
     assert "REAL-TIME RUN INVALID: 4 missed deadline(s)" in err and "2.50" in err, err
     report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
     assert report["realtime_valid"] is False and report["realtime_late"]["deadline_misses"] == 4
-    launcher.cfg.allow_late = True
+    launcher.cfg = dataclasses.replace(launcher.cfg, allow_late=True)
     assert launcher._finish(1.0) == 0
     ok = _bare_launcher(tmp_path / "ok", gcs=False, agents=(1, 2, 3, 4, 5))
     assert ok._finish(1.0) == 0

@@ -1,0 +1,184 @@
+"""What `up` starts: its configuration and the command line of each child process.
+
+Every child is the `formation-sitl ...` command a user would type (docs/SITL.md, "What
+runs"): the solver warm-up, the zenoh router, the recording ground station, the lockstep
+clock, one agent process per UAV (or per run of K consecutive UAVs) and one vehicle process
+per UAV.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from engine.children import Child
+from formation_core.scenario import Scenario
+from wire.ports import api_port
+from wire.session import LOCKSTEP_LEASE_MS
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    scenario_path: Path
+    scenario: Scenario
+    out: Path
+    speedup: float | None = None  # lockstep: a cap (None: as fast as the CPU allows)
+    realtime: bool = False  # wall-clock paced at `speedup` (default 1), the old free run
+    allow_late: bool = False
+    loss: float | None = None
+    latency_ms: float | None = None
+    blackouts: list[str] = field(default_factory=list)
+    gcs: bool = True
+    gcs_port: int = 14550
+    relay_port: int = 14551  # the recording GCS's MAVLink relay: `gcs send` goes through it
+    api_base_port: int | None = None  # None: wire.ports' layout (PX4's for UAVs 1-10)
+    zenoh_port: int = 7447
+    zenoh_connect: list[str] = field(default_factory=list)
+    kill_agent: list[tuple[int, float]] = field(default_factory=list)
+    figures: bool = True
+    startup_timeout_s: float = 120.0
+    extra_gcs_url: list[str] = field(default_factory=list)
+    hang_grace_s: float = 60.0
+    live: bool = False  # a live view in the terminal
+    http: tuple[str, int] | None = None  # the ground station's browser map
+    agents_per_process: int = 1  # `agent --count K`: K agents share one process (lockstep)
+    argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
+
+    @property
+    def pace(self) -> float:
+        """Simulated s per wall s the run is paced at (lockstep: at most)."""
+        if self.speedup is not None:
+            return self.speedup
+        return 1.0 if self.realtime else math.inf
+
+    @property
+    def zenoh_endpoints(self) -> list[str]:
+        """The routers every child connects to: the embedded one unless --zenoh-connect."""
+        return self.zenoh_connect or [f"tcp/127.0.0.1:{self.zenoh_port}"]
+
+
+@dataclass(frozen=True)
+class UpPlan:
+    """The children of one run, not yet started (router None: an external one is used;
+    gcs None: --no-gcs; clock None: --realtime)."""
+
+    warmup: Child
+    router: Child | None
+    gcs: Child | None
+    clock: Child | None
+    agents: list[Child]
+    vehicles: list[Child]
+
+
+def cli_argv(*args: str) -> list[str]:
+    """The command a user would type (`formation-sitl ...`), run with this interpreter."""
+    return [sys.executable, "-m", "formation_sitl_cli", *args]
+
+
+def agent_groups(ids: Sequence[int], per_process: int) -> list[list[int]]:
+    """The agents of each agent process: runs of consecutive ids (`agent --id I --count K`
+    hosts I..I+K-1), at most `per_process` each."""
+    groups: list[list[int]] = []
+    for vid in sorted(ids):
+        if groups and vid == groups[-1][-1] + 1 and len(groups[-1]) < per_process:
+            groups[-1].append(vid)
+        else:
+            groups.append([vid])
+    return groups
+
+
+def plan(c: UpConfig, logs: Path) -> UpPlan:
+    """Every child of the run `c`, each logging to `logs`/NAME.log."""
+    # compile the solver once (numba caches it on disk), so the agents load it instead of
+    # compiling it N times at once
+    warmup = Child("warmup", "warmup", cli_argv("agent", "--warmup", "--scenario",
+                                                str(c.scenario_path)), logs / "warmup.log")
+    router = None
+    if not c.zenoh_connect:
+        rargv = ["router", "--listen", f"tcp/127.0.0.1:{c.zenoh_port}"]
+        if not c.realtime:  # a starved router must not take everyone's tokens
+            rargv += ["--lease-ms", str(LOCKSTEP_LEASE_MS)]
+        router = Child("router", "router", cli_argv(*rargv), logs / "router.log")
+    return UpPlan(warmup=warmup, router=router, gcs=_gcs(c, logs), clock=_clock(c, logs),
+                  agents=_agents(c, logs), vehicles=_vehicles(c, logs))
+
+
+def _agents(c: UpConfig, logs: Path) -> list[Child]:
+    scen = str(c.scenario_path)
+    duration = f"{c.scenario.duration_s:g}"
+    agents = []
+    for group in agent_groups(c.scenario.ids, c.agents_per_process):
+        vid = group[0]
+        api = api_port(vid, c.api_base_port)
+        argv = ["agent", "--id", str(vid), "--scenario", scen, "--duration", duration]
+        if len(group) == 1:
+            argv += ["--mavlink-url", f"udpin:127.0.0.1:{api}",
+                     "--log-jsonl", str(logs / f"agent{vid}.jsonl")]
+        else:  # each agent's port as its own process would have it
+            argv += ["--count", str(len(group)),
+                     "--log-jsonl", str(logs / "agent{id}.jsonl")]
+            if c.api_base_port is not None:
+                argv += ["--mavlink-url", f"udpin:127.0.0.1:{api}"]
+        for ep in c.zenoh_endpoints:
+            argv += ["--zenoh-connect", ep]
+        argv += ["--zenoh-mode", "client"]
+        if not c.realtime:
+            argv += ["--lockstep"]
+        if c.loss is not None:
+            argv += ["--loss", f"{c.loss:g}"]
+        if c.latency_ms is not None:
+            argv += ["--latency-ms", f"{c.latency_ms:g}"]
+        for b in c.blackouts:
+            argv += ["--blackout", b]
+        name = f"agent{vid}" if len(group) == 1 else f"agents{vid}-{group[-1]}"
+        agents.append(Child(name, "agent", cli_argv(*argv), logs / f"{name}.log",
+                            uav_ids=tuple(group), ready_count=len(group)))
+    return agents
+
+
+def _vehicles(c: UpConfig, logs: Path) -> list[Child]:
+    vehicles = []
+    for vid in c.scenario.ids:
+        api = api_port(vid, c.api_base_port)
+        vargv = ["vehicle", "--id", str(vid), "--scenario", str(c.scenario_path),
+                 "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}",
+                 "--api-url", f"udpout:127.0.0.1:{api}",
+                 "--duration", f"{c.scenario.duration_s:g}"]
+        if c.realtime:  # {epoch}: filled in when the vehicles start (one for all)
+            vargv += ["--speedup", f"{c.pace:g}", "--epoch", "{epoch}"]
+        else:
+            vargv += ["--lockstep"]
+            for ep in c.zenoh_endpoints:
+                vargv += ["--zenoh-connect", ep]
+        for url in c.extra_gcs_url:
+            vargv += ["--gcs-url", url]
+        vehicles.append(Child(f"vehicle{vid}", "vehicle", cli_argv(*vargv),
+                              logs / f"vehicle{vid}.log", uav_ids=(vid,)))
+    return vehicles
+
+
+def _gcs(c: UpConfig, logs: Path) -> Child | None:
+    if not c.gcs:
+        return None
+    return Child("gcs", "gcs", cli_argv(
+        "gcs", "--listen", f"udpin:127.0.0.1:{c.gcs_port}", "--tlog",
+        str(c.out / "run.tlog"), "--scenario", str(c.scenario_path), "--no-view",
+        "--relay", f"udpin:127.0.0.1:{c.relay_port}",
+        "--snapshot", str(c.out / "gcs_snapshot.json"),
+        *(["--http", f"{c.http[0]}:{c.http[1]}"] if c.http else [])),
+        logs / "gcs.log", background=True)
+
+
+def _clock(c: UpConfig, logs: Path) -> Child | None:
+    if c.realtime:
+        return None
+    cargv = ["clock", "--scenario", str(c.scenario_path), "--out", str(c.out),
+             "--hang-grace-s", f"{c.hang_grace_s:g}"]
+    if math.isfinite(c.pace):
+        cargv += ["--speedup", f"{c.pace:g}"]
+    for ep in c.zenoh_endpoints:
+        cargv += ["--zenoh-connect", ep]
+    return Child("clock", "clock", cli_argv(*cargv), logs / "clock.log")
