@@ -1,0 +1,94 @@
+"""`up`'s children (engine/children.py): readiness read from the output as it comes, the log
+a byte-for-byte copy of that output, stop with SIGTERM then SIGKILL; and what the plan
+starts (engine/up_plan.py). Small Python children, no SITL run."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from engine.children import Child, ready_line
+from engine.up_plan import UpConfig, plan
+from formation_core.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+def _child(tmp_path: Path, code: str, role: str = "agent", count: int = 1) -> Child:
+    return Child("c", role, [sys.executable, "-c", code], tmp_path / "logs" / "c.log",
+                 ready_count=count)
+
+
+def test_a_readiness_line_is_a_json_object_naming_the_role() -> None:
+    assert ready_line('{"ready": "agent", "id": 2}', "agent") == {"ready": "agent", "id": 2}
+    assert ready_line('{"ready": "agent", "id": 2}', "clock") is None
+    assert ready_line('{"ready": "agent", ', "agent") is None
+    assert ready_line('x {"ready": "agent"}', "agent") is None
+
+
+def test_ready_as_soon_as_the_line_comes_while_the_child_runs(tmp_path: Path) -> None:
+    code = ("import sys, time\nsys.stdout.write('starting\\n'); sys.stdout.flush()\n"
+            "sys.stderr.write('{\"ready\": \"agent\", \"id\": 1}\\n'); sys.stderr.flush()\n"
+            "sys.stdout.write('{\"ready\": \"agent\", \"id\": 2}\\n'); sys.stdout.flush()\n"
+            "time.sleep(30)\n")
+    ch = _child(tmp_path, code, count=2)
+    ch.start({})
+    t0 = time.monotonic()
+    try:
+        assert ch.wait_ready(t0 + 30.0)
+        assert time.monotonic() - t0 < 10.0 and ch.returncode is None
+        assert [r["id"] for r in ch.ready] == [1, 2]
+    finally:
+        assert ch.stop(grace_s=5.0) == -15
+    assert ch.log_path.read_text() == ('starting\n{"ready": "agent", "id": 1}\n'
+                                       '{"ready": "agent", "id": 2}\n')
+
+
+def test_a_child_that_exits_first_is_not_ready(tmp_path: Path) -> None:
+    ch = _child(tmp_path, "print('no luck')")
+    ch.start({})
+    assert not ch.wait_ready(time.monotonic() + 30.0)
+    ch.stop()
+    assert ch.log_path.read_text() == "no luck\n"
+
+
+def test_an_exiting_child_is_ready_with_status_0_after_its_line(tmp_path: Path) -> None:
+    ok = _child(tmp_path, "import sys; sys.stdout.write('{\"ready\": \"warmup\"}')",
+                role="warmup")  # no newline: its last bytes count too
+    ok.start({})
+    assert ok.wait_ready(time.monotonic() + 30.0, exits=True)
+    assert ok.log_path.read_bytes() == b'{"ready": "warmup"}'
+    bad = _child(tmp_path / "b", "print('{\"ready\": \"warmup\"}'); raise SystemExit(3)",
+                 role="warmup")
+    bad.start({})
+    assert not bad.wait_ready(time.monotonic() + 30.0, exits=True)
+    assert bad.stop() == 3
+
+
+def test_silence_is_not_ready_at_the_deadline_and_sigterm_ignored_is_killed(
+        tmp_path: Path) -> None:
+    code = "import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\ntime.sleep(60)"
+    ch = _child(tmp_path, code)
+    ch.start({})
+    t0 = time.monotonic()
+    assert not ch.wait_ready(t0 + 0.5)
+    assert 0.5 <= time.monotonic() - t0 < 5.0
+    assert ch.stop(grace_s=0.5) == -9
+
+
+def test_the_plan_names_each_child_with_its_role_and_uavs(tmp_path: Path) -> None:
+    sc = load_scenario(PAPER)
+    cfg = UpConfig(scenario_path=PAPER, scenario=sc, out=tmp_path, agents_per_process=2)
+    run = plan(cfg, tmp_path / "logs")
+    assert [(a.name, a.uav_ids, a.ready_count) for a in run.agents] == [
+        ("agents1-2", (1, 2), 2), ("agents3-4", (3, 4), 2), ("agent5", (5,), 1)]
+    assert [(v.name, v.role, v.uav_ids) for v in run.vehicles] == [
+        (f"vehicle{i}", "vehicle", (i,)) for i in sc.ids]
+    assert run.clock is not None and run.gcs is not None and run.router is not None
+    assert run.gcs.background and run.warmup.role == "warmup"
+    rt = plan(UpConfig(scenario_path=PAPER, scenario=sc, out=tmp_path, realtime=True,
+                       gcs=False, zenoh_connect=["tcp/10.0.0.1:7447"]), tmp_path / "logs")
+    assert rt.clock is None and rt.gcs is None and rt.router is None
+    assert "{epoch}" in rt.vehicles[0].argv
