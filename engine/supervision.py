@@ -89,7 +89,7 @@ class Supervisor:
             self.start_error = str(exc)
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)
-            if self.stop_signal is None:  # Python's own handler (run() called directly)
+            if self.stop_signal is None:  # Python's own handler (no on_signal installed)
                 self.stop_signal = signal.SIGINT
         finally:
             if not self._stopped:
