@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_memory import snapshot  # noqa: E402
 
-from launcher.sim import available_cores  # noqa: E402
+from engine.shards import available_cores  # noqa: E402
 
 GRID100 = ROOT / "scenarios" / "grid100.toml"
 WALL_KEYS = ("solve_ms", "wall_s")
@@ -69,9 +69,9 @@ def write(tmp: Path, name: str, text: str) -> Path:
 def child_sim(path: Path, threads: int, jobs: int, solve_sample: int) -> dict[str, Any]:
     import numpy as np
 
+    from engine.shards import run_sim
     from formation_core import dmpc
     from formation_core.scenario import load_scenario
-    from launcher.sim import run_sim
 
     sc = load_scenario(path)
     t0 = time.perf_counter()

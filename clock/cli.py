@@ -19,10 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import json
 import math
-import shutil
 import signal
 import sys
 import threading
@@ -36,7 +33,7 @@ import zenoh
 
 from clock.core import LockstepClock
 from formation_core.errors import FormationError
-from formation_core.metrics import compute_report, json_ready, report_extras
+from formation_core.metrics import compute_report, report_extras
 from formation_core.scenario import Scenario, load_scenario
 from wire.cli import OneLineParser, print_line
 from wire.lockstep import (
@@ -46,7 +43,8 @@ from wire.lockstep import (
     encode,
     tick_key,
 )
-from wire.runfile import save_record
+from wire.rundir import RunResult
+from wire.rundir import write_run as write_rundir
 from wire.session import client_config
 
 __all__ = ["main"]
@@ -218,22 +216,17 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
 
 def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: LockstepClock,
               summary: dict[str, Any]) -> None:
-    """The run directory of a clock run: what `sim` writes (timings left out of the record,
-    so that the file is the same for the same run)."""
-    out.mkdir(parents=True, exist_ok=True)
+    """The run directory of a clock run (wire/rundir.py): what `sim` writes, and clock.json.
+    The report comes from the whole record (solve times included, as `sim`'s); `up` adds
+    what only it knows (the agents' radio counters, its processes)."""
+    record = report = None
     if len(clock.record):
         record = clock.record.build()
-        save_record(dataclasses.replace(record, solve_ms=[]), out / "trajectories.npz")
-        # the report from the whole record (solve times included, as `sim`'s); `up`
-        # extends it with what only it knows (the agents' radio counters, its processes)
         report = compute_report(record, scenario, scenario.dmpc.optimizer,
                                 extra=report_extras(record, scenario.seed, []))
         report["deaths"] = summary.get("deaths", [])
-        (out / "report.json").write_text(
-            json.dumps(json_ready(report), indent=2, allow_nan=False) + "\n")
-    with contextlib.suppress(shutil.SameFileError, OSError):
-        shutil.copyfile(scenario_path, out / "scenario.toml")
-    (out / "clock.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_rundir(out, RunResult(safety=report, record=record, scenario_path=scenario_path,
+                                clock_summary=summary))
 
 
 def main(argv: Sequence[str]) -> int:

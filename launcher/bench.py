@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from engine.shards import run_sim
 from formation_core import dmpc
 from formation_core.errors import ScenarioError
 from formation_core.scenario import Scenario, load_scenario
 from launcher import OneLineParser, out_problem, resolve_scenario
-from launcher.sim import run_sim
 
 OPTIMIZERS = ("rqpso", "qpso", "pso")
 

@@ -48,13 +48,8 @@ from formation_core.montecarlo import (
     run_summary,
 )
 from formation_core.scenario import Scenario, load_scenario, parse_scenario
-from launcher import (
-    EXIT_SAFETY,
-    OneLineParser,
-    out_problem,
-    resolve_scenario,
-    write_provenance,
-)
+from launcher import OneLineParser, out_problem, resolve_scenario
+from wire.rundir import EXIT_SAFETY, write_provenance
 
 __all__ = ["Store", "main", "run_document"]
 
@@ -71,7 +66,7 @@ def run_document(text: str) -> dict[str, Any]:
     A top-level function of plain data in and out, so that a process pool and a Dask worker
     can run it alike.
     """
-    from launcher.sim import run_sim
+    from engine.shards import run_sim
 
     scenario = parse_scenario(tomllib.loads(text), source="mc run")
     t0 = time.perf_counter()

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import dataclasses
 import json
 import math
 import os
@@ -33,20 +32,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation_core.errors import ConfigError, PayloadError, ScenarioError
+from engine.outcome import finish_run
+from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import (
-    OneLineParser,
-    exit_status,
-    out_problem,
-    resolve_scenario,
-    shipped_scenario,
-    summary_line,
-    write_provenance,
-)
+from launcher import OneLineParser, out_problem, resolve_scenario, shipped_scenario
 from launcher.live import LiveView
 from wire.ports import MAX_UAVS, api_port
-from wire.runfile import load_record, save_record
 from wire.session import LOCKSTEP_LEASE_MS
 
 WARMUP_TIMEOUT_S = 1800.0  # wall: the solver's first compilation on a cold cache
@@ -58,12 +49,6 @@ DEMO_SPEEDUP = 10.0
 DEMO_OUT = Path("out/demo")
 DEMO_HTTP = "127.0.0.1:8765"
 GCS_STOP_GRACE_S = 40.0  # its drain takes at most 30 s
-# the counters of each vehicle's exit line that go into report.json's "vehicle_counters"
-VEHICLE_COUNTERS = (
-    "rx_frames", "bad_crc", "bad_payload", "unknown_msg", "wrong_target", "bad_signature",
-    "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value", "sp_not_guided",
-    "failsafe",
-)
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -498,242 +483,7 @@ class Launcher:
             ch.stop(GCS_STOP_GRACE_S if ch.name == "gcs" else 5.0)
 
     def _finish(self, wall_s: float) -> int:
-        from formation_core.metrics import compute_report, json_ready, report_extras
-
-        c = self.cfg
-        lockstep = not c.realtime
-        processes = {ch.name: ch.returncode for ch in self.children}
-        report: dict[str, Any] = {}
-        error: str | None = None
-        tlog = c.out / "run.tlog"
-        record = None
-        clock_summary: dict[str, Any] | None = None
-        if lockstep:
-            clock_summary = _read_json(c.out / "clock.json")
-            try:
-                record = load_record(c.out / "trajectories.npz")  # the clock's record
-            except PayloadError:
-                log = self.logs / "clock.log"
-                error = ("no safety numbers: the clock recorded no run"
-                         + (f" (see {log})" if log.exists() else
-                            " (it never started)" if self.stop_signal is None else
-                            ": interrupted before it started"))
-        elif c.gcs and tlog.exists():
-            from gcs.tlog import record_from_tlog
-
-            try:
-                record = record_from_tlog(tlog, c.scenario)
-            except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
-                error = f"no safety numbers: {exc}"
-        agents = _agent_summaries(self.logs, c.scenario.ids)
-        radios = [a["radio"] for a in agents.values() if "radio" in a]
-        if record is not None and lockstep:
-            # the clock's report, computed from its whole record (timings included)
-            report = _read_json(c.out / "report.json") or compute_report(
-                record, c.scenario, c.scenario.dmpc.optimizer)
-            report["radio"] = report_extras(record, c.scenario.seed, radios)["radio"]
-        elif record is not None:
-            report = compute_report(record, c.scenario, c.scenario.dmpc.optimizer,
-                                    extra=report_extras(record, c.scenario.seed, radios))
-            # timings live in report.json only: the record file is the same for the same run
-            save_record(dataclasses.replace(record, solve_ms=[]), c.out / "trajectories.npz")
-        if record is not None and c.figures:
-            from gcs.figures import render_figures
-
-            try:
-                render_figures(record, c.scenario, c.out)
-            except Exception as exc:  # figures must never lose the report
-                print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
-        if clock_summary is not None:
-            _merge_clock_deaths(self.deaths, clock_summary.get("deaths", []))
-        report.update({
-            "mode": "sitl",
-            "lockstep": lockstep,
-            "speedup": c.speedup,
-            "wall_s": round(wall_s, 2),
-            "processes": processes,
-            "deaths": self.deaths,
-            "network": {"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
-            "agents": agents,
-            # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
-            "vehicle_counters": vehicle_summaries(self.logs, c.scenario.ids),
-            # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
-            "interrupted": self.stop_signal is not None,
-        })
-        report.setdefault("seed", c.scenario.seed)  # every agent's (up passes none)
-        late = None
-        if lockstep:
-            report["clock"] = clock_summary
-        else:
-            killed = {int(d["process"][5:]) for d in self.deaths
-                      if d.get("killed_by") and str(d.get("process", "")).startswith("agent")}
-            late = _lateness(agents, c.scenario, c.pace, killed)
-            covered = float(record.t_s[-1]) if record is not None and len(record.t_s) else 0.0
-            if record is not None and covered < c.scenario.duration_s - 2 * c.scenario.dt_s:
-                # the ground station's record ends early (it lost packets): not a whole run
-                late = late or {"deadline_misses": 0, "late_s_max": 0.0,
-                                "agents_without_summary": [], "speedup_that_held": None}
-                late["record_covers_s"] = covered
-            report["realtime_valid"] = late is None
-            if late is not None:
-                report["realtime_late"] = late
-        if self.start_error is not None:
-            error = self.start_error  # the cause, over what it left out of the record
-        if error is None and not lockstep and c.gcs and not tlog.exists():
-            error = (f"no safety numbers: the ground station recorded no {tlog} "
-                     f"(see {self.logs / 'gcs.log'})")
-        crashed = [d["process"] for d in self.deaths if "killed_by" not in d]
-        if error is None and crashed:
-            error = (f"{len(crashed)} process death(s): {', '.join(crashed)} "
-                     f"(logs in {self.logs})")
-        if error is None and self.timed_out:
-            error = ("timeout: the run made no progress" if lockstep else
-                     "timeout: a vehicle still ran 60 s of wall time after the scenario's end")
-        if error is None and clock_summary is not None and "error" in clock_summary:
-            error = f"clock: {clock_summary['error']}"
-        if error is not None:
-            report["error"] = error
-        (c.out / "report.json").write_text(
-            json.dumps(json_ready(report), indent=2, default=str, allow_nan=False) + "\n")
-        with contextlib.suppress(OSError):
-            import shutil
-
-            shutil.copyfile(c.scenario_path, c.out / "scenario.toml")
-            write_provenance(c.out, c.argv)
-        if "min_separation_m" in report:
-            print(summary_line(c.scenario.name, report, c.out))
-        print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall "
-              f"({'lockstep' if lockstep else f'real time x{c.pace:g}'}); report "
-              f"{c.out / 'report.json'}"
-              + (f"; {len(self.deaths)} process death(s)" if self.deaths else ""))
-        if c.http is not None and (c.out / "run.tlog").exists():
-            print(f"formation-sitl up: replay it on the map: formation-sitl plot {c.out} "
-                  f"--http {c.http[0]}:{c.http[1] or 8765}")
-        if late is not None and error is None:
-            why = []
-            if late["deadline_misses"]:
-                why.append(f"{late['deadline_misses']} missed deadline(s), lateness up to "
-                           f"{late['late_s_max']:.2f} simulated s of the {c.scenario.dt_s:g} s "
-                           f"period")
-            if late.get("speedup_that_held"):
-                why.append(f"this host holds about {late['speedup_that_held']:g}x (the period "
-                           "over the agents' p95 control-step wall time)")
-            if late["agents_without_summary"]:
-                why.append(f"no exit summary from agent(s) {late['agents_without_summary']}")
-            if "record_covers_s" in late:
-                why.append(f"the ground station's record covers only "
-                           f"{late['record_covers_s']:.0f} of {c.scenario.duration_s:g} s")
-            print(f"formation-sitl up: REAL-TIME RUN INVALID: {'; '.join(why)} (lockstep, the "
-                  "default, is never late)", file=sys.stderr)
-        if error is not None:
-            print(f"formation-sitl up: {error}", file=sys.stderr)
-        if self.stop_signal is not None:
-            # as a shell reports a process ended by that signal: 130 after Ctrl-C
-            return 128 + int(self.stop_signal)
-        if error is not None:
-            return 1
-        if late is not None and not c.allow_late:
-            return 3
-        return exit_status(report)
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    with contextlib.suppress(OSError, json.JSONDecodeError):
-        value = json.loads(path.read_text(encoding="utf-8"))
-        return value if isinstance(value, dict) else None
-    return None
-
-
-def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]]) -> None:
-    """The clock's view of each death (step, simulated time, how it was seen) joins up's
-    (return code); a hang the clock gave up on is a death of its own."""
-    by_name = {d["process"]: d for d in deaths}
-    for d in seen:
-        name = d.get("process")
-        if name in by_name:
-            by_name[name].setdefault("at_sim_s", d.get("at_sim_s"))
-            by_name[name]["seen_by_clock"] = d.get("reason")
-        elif d.get("reason") == "agent_crash":  # asked for by the scenario: not a crash
-            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
-                           "killed_by": "scenario agent_crash", "seen_by_clock": "agent_crash"})
-        elif d.get("reason") == "hang" or str(name).startswith("vehicle"):
-            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
-                           "seen_by_clock": d.get("reason")})
-
-
-def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float,
-              killed: set[int]) -> dict[str, Any] | None:
-    """None when every agent met every deadline (a killed one: until it was killed); else
-    the worst lateness seen."""
-    misses = sum(int(a.get("deadline_misses") or 0) for a in agents.values())
-    missing = [i for i in scenario.ids if str(i) not in agents and i not in killed]
-    if not misses and not missing:
-        return None
-    late_max = max((float(a.get("late_s_max") or 0.0) for a in agents.values()), default=0.0)
-    # what this host sustains: one period of simulated time over the slowest agent's p95
-    # control-step wall time (contention included); a rough guide, bench_sitl measures it
-    step_ms = max((float(a.get("solve_ms_p95") or 0.0) for a in agents.values()), default=0.0)
-    held = round(1000.0 * scenario.dt_s / step_ms, 1) if step_ms > 0 else None
-    return {"deadline_misses": misses, "late_s_max": late_max,
-            "agents_without_summary": missing, "speedup_that_held": held}
-
-
-def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
-    """The last JSON line of a child's log holding `marker` (its exit summary), or None."""
-    with contextlib.suppress(OSError):
-        for line in reversed(path.read_text(encoding="utf-8", errors="replace").splitlines()):
-            if line.startswith("{") and marker in line:
-                with contextlib.suppress(json.JSONDecodeError):
-                    value = json.loads(line)
-                    return value if isinstance(value, dict) else None
-                return None
-    return None
-
-
-def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
-    """The JSON summary line each agent prints at exit (steps, deadline misses, counters)."""
-    out: dict[str, Any] = {}
-    for vid in ids:
-        line = _exit_line(logs / f"agent{vid}.log", '{"agent": ')  # not the ready line
-        if line is not None:
-            out[str(vid)] = line
-    for path in sorted(logs.glob("agents*-*.log")):  # processes hosting several agents
-        with contextlib.suppress(OSError):
-            for text in path.read_text(encoding="utf-8", errors="replace").splitlines():
-                if text.startswith('{"agent": '):
-                    with contextlib.suppress(json.JSONDecodeError):
-                        value = json.loads(text)
-                        if isinstance(value, dict) and value.get("agent") in ids:
-                            out[str(value["agent"])] = value
-    return out
-
-
-def vehicle_summaries(logs: Path, ids: Sequence[int]) -> dict[str, dict[str, Any]]:
-    """Each vehicle's counters from the JSON line it prints at exit (DIR/logs/vehicleI.log).
-
-    {"I": {"mode": ..., "failsafe": n, "sp_clamped": n, ...}}; a vehicle whose log or exit
-    line is missing or unreadable is left out.
-    """
-    out: dict[str, dict[str, Any]] = {}
-    for vid in ids:
-        key = str(vid)
-        line = _exit_line(logs / f"vehicle{vid}.log", '"vehicle_exit"')
-        try:
-            entry = line["vehicles"][key]  # type: ignore[index]
-            counters = entry["counters"]
-        except (KeyError, TypeError):
-            continue
-        if not isinstance(counters, dict):
-            continue
-        summary: dict[str, Any] = {}
-        if isinstance(entry.get("mode"), str):
-            summary["mode"] = entry["mode"]
-        for name in VEHICLE_COUNTERS:
-            n = counters.get(name)
-            if isinstance(n, int) and not isinstance(n, bool):
-                summary[name] = n
-        out[key] = summary
-    return out
+        return finish_run(self, wall_s)
 
 
 def _parse_kill(text: str) -> tuple[int, float]:

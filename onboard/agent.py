@@ -16,7 +16,7 @@ Protocol duties, each in one place:
   on transitions, so ground stations see the FSM.
 All times are the vehicle's simulated time (from its telemetry), so `--speedup` needs no
 flag here. `run_agent` is the process (UDP + zenoh); `sim` drives the same `OnboardAgent`
-over memory transports (launcher/sim.py).
+over memory transports (engine/assembly.py).
 """
 
 from __future__ import annotations
@@ -569,6 +569,13 @@ class OnboardAgent:
                              mavlink2.MAV_SEVERITY_NOTICE)
 
 
+def radio_model(cfg: AgentConfig) -> RadioModel:
+    """The agent's receiver-side radio model (its seed: the agent's, else the scenario's)."""
+    sc = cfg.scenario
+    return RadioModel(sc.formation.d_com_m, cfg.latency_s, cfg.loss, cfg.blackouts,
+                      seed=sc.seed if cfg.seed is None else cfg.seed)
+
+
 def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
     """The agent process: UDP to its vehicle, zenoh to the others (and to the clock in
     lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line."""
@@ -578,8 +585,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
     # reach, a full collection costs ~0 instead of ~30 ms (at 10x, 0.3 s simulated, in
     # every agent at about the same moment)
     gc.freeze()
-    radio = RadioModel(sc.formation.d_com_m, cfg.latency_s, cfg.loss, cfg.blackouts,
-                       seed=sc.seed if cfg.seed is None else cfg.seed)
+    radio = radio_model(cfg)
     link = VehicleLink.udp(cfg.mavlink_url, cfg.uav_id)
     jsonl = None
     if cfg.log_jsonl is not None:

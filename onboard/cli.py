@@ -23,10 +23,9 @@ from pathlib import Path
 import zenoh
 
 from formation_core.errors import ConfigError, ScenarioError
-from formation_core.radio import merge_network
 from formation_core.scenario import load_scenario
 from onboard.agent import AgentConfig, run_agent, warmup
-from onboard.mesh import MeshConfig
+from onboard.config import AgentOptions, agent_config, network_of
 from wire.cli import OneLineParser, print_line, write_line
 from wire.flags import parse_blackout
 from wire.link import parse_url
@@ -84,16 +83,23 @@ def _zenoh_error(exc: Exception) -> str:
 
 
 def config_from_args(args: argparse.Namespace) -> AgentConfig:
+    """The agent's configuration from its flags (onboard.config.agent_config; ConfigError,
+    one line, for a bad flag)."""
     scenario = load_scenario(args.scenario)
     if args.id not in scenario.ids:
         raise ConfigError(f"--id: no vehicle {args.id} in {args.scenario}")
     try:  # the flags over the scenario's [network], range-checked once (merge_network)
-        net = merge_network(scenario.network, latency_ms=args.latency_ms, loss=args.loss,
-                            blackouts=[parse_blackout(b, scenario.ids) for b in args.blackout],
-                            known_ids=scenario.ids)
+        options = AgentOptions(
+            mavlink_url=args.mavlink_url, lockstep=args.lockstep,
+            formation_id=args.formation_id, latency_ms=args.latency_ms, loss=args.loss,
+            blackouts=tuple(parse_blackout(b, scenario.ids) for b in args.blackout),
+            zenoh_mode=args.zenoh_mode, zenoh_connect=tuple(args.zenoh_connect),
+            zenoh_listen=tuple(args.zenoh_listen), zenoh_config=args.zenoh_config,
+            setpoint_hz=args.setpoint_hz, duration_s=args.duration, seed=args.seed,
+            optimizer=args.optimizer, log_jsonl=args.log_jsonl)
+        network_of(scenario, options)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    latency_ms, loss = net.latency_ms, net.loss
     if not 0 < args.setpoint_hz <= 1000:
         raise ConfigError(f"--setpoint-hz: must be in (0, 1000] (got {args.setpoint_hz:g})")
     if args.duration is not None and not 0 < args.duration <= 1e6:
@@ -105,7 +111,6 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
             parse_url(args.mavlink_url)
         except ConfigError as exc:
             raise ConfigError(f"--mavlink-url: {exc}") from None
-    blackouts = net.blackouts
     if args.zenoh_config is not None:
         try:
             zenoh.Config.from_file(str(args.zenoh_config))
@@ -117,23 +122,7 @@ def config_from_args(args: argparse.Namespace) -> AgentConfig:
         if not args.log_jsonl.resolve().parent.is_dir():
             raise ConfigError(f"--log-jsonl {args.log_jsonl}: no directory "
                               f"{args.log_jsonl.resolve().parent}")
-    mesh = MeshConfig(
-        formation_id=args.formation_id or scenario.name,
-        uav_id=args.id,
-        mode=args.zenoh_mode,
-        connect=tuple(args.zenoh_connect),
-        listen=tuple(args.zenoh_listen),
-        config_file=args.zenoh_config,
-        plan_timeout_s=scenario.fsm.plan_timeout_s,
-        lockstep=args.lockstep,
-    )
-    return AgentConfig(
-        uav_id=args.id, scenario=scenario,
-        mavlink_url=args.mavlink_url or f"udpin:127.0.0.1:{api_port(args.id)}",
-        mesh=mesh, latency_s=latency_ms / 1000.0, loss=loss, blackouts=blackouts,
-        setpoint_hz=args.setpoint_hz, duration_s=args.duration, seed=args.seed,
-        optimizer=args.optimizer, log_jsonl=args.log_jsonl, lockstep=args.lockstep,
-    )
+    return agent_config(scenario, args.id, options)
 
 
 def main(argv: Sequence[str]) -> int:

@@ -52,6 +52,7 @@ def test_a_shell_imports_no_other_shell_nor_the_launcher(shell: str) -> None:
 
 
 def test_the_walk_sees_the_imports_it_judges() -> None:
-    # the launcher starts every shell: if the walk saw nothing there, it would see nothing
-    seen = set().union(*imports_of("launcher").values())
+    # the launcher (through engine/) starts every shell: if the walk saw nothing there, it
+    # would see nothing
+    seen = set().union(*imports_of("launcher").values(), *imports_of("engine").values())
     assert {"onboard", "vehicle_sim", "clock", "gcs", "wire", "formation_core"} <= seen

@@ -14,6 +14,7 @@ import pytest
 
 import formation_sitl_cli
 import gcs.cli as gcs_cli
+from engine import outcome
 from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import load_scenario
 from launcher import up
@@ -230,13 +231,13 @@ def test_vehicle_summaries_from_exit_lines(tmp_path: Path) -> None:
     (logs / "vehicle3.log").write_text("Traceback (most recent call last):\n", encoding="utf-8")
     (logs / "vehicle4.log").write_text(_vehicle_exit_line(5), encoding="utf-8")  # not its id
     # vehicle5.log: missing
-    got = up.vehicle_summaries(logs, [1, 2, 3, 4, 5])
+    got = outcome.vehicle_summaries(logs, [1, 2, 3, 4, 5])
     assert set(got) == {"1"}
     v1 = got["1"]
     assert v1["failsafe"] == 2 and v1["sp_clamped"] == 7 and v1["sp_accepted"] == 300
     assert v1["bad_crc"] == 3 and v1["unknown_msg"] == 4 and v1["wrong_target"] == 5
     assert "tx_packets" not in v1
-    assert up.vehicle_summaries(tmp_path / "nowhere", [1]) == {}
+    assert outcome.vehicle_summaries(tmp_path / "nowhere", [1]) == {}
 
 
 @pytest.fixture

@@ -98,7 +98,7 @@ def test_a_member_left_without_a_slot_is_a_join() -> None:
 def test_the_lossy_run_that_left_a_member_without_a_slot_stays_clean() -> None:
     """The Monte Carlo run that found it (tests/data/paper_unplaced_member.toml): every
     member keeps a place from S2 on, and the run is clean."""
-    from launcher.sim import run_sim
+    from engine.shards import run_sim
 
     sc = load_scenario(ROOT / "tests" / "data" / "paper_unplaced_member.toml")
     result = run_sim(sc, threads=1)

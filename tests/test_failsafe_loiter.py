@@ -364,7 +364,7 @@ def test_the_agent_keeps_fs_loit_dir_on_its_vehicle() -> None:
     """PARAM_SET FS_LOIT_DIR when the sense changes, before the setpoint; again every 2
     simulated seconds until the vehicle's PARAM_VALUE confirms it; then nothing more."""
     from clock.core import LockstepClock
-    from launcher.sim import build_uavs
+    from engine.assembly import build_uavs
     from vehicle_sim.host import API
 
     uavs = build_uavs(SC, LockstepClock(SC), optimizer="rqpso", seed=1, compiled=True,

@@ -12,7 +12,8 @@ import sys
 import zipfile
 from pathlib import Path
 
-from launcher import provenance, resolve_scenario, shipped_scenario
+from launcher import resolve_scenario, shipped_scenario
+from wire.rundir import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 from proc_support import alive, children_of
 
+from engine import shards, stepping
+from engine.shards import run_sim
 from formation_core import constraints
 from formation_core.constraints import COMM_ALL_PAIRS, COMM_CONNECTED, COMM_NONE
 from formation_core.dmpc import JAM_SELF, DmpcProblem, DmpcWeights, dmpc_cost_kernel
@@ -30,8 +32,6 @@ from formation_core.geometry import pairwise_distances
 from formation_core.plan import FormationView, Plan
 from formation_core.radio import RadioModel
 from formation_core.scenario import ScenarioEvent, load_scenario
-from launcher import shards
-from launcher.sim import run_sim
 from onboard.mesh import MemoryBus, MemoryMesh, MeshConfig
 from onboard.payload import encode_plan
 
@@ -137,14 +137,14 @@ def test_spawned_shards_with_a_crashed_agent_are_the_serial_run() -> None:
 def test_a_failing_shard_fails_the_run_and_leaves_no_process(
         monkeypatch: pytest.MonkeyPatch) -> None:
     sc = dataclasses.replace(load_scenario(ROOT / "scenarios" / "paper.toml"), duration_s=10.0)
-    step = shards.Shard.step
+    step = stepping.Shard.step
 
-    def failing(self: shards.Shard, tick, heard):  # type: ignore[no-untyped-def]
+    def failing(self: stepping.Shard, tick, heard):  # type: ignore[no-untyped-def]
         if tick.k == 3 and 5 in self.uavs:
             raise ValueError("shard test failure")
         return step(self, tick, heard)
 
-    monkeypatch.setattr(shards.Shard, "step", failing)  # a forked shard inherits it
+    monkeypatch.setattr(stepping.Shard, "step", failing)  # a forked shard inherits it
     before = set(multiprocessing.active_children())
     with pytest.raises(RuntimeError, match=r"(?s)^shard 1 failed.*shard test failure"):
         run_sim(sc, jobs=2, threads=2)

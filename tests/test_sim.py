@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from engine.shards import run_sim
 from formation_core.scenario import load_scenario, parse_scenario
 from gcs.figures import phase_spans
-from launcher.sim import run_sim
 from wire.runfile import load_record
 
 REPO = Path(__file__).resolve().parents[1]

@@ -12,12 +12,12 @@ is the one of a single process bit for bit, whatever the number of shards.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
 import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from multiprocessing.connection import Connection
 from typing import Any
@@ -25,19 +25,12 @@ from typing import Any
 import numpy as np
 
 from clock.core import LockstepClock
-from formation_core.dmpc import DmpcProblem
-from formation_core.metrics import compute_report, report_extras
+from engine.stepping import Message, Problems, Shard, SimResult, sim_result
 from formation_core.scenario import Scenario
-from launcher.sim import SimResult, build_uavs, exchange
-from onboard.mesh import MemoryBus
-from wire.lockstep import AgentStep, Tick, VehicleStep
+from wire.lockstep import VehicleStep
 
-__all__ = ["Shard", "ShardBus", "ShardError", "run_shards", "shard_ids"]
+__all__ = ["ShardError", "available_cores", "run_shards", "run_sim", "shard_ids"]
 
-# (key, payload, sender): a plan has its sender's id (not delivered back to it), a vehicle's
-# position broadcast None (every mesh hears it; the sender's own drops its own vehicle)
-Message = tuple[str, bytes, int | None]
-Problems = list[tuple[int, float, DmpcProblem]]
 
 class ShardError(RuntimeError):
     """A shard process failed (its traceback in the message) or died."""
@@ -46,104 +39,35 @@ class ShardError(RuntimeError):
 JOIN_TIMEOUT_S = 10.0  # a shard process that does not stop by then is terminated
 
 
-class ShardBus(MemoryBus):
-    """A shard's bus: what its meshes put waits in `outbox` for the tick's end; `deliver`
-    hands a tick's messages (every shard's) to the meshes as MemoryBus would have."""
+def run_sim(
+    scenario: Scenario,
+    *,
+    optimizer: str | None = None,
+    seed: int | None = None,
+    compiled: bool = True,
+    capture: bool = False,
+    on_step: Callable[[int, int], None] | None = None,
+    timer: Callable[[], float] = time.perf_counter,
+    threads: int = 1,
+    jobs: int = 1,
+) -> SimResult:
+    """Run the scenario; `capture` keeps every DMPC subproblem (for `bench`).
 
-    def __init__(self) -> None:
-        super().__init__()
-        self.outbox: list[Message] = []
-
-    def put(self, key: str, data: bytes, sender: Any) -> None:
-        self.outbox.append((key, data, sender.config.uav_id))
-
-    def broadcast(self, key: str, data: bytes) -> None:
-        self.outbox.append((key, data, None))
-
-    def take(self) -> list[Message]:
-        out, self.outbox = self.outbox, []
-        return out
-
-    def deliver(self, messages: Sequence[Message]) -> None:
-        for key, data, sender in messages:
-            if sender is None:
-                MemoryBus.broadcast(self, key, data)
-                continue
-            for mesh in self.meshes:
-                if mesh.config.uav_id != sender:
-                    mesh.handle_plan_bytes(key, data)
-
-
-class _Inputs:
-    """The clock's inputs a shard's UAVs gave in a tick, kept in order for the clock."""
-
-    def __init__(self) -> None:
-        self.items: list[VehicleStep | AgentStep] = []
-
-    def on_vehicle(self, vs: VehicleStep) -> None:
-        self.items.append(vs)
-
-    def on_agent(self, a: AgentStep) -> None:
-        self.items.append(a)
-
-    def take(self) -> list[VehicleStep | AgentStep]:
-        out, self.items = self.items, []
-        return out
-
-
-class Shard:
-    """Some UAVs of a run, built and stepped as `sim` does, without the clock."""
-
-    def __init__(self, scenario: Scenario, ids: Sequence[int], *, optimizer: str, seed: int,
-                 compiled: bool, capture: bool, timer: Callable[[], float],
-                 threads: int = 1) -> None:
-        self.bus = ShardBus()
-        self._inputs = _Inputs()
-        self._capture = capture
-        self._timer = timer
-        self.uavs = build_uavs(scenario, self._inputs, optimizer=optimizer, seed=seed,
-                               compiled=compiled, capture=capture, timer=timer, ids=ids,
-                               bus=self.bus)
-        self._pool: ThreadPoolExecutor | None = None
-        if threads > 1 and len(self.uavs) > 1:
-            self._pool = ThreadPoolExecutor(threads, thread_name_prefix="solve")
-            for u in self.uavs.values():
-                u.agent.defer_solves = True
-
-    def step(self, tick: Tick, heard: Sequence[Message],
-             ) -> tuple[list[Message], list[VehicleStep | AgentStep], Problems]:
-        """Hear the last tick's messages, take step `tick.k`; what the UAVs said in it."""
-        self.bus.deliver(heard)
-        acting = [i for i in tick.alive if i in self.uavs]
-        for i in acting:
-            self.uavs[i].gate.add(tick)
-        exchange(self.uavs, acting, self._pool, self._timer, tick)
-        problems = self._new_problems(acting, tick.t_s) if self._capture else []
-        return self.bus.take(), self._inputs.take(), problems
-
-    def _new_problems(self, acting: Sequence[int], t_s: float) -> Problems:
-        """The DMPC subproblems the acting agents solved in the step just taken, in order."""
-        found: Problems = []
-        for i in acting:
-            u = self.uavs[i]
-            out = u.agent.last_out
-            if u.agent.stats.steps > u.steps_seen and out is not None and out.solved \
-                    and out.problem is not None:
-                found.append((i, t_s, out.problem))
-            u.steps_seen = u.agent.stats.steps
-        return found
-
-    def finish(self, heard: Sequence[Message]) -> list[dict[str, int]]:
-        """Hear the last tick's messages; the UAVs' radio counters, in scenario order."""
-        self.bus.deliver(heard)
-        self.close()
-        return [dict(u.agent.mesh.radio.counters) for u in self.uavs.values()]
-
-    def close(self) -> None:
-        """Stop the solve threads (if any); idempotent."""
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+    The same vehicle and agent code as `up`, stepped by the same lockstep clock logic, with
+    memory links instead of UDP and zenoh: lockstep `up` with the same seed gives the same run.
+    The UAVs are stepped in `jobs` shards (run_shards: the first in this process, the
+    others in a process each); `threads` > 1 solves a shard's agents of a step in that many
+    threads. The run is the same with any numbers. In other processes, `timer` and anything
+    patched must survive a fork.
+    """
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1 (got {threads})")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1 (got {jobs})")
+    opt = optimizer or scenario.dmpc.optimizer
+    seed = scenario.seed if seed is None else seed
+    return run_shards(scenario, jobs, optimizer=opt, seed=seed, compiled=compiled,
+                      capture=capture, on_step=on_step, timer=timer, threads=threads)
 
 
 def shard_ids(ids: Sequence[int], shards: int) -> list[list[int]]:
@@ -285,11 +209,8 @@ def run_shards(scenario: Scenario, jobs: int, *, optimizer: str, seed: int, comp
     return sim_result(clock, scenario, optimizer, seed, counters, problems)
 
 
-def sim_result(clock: LockstepClock, scenario: Scenario, optimizer: str, seed: int,
-               radio_counters: Sequence[dict[str, int]], problems: Problems) -> SimResult:
-    """The record, the report (the UAVs' radio counters in scenario order) and the deaths."""
-    record = clock.record.build()
-    report = compute_report(record, scenario, optimizer, extra=report_extras(
-        record, seed, radio_counters))
-    report["deaths"] = [d.as_dict() for d in clock.deaths]
-    return SimResult(record=record, report=report, problems=problems)
+def available_cores() -> int:
+    """The cores this process may run on (all of them where affinity is not known)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1

@@ -1,0 +1,329 @@
+"""What `up` makes of a finished run: its report, its run directory, its last lines, its exit.
+
+`finish_run` reads what the children left - the clock's record and summary in lockstep
+(trajectories.npz, clock.json, and the safety report the clock computed from its whole
+record: the solve timings are in no other file), the ground station's tlog in real time,
+each agent's and vehicle's exit line in DIR/logs/ - and hands the run directory's one writer
+(wire/rundir.py) a typed result: the record, the safety report and the process facts.
+
+It reads only these attributes of the launcher: `cfg` (UpConfig), `children` (each `.name`
+and `.returncode`), `deaths`, `logs`, `stop_signal`, `start_error`, `timed_out`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from formation_core.errors import PayloadError
+from formation_core.metrics import compute_report, report_extras
+from formation_core.record import RunRecord
+from formation_core.scenario import Scenario
+from wire.rundir import UNSET, RunFacts, RunResult, exit_status, summary_line, write_run
+from wire.runfile import load_record
+
+__all__ = ["VEHICLE_COUNTERS", "finish_run", "vehicle_summaries"]
+
+# the counters of each vehicle's exit line that go into report.json's "vehicle_counters"
+VEHICLE_COUNTERS = (
+    "rx_frames", "bad_crc", "bad_payload", "unknown_msg", "wrong_target", "bad_signature",
+    "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value", "sp_not_guided",
+    "failsafe",
+)
+EXIT_LATE = 3  # a real-time run that missed deadlines (without --allow-late)
+
+
+class _Child(Protocol):
+    name: str
+
+    @property
+    def returncode(self) -> int | None: ...
+
+
+class Supervised(Protocol):
+    """The launcher, as far as the outcome reads it."""
+
+    cfg: Any  # launcher.up.UpConfig
+    children: Sequence[_Child]
+    deaths: list[dict[str, Any]]
+    logs: Path
+    stop_signal: int | None
+    start_error: str | None
+    timed_out: bool
+
+
+@dataclass(frozen=True)
+class _Recorded:
+    """What the run left to compute its numbers from."""
+
+    record: RunRecord | None
+    clock_summary: dict[str, Any] | None  # lockstep: clock.json
+    error: str | None  # why there are no safety numbers
+
+
+def finish_run(run: Supervised, wall_s: float) -> int:
+    """Write the run directory of a finished `up` run, print its last lines; its exit status
+    (128 + N after signal N, 1 on an error, 3 for a late real-time run, else 0 or 4)."""
+    c = run.cfg
+    lockstep = not c.realtime
+    processes = {ch.name: ch.returncode for ch in run.children}
+    got = _recorded(run)
+    agents = _agent_summaries(run.logs, c.scenario.ids)
+    radios = [a["radio"] for a in agents.values() if "radio" in a]
+    safety = _safety(c, got.record, radios, lockstep)
+    if got.record is not None and c.figures:
+        from gcs.figures import render_figures
+
+        try:
+            render_figures(got.record, c.scenario, c.out)
+        except Exception as exc:  # figures must never lose the report
+            print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
+    if got.clock_summary is not None:
+        _merge_clock_deaths(run.deaths, got.clock_summary.get("deaths", []))
+    late = None if lockstep else _late(run, agents, got.record)
+    error = _error(run, got)
+    facts = RunFacts(
+        mode="sitl", lockstep=lockstep, speedup=c.speedup, wall_s=round(wall_s, 2),
+        processes=processes, deaths=run.deaths,
+        network={"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
+        agents=agents,
+        # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
+        vehicle_counters=vehicle_summaries(run.logs, c.scenario.ids),
+        # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
+        interrupted=run.stop_signal is not None,
+        seed=UNSET if "seed" in safety else c.scenario.seed,  # every agent's (up passes none)
+        clock=got.clock_summary if lockstep else UNSET,
+        realtime_valid=UNSET if lockstep else late is None,
+        realtime_late=UNSET if late is None else late,
+        error=UNSET if error is None else error)
+    # the clock wrote the lockstep record; the real-time one is made here, from the tlog
+    report = write_run(c.out, RunResult(
+        safety=safety, facts=facts, record=None if lockstep else got.record,
+        scenario_path=c.scenario_path, argv=c.argv)) or {}
+    if "min_separation_m" in report:
+        print(summary_line(c.scenario.name, report, c.out))
+    _print_end(run, wall_s, late, error)
+    if run.stop_signal is not None:
+        # as a shell reports a process ended by that signal: 130 after Ctrl-C
+        return 128 + int(run.stop_signal)
+    if error is not None:
+        return 1
+    if late is not None and not c.allow_late:
+        return EXIT_LATE
+    return exit_status(report)
+
+
+def _recorded(run: Supervised) -> _Recorded:
+    """The run's record: the clock's (lockstep), or the ground station's tlog (real time)."""
+    c = run.cfg
+    if not c.realtime:
+        clock_summary = _read_json(c.out / "clock.json")
+        try:
+            return _Recorded(load_record(c.out / "trajectories.npz"), clock_summary, None)
+        except PayloadError:
+            log = run.logs / "clock.log"
+            return _Recorded(None, clock_summary, (
+                "no safety numbers: the clock recorded no run"
+                + (f" (see {log})" if log.exists() else
+                   " (it never started)" if run.stop_signal is None else
+                   ": interrupted before it started")))
+    tlog = c.out / "run.tlog"
+    if not (c.gcs and tlog.exists()):
+        return _Recorded(None, None, None)
+    from gcs.tlog import record_from_tlog
+
+    try:
+        return _Recorded(record_from_tlog(tlog, c.scenario), None, None)
+    except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
+        return _Recorded(None, None, f"no safety numbers: {exc}")
+
+
+def _safety(c: Any, record: RunRecord | None, radios: list[dict[str, int]],
+            lockstep: bool) -> dict[str, Any]:
+    """The safety report ({} without a record), with the agents' radio counters."""
+    if record is None:
+        return {}
+    sc: Scenario = c.scenario
+    if not lockstep:
+        return compute_report(record, sc, sc.dmpc.optimizer,
+                              extra=report_extras(record, sc.seed, radios))
+    # the clock's, computed from its whole record (the solve timings included: they are
+    # in no other file); recomputed without them if it is missing
+    safety = _read_json(c.out / "report.json") or compute_report(record, sc, sc.dmpc.optimizer)
+    safety["radio"] = report_extras(record, sc.seed, radios)["radio"]
+    return safety
+
+
+def _late(run: Supervised, agents: dict[str, Any], record: RunRecord | None,
+          ) -> dict[str, Any] | None:
+    """Real time: how late the run was (None: on time), see _lateness."""
+    c = run.cfg
+    killed = {int(d["process"][5:]) for d in run.deaths
+              if d.get("killed_by") and str(d.get("process", "")).startswith("agent")}
+    late = _lateness(agents, c.scenario, c.pace, killed)
+    covered = float(record.t_s[-1]) if record is not None and len(record.t_s) else 0.0
+    if record is not None and covered < c.scenario.duration_s - 2 * c.scenario.dt_s:
+        # the ground station's record ends early (it lost packets): not a whole run
+        late = late or {"deadline_misses": 0, "late_s_max": 0.0,
+                        "agents_without_summary": [], "speedup_that_held": None}
+        late["record_covers_s"] = covered
+    return late
+
+
+def _error(run: Supervised, got: _Recorded) -> str | None:
+    """What went wrong, the first cause first; None for a run that went as asked."""
+    c = run.cfg
+    lockstep = not c.realtime
+    error = got.error
+    if run.start_error is not None:
+        error = run.start_error  # the cause, over what it left out of the record
+    tlog = c.out / "run.tlog"
+    if error is None and not lockstep and c.gcs and not tlog.exists():
+        error = (f"no safety numbers: the ground station recorded no {tlog} "
+                 f"(see {run.logs / 'gcs.log'})")
+    crashed = [d["process"] for d in run.deaths if "killed_by" not in d]
+    if error is None and crashed:
+        error = (f"{len(crashed)} process death(s): {', '.join(crashed)} "
+                 f"(logs in {run.logs})")
+    if error is None and run.timed_out:
+        error = ("timeout: the run made no progress" if lockstep else
+                 "timeout: a vehicle still ran 60 s of wall time after the scenario's end")
+    summary = got.clock_summary
+    if error is None and summary is not None and "error" in summary:
+        error = f"clock: {summary['error']}"
+    return error
+
+
+def _print_end(run: Supervised, wall_s: float, late: dict[str, Any] | None,
+               error: str | None) -> None:
+    """The run's last lines: where its report is, why a real-time run is invalid, the error."""
+    c = run.cfg
+    print(f"formation-sitl up: {c.scenario.name} done in {wall_s:.1f} s wall "
+          f"({'lockstep' if not c.realtime else f'real time x{c.pace:g}'}); report "
+          f"{c.out / 'report.json'}"
+          + (f"; {len(run.deaths)} process death(s)" if run.deaths else ""))
+    if c.http is not None and (c.out / "run.tlog").exists():
+        print(f"formation-sitl up: replay it on the map: formation-sitl plot {c.out} "
+              f"--http {c.http[0]}:{c.http[1] or 8765}")
+    if late is not None and error is None:
+        why = []
+        if late["deadline_misses"]:
+            why.append(f"{late['deadline_misses']} missed deadline(s), lateness up to "
+                       f"{late['late_s_max']:.2f} simulated s of the {c.scenario.dt_s:g} s "
+                       f"period")
+        if late.get("speedup_that_held"):
+            why.append(f"this host holds about {late['speedup_that_held']:g}x (the period "
+                       "over the agents' p95 control-step wall time)")
+        if late["agents_without_summary"]:
+            why.append(f"no exit summary from agent(s) {late['agents_without_summary']}")
+        if "record_covers_s" in late:
+            why.append(f"the ground station's record covers only "
+                       f"{late['record_covers_s']:.0f} of {c.scenario.duration_s:g} s")
+        print(f"formation-sitl up: REAL-TIME RUN INVALID: {'; '.join(why)} (lockstep, the "
+              "default, is never late)", file=sys.stderr)
+    if error is not None:
+        print(f"formation-sitl up: {error}", file=sys.stderr)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    with contextlib.suppress(OSError, json.JSONDecodeError):
+        value = json.loads(path.read_text(encoding="utf-8"))
+        return value if isinstance(value, dict) else None
+    return None
+
+
+def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]]) -> None:
+    """The clock's view of each death (step, simulated time, how it was seen) joins up's
+    (return code); a hang the clock gave up on is a death of its own."""
+    by_name = {d["process"]: d for d in deaths}
+    for d in seen:
+        name = d.get("process")
+        if name in by_name:
+            by_name[name].setdefault("at_sim_s", d.get("at_sim_s"))
+            by_name[name]["seen_by_clock"] = d.get("reason")
+        elif d.get("reason") == "agent_crash":  # asked for by the scenario: not a crash
+            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
+                           "killed_by": "scenario agent_crash", "seen_by_clock": "agent_crash"})
+        elif d.get("reason") == "hang" or str(name).startswith("vehicle"):
+            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
+                           "seen_by_clock": d.get("reason")})
+
+
+def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float,
+              killed: set[int]) -> dict[str, Any] | None:
+    """None when every agent met every deadline (a killed one: until it was killed); else
+    the worst lateness seen."""
+    misses = sum(int(a.get("deadline_misses") or 0) for a in agents.values())
+    missing = [i for i in scenario.ids if str(i) not in agents and i not in killed]
+    if not misses and not missing:
+        return None
+    late_max = max((float(a.get("late_s_max") or 0.0) for a in agents.values()), default=0.0)
+    # what this host sustains: one period of simulated time over the slowest agent's p95
+    # control-step wall time (contention included); a rough guide, bench_sitl measures it
+    step_ms = max((float(a.get("solve_ms_p95") or 0.0) for a in agents.values()), default=0.0)
+    held = round(1000.0 * scenario.dt_s / step_ms, 1) if step_ms > 0 else None
+    return {"deadline_misses": misses, "late_s_max": late_max,
+            "agents_without_summary": missing, "speedup_that_held": held}
+
+
+def _exit_line(path: Path, marker: str) -> dict[str, Any] | None:
+    """The last JSON line of a child's log holding `marker` (its exit summary), or None."""
+    with contextlib.suppress(OSError):
+        for line in reversed(path.read_text(encoding="utf-8", errors="replace").splitlines()):
+            if line.startswith("{") and marker in line:
+                with contextlib.suppress(json.JSONDecodeError):
+                    value = json.loads(line)
+                    return value if isinstance(value, dict) else None
+                return None
+    return None
+
+
+def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
+    """The JSON summary line each agent prints at exit (steps, deadline misses, counters)."""
+    out: dict[str, Any] = {}
+    for vid in ids:
+        line = _exit_line(logs / f"agent{vid}.log", '{"agent": ')  # not the ready line
+        if line is not None:
+            out[str(vid)] = line
+    for path in sorted(logs.glob("agents*-*.log")):  # processes hosting several agents
+        with contextlib.suppress(OSError):
+            for text in path.read_text(encoding="utf-8", errors="replace").splitlines():
+                if text.startswith('{"agent": '):
+                    with contextlib.suppress(json.JSONDecodeError):
+                        value = json.loads(text)
+                        if isinstance(value, dict) and value.get("agent") in ids:
+                            out[str(value["agent"])] = value
+    return out
+
+
+def vehicle_summaries(logs: Path, ids: Sequence[int]) -> dict[str, dict[str, Any]]:
+    """Each vehicle's counters from the JSON line it prints at exit (DIR/logs/vehicleI.log).
+
+    {"I": {"mode": ..., "failsafe": n, "sp_clamped": n, ...}}; a vehicle whose log or exit
+    line is missing or unreadable is left out.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for vid in ids:
+        key = str(vid)
+        line = _exit_line(logs / f"vehicle{vid}.log", '"vehicle_exit"')
+        try:
+            entry = line["vehicles"][key]  # type: ignore[index]
+            counters = entry["counters"]
+        except (KeyError, TypeError):
+            continue
+        if not isinstance(counters, dict):
+            continue
+        summary: dict[str, Any] = {}
+        if isinstance(entry.get("mode"), str):
+            summary["mode"] = entry["mode"]
+        for name in VEHICLE_COUNTERS:
+            n = counters.get(name)
+            if isinstance(n, int) and not isinstance(n, bool):
+                summary[name] = n
+        out[key] = summary
+    return out
