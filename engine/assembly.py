@@ -1,7 +1,7 @@
 """A UAV of `sim` put together: its vehicle shell and its agent shell, joined in memory.
 
 Each is configured by the same derivation as the processes of `up` use (the vehicle's by
-`AutopilotConfig.from_scenario`, as `formation-sitl vehicle` does; the agent's by
+`vehicle_sim.config.vehicle_config`, as `formation-sitl vehicle` does; the agent's by
 `onboard.config.agent_config`, as `formation-sitl agent` does), and built from the same
 classes; only the transports differ (memory links and a memory bus instead of UDP and zenoh).
 """
@@ -17,7 +17,8 @@ from onboard.agent import OnboardAgent, VehicleLink, radio_model
 from onboard.config import AgentOptions, agent_config, formation_id
 from onboard.gate import MemoryGate
 from onboard.mesh import MemoryBus, MemoryMesh
-from vehicle_sim.autopilot import Autopilot, AutopilotConfig
+from vehicle_sim.autopilot import Autopilot
+from vehicle_sim.config import vehicle_config
 from vehicle_sim.host import VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
 from wire.link import MemoryLink
@@ -79,7 +80,7 @@ def build_uavs(scenario: Scenario, clock: ClockInputs, *, optimizer: str, seed: 
             continue
         vehicle_end, agent_end = MemoryLink.pair(f"vehicle{i}", f"agent{i}", port)
         gcs = MemoryLink("GCS", ("memory", -1 - port))  # nobody listens: nothing is encoded
-        node = VehicleNode(Autopilot(AutopilotConfig.from_scenario(scenario, i)),
+        node = VehicleNode(Autopilot(vehicle_config(scenario, i, n_links=2)),
                            [gcs, vehicle_end])
         cfg = agent_config(scenario, i, options)
         gate = MemoryGate(clock.on_agent)

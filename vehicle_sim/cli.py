@@ -21,8 +21,9 @@ from collections.abc import Sequence
 
 from formation_core.errors import FormationError
 from formation_core.scenario import load_scenario
-from vehicle_sim.autopilot import Autopilot, AutopilotConfig
+from vehicle_sim.autopilot import Autopilot
 from vehicle_sim.clock import SimClock
+from vehicle_sim.config import vehicle_config
 from vehicle_sim.host import SendLateness, VehicleNode, run
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
 from vehicle_sim.signing import load_key
@@ -35,7 +36,6 @@ __all__ = ["main"]
 log = logging.getLogger("vehicle_sim")
 
 DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"
-STREAM_SPREAD_S = 0.1  # --count: vehicle k's streams start at 0.1 * k / K simulated s
 
 
 def _epoch(text: str) -> float:
@@ -154,10 +154,8 @@ def main(argv: list[str]) -> int:
                 for lk in links:
                     lk.close()
                 raise
-            # spread the hosted vehicles over the 10 Hz period: short bursts, low jitter
-            phase = STREAM_SPREAD_S * k / len(ids)
-            ap = Autopilot(AutopilotConfig.from_scenario(scenario, vid, n_links=len(links),
-                                                         stream_phase_s=phase))
+            ap = Autopilot(vehicle_config(scenario, vid, n_links=len(links), index=k,
+                                          hosted=len(ids)))
             nodes.append(VehicleNode(ap, links, key=key))
     except FormationError as exc:
         for n in nodes:
