@@ -6,8 +6,9 @@ the same inputs. What each caller passes (AgentOptions):
 
 - `agent` passes its flags: the MAVLink URL (or None: the id's default UDP port), the
   network flags (merged over the scenario's [network] here, range-checked), the zenoh
-  session's fields, --formation-id (or None: the scenario's name, used as it is: `up` has
-  refused a name that is no key chunk before starting any agent, exit 2), --lockstep,
+  session's fields, --formation-id (or None: the scenario's name, used as it is: a name
+  that is no key chunk is a ConfigError of MeshConfig, exit 2, and `up` refuses such a
+  scenario before starting any agent, exit 2), --lockstep,
   --setpoint-hz, --duration, --seed and --optimizer as given (None: the scenario's), the log.
 - `sim` passes url "memory", lockstep, the resolved seed and optimizer, no flags, and
   `name_fallback="sim"`: a scenario name that is no valid key chunk keys its memory mesh
