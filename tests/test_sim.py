@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import re
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,11 +38,8 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("paper")
-    proc = _cli("sim", str(SCENARIOS / "paper.toml"), "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
-    return out
+def paper_run(sim_paper_out: Path) -> Path:
+    return sim_paper_out  # `sim paper` with figures (conftest.py: also the e2e tests')
 
 
 def test_paper_safety_and_fsm_timeline(paper_run: Path) -> None:
@@ -162,10 +161,15 @@ def test_another_seed_gives_another_run() -> None:
     assert not np.array_equal(r1.states, r2.states)
 
 
+@functools.cache
+def _whole_run(name: str) -> Any:  # run_sim's SimResult
+    """A shipped scenario's whole run (threads=2), made once for every test that reads it."""
+    return run_sim(load_scenario(SCENARIOS / name), threads=2)
+
+
 @pytest.mark.parametrize("name", ["turns.toml", "swarm.toml"])
 def test_safety_holds_on_other_scenarios(name: str) -> None:
-    scenario = load_scenario(SCENARIOS / name)
-    report = run_sim(scenario, threads=2).report
+    report = _whole_run(name).report
     for key in ("separation_violations", "nfz_incursions", "radar_detections"):
         assert report[key] == 0, (name, key, report[key])
     states = [t["to"] for t in report["fsm_timeline"]]
@@ -177,10 +181,11 @@ def test_safety_holds_on_other_scenarios(name: str) -> None:
 
 def test_turn_through_north_tracks_the_short_way() -> None:
     """turns.toml's reference turns 330 -> 50 deg through north: the UAVs' headings must
-    change by +80 deg, never spin the long way (-280 deg)."""
-    scenario = dataclasses.replace(load_scenario(SCENARIOS / "turns.toml"), duration_s=100.0)
-    rec = run_sim(scenario, threads=2).record
-    hdg = np.unwrap(rec.states[:, :, 3], axis=0)
+    change by +80 deg, never spin the long way (-280 deg). Its first 100 s: a run is the
+    same step for step whatever its duration (the whole run's first 101 states)."""
+    scenario = load_scenario(SCENARIOS / "turns.toml")
+    rec = _whole_run("turns.toml").record
+    hdg = np.unwrap(rec.states[:round(100.0 / scenario.dt_s) + 1, :, 3], axis=0)
     total = np.degrees(hdg[-1] - hdg[0])
     assert np.all((total > 60) & (total < 100)), total
     rate = np.degrees(np.abs(np.diff(hdg, axis=0)))

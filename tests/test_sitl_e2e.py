@@ -58,7 +58,9 @@ WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counter
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
+DROPOUT_DURATION_S = 160.0  # the paper's first 160 s: 20 s after the kill, its failsafe too
 SIGKILL_ID, SIGKILL_AT_S = 2, 80.0
+SIGKILL_DURATION_S = 120.0  # 40 s after the kill: the leave, the failsafe, the others go on
 GUIDED, FAILSAFE = 15, 9  # vehicle custom_mode (docs/WIRE.md)
 AGENT_COMPID = 191
 FSM_TEXT = re.compile(r"FSM (S[1-5])>(S[1-5]) I(\d) t=([0-9.]+)")
@@ -278,16 +280,24 @@ def busy_loops(n: int = 2) -> Iterator[None]:
             p.wait()
 
 
-CRASH_ID, CRASH_AT_S = 5, 140.0  # the lossy run's scenario fault (agent_crash)
-LOSSY_DURATION_S = 170.0
+def paper_until(path: Path, duration_s: float) -> Path:
+    """The paper scenario cut at `duration_s`: for a run whose tests need only its start."""
+    path.write_text(re.sub(r"(?m)^duration_s = .*$", f"duration_s = {duration_s:.1f}",
+                           PAPER.read_text()))
+    assert load_scenario(path).duration_s == duration_s
+    return path
+
+
+CRASH_ID, CRASH_AT_S = 5, 100.0  # the lossy run's scenario fault (agent_crash), in S3
+LOSSY_DURATION_S = 125.0
 
 
 def lossy_scenario(path: Path) -> Path:
     """The paper scenario with 30 % loss and 100 ms latency on every link ([network]), and
-    agent 5 crashing at 140 s (a scenario event: the clock enacts it, as `sim` does)."""
-    # to 170 s: the crash and 30 s of its aftermath (the whole mission is run_paper's)
-    text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {LOSSY_DURATION_S:.1f}",
-                  PAPER.read_text())
+    agent 5 crashing at 100 s (a scenario event: the clock enacts it, as `sim` does)."""
+    # to 125 s: the crash (between the detour and the ADR's task) and 25 s of its aftermath;
+    # the whole mission is run_paper's
+    text = paper_until(path, LOSSY_DURATION_S).read_text()
     path.write_text(text + "\n[network]\nloss = 0.3\nlatency_ms = 100.0\n"
                     f'\n[[events]]\nt_s = {CRASH_AT_S}\nevent = "agent_crash"\nid = {CRASH_ID}\n')
     sc = load_scenario(path)
@@ -309,8 +319,10 @@ def run_sim(scenario: Path, out: Path) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def sim_paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return run_sim(PAPER, tmp_path_factory.mktemp("sim_paper"))
+def sim_paper(sim_paper_out: Path) -> dict[str, Any]:
+    """`sim paper` (conftest.py: the run test_sim checks, made once for both)."""
+    return {"report": json.loads((sim_paper_out / "report.json").read_text()),
+            "record": load_record(sim_paper_out / "trajectories.npz"), "returncode": 0}
 
 
 # what the test reads from the live page, every half second of the run
@@ -389,16 +401,14 @@ def run_paper(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     return run
 
 
-LOADED_DURATION_S = 100.0  # through the EWR task, the detour and the re-forming
+LOADED_DURATION_S = 85.0  # through the EWR task, the detour (to 76 s) and the re-forming
 
 
 @pytest.fixture(scope="module")
 def run_paper_loaded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The paper's first 100 s, `up` with two busy loops on both cores, and `sim` of it."""
+    """The paper's first 85 s, `up` with two busy loops on both cores, and `sim` of it."""
     base = tmp_path_factory.mktemp("up_paper_loaded")
-    short = base / "paper100.toml"
-    short.write_text(re.sub(r"(?m)^duration_s = .*$", f"duration_s = {LOADED_DURATION_S:.1f}",
-                            PAPER.read_text()))
+    short = paper_until(base / f"paper{LOADED_DURATION_S:g}.toml", LOADED_DURATION_S)
     with busy_loops(2):
         up = run_to_end(short, base / "run")
     return {"up": up, "sim": run_sim(short, base / "sim")}
@@ -413,8 +423,9 @@ def lossy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def run_dropout(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
+    base = tmp_path_factory.mktemp("up_dropout")
     return run_to_end(
-        PAPER, tmp_path_factory.mktemp("up_dropout") / "run",
+        paper_until(base / "paper160.toml", DROPOUT_DURATION_S), base / "run",
         "--blackout", f"{BLACKOUT_ID}:{BLACKOUT_START_S:g}:{BLACKOUT_END_S:g}",
         "--kill-agent", f"{KILL_ID}@{KILL_AT_S:g}")
 
@@ -430,7 +441,8 @@ def _agent_pid(run: SitlRun, vid: int) -> int:
 @pytest.fixture(scope="module")
 def run_sigkill(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     """Agent 2 killed with SIGKILL from outside (not by `up`) once it has acted at 80 s."""
-    run = start_up(PAPER, tmp_path_factory.mktemp("up_sigkill") / "run")
+    base = tmp_path_factory.mktemp("up_sigkill")
+    run = start_up(paper_until(base / "paper120.toml", SIGKILL_DURATION_S), base / "run")
     try:
         def at_kill_time() -> bool:
             rows = run.jsonl(SIGKILL_ID)
@@ -664,18 +676,19 @@ def test_up_in_a_terminal_shows_a_live_table_of_time_and_fsm_states(tmp_path: Pa
 def test_sigkilled_agent_is_a_death_and_the_run_goes_on(run_sigkill) -> None:
     run = run_sigkill
     rep = run.report
+    steps = round(SIGKILL_DURATION_S / DT)
     assert run.returncode == 1, run.stderr()
-    assert rep["duration_s"] == SCENARIO.duration_s
+    assert rep["duration_s"] == SIGKILL_DURATION_S
     deaths = [d for d in rep["deaths"] if d["process"] == f"agent{SIGKILL_ID}"]
     assert deaths and deaths[0]["returncode"] == -signal.SIGKILL, rep["deaths"]
     assert deaths[0]["seen_by_clock"] == "liveliness"
     assert SIGKILL_AT_S <= deaths[0]["at_sim_s"] <= run.notes["killed_after_t_s"] + 2 * DT
     assert f"agent{SIGKILL_ID}" in rep["error"]
-    assert rep["clock"]["done"] is True and rep["clock"]["steps"] == SCENARIO.steps
+    assert rep["clock"]["done"] is True and rep["clock"]["steps"] == steps
     # the others see it leave (I6), unless the leave falls inside a detour (S5)
     assert any(tr["event"] == "I6" and tr["t_s"] >= SIGKILL_AT_S for tr in rep["fsm_timeline"])
     for vid in (i for i in IDS if i != SIGKILL_ID):
-        assert rep["agents"][str(vid)]["steps"] == SCENARIO.steps
+        assert rep["agents"][str(vid)]["steps"] == steps
     # issue 14: nobody comes near it, member or not; its vehicle is counted to the end
     assert rep["separation_violations"] == 0 and rep["nfz_incursions"] == 0
     rec = load_record(run.out / "trajectories.npz")
@@ -764,7 +777,7 @@ def test_killed_agent_is_reported_and_its_vehicle_fails_safe(run_dropout) -> Non
     assert rep["processes"][f"agent{KILL_ID}"] == -signal.SIGKILL
     assert rep["processes"][f"vehicle{KILL_ID}"] == 0
     assert str(KILL_ID) not in rep["agents"], "a killed agent prints no exit summary"
-    assert rep["duration_s"] == SCENARIO.duration_s
+    assert rep["duration_s"] == DROPOUT_DURATION_S
     modes = [(t, m.custom_mode) for t, m in sim_times(run_dropout.out / "run.tlog")
              if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == KILL_ID
              and m.get_srcComponent() == 1 and t is not None]
@@ -849,8 +862,8 @@ def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -
 def test_agents_sharing_one_process_give_sims_run(tmp_path: Path) -> None:
     """`up --agents-per-process 5`: one agent process hosts all five (`agent --count 5`),
     each its own zenoh participant and MAVLink link; the run is still `sim`'s bit for bit."""
-    short = tmp_path / "paper45.toml"  # through the EWR task and into the detour
-    short.write_text(re.sub(r"(?m)^duration_s = .*$", "duration_s = 45.0", PAPER.read_text()))
+    # through the EWR task and into the detour
+    short = paper_until(tmp_path / "paper45.toml", 45.0)
     sim = run_sim(short, tmp_path / "sim")
     run = run_to_end(short, tmp_path / "up", "--agents-per-process", "5")
     assert run.returncode == sim["returncode"], run.stderr()
