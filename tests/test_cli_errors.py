@@ -348,7 +348,7 @@ def test_up_with_a_crashed_child_exits_1_naming_it(
 
 def test_up_with_only_the_requested_kill_exits_0(tmp_path: Path) -> None:
     launcher = _bare_launcher(tmp_path, gcs=False, agents=(1, 2, 3, 5))
-    launcher.deaths.append({"process": "agent4", "at_sim_s": 50.0, "returncode": -9,
+    launcher.deaths.append({"process": "agent4", "uav": 4, "at_sim_s": 50.0, "returncode": -9,
                             "killed_by": "--kill-agent"})
     assert launcher._finish(1.0) == 0
     report = json.loads((launcher.cfg.out / "report.json").read_text(encoding="utf-8"))
