@@ -26,9 +26,18 @@ _PR_SET_PDEATHSIG = 1
 TEE_DRAIN_S = 5.0  # wall: how long a stopped child's last output may take to reach its log
 
 
+# loaded here, not in the forked child: a dlopen between fork and exec can deadlock on a lock
+# another thread of `up` (a tee, zenoh) held at the fork
+try:
+    _LIBC: ctypes.CDLL | None = ctypes.CDLL("libc.so.6", use_errno=True)
+except OSError:
+    _LIBC = None
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if _LIBC is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _die_with_parent_niced() -> None:
@@ -112,13 +121,14 @@ class Child:
                 self._cond.notify_all()
 
     def _note(self, raw: bytes) -> None:
-        if not raw.startswith(b"{"):
-            return
-        obj = ready_line(raw.decode("utf-8", errors="replace").rstrip("\r"), self.role)
-        if obj is not None:
-            with self._cond:
-                self.ready.append(obj)
-                self._cond.notify_all()
+        for part in raw.split(b"\r"):  # lines as splitlines() has them (progress uses \r)
+            if not part.startswith(b"{"):
+                continue
+            obj = ready_line(part.decode("utf-8", errors="replace"), self.role)
+            if obj is not None:
+                with self._cond:
+                    self.ready.append(obj)
+                    self._cond.notify_all()
 
     @property
     def is_ready(self) -> bool:

@@ -46,6 +46,15 @@ def test_ready_as_soon_as_the_line_comes_while_the_child_runs(tmp_path: Path) ->
                                        '{"ready": "agent", "id": 2}\n')
 
 
+def test_a_readiness_line_after_a_carriage_return_counts(tmp_path: Path) -> None:
+    # a progress line rewritten in place ends in \r, not \n: the line after it still counts
+    code = ("import sys\nsys.stdout.write('compiling 50%\\r{\"ready\": \"warmup\"}\\n')\n")
+    ch = _child(tmp_path, code, role="warmup")
+    ch.start({})
+    assert ch.wait_ready(time.monotonic() + 30.0, exits=True)
+    ch.stop()
+
+
 def test_a_child_that_exits_first_is_not_ready(tmp_path: Path) -> None:
     ch = _child(tmp_path, "print('no luck')")
     ch.start({})
