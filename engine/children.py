@@ -74,7 +74,6 @@ class Child:
     ready_count: int = 1  # readiness lines it prints before it counts as ready
     proc: subprocess.Popen[bytes] | None = None
     expected_exit: bool = False
-    started_wall: float = 0.0
     ready: list[dict[str, Any]] = field(default_factory=list)  # its readiness lines so far
     _cond: threading.Condition = field(default_factory=threading.Condition, init=False,
                                        repr=False)
@@ -93,7 +92,6 @@ class Child:
         except BaseException:
             log.close()
             raise
-        self.started_wall = time.monotonic()
         assert self.proc.stdout is not None
         self._tee = threading.Thread(target=self._copy, args=(self.proc.stdout, log),
                                      name=f"tee-{self.name}", daemon=True)

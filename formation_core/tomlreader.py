@@ -36,7 +36,7 @@ class Reader:
     def has(self, name: str) -> bool:
         return name in self.table
 
-    def raw(self, name: str, default: Any = ..., required: bool = True) -> Any:
+    def raw(self, name: str, default: Any = ...) -> Any:
         self.used.add(name)
         if name not in self.table:
             if default is ...:
