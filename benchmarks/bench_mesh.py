@@ -32,6 +32,7 @@ import uuid
 from collections.abc import Callable
 from importlib.metadata import version
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -39,7 +40,8 @@ import zenoh
 from formation_core.plan import FormationView, Plan
 from onboard.mesh import Mesh, MeshConfig
 from onboard.router import EmbeddedRouter
-from wire.keys import ANY, alive_key, plan_key
+from wire.cells import ORIGIN
+from wire.keys import ANY, alive_key, all_plans_key, plan_key
 from wire.plan_codec import decode_plan, encode_plan
 from wire.session import session_config, undeclare_all
 
@@ -102,9 +104,10 @@ class _TimedMesh(Mesh):
         super().__init__(config)
         self.samples: list[tuple[int, float]] = []
 
-    def handle_plan_bytes(self, key: str, data: bytes | None) -> Plan | None:
+    def handle_plan_bytes(self, key: str, data: bytes | None,
+                          decode: Any = None) -> Plan | None:
         rx = time.monotonic()  # where the baseline takes it too: before decoding
-        plan = super().handle_plan_bytes(key, data)
+        plan = super().handle_plan_bytes(key, data, decode)
         if plan is not None:
             self.samples.append((plan.seq, rx - plan.t0_s))
         return plan
@@ -150,11 +153,11 @@ def _worker_raw(args: argparse.Namespace) -> dict:
             return len(present - {alive_key(args.fid, args.id)}) >= args.n - 1
 
     with zenoh.open(conf) as session:
-        sub = session.declare_subscriber(plan_key(args.fid, ANY), on_sample,
+        sub = session.declare_subscriber(all_plans_key(args.fid), on_sample,
                                          allowed_origin=zenoh.Locality.REMOTE)
         live = session.liveliness().declare_subscriber(alive_key(args.fid, ANY),
                                                        on_alive, history=True)
-        pub = session.declare_publisher(plan_key(args.fid, args.id))
+        pub = session.declare_publisher(plan_key(args.fid, args.id, ORIGIN))
         token = session.liveliness().declare_token(alive_key(args.fid, args.id))
         ready, start_at = _handshake(sees_all)
         published = _publish_loop(

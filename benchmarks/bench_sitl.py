@@ -50,7 +50,7 @@ import zenoh
 from formation_core.errors import PayloadError
 from formation_core.scenario import load_scenario
 from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
-from wire.keys import ANY, plan_key
+from wire.keys import all_plans_key
 from wire.plan_codec import decode_plan
 from wire.session import session_config, undeclare_all
 
@@ -87,7 +87,7 @@ class SideSubscriber:
                               connect_timeout_ms=30000)
         try:
             with zenoh.open(conf) as session:
-                sub = session.declare_subscriber(plan_key(self.fid, ANY), self._on_sample)
+                sub = session.declare_subscriber(all_plans_key(self.fid), self._on_sample)
                 self._stop.wait()
                 undeclare_all([sub])
         except Exception as exc:  # reported, never fatal: the baseline is then missing

@@ -41,11 +41,11 @@ from wire.keys import (
     ANY,
     VEHICLE_ALIVE,
     agent_step_key,
+    all_vehicle_steps_key,
     clock_alive_key,
     parse_uav_key,
     tick_key,
     uav_liveliness_key,
-    vehicle_step_key,
 )
 from wire.lockstep import decode_agent_step, decode_vehicle_step, encode
 from wire.rundir import RunResult
@@ -135,7 +135,7 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
               ) -> dict[str, Any]:
     inbox = _Inbox(fid, clock.ids)
     ents: list[Any] = [
-        session.declare_subscriber(vehicle_step_key(fid, ANY), inbox.on_vehicle),
+        session.declare_subscriber(all_vehicle_steps_key(fid), inbox.on_vehicle),
         session.declare_subscriber(agent_step_key(fid, ANY), inbox.on_agent),
         session.liveliness().declare_subscriber(uav_liveliness_key(fid), inbox.on_alive,
                                                 history=True),

@@ -22,6 +22,7 @@ from formation_core.agent import radar_keys
 from formation_core.metrics import views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
+from wire.cells import Cell, CellGrid
 from wire.lockstep import AgentStep, Tick, VehicleStep
 
 __all__ = ["Death", "LockstepClock", "RecordBuilder"]
@@ -130,7 +131,10 @@ class LockstepClock:
         self._vehicle: dict[int, VehicleStep] = {}
         self._agent: dict[int, AgentStep] = {}
         self._manifest: tuple[tuple[int, int], ...] = ()
+        self._plan_cells: tuple[Cell, ...] = ()
         self._broadcast: tuple[int, ...] = ()
+        self._vehicle_cells: tuple[Cell, ...] = ()
+        self.grid = CellGrid.of(scenario)  # the vehicles' cells, as they put their steps
         self._view: tuple[tuple[int, int, int], ...] = ()
         self.record = RecordBuilder(scenario)
         self.counters = {"stale": 0, "unknown": 0, "late_dead": 0}
@@ -156,7 +160,8 @@ class LockstepClock:
     def tick(self) -> Tick:
         """The tick releasing the current step."""
         return Tick(k=self.k, t_s=self.t_s, alive=self.alive_agents(), plans=self._manifest,
-                    end=self.k >= self.last_k, view=self._view, vehicles=self._broadcast)
+                    end=self.k >= self.last_k, view=self._view, vehicles=self._broadcast,
+                    plan_cells=self._plan_cells, vehicle_cells=self._vehicle_cells)
 
     # ------------------------------------------------------------------ input
 
@@ -220,7 +225,10 @@ class LockstepClock:
         agents = {i: a for i, a in self._agent.items() if i not in self.dead_agents}
         self.record.add(states, agents)
         self._manifest = tuple(sorted((i, a.seq) for i, a in agents.items()))
+        self._plan_cells = tuple(agents[i].cell for i, _ in self._manifest)
         self._broadcast = tuple(sorted(states))  # vehicles that said where they were
+        self._vehicle_cells = tuple(self.grid.cell(states[i][0], states[i][1])
+                                    for i in self._broadcast)
         self._view = tuple((i, a.fsm, a.heard) for i, a in sorted(agents.items()))
         self._vehicle, self._agent = {}, {}
         if self.k >= self.last_k:

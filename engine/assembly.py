@@ -21,6 +21,7 @@ from vehicle_sim.autopilot import Autopilot
 from vehicle_sim.config import vehicle_config
 from vehicle_sim.host import VehicleNode
 from vehicle_sim.lockstep import LockstepFleet
+from wire.cells import CellGrid
 from wire.keys import vehicle_step_key
 from wire.link import MemoryLink
 from wire.lockstep import AgentStep, VehicleStep, encode
@@ -72,9 +73,12 @@ def build_uavs(scenario: Scenario, clock: ClockInputs, *, optimizer: str, seed: 
     options = sim_agent_options(optimizer, seed)
     fid = formation_id(scenario, options.formation_id, options.name_fallback)
 
+    grid = CellGrid.of(scenario)
+
     def vehicle_said(vs: VehicleStep) -> None:  # to the clock, and as the position broadcast
         clock.on_vehicle(vs)
-        bus.broadcast(vehicle_step_key(fid, vs.uav), encode(vs))
+        cell = grid.cell(vs.state[0], vs.state[1])
+        bus.broadcast(vehicle_step_key(fid, vs.uav, cell), encode(vs))
 
     for port, i in enumerate(scenario.ids):  # ports by place in the scenario, in any shard
         if i not in own:

@@ -13,7 +13,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -24,17 +24,26 @@ from formation_core.metrics import compute_report, report_extras
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
 from onboard.agent import OnboardAgent
+from onboard.mesh import route_plan, route_traffic
 from onboard.mesh_memory import MemoryBus
 from vehicle_sim.host import API
 from wire.lockstep import AgentStep, Tick, VehicleStep
 
-__all__ = ["Message", "Problems", "Shard", "ShardBus", "SimResult", "convergence_traces",
+__all__ = ["AgentCounters", "Message", "Problems", "Shard", "ShardBus", "SimResult", "convergence_traces",
            "exchange", "sim_result"]
 
 # (key, payload, sender): a plan has its sender's id (not delivered back to it), a vehicle's
 # position broadcast None (every mesh hears it; the sender's own drops its own vehicle)
 Message = tuple[str, bytes, int | None]
 Problems = list[tuple[int, float, DmpcProblem]]
+
+
+class AgentCounters(NamedTuple):
+    """What one agent of `sim` counted: its mesh's counters and its radio model's."""
+
+    uav: int
+    mesh: dict[str, int]
+    radio: dict[str, int]
 
 
 @dataclass
@@ -111,8 +120,8 @@ class ShardBus(MemoryBus):
         super().__init__()
         self.outbox: list[Message] = []
 
-    def put(self, key: str, data: bytes, sender: Any) -> None:
-        self.outbox.append((key, data, sender.config.uav_id))
+    def put_plan(self, mesh: Any, key: str, data: bytes) -> None:
+        self.outbox.append((key, data, mesh.config.uav_id))
 
     def broadcast(self, key: str, data: bytes) -> None:
         self.outbox.append((key, data, None))
@@ -124,11 +133,9 @@ class ShardBus(MemoryBus):
     def deliver(self, messages: Sequence[Message]) -> None:
         for key, data, sender in messages:
             if sender is None:
-                MemoryBus.broadcast(self, key, data)
-                continue
-            for mesh in self.meshes:
-                if mesh.config.uav_id != sender:
-                    mesh.handle_plan_bytes(key, data)
+                route_traffic(self.meshes, key, data)
+            else:
+                route_plan(self.meshes, key, data, sender)
 
 
 class _Inputs:
@@ -190,11 +197,13 @@ class Shard:
             u.steps_seen = u.agent.stats.steps
         return found
 
-    def finish(self, heard: Sequence[Message]) -> list[dict[str, int]]:
-        """Hear the last tick's messages; the UAVs' radio counters, in scenario order."""
+    def finish(self, heard: Sequence[Message]) -> list[AgentCounters]:
+        """Hear the last tick's messages; the UAVs' mesh and radio counters, in scenario
+        order."""
         self.bus.deliver(heard)
         self.close()
-        return [dict(u.agent.mesh.radio.counters) for u in self.uavs.values()]
+        return [AgentCounters(i, u.agent.mesh.counters, dict(u.agent.mesh.radio.counters))
+                for i, u in self.uavs.items()]
 
     def close(self) -> None:
         """Stop the solve threads (if any); idempotent."""
@@ -204,11 +213,15 @@ class Shard:
 
 
 def sim_result(clock: LockstepClock, scenario: Scenario, optimizer: str, seed: int,
-               radio_counters: Sequence[dict[str, int]], problems: Problems) -> SimResult:
-    """The record, the report (the UAVs' radio counters in scenario order) and the deaths."""
+               agents: Sequence[AgentCounters], problems: Problems) -> SimResult:
+    """The record, the report (the radio counters summed, each agent's mesh counters as
+    `up`'s report has them) and the deaths."""
     record = clock.record.build()
     report = compute_report(record, scenario, optimizer, extra=report_extras(
-        record, seed, radio_counters))
+        record, seed, [a.radio for a in agents]))
+    place = {i: n for n, i in enumerate(scenario.ids)}
+    report["agents"] = {str(a.uav): {"mesh": a.mesh}
+                        for a in sorted(agents, key=lambda a: place[a.uav])}
     report["deaths"] = [d.as_dict() for d in clock.deaths]
     return SimResult(record=record, report=report, problems=problems)
 

@@ -43,6 +43,7 @@ from formation_core.radio import RadioModel
 from formation_core.scenario import FAULT_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
 from onboard.mesh import Mesh, MeshConfig
+from onboard.mesh_hub import MeshHub
 from wire.cli import print_line
 from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
@@ -190,6 +191,10 @@ class OnboardAgent:
         self.gate = gate
         self.wall = wall
         self.duration_s = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
+        home = sc.vehicle(cfg.uav_id)  # the cells it hears until its first steps say
+        mesh.listen_from_start(home.north_m, home.east_m)
+        if cfg.lockstep:  # its last step: what is sent from then on no poll takes
+            mesh.end_step = max(math.ceil(self.duration_s / sc.dt_s - 1e-9) - 1, 0)
         self.tel = _Telemetry()
         self.stats = _Stats()
         self.pending_commands: list[str | tuple[str, int]] = []
@@ -290,9 +295,14 @@ class OnboardAgent:
             self.stopped_by_clock = k
             self.done = True
             return False
-        missing: list[Any] = list(self.mesh.missing(tick.plans))
-        if k > 0:  # and every vehicle's position broadcast of the step before
-            missing += [("broadcast", v) for v in self.mesh.missing_traffic(tick.vehicles, k - 1)]
+        # what it hears of what the tick names (the cells of step k - 1, wire/cells.py)
+        def hears(cell: Any) -> bool:
+            return self.mesh.hears(cell, k - 1)
+
+        missing: list[Any] = list(self.mesh.missing(tick.heard_plans(hears)))
+        if k > 0:  # and every vehicle's position broadcast of the step before it hears
+            missing += [("broadcast", v) for v in
+                        self.mesh.missing_traffic(tick.heard_vehicles(hears), k - 1)]
         if missing:
             now = self.wall()
             if self.waiting_since_wall is None:
@@ -440,7 +450,11 @@ class OnboardAgent:
         # CLOCK_MONOTONIC is one clock for every process of a machine, as is the mesh's
         # rx_monotonic_s: the jsonl's pub_mono_s and rx give publish -> receive latency
         pub_mono_s = time.monotonic()
-        mesh.publish(out.plan)
+        cell = mesh.publish(out.plan)
+        k = round(t_step / sc.dt_s)
+        # the cells it hears two steps on, from where it is (before the report: the
+        # subscriptions reach the router before the clock can release those steps)
+        mesh.listen(k, float(p.core.own[0]), float(p.core.own[1]))
         ref = self.core.reference(out.view).at(t_step)  # the virtual leader
         # deadline = one control period: step k's setpoint must leave before step k+1 is due.
         # The vehicle's clock moved on while this step ran: read what it sent meanwhile, so
@@ -452,13 +466,13 @@ class OnboardAgent:
         if self.gate is not None:
             # last: once the clock has it, the vehicle may move on to the next step
             self.gate.report(AgentStep(
-                uav=self.cfg.uav_id, k=round(t_step / sc.dt_s), seq=out.plan.seq, t_s=t_step,
+                uav=self.cfg.uav_id, k=k, seq=out.plan.seq, t_s=t_step,
                 command=self.command, desired=tuple(map(float, out.desired)),  # type: ignore[arg-type]
                 fsm=out.view.state, jammers=out.view.jammers,
                 transitions=tuple((s.from_state, s.to_state, s.event) for s in out.steps),
                 solved=out.solved, cost=float(out.cost), violation=float(out.violation),
                 solve_ms=solve_ms, reference=tuple(map(float, ref)),  # type: ignore[arg-type]
-                heard=len(inbox.plans), formation_cost=float(out.formation_cost)))
+                heard=len(inbox.plans), formation_cost=float(out.formation_cost), cell=cell))
         self.stats.late_s.append(late_s)
         self.stats.steps += 1
         if out.solved:
@@ -576,9 +590,10 @@ def radio_model(cfg: AgentConfig) -> RadioModel:
                       seed=sc.seed if cfg.seed is None else cfg.seed)
 
 
-def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
+def run_agent(cfg: AgentConfig, stop: threading.Event, hub: MeshHub | None = None) -> int:
     """The agent process: UDP to its vehicle, zenoh to the others (and to the clock in
-    lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line."""
+    lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line.
+    `hub`: the process's zenoh session, shared with its other agents (None: its own)."""
     sc = cfg.scenario
     warmup(sc)
     # the ~140k objects of the imports and the solver never die: out of the collector's
@@ -592,10 +607,13 @@ def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
         # line-buffered: a killed agent's log still holds its last step
         jsonl = cfg.log_jsonl.open("w", encoding="utf-8", buffering=1)
     gate: ClockGate | None = None
+    own_hub = hub is None
     try:
-        with Mesh(cfg.mesh, radio) as mesh:
+        if hub is None:
+            hub = MeshHub(cfg.mesh).open()
+        with Mesh(cfg.mesh, radio, transport=hub) as mesh:
             if cfg.lockstep:
-                gate = ClockGate(mesh.session, cfg.mesh.formation_id, cfg.uav_id, mesh.wake)
+                gate = ClockGate(hub, cfg.mesh.formation_id, cfg.uav_id)
             agent = OnboardAgent(cfg, link, mesh, gate)
             agent.jsonl = jsonl
             log.info("agent %d: mesh open, waiting for vehicle on %s%s", cfg.uav_id,
@@ -615,6 +633,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event) -> int:
         link.close()
         if jsonl is not None:
             jsonl.close()
+        if own_hub and hub is not None:
+            hub.close()
     return 0
 
 

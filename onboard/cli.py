@@ -1,9 +1,10 @@
 """`formation-sitl agent`: one onboard agent (companion computer, compid 191), or K.
 
 With ``--count K`` one process hosts agents id..id+K-1, each in its own thread with its own
-zenoh session and its own MAVLink link (UDP ports as without --count, or ``--mavlink-url``
-for the first, +1 per agent), sharing the interpreter, numpy, numba's compiled solver and
-zenoh's runtime. Meant for lockstep runs: the threads share one interpreter lock, so their
+MAVLink link (UDP ports as without --count, or ``--mavlink-url`` for the first, +1 per
+agent), sharing the interpreter, numpy, numba's compiled solver and one zenoh session
+(onboard.mesh_hub.MeshHub: each sample decoded once, handed to the agents that hear it).
+Meant for lockstep runs: the threads share one interpreter lock, so their
 solves take turns (a real-time run would see them as late).
 """
 
@@ -26,6 +27,7 @@ from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import load_scenario
 from onboard.agent import AgentConfig, run_agent, warmup
 from onboard.config import AgentOptions, agent_config, network_of
+from onboard.mesh_hub import MeshHub
 from wire.cli import OneLineParser, print_line, write_line
 from wire.flags import parse_blackout
 from wire.link import parse_url
@@ -202,13 +204,26 @@ def configs_for_count(args: argparse.Namespace, first: AgentConfig) -> list[Agen
 
 
 def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
-    """Agents in threads of this process until each ends (the scenario's end) or `stop`;
-    the worst exit status. An agent that fails stops only itself, as a process would."""
+    """Agents in threads of this process, on one zenoh session, until each ends (the
+    scenario's end) or `stop`; the worst exit status. An agent that fails stops only itself,
+    as a process would."""
     codes: dict[int, int] = {}
+    try:
+        hub = MeshHub(cfgs[0].mesh).open()
+    except Exception as exc:  # zenoh's errors: bad endpoint, no router
+        write_line(f"formation-sitl agent: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    try:
+        return _run_threads(cfgs, stop, hub, codes)
+    finally:
+        hub.close()
 
+
+def _run_threads(cfgs: list[AgentConfig], stop: threading.Event, hub: MeshHub,
+                 codes: dict[int, int]) -> int:
     def one(cfg: AgentConfig) -> None:
         try:
-            codes[cfg.uav_id] = run_agent(cfg, stop)
+            codes[cfg.uav_id] = run_agent(cfg, stop, hub)
         except ConfigError as exc:
             write_line(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr)
             codes[cfg.uav_id] = 2

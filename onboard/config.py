@@ -24,6 +24,7 @@ from formation_core.radio import merge_network
 from formation_core.scenario import Blackout, NetworkConfig, Scenario
 from onboard.agent import AgentConfig
 from onboard.mesh import MeshConfig
+from wire.cells import CellGrid
 from wire.keys import formation_id_problem
 from wire.ports import api_port
 
@@ -82,6 +83,7 @@ def agent_config(scenario: Scenario, uav_id: int, options: AgentOptions) -> Agen
         config_file=options.zenoh_config,
         plan_timeout_s=scenario.fsm.plan_timeout_s,
         lockstep=options.lockstep,
+        cells=CellGrid.of(scenario),
     )
     return AgentConfig(
         uav_id=uav_id, scenario=scenario,

@@ -1,14 +1,18 @@
 """The agent's zenoh mesh: publish own plans, hear the others', track who is there.
 
 One :class:`Mesh` per agent, with an explicit lifetime (``with Mesh(cfg, radio) as mesh``).
-It publishes plans on its plan key, declares its liveliness token (wire/keys.py) and
-subscribes to both for every UAV of the formation. `sim` runs it on a memory bus instead
-(onboard/mesh_memory.py); its counters and the inbox a poll returns are onboard/mesh_inbox.py.
+It puts plans on its plan key in the cell of its position and hears the cells within radio
+reach (wire/cells.py, wire/keys.py), and has a liveliness token. The transport under it is
+its process's one zenoh session (onboard/mesh_hub.py: shared by every agent of the process,
+each sample decoded once) or, in `sim`, a memory bus (onboard/mesh_memory.py); either hands
+a mesh only what :meth:`Mesh.hears` (:func:`route_plan`, :func:`route_traffic`). Its
+counters and the inbox a poll returns are onboard/mesh_inbox.py.
 
 Two sides:
 
-- zenoh's threads hand samples to callbacks that validate and decode them (every bad payload
-  is dropped and counted, never raised) and queue the good plans and the liveliness changes;
+- the transport's threads hand samples to :meth:`Mesh.handle_plan_bytes` and friends, which
+  validate them (every bad payload is dropped and counted, never raised) and queue the good
+  plans and the liveliness changes;
 - the agent's loop calls :meth:`Mesh.poll` with its simulated time and position; the poll
   applies the :class:`~formation_core.radio.RadioModel` at the receiver (blackout, range, loss,
   latency in simulated time) and returns the latest admitted plan of each present sender and
@@ -22,14 +26,15 @@ token or a silent sender is a leave; a token appearing or fresh plans returning 
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -49,31 +54,23 @@ from onboard.mesh_inbox import (
     SeqState,
     sent_at,
 )
+from wire.cells import LEAD_STEPS, NO_CELLS, Cell, CellGrid, ListenPlan
 from wire.keys import (
     ALIVE,
-    ANY,
     PLAN,
     VEHICLE_STEP,
-    alive_key,
     formation_id_problem,
     formation_of,
     parse_uav_key,
     plan_key,
-    vehicle_step_key,
 )
 from wire.link import WakePipe
 from wire.lockstep import VehicleStep, decode_vehicle_step
 from wire.plan_codec import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
-from wire.session import (
-    DEFAULT_LEASE_S,
-    LOCKSTEP_LEASE_MS,
-    SessionLifetime,
-    declare_publisher,
-    session_config,
-    undeclare_all,
-)
+from wire.session import DEFAULT_LEASE_S, LOCKSTEP_LEASE_MS, session_config
 
-__all__ = ["Mesh", "MeshConfig", "zenoh_config"]
+__all__ = ["Mesh", "MeshConfig", "MeshTransport", "Once", "route_plan", "route_traffic",
+           "zenoh_config"]
 
 
 @dataclass(frozen=True)
@@ -105,6 +102,7 @@ class MeshConfig:
     # agent waits for the plans its clock tick names), and presence follows the clock's
     # alive set instead of liveliness samples (which arrive at wall-clock moments)
     lockstep: bool = False
+    cells: CellGrid = NO_CELLS  # the key space's cells (default one: hear everyone)
 
     def __post_init__(self) -> None:
         # lists are accepted for convenience and stored as tuples
@@ -153,15 +151,28 @@ def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
 # --------------------------------------------------------------------------- mesh
 
 
-class Mesh(SessionLifetime):
+class MeshTransport(Protocol):
+    """What carries a mesh's traffic: a process's zenoh session (onboard.mesh_hub.MeshHub)
+    or `sim`'s memory bus (onboard.mesh_memory.MemoryBus)."""
+
+    def attach(self, mesh: Mesh) -> None: ...
+
+    def detach(self, mesh: Mesh) -> None: ...
+
+    def put_plan(self, mesh: Mesh, key: str, data: bytes) -> None: ...
+
+    def listening_changed(self) -> None: ...
+
+
+class Mesh:
     """One agent's end of the zenoh mesh (see the module docstring).
 
     ``poll`` is meant to be called from one thread (the agent's loop); ``publish`` and
-    ``counters`` may be used from any thread. Close it before the program ends (``with``):
+    ``counters`` may be used from any thread. With a `transport` (the process's MeshHub, or
+    a memory bus) the mesh rides on it; without, ``open`` opens a MeshHub of its own (one
+    zenoh session) and ``close`` closes it. Close it before the program ends (``with``):
     with zenoh-python 1.10 a session left open at interpreter exit hangs the process.
     """
-
-    _what = "mesh"
 
     def __init__(
         self,
@@ -169,6 +180,7 @@ class Mesh(SessionLifetime):
         radio: RadioModel | None = None,
         *,
         clock: Callable[[], float] = time.monotonic,
+        transport: MeshTransport | None = None,
     ) -> None:
         self.config = config
         self.radio = radio if radio is not None else RadioModel()
@@ -181,16 +193,16 @@ class Mesh(SessionLifetime):
         self._last_seq: dict[int, SeqState] = {}
         self._peers: dict[int, PeerState] = {}
         self._pending: list[PendingPlan] = []
-        self._session: zenoh.Session | None = None
-        self._entities: list[Any] = []
-        self._publisher: zenoh.Publisher | None = None
-        self._token: zenoh.LivelinessToken | None = None
-        self._closed = threading.Event()
+        self._transport = transport
+        self._own_transport: Any = None  # the MeshHub `open` opened for this mesh alone
+        self._attached = False
         self._clock_alive: frozenset[int] | None = None
         self._traffic_k: dict[int, int] = {}  # newest broadcast step received per vehicle
         self._traffic_pending: list[tuple[float, int, int, VehicleStep]] = []
         self._traffic: dict[int, VehicleStep] = {}  # newest delivered per vehicle
         self._wake = WakePipe()
+        self.listening = ListenPlan(config.cells.around(0.0, 0.0))
+        self.end_step: int | None = None  # the agent's last step: see `hears`
 
     # ------------------------------------------------------------------ wake-up
 
@@ -205,6 +217,37 @@ class Mesh(SessionLifetime):
 
     def clear_wake(self) -> None:
         self._wake.clear()
+
+    # ------------------------------------------------------------------ cells
+
+    def listen_from_start(self, north_m: float, east_m: float) -> None:
+        """Hear the cells around a position (the UAV's start) in every step until
+        :meth:`listen` says otherwise."""
+        self.listening = ListenPlan(self.config.cells.around(north_m, east_m))
+        self._listening_changed()
+
+    def listen(self, step: int, north_m: float, east_m: float) -> None:
+        """At step `step`, from the UAV's position then: the cells heard from step
+        step + LEAD_STEPS on (wire/cells.py)."""
+        self.listening.listen(step + LEAD_STEPS, self.config.cells.around(north_m, east_m))
+        self._listening_changed()
+
+    def _listening_changed(self) -> None:
+        if self._transport is not None and self._attached:
+            self._transport.listening_changed()
+
+    def hears(self, cell: Cell, step: int | None) -> bool:
+        """Whether what was put in `cell` in `step` reaches this mesh (None: the newest):
+        never what was sent in or after :attr:`end_step`, which no poll of its run takes
+        (whether it arrives before the mesh closes is a race; ignored, it counts alike in
+        `sim` and `up`)."""
+        if step is not None and self.end_step is not None and step >= self.end_step:
+            return False
+        return self.listening.hears(cell, step)
+
+    def plan_cell(self, plan: Plan) -> Cell:
+        """The cell a plan is put in: its sender's position (the one range is judged by)."""
+        return self.config.cells.cell(float(plan.state0[0]), float(plan.state0[1]))
 
     # ------------------------------------------------------------------ lockstep
 
@@ -227,25 +270,31 @@ class Mesh(SessionLifetime):
             return [v for v in vehicles if v != self.config.uav_id
                     and self._traffic_k.get(v, -1) < k]
 
-    def handle_traffic_bytes(self, key: str, data: bytes) -> VehicleStep | None:
-        """A vehicle's position broadcast (its lockstep step message): checked, queued."""
-        self._count("traffic_received")
+    def handle_traffic_bytes(self, key: str, data: bytes,
+                             decode: Callable[[bytes], VehicleStep] | None = None,
+                             ) -> VehicleStep | None:
+        """A vehicle's position broadcast (its lockstep step message): checked, queued.
+        `decode` (default the mesh's): a transport's, decoding a payload once for all. A
+        vehicle says each step twice (reached, applied): the repeat is not counted."""
         try:
-            vs = self._decode_traffic(data)
+            vs = (decode or self._decode_traffic)(data)
         except PayloadError:
+            self._count("traffic_received")
             self._count("traffic_dropped_malformed")
             return None
+        with self._lock:
+            if vs.k <= self._traffic_k.get(vs.uav, -1):
+                return None  # the same step again (reached, then applied): one broadcast
+            self._counts["traffic_received"] += 1
         parsed = parse_uav_key(key)
         if (parsed is None or parsed.formation_id != self.config.formation_id
                 or parsed.uav_id != vs.uav or parsed.leaf != VEHICLE_STEP):
             self._count("traffic_dropped_malformed")
             return None
-        if vs.uav == self.config.uav_id:
-            return None  # its own vehicle: it has that over MAVLink
         with self._lock:
-            if vs.k <= self._traffic_k.get(vs.uav, -1):
-                return None  # the same step again (reached, then applied): one broadcast
             self._traffic_k[vs.uav] = vs.k
+            if vs.uav == self.config.uav_id:
+                return None  # its own vehicle: it has that over MAVLink
             self._queue.append(("traffic", vs, self._clock()))
         self.wake()
         return vs
@@ -259,62 +308,71 @@ class Mesh(SessionLifetime):
     # ------------------------------------------------------------------ lifetime
 
     def open(self) -> Mesh:
-        if self._session is not None:
+        if self._attached:
             raise RuntimeError("mesh already open")
-        cfg = self.config
-        fid = cfg.formation_id
-        self._closed.clear()
-        self._session = zenoh.open(zenoh_config(cfg))
+        if self._transport is None:
+            from onboard.mesh_hub import MeshHub  # the hub builds on this module
+
+            self._own_transport = MeshHub(self.config).open()
+            self._transport = self._own_transport
         try:
-            live = self._session.liveliness()
-            self._entities.append(live.declare_subscriber(
-                alive_key(fid, ANY), self._on_alive_sample, history=True))
-            plans = plan_key(ANY if cfg.count_foreign else fid, ANY)
-            self._entities.append(self._session.declare_subscriber(
-                plans, self._on_plan_sample, allowed_origin=zenoh.Locality.REMOTE))
-            if cfg.lockstep:  # the vehicles' position broadcasts are their step messages
-                self._entities.append(self._session.declare_subscriber(
-                    vehicle_step_key(fid, ANY), self._on_traffic_sample))
-            self._publisher = declare_publisher(self._session, plan_key(fid, cfg.uav_id),
-                                                lockstep=cfg.lockstep)
-            self._token = live.declare_token(alive_key(fid, cfg.uav_id))
+            self._transport.attach(self)
         except BaseException:
-            self.close()
+            self._close_own()
             raise
+        self._attached = True
         return self
 
     def close(self) -> None:
-        """Undeclare the token (the others see us leave at once), then close the session."""
-        self._closed.set()
-        session, self._session = self._session, None
-        token, self._token = self._token, None
-        publisher, self._publisher = self._publisher, None
-        entities, self._entities = self._entities, []
-        undeclare_all([token, publisher, *entities])
-        if session is not None:
-            session.close()
+        """Leave the transport (the others see this UAV's token go at once); close the
+        session if it was this mesh's own."""
+        if self._attached and self._transport is not None:
+            self._attached = False
+            self._transport.detach(self)
+        self._close_own()
+
+    def _close_own(self) -> None:
+        own, self._own_transport = self._own_transport, None
+        if own is not None:
+            self._transport = None
+            own.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._attached
+
+    @property
+    def transport(self) -> MeshTransport:
+        if self._transport is None:
+            raise RuntimeError("mesh is not open")
+        return self._transport
+
+    def __enter__(self) -> Mesh:
+        return self if self.is_open else self.open()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
 
     def __del__(self) -> None:
         wake = getattr(self, "_wake", None)
         if wake is not None:
             wake.close()
 
-
     # ------------------------------------------------------------------ publish
 
-    def publish(self, plan: Plan) -> None:
-        """Encode and put this agent's plan (PlanPayloadError if it cannot be encoded)."""
+    def publish(self, plan: Plan) -> Cell:
+        """Encode and put this agent's plan (PlanPayloadError if it cannot be encoded) in
+        the cell of its sender's position; that cell."""
         if plan.sender != self.config.uav_id:
             raise ConfigError(f"mesh: plan sender {plan.sender} is not this mesh's uav "
                               f"{self.config.uav_id}")
-        self._put(plan_key(self.config.formation_id, plan.sender), encode_plan(plan))
-        self._count("published")
-
-    def _put(self, key: str, data: bytes) -> None:
-        publisher = self._publisher
-        if publisher is None:
+        if not self._attached or self._transport is None:
             raise RuntimeError("mesh is not open")
-        publisher.put(data)
+        cell = self.plan_cell(plan)
+        self._transport.put_plan(self, plan_key(self.config.formation_id, plan.sender, cell),
+                                 encode_plan(plan))
+        self._count("published")
+        return cell
 
     # ------------------------------------------------------------------ counters
 
@@ -328,28 +386,13 @@ class Mesh(SessionLifetime):
         with self._lock:
             self._counts[key] += n
 
-    # ------------------------------------------------------------------ zenoh side
-
-    def _on_plan_sample(self, sample: zenoh.Sample) -> None:
-        if self._closed.is_set():
-            return
-        try:
-            key = str(sample.key_expr)
-            if sample.kind != zenoh.SampleKind.PUT:
-                self.handle_plan_bytes(key, None)
-            elif len(sample.payload) > MAX_PAYLOAD_BYTES:
-                self._count("received")
-                self._count("dropped_oversize")
-            else:
-                self.handle_plan_bytes(key, sample.payload.to_bytes())
-        except Exception:  # never let a payload take the agent down
-            self._count("callback_errors")
-
-    def handle_plan_bytes(self, key: str, data: bytes | None) -> Plan | None:
+    def handle_plan_bytes(self, key: str, data: bytes | None,
+                          decode: Callable[[bytes], Plan] | None = None) -> Plan | None:
         """Validate one sample on a plan key; queue and return the plan, or count the drop.
 
-        The zenoh callback calls this; it is public so that tests can feed it keys and bytes
-        no well-behaved publisher would produce.
+        The transport calls this (`decode`: its own, decoding a payload once for all its
+        meshes); it is public so that tests can feed it keys and bytes no well-behaved
+        publisher would produce.
         """
         rx = self._clock()
         with self._lock:
@@ -358,8 +401,11 @@ class Mesh(SessionLifetime):
         if reason is not None or data is None:
             self._count(reason or "dropped_malformed")
             return None
+        if len(data) > MAX_PAYLOAD_BYTES:
+            self._count("dropped_oversize")
+            return None
         try:
-            plan = self._decode_plan(data)
+            plan = (decode or self._decode_plan)(data)
         except PlanPayloadError as exc:
             self._count({"version": "dropped_version", "oversize": "dropped_oversize"}.get(
                 exc.reason, "dropped_malformed"))
@@ -400,22 +446,6 @@ class Mesh(SessionLifetime):
         if parsed is None or parsed.leaf != PLAN:
             return "dropped_key_mismatch"
         return None
-
-    def _on_traffic_sample(self, sample: zenoh.Sample) -> None:
-        if self._closed.is_set():
-            return
-        try:
-            self.handle_traffic_bytes(str(sample.key_expr), sample.payload.to_bytes())
-        except Exception:
-            self._count("callback_errors")
-
-    def _on_alive_sample(self, sample: zenoh.Sample) -> None:
-        if self._closed.is_set():
-            return
-        try:
-            self.handle_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-        except Exception:
-            self._count("callback_errors")
 
     def handle_liveliness(self, key: str, put: bool) -> int | None:
         """Queue one liveliness change (PUT: token appeared); returns the uav id or None.
@@ -602,3 +632,69 @@ class _Liveliness:
 
     put: dict[int, float] = field(default_factory=dict)  # tokens that appeared
     bounced: dict[int, float] = field(default_factory=dict)  # tokens that went
+
+
+# --------------------------------------------------------------------------- routing
+
+
+class Once:
+    """Decodes a payload once for every mesh a transport hands it to (at 20 UAVs `sim`
+    spent a quarter of its time decoding the same bytes 19 times). The decoded plan is
+    shared, so its arrays are made read-only: a receiver cannot change another's copy.
+    A failed decode raises the same error to each (each mesh counts its drop)."""
+
+    def __init__(self, decode: Callable[[bytes], Any]) -> None:
+        self._decode = decode
+        self._data: bytes | None = None
+        self._out: Any = None
+        self._error: Exception | None = None
+
+    def __call__(self, data: bytes) -> Any:
+        if data is not self._data:
+            self._data, self._out, self._error = data, None, None
+            try:
+                self._out = _read_only(self._decode(data))
+            except Exception as exc:  # the same drop, counted by every mesh
+                self._error = exc
+        if self._error is not None:
+            raise self._error
+        return self._out
+
+
+def _read_only(obj: Any) -> Any:
+    if isinstance(obj, Plan):
+        obj.state0.flags.writeable = False
+        obj.states.flags.writeable = False
+    return obj
+
+
+def route_plan(meshes: Iterable[Mesh], key: str, data: bytes | None, sender: int | None,
+               decode: Callable[[bytes], Plan] = decode_plan) -> None:
+    """Hand a sample on a plan key to each mesh (but the sender's) that hears its cell in
+    the plan's step (a payload that does not decode: in the newest step; a key without a
+    cell: every mesh, to count it)."""
+    parsed = parse_uav_key(key)
+    once = Once(decode)
+    t0_s: float | None = None
+    if data is not None and len(data) <= MAX_PAYLOAD_BYTES:
+        with contextlib.suppress(PlanPayloadError):
+            t0_s = once(data).t0_s
+    for mesh in meshes:
+        if mesh.config.uav_id == sender:
+            continue
+        step = None if t0_s is None else mesh.config.cells.step_of(t0_s)
+        if parsed is None or parsed.cell is None or mesh.hears(parsed.cell, step):
+            mesh.handle_plan_bytes(key, data, once)
+
+
+def route_traffic(meshes: Iterable[Mesh], key: str, data: bytes,
+                  decode: Callable[[bytes], VehicleStep] = decode_vehicle_step) -> None:
+    """Hand a vehicle's broadcast to each mesh that hears its cell in its step."""
+    parsed = parse_uav_key(key)
+    once = Once(decode)
+    k: int | None = None
+    with contextlib.suppress(PayloadError):
+        k = once(data).k
+    for mesh in meshes:
+        if parsed is None or parsed.cell is None or mesh.hears(parsed.cell, k):
+            mesh.handle_traffic_bytes(key, data, once)

@@ -49,7 +49,8 @@ COUNTER_KEYS = (
     "restarts",  # sender seq went back with a newer t0_s: taken as a restarted sender
     "dropped_overflow",  # more than MAX_QUEUED samples waiting for a poll
     "callback_errors",  # unexpected exceptions inside a zenoh callback (should stay 0)
-    "traffic_received",  # position broadcasts of vehicles (lockstep: their step messages)
+    "traffic_received",  # position broadcasts of vehicles (lockstep: their step messages),
+    # one a vehicle and step (its repeat of the step, once the setpoint is applied, aside)
     "traffic_dropped_malformed",  # not a valid broadcast, or not its key's vehicle
     "traffic_dropped_radio",  # the radio model: blackout, range or loss
     "traffic_delivered",

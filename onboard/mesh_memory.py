@@ -1,69 +1,40 @@
 """The agent's mesh in process, for `sim`: a :class:`MemoryBus` stands in for zenoh, and a
 :class:`MemoryMesh` is a :class:`~onboard.mesh.Mesh` on it (docs/SITL.md: the same shells
-over memory transports)."""
+over memory transports). The bus hands a message to the meshes that hear its cell, by the
+rule `up`'s MeshHub applies (onboard.mesh.route_plan), so both count alike."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
-from formation_core.plan import Plan
 from formation_core.radio import RadioModel
-from onboard.mesh import Mesh, MeshConfig
-from wire.lockstep import decode_vehicle_step
-from wire.plan_codec import decode_plan
+from onboard.mesh import Mesh, MeshConfig, route_plan, route_traffic
 
 __all__ = ["MemoryBus", "MemoryMesh"]
 
 
-class _Once:
-    """Decodes the payload the bus hands every mesh once, not once per mesh (at 20 UAVs
-    `sim` spent a quarter of its time decoding the same bytes 19 times). The decoded plan is
-    shared, so its arrays are made read-only: a receiver cannot change another's copy."""
-
-    def __init__(self, decode: Callable[[bytes], Any]) -> None:
-        self._decode = decode
-        self._data: bytes | None = None
-        self._out: Any = None
-        self._error: Exception | None = None
-
-    def __call__(self, data: bytes) -> Any:
-        if data is not self._data:
-            self._data, self._out, self._error = data, None, None
-            try:
-                self._out = _read_only(self._decode(data))
-            except Exception as exc:  # the same drop, counted by every mesh
-                self._error = exc
-        if self._error is not None:
-            raise self._error
-        return self._out
-
-
-def _read_only(obj: Any) -> Any:
-    if isinstance(obj, Plan):
-        obj.state0.flags.writeable = False
-        obj.states.flags.writeable = False
-    return obj
-
-
 class MemoryBus:
-    """zenoh's stand-in for `sim`: a put reaches every other mesh on the bus at once, as the
-    same bytes (the plan payload), in order. Lossless: the radio model does the losing."""
+    """zenoh's stand-in for `sim`: a put reaches every other mesh on the bus that hears it
+    at once, as the same bytes (the plan payload, decoded once), in order. Lossless: the
+    radio model does the losing."""
 
     def __init__(self) -> None:
-        self.meshes: list[MemoryMesh] = []
-        self.decode_plan = _Once(decode_plan)
-        self.decode_traffic = _Once(decode_vehicle_step)
+        self.meshes: list[Mesh] = []
 
-    def put(self, key: str, data: bytes, sender: MemoryMesh) -> None:
-        for mesh in self.meshes:
-            if mesh is not sender:
-                mesh.handle_plan_bytes(key, data)
+    def attach(self, mesh: Mesh) -> None:
+        self.meshes.append(mesh)
+
+    def detach(self, mesh: Mesh) -> None:
+        if mesh in self.meshes:
+            self.meshes.remove(mesh)
+
+    def listening_changed(self) -> None:
+        pass  # the bus asks each mesh what it hears, message by message
+
+    def put_plan(self, mesh: Mesh, key: str, data: bytes) -> None:
+        route_plan(self.meshes, key, data, mesh.config.uav_id)
 
     def broadcast(self, key: str, data: bytes) -> None:
-        """A vehicle's position broadcast (its step message), to every agent's mesh."""
-        for mesh in self.meshes:
-            mesh.handle_traffic_bytes(key, data)
+        """A vehicle's position broadcast (its step message), to every mesh that hears it."""
+        route_traffic(self.meshes, key, data)
 
 
 class MemoryMesh(Mesh):
@@ -71,29 +42,7 @@ class MemoryMesh(Mesh):
     the transport (checks, radio model, presence, counters) is the Mesh's own."""
 
     def __init__(self, config: MeshConfig, radio: RadioModel | None, bus: MemoryBus) -> None:
-        super().__init__(config, radio, clock=lambda: 0.0)  # no wall clock in sim
-        self.bus = bus
-        self._decode_plan = bus.decode_plan
-        self._decode_traffic = bus.decode_traffic
-        self._on_bus = False
-
-    def open(self) -> MemoryMesh:
-        if not self._on_bus:
-            self.bus.meshes.append(self)
-            self._on_bus = True
-        return self
-
-    def close(self) -> None:
-        if self._on_bus:
-            self.bus.meshes.remove(self)
-            self._on_bus = False
-
-    @property
-    def is_open(self) -> bool:
-        return self._on_bus
+        super().__init__(config, radio, clock=lambda: 0.0, transport=bus)  # no wall clock
 
     def wake(self) -> None:
         pass  # nobody waits in sim
-
-    def _put(self, key: str, data: bytes) -> None:
-        self.bus.put(key, data, self)

@@ -28,6 +28,7 @@ from vehicle_sim.config import vehicle_config
 from vehicle_sim.host import SendLateness, VehicleNode, run
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
 from vehicle_sim.signing import load_key
+from wire.cells import CellGrid
 from wire.cli import OneLineParser, UsageError, print_line
 from wire.link import LinkUrl, UdpLink, parse_url
 from wire.ports import api_port
@@ -166,7 +167,7 @@ def main(argv: list[str]) -> int:
     lockstep = None
     if args.lockstep:
         lockstep = (args.zenoh_connect or ["tcp/127.0.0.1:7447"], args.formation_id
-                    or scenario.name, args.zenoh_config)
+                    or scenario.name, args.zenoh_config, CellGrid.of(scenario))
     return _serve(nodes, args.speedup, args.duration, ids, urls, key is not None, args.epoch,
                   lockstep)
 
@@ -174,7 +175,7 @@ def main(argv: list[str]) -> int:
 def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
            ids: Sequence[int], urls: Sequence[Sequence[LinkUrl]], signing: bool,
            epoch: float | None = None,
-           lockstep: tuple[list[str], str, str | None] | None = None) -> int:
+           lockstep: tuple[list[str], str, str | None, CellGrid] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -192,7 +193,7 @@ def _serve(nodes: Sequence[VehicleNode], speedup: float, duration: float | None,
         from vehicle_sim.lockstep import ClockLink
 
         try:
-            clock_link = ClockLink(lockstep[0], lockstep[1], ids, lockstep[2])
+            clock_link = ClockLink(lockstep[0], lockstep[1], ids, lockstep[2], lockstep[3])
         except Exception as exc:  # zenoh's errors: bad endpoint, no router
             for node in nodes:
                 node.close()

@@ -21,6 +21,7 @@ import zenoh
 
 from vehicle_sim.host import API, DueQueue, VehicleNode, catch_up
 from vehicle_sim.messages import FAILSAFE, mavlink, telemetry
+from wire.cells import NO_CELLS, CellGrid
 from wire.keys import clock_alive_key, tick_key, vehicle_alive_key, vehicle_step_key
 from wire.link import WakePipe
 from wire.lockstep import Tick, TickBox, VehicleStep, encode
@@ -83,8 +84,10 @@ class ClockLink:
     """The vehicles' zenoh session: ticks in, VehicleStep out, a liveliness token each."""
 
     def __init__(self, connect: Sequence[str], formation_id: str, ids: Sequence[int],
-                 config_file: str | None = None) -> None:
+                 config_file: str | None = None, grid: CellGrid = NO_CELLS) -> None:
         self.ticks = TickBox()
+        self._fid, self._grid = formation_id, grid
+        self._pubs: dict[str, Any] = {}  # a vehicle's step key in each cell it was in
         self.clock_seen = self.clock_gone = False
         self._wake = WakePipe()
         self.session = zenoh.open(client_config(connect, config_file))
@@ -92,9 +95,6 @@ class ClockLink:
         try:
             self._entities.append(self.session.declare_subscriber(
                 tick_key(formation_id), self._on_tick))
-            self._pubs = {i: declare_publisher(self.session, vehicle_step_key(formation_id, i))
-                          for i in ids}
-            self._entities.extend(self._pubs.values())
             live = self.session.liveliness()
             self._entities.append(live.declare_subscriber(
                 clock_alive_key(formation_id), self._on_clock, history=True))
@@ -122,11 +122,19 @@ class ClockLink:
         self._wake.clear()
 
     def publish(self, step: VehicleStep) -> None:
-        self._pubs[step.uav].put(encode(step))
+        """On the key of the cell the vehicle is in (wire/cells.py: agents hear nearby
+        cells only; the clock hears every cell)."""
+        key = vehicle_step_key(self._fid, step.uav,
+                               self._grid.cell(step.state[0], step.state[1]))
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = declare_publisher(self.session, key)
+        pub.put(encode(step))
         self.ticks.counters["reports"] += 1
 
     def close(self) -> None:
-        undeclare_all(reversed(self._entities))
+        undeclare_all(reversed([*self._entities, *self._pubs.values()]))
+        self._pubs = {}
         self._entities = []
         self.session.close()
         self._wake.close()

@@ -6,7 +6,9 @@ next step only when every live UAV has acted. Three messages, all JSON on zenoh:
 
 - :class:`Tick` on the tick key: step ``k`` (t_s = k * dt) is released.
   It names the agents the clock counts as alive and the plans they published in step k-1
-  (sender -> seq), so that every agent knows which plans to wait for before it polls.
+  (sender -> seq, and the cell each was put in), and the vehicles that broadcast step k-1
+  (with their cells), so that every agent knows what it hears (wire/cells.py) and so must
+  wait for before it polls.
 - :class:`VehicleStep` on the vehicle's step key: the vehicle reached t_s
   (its exact plant state, its mode and, in FAILSAFE, the loiter it flies), and later in the
   same step that it applied the agent's setpoint stamped with that step. It is also the
@@ -25,11 +27,13 @@ from __future__ import annotations
 import json
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from formation_core.errors import PayloadError
 from formation_core.limits import MAX_UAV_ID
+from wire.cells import ORIGIN, Cell
 
 __all__ = [
     "VERSION",
@@ -64,6 +68,27 @@ class Tick:
     # what the clock's view shows (step k-1): (id, fsm state, plans heard)
     view: tuple[tuple[int, int, int], ...] = ()
     vehicles: tuple[int, ...] = ()  # vehicles in the air: each broadcast its step k-1
+    # the cell of each of `plans` and of `vehicles`' broadcasts (wire/cells.py); empty:
+    # not known, every one counts as heard (a clock without cells)
+    plan_cells: tuple[Cell, ...] = ()
+    vehicle_cells: tuple[Cell, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.plan_cells) not in (0, len(self.plans)) or len(self.vehicle_cells) not in (
+                0, len(self.vehicles)):
+            raise ValueError("tick: one cell for each plan and each vehicle, or none")
+
+    def heard_plans(self, hears: Callable[[Cell], bool]) -> list[tuple[int, int]]:
+        """The (sender, seq) of `plans` in the cells `hears` accepts."""
+        if not self.plan_cells:
+            return list(self.plans)
+        return [p for p, c in zip(self.plans, self.plan_cells, strict=True) if hears(c)]
+
+    def heard_vehicles(self, hears: Callable[[Cell], bool]) -> list[int]:
+        """The `vehicles` whose broadcasts were put in the cells `hears` accepts."""
+        if not self.vehicle_cells:
+            return list(self.vehicles)
+        return [v for v, c in zip(self.vehicles, self.vehicle_cells, strict=True) if hears(c)]
 
 
 @dataclass(frozen=True)
@@ -102,6 +127,7 @@ class AgentStep:
     reference: tuple[float, float, float, float]  # the virtual leader at t_s
     heard: int = 0  # plans it used in this step
     formation_cost: float = math.nan  # (16): own cost + alpha * the neighbours' term
+    cell: Cell = ORIGIN  # where its plan of this step was put (wire/cells.py)
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
 
@@ -110,7 +136,9 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
         body: dict[str, Any] = {"k": msg.k, "t": msg.t_s, "alive": list(msg.alive),
                                 "plans": [list(p) for p in msg.plans], "end": msg.end,
                                 "view": [list(v) for v in msg.view],
-                                "vehicles": list(msg.vehicles)}
+                                "vehicles": list(msg.vehicles),
+                                "pc": [list(c) for c in msg.plan_cells],
+                                "vc": [list(c) for c in msg.vehicle_cells]}
     elif isinstance(msg, VehicleStep):
         body = {"id": msg.uav, "k": msg.k, "x": list(msg.state), "applied": msg.applied,
                 "mode": msg.mode, "t": msg.t_s,
@@ -121,7 +149,7 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                 "jam": [list(j) for j in msg.jammers], "tr": [list(t) for t in msg.transitions],
                 "solved": msg.solved, "cost": msg.cost, "viol": msg.violation,
                 "ms": msg.solve_ms, "ref": list(msg.reference), "heard": msg.heard,
-                "fcost": msg.formation_cost}
+                "fcost": msg.formation_cost, "cell": list(msg.cell)}
     # Python's float repr round-trips exactly: the record gets the sender's bits
     return json.dumps({"v": VERSION, **body}, separators=(",", ":")).encode()
 
@@ -179,16 +207,32 @@ def _rows(v: Any, key: str, width: int) -> tuple[tuple[int, ...], ...]:
     return tuple(out)
 
 
+def _cell(v: Any, key: str) -> Cell:
+    if not isinstance(v, list) or len(v) != 2 or not all(
+            isinstance(x, int) and not isinstance(x, bool) and abs(x) < 10**9 for x in v):
+        raise LockstepPayloadError(f"{key}: want a cell [north_ix, east_ix]")
+    return Cell(v[0], v[1])
+
+
+def _cells(v: Any, key: str, n: int) -> tuple[Cell, ...]:
+    if not isinstance(v, list) or len(v) not in (0, n):
+        raise LockstepPayloadError(f"{key}: want {n} cells")
+    return tuple(_cell(c, key) for c in v)
+
+
 def decode_tick(data: bytes) -> Tick:
     obj = _load(data)
     end = obj.get("end")
     if not isinstance(end, bool):
         raise LockstepPayloadError("end: want true or false")
+    plans = _rows(obj.get("plans"), "plans", 2)
+    vehicles = _ids(obj.get("vehicles", []), "vehicles")
     return Tick(k=_int(obj, "k", 0, 2**31), t_s=_float(obj.get("t"), "t"),
                 alive=_ids(obj.get("alive"), "alive"),
-                plans=_rows(obj.get("plans"), "plans", 2),  # type: ignore[arg-type]
+                plans=plans,  # type: ignore[arg-type]
                 end=end, view=_rows(obj.get("view", []), "view", 3),  # type: ignore[arg-type]
-                vehicles=_ids(obj.get("vehicles", []), "vehicles"))
+                vehicles=vehicles, plan_cells=_cells(obj.get("pc", []), "pc", len(plans)),
+                vehicle_cells=_cells(obj.get("vc", []), "vc", len(vehicles)))
 
 
 def decode_vehicle_step(data: bytes) -> VehicleStep:
@@ -228,6 +272,7 @@ def decode_agent_step(data: bytes) -> AgentStep:
         heard=_int(obj, "heard", 0, 2**31),
         formation_cost=math.nan if obj.get("fcost") is None
         else _float(obj.get("fcost"), "fcost", finite=False),
+        cell=_cell(obj.get("cell", [0, 0]), "cell"),
     )
 
 

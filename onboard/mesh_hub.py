@@ -1,0 +1,235 @@
+"""One zenoh session per agent process, shared by the meshes of the agents it hosts.
+
+A :class:`MeshHub` owns the session. For its meshes it subscribes to the plan (and, in
+lockstep, the vehicle-broadcast) keys of the cells some mesh hears (wire/cells.py; one
+subscriber per cell, declared as the meshes move and undeclared when none hears it any
+more), the formation's liveliness tokens and the clock's ticks; each sample is decoded
+once and handed in memory to the meshes that hear it (:func:`onboard.mesh.route_plan`). A
+plan one of its agents puts goes to zenoh and, in memory, to its other agents (zenoh does
+not hand a session its own samples back: the subscriptions are REMOTE). Each mesh keeps its
+own checks, radio model, presence and counters.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from onboard.mesh import Mesh, MeshConfig, route_plan, route_traffic, zenoh_config
+from wire.cells import Cell, union
+from wire.keys import ANY, alive_key, parse_uav_key, plan_key, tick_key, vehicle_step_key
+from wire.lockstep import Tick, decode_tick
+from wire.plan_codec import MAX_PAYLOAD_BYTES
+from wire.session import SessionLifetime, declare_publisher, undeclare_all
+
+__all__ = ["MeshHub"]
+
+
+class MeshHub(SessionLifetime):
+    """A process's zenoh session under its agents' meshes (see the module docstring).
+
+    The session's fields (mode, endpoints, lease, lockstep) are `config`'s, the first
+    agent's; its uav_id is not used."""
+
+    _what = "mesh hub"
+
+    def __init__(self, config: MeshConfig) -> None:
+        self.config = config
+        self._lock = threading.RLock()
+        self._meshes: dict[int, Mesh] = {}
+        self._tokens: dict[int, Any] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._cells: dict[Cell, list[Any]] = {}  # subscribed cell -> its subscribers
+        self._entities: list[Any] = []
+        self._alive: set[str] = set()  # liveliness keys alive now (remote or local)
+        self._tick_listeners: list[Callable[[Tick], None]] = []
+        self._closed = threading.Event()
+        self.counters = {"ticks": 0, "dropped_tick": 0, "callback_errors": 0,
+                         "cell_subscriptions": 0, "cell_unsubscriptions": 0}
+
+    # ------------------------------------------------------------------ lifetime
+
+    def open(self) -> MeshHub:
+        if self._session is not None:
+            raise RuntimeError("mesh hub already open")
+        self._closed.clear()
+        self._session = zenoh.open(zenoh_config(self.config))
+        try:
+            live = self._session.liveliness()
+            self._entities.append(live.declare_subscriber(
+                alive_key(self.config.formation_id, ANY), self._on_alive_sample, history=True))
+            if self.config.lockstep:
+                self._entities.append(self._session.declare_subscriber(
+                    tick_key(self.config.formation_id), self._on_tick_sample))
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Undeclare tokens first (the others see these UAVs leave at once), then the
+        rest, then close the session."""
+        self._closed.set()
+        session, self._session = self._session, None
+        with self._lock:
+            tokens, self._tokens = list(self._tokens.values()), {}
+            pubs, self._publishers = list(self._publishers.values()), {}
+            subs = [s for group in self._cells.values() for s in group]
+            self._cells = {}
+            entities, self._entities = self._entities, []
+            self._meshes = {}
+        undeclare_all([*tokens, *pubs, *subs, *entities])
+        if session is not None:
+            session.close()
+
+    # ------------------------------------------------------------------ meshes
+
+    def attach(self, mesh: Mesh) -> None:
+        """Host `mesh`: its token, the cells it hears, the tokens alive now replayed to it."""
+        uav = mesh.config.uav_id
+        with self._lock:
+            if uav in self._meshes:
+                raise RuntimeError(f"mesh hub: uav {uav} is attached already")
+            self._meshes[uav] = mesh
+            alive = sorted(self._alive)
+        for key in alive:
+            mesh.handle_liveliness(key, True)
+        self._tokens[uav] = self.session.liveliness().declare_token(
+            alive_key(self.config.formation_id, uav))
+        self._alive_change(alive_key(self.config.formation_id, uav), True)
+        self.listening_changed()
+
+    def detach(self, mesh: Mesh) -> None:
+        uav = mesh.config.uav_id
+        with self._lock:
+            if self._meshes.get(uav) is not mesh:
+                return
+            del self._meshes[uav]
+            token = self._tokens.pop(uav, None)
+        undeclare_all([token])
+        self._alive_change(alive_key(self.config.formation_id, uav), False)
+        self.listening_changed()
+
+    def meshes(self) -> list[Mesh]:
+        with self._lock:
+            return list(self._meshes.values())
+
+    def listening_changed(self) -> None:
+        """Subscribe to the cells some mesh hears now, drop the cells none does."""
+        if self._session is None:
+            return
+        with self._lock:
+            want = union(m.listening for m in self._meshes.values())
+            for cell in sorted(want - self._cells.keys()):
+                self._cells[cell] = self._subscribe(cell)
+                self.counters["cell_subscriptions"] += 1
+            for cell in sorted(self._cells.keys() - want):
+                undeclare_all(self._cells.pop(cell))
+                self.counters["cell_unsubscriptions"] += 1
+
+    def _subscribe(self, cell: Cell) -> list[Any]:
+        cfg, session = self.config, self.session
+        fid = cfg.formation_id
+        subs = [session.declare_subscriber(
+            plan_key(ANY if cfg.count_foreign else fid, ANY, cell), self._on_plan_sample,
+            allowed_origin=zenoh.Locality.REMOTE)]
+        if cfg.lockstep:  # the vehicles' position broadcasts are their step messages
+            subs.append(session.declare_subscriber(vehicle_step_key(fid, ANY, cell),
+                                                   self._on_traffic_sample))
+        return subs
+
+    # ------------------------------------------------------------------ out
+
+    def put_plan(self, mesh: Mesh, key: str, data: bytes) -> None:
+        """Put a plan on zenoh and hand it to this process's other meshes."""
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._publishers[key] = declare_publisher(
+                    self.session, key, lockstep=self.config.lockstep)
+        pub.put(data)
+        route_plan(self._others(mesh.config.uav_id), key, data, mesh.config.uav_id)
+
+    def _others(self, uav: int) -> list[Mesh]:
+        with self._lock:
+            return [m for u, m in self._meshes.items() if u != uav]
+
+    def add_tick_listener(self, listener: Callable[[Tick], None]) -> None:
+        """`listener(tick)` for each tick (decoded once for every agent of the process)."""
+        with self._lock:
+            self._tick_listeners.append(listener)
+
+    def remove_tick_listener(self, listener: Callable[[Tick], None]) -> None:
+        with self._lock:
+            if listener in self._tick_listeners:
+                self._tick_listeners.remove(listener)
+
+    # ------------------------------------------------------------------ zenoh side
+
+    def _on_plan_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            key = str(sample.key_expr)
+            data = None
+            if sample.kind == zenoh.SampleKind.PUT:
+                # an oversize payload is not copied out: the meshes count it by its size
+                data = (sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES
+                        else bytes(MAX_PAYLOAD_BYTES + 1))
+            route_plan(self.meshes(), key, data, None)
+        except Exception:  # never let a payload take the agents down
+            self.counters["callback_errors"] += 1
+
+    def _on_traffic_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            route_traffic(self.meshes(), str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:
+            self.counters["callback_errors"] += 1
+
+    def _on_tick_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            tick = decode_tick(sample.payload.to_bytes())
+        except Exception:  # never let a payload take the agents down
+            self.counters["dropped_tick"] += 1
+            tick = None
+        with self._lock:
+            listeners = list(self._tick_listeners)
+            if tick is not None:
+                self.counters["ticks"] += 1
+        for listener in listeners:
+            if tick is not None:
+                listener(tick)
+        for mesh in self.meshes():
+            mesh.wake()
+
+    def _on_alive_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
+        try:
+            self._alive_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        except Exception:
+            self.counters["callback_errors"] += 1
+
+    def _alive_change(self, key: str, put: bool) -> None:
+        """A token appeared or went (a remote one, or a mesh of this process): each mesh
+        hears the change once, however many ways it was reported."""
+        parsed = parse_uav_key(key)
+        if parsed is None:
+            return
+        with self._lock:
+            if put == (key in self._alive):
+                return
+            if put:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+            meshes = [m for u, m in self._meshes.items() if u != parsed.uav_id]
+        for mesh in meshes:
+            mesh.handle_liveliness(key, put)
