@@ -24,13 +24,13 @@ from formation_core.metrics import compute_report, report_extras
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
 from onboard.agent import OnboardAgent
-from onboard.mesh import route_plan, route_traffic
 from onboard.mesh_memory import MemoryBus
+from onboard.mesh_route import route_plan, route_traffic
 from vehicle_sim.host import API
 from wire.lockstep import AgentStep, Tick, VehicleStep
 
-__all__ = ["AgentCounters", "Message", "Problems", "Shard", "ShardBus", "SimResult", "convergence_traces",
-           "exchange", "sim_result"]
+__all__ = ["AgentCounters", "Message", "Problems", "Shard", "ShardBus", "SimResult",
+           "convergence_traces", "exchange", "sim_result"]
 
 # (key, payload, sender): a plan has its sender's id (not delivered back to it), a vehicle's
 # position broadcast None (every mesh hears it; the sender's own drops its own vehicle)

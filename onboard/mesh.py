@@ -26,22 +26,18 @@ token or a silent sender is a leave; a token appearing or fresh plans returning 
 
 from __future__ import annotations
 
-import contextlib
 import heapq
-import math
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
-import zenoh
-
 from formation_core.errors import ConfigError, PayloadError
-from formation_core.limits import MAX_UAV_ID
 from formation_core.plan import Plan
 from formation_core.radio import RadioModel
+from onboard.mesh_config import MeshConfig, zenoh_config
+from onboard.mesh_hub import MeshHub
 from onboard.mesh_inbox import (
     COUNTER_KEYS,
     MAX_QUEUED,
@@ -54,98 +50,13 @@ from onboard.mesh_inbox import (
     SeqState,
     sent_at,
 )
-from wire.cells import LEAD_STEPS, NO_CELLS, Cell, CellGrid, ListenPlan
-from wire.keys import (
-    ALIVE,
-    PLAN,
-    VEHICLE_STEP,
-    formation_id_problem,
-    formation_of,
-    parse_uav_key,
-    plan_key,
-)
+from wire.cells import LEAD_STEPS, Cell, ListenPlan
+from wire.keys import ALIVE, PLAN, VEHICLE_STEP, formation_of, parse_uav_key, plan_key
 from wire.link import WakePipe
 from wire.lockstep import VehicleStep, decode_vehicle_step
 from wire.plan_codec import MAX_PAYLOAD_BYTES, PlanPayloadError, decode_plan, encode_plan
-from wire.session import DEFAULT_LEASE_S, LOCKSTEP_LEASE_MS, session_config
 
-__all__ = ["Mesh", "MeshConfig", "MeshTransport", "Once", "route_plan", "route_traffic",
-           "zenoh_config"]
-
-
-@dataclass(frozen=True)
-class MeshConfig:
-    """How an agent joins the mesh.
-
-    Without ``config_file``: ``mode`` None means "peer", ``lease_s`` None means
-    :data:`DEFAULT_LEASE_S` (2 s, for fast leave detection; zenoh's own default is 10 s), or
-    in lockstep ``wire.session.LOCKSTEP_LEASE_MS`` (30 s: presence follows the clock there),
-    multicast scouting is off unless ``multicast_scouting`` is True. With ``config_file`` (a
-    zenoh JSON5 file) the file is the base and only the fields given here (not None, not
-    empty) are written over it. ``connect``/``listen`` are zenoh endpoints
-    (``tcp/10.0.0.1:7447``). In client mode, open() waits up to ``connect_timeout_s`` for a
-    router. ``plan_timeout_s`` is FsmConfig.plan_timeout_s.
-    """
-
-    formation_id: str
-    uav_id: int
-    mode: str | None = None
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    config_file: str | Path | None = None
-    lease_s: float | None = None
-    multicast_scouting: bool | None = None
-    connect_timeout_s: float = 10.0
-    plan_timeout_s: float = 3.0
-    count_foreign: bool = True  # hear other formations' plan keys to count them as dropped
-    # lockstep: plans go with congestion control Block (none may vanish in a queue: every
-    # agent waits for the plans its clock tick names), and presence follows the clock's
-    # alive set instead of liveliness samples (which arrive at wall-clock moments)
-    lockstep: bool = False
-    cells: CellGrid = NO_CELLS  # the key space's cells (default one: hear everyone)
-
-    def __post_init__(self) -> None:
-        # lists are accepted for convenience and stored as tuples
-        object.__setattr__(self, "connect", tuple(self.connect))
-        object.__setattr__(self, "listen", tuple(self.listen))
-        problem = formation_id_problem(self.formation_id)
-        if problem is not None:
-            raise ConfigError(f"mesh: formation_id {problem}")
-        if isinstance(self.uav_id, bool) or not isinstance(self.uav_id, int) or not (
-            1 <= self.uav_id <= MAX_UAV_ID
-        ):
-            raise ConfigError(f"mesh: uav_id must be 1..{MAX_UAV_ID} (got {self.uav_id!r})")
-        if self.mode not in (None, "peer", "client"):
-            raise ConfigError(f"mesh: mode must be 'peer' or 'client' (got {self.mode!r})")
-        if self.mode == "client" and not self.connect and self.config_file is None:
-            raise ConfigError("mesh: client mode needs at least one connect endpoint")
-        for ep in self.connect + self.listen:
-            if not isinstance(ep, str) or "/" not in ep:
-                raise ConfigError(f"mesh: endpoint must look like tcp/HOST:PORT (got {ep!r})")
-        if self.lease_s is not None and not (math.isfinite(self.lease_s) and
-                                             0.1 <= self.lease_s <= 3600):
-            raise ConfigError(f"mesh: lease_s must be in [0.1, 3600] (got {self.lease_s:g})")
-        if not (math.isfinite(self.connect_timeout_s) and self.connect_timeout_s >= 0):
-            raise ConfigError(f"mesh: connect_timeout_s must be >= 0 "
-                              f"(got {self.connect_timeout_s:g})")
-        if not (math.isfinite(self.plan_timeout_s) and self.plan_timeout_s > 0):
-            raise ConfigError(f"mesh: plan_timeout_s must be > 0 (got {self.plan_timeout_s:g})")
-
-
-
-def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
-    """The zenoh Config of ``cfg`` (see :class:`MeshConfig` for the precedence rules)."""
-    if cfg.config_file is not None:
-        mode, lease_s, multicast = cfg.mode, cfg.lease_s, cfg.multicast_scouting
-    else:
-        mode = cfg.mode or "peer"
-        lease_s = cfg.lease_s if cfg.lease_s is not None else (
-            LOCKSTEP_LEASE_MS / 1000.0 if cfg.lockstep else DEFAULT_LEASE_S)
-        multicast = bool(cfg.multicast_scouting)
-    return session_config(
-        mode, config_file=cfg.config_file, connect=cfg.connect, listen=cfg.listen,
-        lease_ms=None if lease_s is None else round(lease_s * 1000), multicast=multicast,
-        connect_timeout_ms=round(cfg.connect_timeout_s * 1000))
+__all__ = ["Mesh", "MeshConfig", "MeshTransport", "zenoh_config"]
 
 
 # --------------------------------------------------------------------------- mesh
@@ -311,8 +222,6 @@ class Mesh:
         if self._attached:
             raise RuntimeError("mesh already open")
         if self._transport is None:
-            from onboard.mesh_hub import MeshHub  # the hub builds on this module
-
             self._own_transport = MeshHub(self.config).open()
             self._transport = self._own_transport
         try:
@@ -632,69 +541,3 @@ class _Liveliness:
 
     put: dict[int, float] = field(default_factory=dict)  # tokens that appeared
     bounced: dict[int, float] = field(default_factory=dict)  # tokens that went
-
-
-# --------------------------------------------------------------------------- routing
-
-
-class Once:
-    """Decodes a payload once for every mesh a transport hands it to (at 20 UAVs `sim`
-    spent a quarter of its time decoding the same bytes 19 times). The decoded plan is
-    shared, so its arrays are made read-only: a receiver cannot change another's copy.
-    A failed decode raises the same error to each (each mesh counts its drop)."""
-
-    def __init__(self, decode: Callable[[bytes], Any]) -> None:
-        self._decode = decode
-        self._data: bytes | None = None
-        self._out: Any = None
-        self._error: Exception | None = None
-
-    def __call__(self, data: bytes) -> Any:
-        if data is not self._data:
-            self._data, self._out, self._error = data, None, None
-            try:
-                self._out = _read_only(self._decode(data))
-            except Exception as exc:  # the same drop, counted by every mesh
-                self._error = exc
-        if self._error is not None:
-            raise self._error
-        return self._out
-
-
-def _read_only(obj: Any) -> Any:
-    if isinstance(obj, Plan):
-        obj.state0.flags.writeable = False
-        obj.states.flags.writeable = False
-    return obj
-
-
-def route_plan(meshes: Iterable[Mesh], key: str, data: bytes | None, sender: int | None,
-               decode: Callable[[bytes], Plan] = decode_plan) -> None:
-    """Hand a sample on a plan key to each mesh (but the sender's) that hears its cell in
-    the plan's step (a payload that does not decode: in the newest step; a key without a
-    cell: every mesh, to count it)."""
-    parsed = parse_uav_key(key)
-    once = Once(decode)
-    t0_s: float | None = None
-    if data is not None and len(data) <= MAX_PAYLOAD_BYTES:
-        with contextlib.suppress(PlanPayloadError):
-            t0_s = once(data).t0_s
-    for mesh in meshes:
-        if mesh.config.uav_id == sender:
-            continue
-        step = None if t0_s is None else mesh.config.cells.step_of(t0_s)
-        if parsed is None or parsed.cell is None or mesh.hears(parsed.cell, step):
-            mesh.handle_plan_bytes(key, data, once)
-
-
-def route_traffic(meshes: Iterable[Mesh], key: str, data: bytes,
-                  decode: Callable[[bytes], VehicleStep] = decode_vehicle_step) -> None:
-    """Hand a vehicle's broadcast to each mesh that hears its cell in its step."""
-    parsed = parse_uav_key(key)
-    once = Once(decode)
-    k: int | None = None
-    with contextlib.suppress(PayloadError):
-        k = once(data).k
-    for mesh in meshes:
-        if parsed is None or parsed.cell is None or mesh.hears(parsed.cell, k):
-            mesh.handle_traffic_bytes(key, data, once)

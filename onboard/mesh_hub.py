@@ -18,7 +18,8 @@ from typing import Any
 
 import zenoh
 
-from onboard.mesh import Mesh, MeshConfig, route_plan, route_traffic, zenoh_config
+from onboard.mesh_config import MeshConfig, zenoh_config
+from onboard.mesh_route import Receiver, route_plan, route_traffic
 from wire.cells import Cell, union
 from wire.keys import ANY, alive_key, parse_uav_key, plan_key, tick_key, vehicle_step_key
 from wire.lockstep import Tick, decode_tick
@@ -39,7 +40,7 @@ class MeshHub(SessionLifetime):
     def __init__(self, config: MeshConfig) -> None:
         self.config = config
         self._lock = threading.RLock()
-        self._meshes: dict[int, Mesh] = {}
+        self._meshes: dict[int, Receiver] = {}
         self._tokens: dict[int, Any] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._cells: dict[Cell, list[Any]] = {}  # subscribed cell -> its subscribers
@@ -87,7 +88,7 @@ class MeshHub(SessionLifetime):
 
     # ------------------------------------------------------------------ meshes
 
-    def attach(self, mesh: Mesh) -> None:
+    def attach(self, mesh: Receiver) -> None:
         """Host `mesh`: its token, the cells it hears, the tokens alive now replayed to it."""
         uav = mesh.config.uav_id
         with self._lock:
@@ -102,7 +103,7 @@ class MeshHub(SessionLifetime):
         self._alive_change(alive_key(self.config.formation_id, uav), True)
         self.listening_changed()
 
-    def detach(self, mesh: Mesh) -> None:
+    def detach(self, mesh: Receiver) -> None:
         uav = mesh.config.uav_id
         with self._lock:
             if self._meshes.get(uav) is not mesh:
@@ -113,7 +114,7 @@ class MeshHub(SessionLifetime):
         self._alive_change(alive_key(self.config.formation_id, uav), False)
         self.listening_changed()
 
-    def meshes(self) -> list[Mesh]:
+    def meshes(self) -> list[Receiver]:
         with self._lock:
             return list(self._meshes.values())
 
@@ -143,7 +144,7 @@ class MeshHub(SessionLifetime):
 
     # ------------------------------------------------------------------ out
 
-    def put_plan(self, mesh: Mesh, key: str, data: bytes) -> None:
+    def put_plan(self, mesh: Receiver, key: str, data: bytes) -> None:
         """Put a plan on zenoh and hand it to this process's other meshes."""
         with self._lock:
             pub = self._publishers.get(key)
@@ -153,7 +154,7 @@ class MeshHub(SessionLifetime):
         pub.put(data)
         route_plan(self._others(mesh.config.uav_id), key, data, mesh.config.uav_id)
 
-    def _others(self, uav: int) -> list[Mesh]:
+    def _others(self, uav: int) -> list[Receiver]:
         with self._lock:
             return [m for u, m in self._meshes.items() if u != uav]
 

@@ -6,7 +6,9 @@ rule `up`'s MeshHub applies (onboard.mesh.route_plan), so both count alike."""
 from __future__ import annotations
 
 from formation_core.radio import RadioModel
-from onboard.mesh import Mesh, MeshConfig, route_plan, route_traffic
+from onboard.mesh import Mesh, MeshConfig
+from onboard.mesh_route import route_plan, route_traffic
+from wire.plan_codec import decode_plan
 
 __all__ = ["MemoryBus", "MemoryMesh"]
 
@@ -18,6 +20,7 @@ class MemoryBus:
 
     def __init__(self) -> None:
         self.meshes: list[Mesh] = []
+        self.decode_plan = decode_plan  # decoded once a put (onboard.mesh_route.Once)
 
     def attach(self, mesh: Mesh) -> None:
         self.meshes.append(mesh)
@@ -30,7 +33,7 @@ class MemoryBus:
         pass  # the bus asks each mesh what it hears, message by message
 
     def put_plan(self, mesh: Mesh, key: str, data: bytes) -> None:
-        route_plan(self.meshes, key, data, mesh.config.uav_id)
+        route_plan(self.meshes, key, data, mesh.config.uav_id, self.decode_plan)
 
     def broadcast(self, key: str, data: bytes) -> None:
         """A vehicle's position broadcast (its step message), to every mesh that hears it."""

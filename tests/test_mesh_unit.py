@@ -17,11 +17,14 @@ from formation_core.radio import RadioModel
 from formation_core.scenario import Blackout
 from onboard.mesh import Mesh, MeshConfig, zenoh_config
 from onboard.mesh_inbox import COUNTER_KEYS, MAX_QUEUED
+from wire.cells import Cell
 from wire.keys import (
     ANY,
     UavKey,
     agent_step_key,
     alive_key,
+    all_plans_key,
+    all_vehicle_steps_key,
     clock_alive_key,
     parse_uav_key,
     plan_key,
@@ -60,23 +63,32 @@ def changed(m: Mesh, before: dict[str, int]) -> dict[str, int]:
 
 
 def test_keys() -> None:
-    assert plan_key("paper", 3) == "formation/paper/uav/3/plan"
+    assert plan_key("paper", 3, Cell(2, -1)) == "formation/paper/cell/2/-1/uav/3/plan"
+    assert plan_key("paper", 3) == "formation/paper/cell/0/0/uav/3/plan"
     assert alive_key("paper", 3) == "formation/paper/uav/3/alive"
     assert agent_step_key("paper", 3) == "formation/paper/uav/3/step"
-    assert vehicle_step_key("paper", 3) == "formation/paper/uav/3/vehicle/step"
+    assert vehicle_step_key("paper", 3, Cell(-4, 0)) == (
+        "formation/paper/cell/-4/0/uav/3/vehicle/step")
     assert vehicle_alive_key("paper", 3) == "formation/paper/uav/3/vehicle/alive"
     assert tick_key("paper") == "formation/paper/clock/tick"
     assert clock_alive_key("paper") == "formation/paper/clock/alive"
     # the subscribers' wildcards
-    assert plan_key(ANY, ANY) == "formation/*/uav/*/plan"
+    assert all_plans_key(ANY) == "formation/*/cell/*/*/uav/*/plan"
+    assert plan_key("paper", ANY, Cell(1, 1)) == "formation/paper/cell/1/1/uav/*/plan"
+    assert all_vehicle_steps_key("p") == "formation/p/cell/*/*/uav/*/vehicle/step"
     assert alive_key("paper", ANY) == "formation/paper/uav/*/alive"
     assert uav_liveliness_key("paper") == "formation/paper/uav/**"
-    assert parse_uav_key("formation/paper/uav/3/plan") == UavKey("paper", 3, "plan")
+    assert parse_uav_key("formation/paper/cell/0/-12/uav/3/plan") == UavKey(
+        "paper", 3, "plan", Cell(0, -12))
     assert parse_uav_key("formation/paper/uav/254/alive") == UavKey("paper", 254, "alive")
-    assert parse_uav_key(vehicle_step_key("p", 7)) == UavKey("p", 7, "vehicle/step")
-    for bad in ("formation/paper/uav/03/plan", "formation/paper/uav/0/plan",
-                "formation/paper/uav/255/plan", "formation/paper/uav/x/plan",
-                "formations/paper/uav/3/plan", "formation/paper/ugv/3/plan",
+    assert parse_uav_key(vehicle_step_key("p", 7, Cell(5, 6))) == UavKey(
+        "p", 7, "vehicle/step", Cell(5, 6))
+    for bad in ("formation/paper/cell/0/0/uav/03/plan", "formation/paper/cell/0/0/uav/0/plan",
+                "formation/paper/cell/0/0/uav/255/plan", "formation/paper/cell/0/0/uav/x/plan",
+                "formations/paper/cell/0/0/uav/3/plan", "formation/paper/cell/0/0/ugv/3/plan",
+                "formation/paper/cell/00/0/uav/3/plan", "formation/paper/cell/-0/0/uav/3/plan",
+                "formation/paper/cell/0/uav/3/plan", "formation/paper/cell/0/0/uav/3/alive",
+                "formation/paper/uav/3/plan",  # plans live in cells
                 "formation/paper/uav/3", "formation/paper/uav/3/"):
         assert parse_uav_key(bad) is None, bad
     for other_leaf in ("formation/paper/uav/3/alive", "formation/paper/uav/3/plan/x"):
@@ -156,7 +168,7 @@ def test_every_bad_sample_is_dropped_and_counted_once() -> None:
     assert m.handle_plan_bytes(key2, b"FP\x01" + bytes(5000)) is None
     assert m.handle_plan_bytes(key2, None) is None  # a DELETE on a plan key
     assert m.handle_plan_bytes(plan_key(FID, 3), good) is None  # sender 2 on uav 3's key
-    assert m.handle_plan_bytes("formation/unit/uav/02/plan", good) is None
+    assert m.handle_plan_bytes("formation/unit/cell/0/0/uav/02/plan", good) is None
     assert m.handle_plan_bytes(plan_key("other", 2), good) is None
     assert m.handle_plan_bytes(plan_key(FID, 1), encode_plan(make_plan(1, 1, 0.0))) is None
     assert m.handle_plan_bytes(key2, good) is not None

@@ -34,6 +34,7 @@ from formation_core.radio import RadioModel
 from formation_core.scenario import ScenarioEvent, load_scenario
 from onboard.mesh import MeshConfig
 from onboard.mesh_memory import MemoryBus, MemoryMesh
+from wire.keys import plan_key
 from wire.plan_codec import encode_plan
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,8 +196,8 @@ def test_the_bus_decodes_a_put_once_and_receivers_cannot_change_it() -> None:
     for m in meshes:
         m.set_alive([1, 2, 3])
     calls = []
-    inner = bus.decode_plan._decode
-    bus.decode_plan._decode = lambda data: calls.append(1) or inner(data)
+    inner = bus.decode_plan
+    bus.decode_plan = lambda data: calls.append(1) or inner(data)
     meshes[0].publish(_plan(1))
     assert len(calls) == 1
     got = [m.poll(2.0, (0.0, 0.0)).plans[1].plan for m in meshes[1:]]
@@ -204,7 +205,7 @@ def test_the_bus_decodes_a_put_once_and_receivers_cannot_change_it() -> None:
     with pytest.raises(ValueError, match="read-only"):
         got[0].states[0, 0] = 1.0
     bad = encode_plan(_plan(1))[:-3]  # truncated: every receiver counts its drop
-    bus.put("formation/f/uav/1/plan", bad, meshes[0])
+    bus.put_plan(meshes[0], plan_key("f", 1), bad)
     assert len(calls) == 2
     for m in meshes[1:]:
         assert m.counters["dropped_malformed"] == 1

@@ -22,7 +22,7 @@ import re
 from dataclasses import dataclass
 
 from formation_core.limits import MAX_UAV_ID
-from wire.cells import Cell
+from wire.cells import ORIGIN, Cell
 
 __all__ = [
     "AGENT_STEP",
@@ -78,7 +78,7 @@ def _cell_key(fid: str, cell: AnyCell, uav: int | str, leaf: str) -> str:
     return f"{ROOT}/{fid}/cell/{where}/uav/{uav}/{leaf}"
 
 
-def plan_key(fid: str, uav: int | str, cell: AnyCell) -> str:
+def plan_key(fid: str, uav: int | str, cell: AnyCell = ORIGIN) -> str:
     return _cell_key(fid, cell, uav, PLAN)
 
 
@@ -95,7 +95,7 @@ def agent_step_key(fid: str, uav: int | str) -> str:
     return _uav_key(fid, uav, AGENT_STEP)
 
 
-def vehicle_step_key(fid: str, uav: int | str, cell: AnyCell) -> str:
+def vehicle_step_key(fid: str, uav: int | str, cell: AnyCell = ORIGIN) -> str:
     return _cell_key(fid, cell, uav, VEHICLE_STEP)
 
 
