@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from formation_core import limits as lim
 from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import is_connected, min_enclosing_circle, pairwise_distances
-from formation_core.limits import MAX_UAV_ID
 from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
 from formation_core.tomlreader import Reader, dataclass_from, optional_table, table, tables
 
@@ -347,6 +347,14 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     ewr, adr, nfz = _threats(root)
     events = _events(root, seen)
     dmpc = _dmpc(root, source, dt_s)
+    # a plan fits with every vehicle known, radar jammed, zone detoured (docs/WIRE.md v3)
+    most = (lim.PLAN_MAX_BYTES - lim.PLAN_V3_FIXED_BYTES - lim.PLAN_V3_UAV_BYTES * len(vehicles)
+            - lim.PLAN_DETOUR_BYTES * len(nfz)
+            - lim.PLAN_RADAR_BYTES * (len(ewr) + len(adr))) // lim.PLAN_V3_STEP_BYTES
+    if dmpc.horizon > most:
+        raise ScenarioError(f"{source}: dmpc.horizon: must be <= {max(most, 0)} for a plan of "
+                            f"{len(vehicles)} UAVs to fit {lim.PLAN_MAX_BYTES} bytes "
+                            f"(got {dmpc.horizon})")
     fsm = _fsm(root, source, dt_s)
     network = _network(root, seen, dt_s)
     mc_r = optional_table(root, "montecarlo")
@@ -422,8 +430,8 @@ def _formation(root: Reader) -> FormationConfig:
             t.fail("slots", "give either slots or pattern, not both")
         pattern = t.string("pattern", choices=PATTERNS)
         count = t.integer("count", ge=1)
-        if count > MAX_UAV_ID:
-            t.fail("count", f"must be <= {MAX_UAV_ID} (MAVLink system ids; got {count})")
+        if count > lim.MAX_UAV_ID:
+            t.fail("count", f"must be <= {lim.MAX_UAV_ID} (MAVLink system ids; got {count})")
         spacing = t.number("spacing_m", gt=0)
         scatter = t.number("start_scatter_m", 0.0, ge=0)
         slots = [Slot(right_m=float(r), forward_m=float(f))
@@ -477,8 +485,8 @@ def _vehicles(root: Reader, limits: Limits, formation: FormationConfig,
     seen: set[int] = set()
     for v in tables(root, "vehicles"):
         vid = v.integer("id", ge=1)
-        if vid > MAX_UAV_ID:
-            v.fail("id", f"must be a MAVLink system id 1..{MAX_UAV_ID} (got {vid})")
+        if vid > lim.MAX_UAV_ID:
+            v.fail("id", f"must be a MAVLink system id 1..{lim.MAX_UAV_ID} (got {vid})")
         if vid in seen:
             v.fail("id", f"duplicate vehicle id {vid}")
         seen.add(vid)

@@ -142,7 +142,8 @@ def test_largest_payload_fits_and_bigger_is_refused() -> None:
         members=frozenset(range(1, 255)),
         slots=tuple((v, v % 256) for v in range(1, 120)),
         sensed=frozenset(f"ewr{k}" for k in range(200)),
-        detours=tuple((float(k), k) for k in range(150)),  # 2882 + 1350 bytes
+        jammers=tuple((f"ewr{k}", 1) for k in range(200)),
+        detours=tuple((float(k), k) for k in range(250)),  # too big even for version 3
     )
     with pytest.raises(PlanPayloadError) as info:
         encode_plan(Plan(1, 0, 0.0, 1.0, np.zeros(4), np.zeros((60, 4)), big))
@@ -214,7 +215,7 @@ def test_decode_reasons() -> None:
     assert reason_of(good[:40]) == "short"
     assert reason_of(b"FP\x01" + bytes(MAX_PAYLOAD_BYTES)) == "oversize"
     assert reason_of(b"XP" + good[2:]) == "magic"
-    assert reason_of(patched(good, 2, "<B", 3)) == "version"
+    assert reason_of(patched(good, 2, "<B", 4)) == "version"
     assert reason_of(patched(good, 2, "<B", 0)) == "version"
     assert reason_of(b"FP\x07") == "version"  # a future, shorter version still says version
     assert reason_of(good + b"\x00") == "length"

@@ -1,4 +1,4 @@
-"""The plan payload: :class:`formation_core.plan.Plan` <-> bytes (docs/WIRE.md, versions 1, 2).
+"""The plan payload: :class:`formation_core.plan.Plan` <-> bytes (docs/WIRE.md, versions 1-3).
 
 Compact, little-endian, versioned. The encoding is canonical: every byte string that decodes
 re-encodes to the same bytes, and for version 1 ``decode_plan(encode_plan(p))`` equals ``p``
@@ -12,6 +12,12 @@ UAV instead of 41), its time still float64. A plan is sent as version 2 only whe
 would not fit in MAX_PAYLOAD_BYTES (from 84 UAVs at N = 8; up to 129), so every formation that
 fits version 1 sends exactly what it sent before; a version-2 payload that would have fitted
 version 1 is not canonical and is refused.
+
+Version 3 (from 130 UAVs at N = 8; up to 250 and more) is sent only when version 2 would not
+fit either: id sets as 254-bit bitmaps, the predicted states as float32, and each known state
+in 13 bytes (its time as a whole step index, its position relative to the sender's, speed and
+heading as scaled integers; resolutions in docs/WIRE.md). A version-3 payload that would
+have fitted version 2 is refused.
 """
 
 from __future__ import annotations
@@ -19,11 +25,20 @@ from __future__ import annotations
 import math
 import re
 import struct
+from collections.abc import Iterable
 
 import numpy as np
 
 from formation_core.errors import PayloadError
-from formation_core.limits import MAX_UAV_ID
+from formation_core.limits import (
+    MAX_UAV_ID,
+    PLAN_DETOUR_BYTES,
+    PLAN_MAX_BYTES,
+    PLAN_RADAR_BYTES,
+    PLAN_V3_FIXED_BYTES,
+    PLAN_V3_STEP_BYTES,
+    PLAN_V3_UAV_BYTES,
+)
 from formation_core.plan import S1, S5, FormationView, Plan
 
 __all__ = [
@@ -34,6 +49,7 @@ __all__ = [
     "REASONS",
     "VERSION",
     "VERSION_COMPACT",
+    "VERSION_GOSSIP",
     "PlanPayloadError",
     "decode_plan",
     "encode_plan",
@@ -45,7 +61,7 @@ VERSION_COMPACT = 2  # the gossip table's states as float32, when version 1 woul
 # a relayed state must be relayable in either version: a receiver passes it on, and its own
 # plan may need version 2 (a value it could not send would stop its publishing)
 KNOWN_STATE_LIMIT = 3.0e38
-MAX_PAYLOAD_BYTES = 4096
+MAX_PAYLOAD_BYTES = PLAN_MAX_BYTES
 MAX_HORIZON = 60
 MAX_SEQ = 2**32 - 1
 
@@ -68,6 +84,22 @@ _DETOUR = struct.Struct("<dB")
 _KNOWN = struct.Struct("<Bddddd")  # id, t_s, north_m, east_m, speed_mps, heading_rad
 _KNOWN_COMPACT = struct.Struct("<Bdffff")  # the same, the state as float32 (version 2)
 _KNOWN_SAVING = _KNOWN.size - _KNOWN_COMPACT.size  # 16 bytes a UAV
+
+# Version 3: the gossip table of 250 UAVs, when version 2 would not fit (docs/WIRE.md)
+VERSION_GOSSIP = 3
+_BITMAP = 32  # ids 1..254 as bits 0..253; bits 254, 255 are 0
+_STEP_V3 = 4 * 4  # a predicted state as float32
+_KNOWN_V3 = 13  # step u24, north and east int24, speed u16, heading int16
+MAX_STEP_INDEX = 2**24 - 1  # a known time is K dt_s, K in 0..MAX_STEP_INDEX (saturating)
+POSITION_QUANTUM_M = 1.0 / 32  # north/east relative to the sender's, int24: +-262 km
+SPEED_QUANTUM_MPS = 1.0 / 128  # u16: 0..512 m/s
+HEADING_QUANTUM_RAD = math.tau / 65536  # int16 over [-pi, pi)
+_INT24 = 2**23
+MAX_REFERENCE_M = 2.0**32  # the sender's own north/east, so that positions re-encode exactly
+_V3_VIEW_FIXED = 5 + 4 * _BITMAP + 3  # epoch/author, four bitmaps, three counts
+assert HEADER_SIZE + _STATE + _V3_VIEW_FIXED == PLAN_V3_FIXED_BYTES
+assert _STEP_V3 == PLAN_V3_STEP_BYTES and 1 + _KNOWN_V3 == PLAN_V3_UAV_BYTES
+assert _PAIR.size + _JAMMER.size == PLAN_RADAR_BYTES and _DETOUR.size == PLAN_DETOUR_BYTES
 
 # Reasons carried by PlanPayloadError.reason
 REASONS = (
@@ -139,18 +171,10 @@ def _count(n: int, what: str) -> bytes:
     return _U8.pack(n)
 
 
-def _encode_view(view: FormationView, compact: bool = False) -> bytes:
-    epoch = _int_in(view.epoch, 0, MAX_SEQ)
-    if epoch is None:
-        raise _fail("view", f"epoch must be a uint32 (got {view.epoch!r})")
-    out = [_EPOCH_AUTHOR.pack(epoch, _check_id(view.author, "author", allow_zero=True))]
-
-    members = sorted(_check_id(m, "member") for m in view.members)
-    out.append(_count(len(members), "members"))
-    out.extend(_U8.pack(m) for m in members)
-
+def _sensed_and_jammers(view: FormationView) -> bytes:
+    """The sensed and jammers fields (every version)."""
     sensed = sorted(_threat_code(k) for k in view.sensed)
-    out.append(_count(len(sensed), "sensed threats"))
+    out = [_count(len(sensed), "sensed threats")]
     out.extend(_PAIR.pack(kind, index) for kind, index in sensed)
 
     out.append(_count(len(view.jammers), "jammers"))
@@ -161,6 +185,29 @@ def _encode_view(view: FormationView, compact: bool = False) -> bytes:
             raise _fail("view", f"radar {key!r} has two jammers")
         seen_keys.add(key)
         out.append(_JAMMER.pack(kind, index, _check_id(jammer, f"jammer of {key}")))
+    return b"".join(out)
+
+
+def _detours(view: FormationView) -> bytes:
+    """The detours field (every version)."""
+    out = [_count(len(view.detours), "detours")]
+    for t_entry_s, zone in view.detours:
+        t = _float(t_entry_s, "detour t_entry_s")
+        out.append(_DETOUR.pack(t, _check_u8(zone, "detour zone index")))
+    return b"".join(out)
+
+
+def _encode_view(view: FormationView, compact: bool = False) -> bytes:
+    epoch = _int_in(view.epoch, 0, MAX_SEQ)
+    if epoch is None:
+        raise _fail("view", f"epoch must be a uint32 (got {view.epoch!r})")
+    out = [_EPOCH_AUTHOR.pack(epoch, _check_id(view.author, "author", allow_zero=True))]
+
+    members = sorted(_check_id(m, "member") for m in view.members)
+    out.append(_count(len(members), "members"))
+    out.extend(_U8.pack(m) for m in members)
+
+    out.append(_sensed_and_jammers(view))
 
     out.append(_count(len(view.slots), "slots"))
     seen_ids: set[int] = set()
@@ -171,10 +218,7 @@ def _encode_view(view: FormationView, compact: bool = False) -> bytes:
         seen_ids.add(vid)
         out.append(_PAIR.pack(vid, _check_u8(slot, f"slot of uav {vid}")))
 
-    out.append(_count(len(view.detours), "detours"))
-    for t_entry_s, zone in view.detours:
-        t = _float(t_entry_s, "detour t_entry_s")
-        out.append(_DETOUR.pack(t, _check_u8(zone, "detour zone index")))
+    out.append(_detours(view))
 
     ready = sorted(_check_id(m, "ready member") for m in view.ready)
     out.append(_count(len(ready), "ready members"))
@@ -194,6 +238,54 @@ def _encode_view(view: FormationView, compact: bool = False) -> bytes:
             raise _fail("nonfinite", f"known state of uav {uid} is beyond float32")
         out.append(entry.pack(uid, *floats))
     return b"".join(out)
+
+
+def _bitmap(ids: Iterable[int]) -> bytes:
+    """Ids 1..254 as bits 0..253 of a little-endian 256-bit field."""
+    bits = 0
+    for i in ids:
+        bits |= 1 << (int(i) - 1)
+    return bits.to_bytes(_BITMAP, "little")
+
+
+def _encode_view_v3(view: FormationView, ref_ne: tuple[float, float], dt_s: float) -> bytes:
+    """The version-3 view. Its ids, counts and numbers were checked by the view's version-1
+    encoding, made first (`encode_plan`)."""
+    out = [_EPOCH_AUTHOR.pack(view.epoch, view.author), _bitmap(view.members),
+           _sensed_and_jammers(view)]
+    slots = sorted((int(v), int(s)) for v, s in view.slots)  # the order the core makes them
+    out += [_bitmap(v for v, _ in slots), bytes(s for _, s in slots), _detours(view),
+            _bitmap(view.ready)]
+    known = sorted(view.known)
+    out += [_bitmap(int(k[0]) for k in known), _known_v3(known, ref_ne, dt_s)]
+    return b"".join(out)
+
+
+def _known_v3(known: list, ref_ne: tuple[float, float], dt_s: float) -> bytes:
+    """The version-3 known entries (docs/WIRE.md): every finite state is carried, saturating
+    at the ends of each range."""
+    vals = np.array([k[1:] for k in known], dtype=np.float64).reshape(-1, 5)
+    rows = np.empty((len(known), _KNOWN_V3), dtype=np.uint8)
+    with np.errstate(over="ignore", invalid="ignore"):
+        step = np.clip(np.rint(vals[:, 0] / dt_s), 0, MAX_STEP_INDEX)
+        if not np.isfinite(step * dt_s).all():
+            raise _fail("nonfinite", f"a known time of K dt_s = {dt_s} overflows")
+        north = np.clip(np.rint((vals[:, 1] - ref_ne[0]) / POSITION_QUANTUM_M),
+                        -_INT24, _INT24 - 1)
+        east = np.clip(np.rint((vals[:, 2] - ref_ne[1]) / POSITION_QUANTUM_M),
+                       -_INT24, _INT24 - 1)
+        speed = np.clip(np.rint(vals[:, 3] / SPEED_QUANTUM_MPS), 0, 65535)
+        heading = np.mod(np.rint(vals[:, 4] / HEADING_QUANTUM_RAD) + 32768, 65536) - 32768
+    for col, value in ((0, step), (3, north), (6, east)):
+        rows[:, col:col + 3] = _bytes_of(value.astype(np.int64) & 0xFFFFFF, "<u4")[:, :3]
+    rows[:, 9:11] = _bytes_of(speed, "<u2")
+    rows[:, 11:13] = _bytes_of(heading, "<i2")
+    return rows.tobytes()
+
+
+def _bytes_of(values: np.ndarray, dtype: str) -> np.ndarray:
+    """(n, size) little-endian bytes of `values` as `dtype`."""
+    return values.astype(dtype).view(np.uint8).reshape(len(values), np.dtype(dtype).itemsize)
 
 
 def _float(value: object, what: str) -> float:
@@ -217,9 +309,22 @@ def _as_states(value: object, what: str, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
+def _states_v3(states: np.ndarray, state0: np.ndarray) -> bytes:
+    """Version 3's predicted states as float32; its own north/east bounded (the reference
+    of the known positions, which must re-encode exactly)."""
+    if not (np.abs(state0[:2]) < MAX_REFERENCE_M).all():
+        raise _fail("nonfinite", "state0 north/east beyond +-2^32 m in version 3")
+    with np.errstate(over="ignore"):
+        out = states.astype("<f4")
+    if not np.isfinite(out).all():
+        raise _fail("nonfinite", "a predicted state is beyond float32 in version 3")
+    return out.tobytes()
+
+
 def encode_plan(plan: Plan) -> bytes:
     """The payload of ``plan``: version 1, or version 2 when version 1 would exceed 4096
-    bytes; raises PlanPayloadError if it cannot be encoded.
+    bytes, or version 3 when version 2 would too; raises PlanPayloadError if it cannot be
+    encoded.
 
     Encodable means: sender 1..254, seq uint32, finite t0_s, finite dt_s > 0, view.state
     1..5, state0 of shape (4,), states of shape (N, 4) with N <= 60, all finite, a view that
@@ -248,14 +353,18 @@ def encode_plan(plan: Plan) -> bytes:
     states = _as_states(raw, "states", (n, 4))
     version = VERSION
     view = _encode_view(plan.view)
+    body = states.tobytes()
     if HEADER_SIZE + _STATE * (n + 1) + len(view) > MAX_PAYLOAD_BYTES:
         version, view = VERSION_COMPACT, _encode_view(plan.view, compact=True)
+    if HEADER_SIZE + _STATE * (n + 1) + len(view) > MAX_PAYLOAD_BYTES:
+        version, body, view = VERSION_GOSSIP, _states_v3(states, state0), _encode_view_v3(
+            plan.view, (float(state0[0]), float(state0[1])), dt_s)
     if len(view) > 0xFFFF:
         raise _fail("oversize", f"view of {len(view)} bytes")
     data = b"".join((
         _HEADER.pack(MAGIC, version, sender, seq, t0_s, dt_s, state, n, len(view)),
         state0.tobytes(),
-        states.tobytes(),
+        body,
         view,
     ))
     if len(data) > MAX_PAYLOAD_BYTES:
@@ -309,13 +418,8 @@ def _decode_id_set(cur: _Cursor, field: str, what: str) -> list[int]:
     return ids
 
 
-def _decode_view(buf: memoryview, state: int, compact: bool = False) -> FormationView:
-    cur = _Cursor(buf)
-    epoch, author = cur.take(_EPOCH_AUTHOR, "epoch/author")
-    _decode_id(author, "author", allow_zero=True)
-
-    members = _decode_id_set(cur, "members", "member")
-
+def _decode_sensed_and_jammers(cur: _Cursor) -> tuple[frozenset[str], tuple[tuple[str, int], ...]]:
+    """The sensed and jammers fields (every version)."""
     sensed: list[tuple[int, int]] = []
     for _ in range(cur.count("sensed")):
         code = cur.take(_PAIR, "sensed")
@@ -331,6 +435,27 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
         if any(k == key for k, _ in jammers):
             raise _fail("view", f"radar {key} has two jammers")
         jammers.append((key, _decode_id(jammer, f"jammer of {key}")))
+    return frozenset(_decode_threat(*c) for c in sensed), tuple(jammers)
+
+
+def _decode_detours(cur: _Cursor) -> tuple[tuple[float, int], ...]:
+    """The detours field (every version)."""
+    detours: list[tuple[float, int]] = []
+    for _ in range(cur.count("detours")):
+        t_entry_s, zone = cur.take(_DETOUR, "detours")
+        if not math.isfinite(t_entry_s):
+            raise _fail("nonfinite", f"detour t_entry_s is {t_entry_s}")
+        detours.append((t_entry_s, zone))
+    return tuple(detours)
+
+
+def _decode_view(buf: memoryview, state: int, compact: bool = False) -> FormationView:
+    cur = _Cursor(buf)
+    epoch, author = cur.take(_EPOCH_AUTHOR, "epoch/author")
+    _decode_id(author, "author", allow_zero=True)
+
+    members = _decode_id_set(cur, "members", "member")
+    sensed, jammers = _decode_sensed_and_jammers(cur)
 
     slots: list[tuple[int, int]] = []
     for _ in range(cur.count("slots")):
@@ -340,13 +465,7 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
             raise _fail("view", f"uav {vid} has two slots")
         slots.append((vid, slot))
 
-    detours: list[tuple[float, int]] = []
-    for _ in range(cur.count("detours")):
-        t_entry_s, zone = cur.take(_DETOUR, "detours")
-        if not math.isfinite(t_entry_s):
-            raise _fail("nonfinite", f"detour t_entry_s is {t_entry_s}")
-        detours.append((t_entry_s, zone))
-
+    detours = _decode_detours(cur)
     ready = _decode_id_set(cur, "ready", "ready member")
 
     known: list[tuple[int, float, float, float, float, float]] = []
@@ -365,22 +484,71 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
     if cur.pos != len(buf):
         raise _fail("view", f"{len(buf) - cur.pos} bytes after the last view field")
     return FormationView(
-        state=state,
-        epoch=epoch,
-        author=author,
-        members=frozenset(members),
-        sensed=frozenset(_decode_threat(*c) for c in sensed),
-        jammers=tuple(jammers),
-        slots=tuple(slots),
-        detours=tuple(detours),
-        ready=frozenset(ready),
+        state=state, epoch=epoch, author=author, members=frozenset(members), sensed=sensed,
+        jammers=jammers, slots=tuple(slots), detours=detours, ready=frozenset(ready),
         known=tuple(known),
     )
 
 
+_BITMAP_FMT = struct.Struct(f"<{_BITMAP}s")
+
+
+def _decode_bitmap(cur: _Cursor, what: str) -> list[int]:
+    """A version-3 id bitmap: the ids, increasing."""
+    (raw,) = cur.take(_BITMAP_FMT, f"the {what} bitmap")
+    bits = np.unpackbits(np.frombuffer(raw, dtype=np.uint8), bitorder="little")
+    if bits[MAX_UAV_ID:].any():
+        raise _fail("view", f"{what} bitmap names an id above {MAX_UAV_ID}")
+    return (np.flatnonzero(bits) + 1).tolist()
+
+
+def _decode_view_v3(buf: memoryview, state: int, dt_s: float,
+                    ref_ne: tuple[float, float]) -> FormationView:
+    cur = _Cursor(buf)
+    epoch, author = cur.take(_EPOCH_AUTHOR, "epoch/author")
+    _decode_id(author, "author", allow_zero=True)
+    members = _decode_bitmap(cur, "members")
+    sensed, jammers = _decode_sensed_and_jammers(cur)
+    owners = _decode_bitmap(cur, "slots")
+    slot_of = cur.take(struct.Struct(f"<{len(owners)}B"), "slots")
+    detours = _decode_detours(cur)
+    ready = _decode_bitmap(cur, "ready")
+    ids = _decode_bitmap(cur, "known")
+    if len(buf) - cur.pos != _KNOWN_V3 * len(ids):
+        raise _fail("view", f"{len(buf) - cur.pos} bytes for {len(ids)} known states of "
+                            f"{_KNOWN_V3} bytes")
+    rows = np.frombuffer(buf, dtype=np.uint8, offset=cur.pos).reshape(-1, _KNOWN_V3)
+    wide = rows.astype(np.int64)
+    step, north, east = (wide[:, c] | wide[:, c + 1] << 8 | wide[:, c + 2] << 16
+                         for c in (0, 3, 6))
+    north, east = ((v ^ _INT24) - _INT24 for v in (north, east))  # int24's sign
+    speed = wide[:, 9] | wide[:, 10] << 8
+    heading = ((wide[:, 11] | wide[:, 12] << 8) ^ 32768) - 32768
+    with np.errstate(over="ignore"):
+        t_s = step * dt_s
+    if not np.isfinite(t_s).all():
+        raise _fail("nonfinite", f"a known time of K dt_s = {dt_s} overflows")
+    table = np.column_stack((t_s, ref_ne[0] + north * POSITION_QUANTUM_M,
+                             ref_ne[1] + east * POSITION_QUANTUM_M, speed * SPEED_QUANTUM_MPS,
+                             heading * HEADING_QUANTUM_RAD)).tolist()
+    return FormationView(
+        state=state, epoch=epoch, author=author, members=frozenset(members), sensed=sensed,
+        jammers=jammers, slots=tuple(zip(owners, slot_of, strict=True)), detours=detours,
+        ready=frozenset(ready), known=tuple((i, *r) for i, r in zip(ids, table, strict=True)),
+    )
+
+
+def _v2_size(n: int, view: FormationView) -> int:
+    """The size of the version-2 payload of a plan of `n` steps and this view."""
+    return (HEADER_SIZE + _STATE * (n + 1) + _MIN_VIEW + len(view.members)
+            + _PAIR.size * (len(view.sensed) + len(view.slots)) + _JAMMER.size * len(view.jammers)
+            + _DETOUR.size * len(view.detours) + len(view.ready)
+            + _KNOWN_COMPACT.size * len(view.known))
+
+
 def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
-    """Parse a version-1 or -2 payload; raises PlanPayloadError (and nothing else) if invalid.
-    A relayed (known) state beyond float32's range is refused (`nonfinite`) in both."""
+    """Parse a version-1, -2 or -3 payload; raises PlanPayloadError (and nothing else) if
+    invalid. A relayed (known) state beyond float32's range is refused (`nonfinite`)."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise _fail("type", f"expected bytes (got {type(data).__name__})")
     buf = memoryview(data).cast("B")
@@ -391,39 +559,44 @@ def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
         raise _fail("short", f"{size} bytes")
     if bytes(buf[:2]) != MAGIC:
         raise _fail("magic", f"{bytes(buf[:2])!r} is not {MAGIC!r}")
-    if buf[2] not in (VERSION, VERSION_COMPACT):
-        raise _fail("version", f"version {buf[2]} (this build reads {VERSION} and "
-                               f"{VERSION_COMPACT})")
+    if buf[2] not in (VERSION, VERSION_COMPACT, VERSION_GOSSIP):
+        raise _fail("version", f"version {buf[2]} (this build reads {VERSION}, "
+                               f"{VERSION_COMPACT} and {VERSION_GOSSIP})")
     if size < _MIN_SIZE:
         raise _fail("short", f"{size} bytes < {_MIN_SIZE}")
-    _, _, sender, seq, t0_s, dt_s, state, n, view_len = _HEADER.unpack_from(buf, 0)
+    _, version, sender, seq, t0_s, dt_s, state, n, view_len = _HEADER.unpack_from(buf, 0)
     if not 1 <= sender <= MAX_UAV_ID:
         raise _fail("sender", f"sender {sender} is not an id 1..{MAX_UAV_ID}")
     if not S1 <= state <= S5:
         raise _fail("state", f"fsm state {state} (must be {S1}..{S5})")
     if n > MAX_HORIZON:
         raise _fail("horizon", f"N = {n} > {MAX_HORIZON}")
-    expected = HEADER_SIZE + _STATE * (n + 1) + view_len
+    step = _STEP_V3 if version == VERSION_GOSSIP else _STATE
+    expected = HEADER_SIZE + _STATE + step * n + view_len
     if size != expected:
         raise _fail("length", f"{size} bytes, but N = {n} and L = {view_len} need {expected}")
     if not (math.isfinite(t0_s) and math.isfinite(dt_s)):
         raise _fail("nonfinite", f"t0_s = {t0_s}, dt_s = {dt_s}")
     if dt_s <= 0:
         raise _fail("dt", f"dt_s = {dt_s} (must be > 0)")
-    values = np.frombuffer(buf, dtype="<f8", count=4 * (n + 1), offset=HEADER_SIZE)
-    if not np.isfinite(values).all():
+    state0 = np.frombuffer(buf, dtype="<f8", count=4, offset=HEADER_SIZE)
+    states = np.frombuffer(buf, dtype="<f8" if step == _STATE else "<f4", count=4 * n,
+                           offset=HEADER_SIZE + _STATE)
+    if not (np.isfinite(state0).all() and np.isfinite(states).all()):
         raise _fail("nonfinite", "NaN or infinite state value")
-    values = values.astype(np.float64)  # a writable native copy
-    compact = buf[2] == VERSION_COMPACT
-    view = _decode_view(buf[HEADER_SIZE + _STATE * (n + 1):], state, compact)
-    if compact and size + _KNOWN_SAVING * len(view.known) <= MAX_PAYLOAD_BYTES:
-        raise _fail("view", "version 2, but the plan fits version 1 (not canonical)")
-    return Plan(
-        sender=sender,
-        seq=seq,
-        t0_s=t0_s,
-        dt_s=dt_s,
-        state0=values[:4].copy(),
-        states=values[4:].reshape(n, 4),
-        view=view,
-    )
+    state0 = state0.astype(np.float64)  # writable native copies
+    states = states.astype(np.float64).reshape(n, 4)
+    at = HEADER_SIZE + _STATE + step * n
+    if version == VERSION_GOSSIP:
+        if not (np.abs(state0[:2]) < MAX_REFERENCE_M).all():
+            raise _fail("nonfinite", "state0 north/east beyond +-2^32 m in version 3")
+        view = _decode_view_v3(buf[at:], state, dt_s, (float(state0[0]), float(state0[1])))
+        if _v2_size(n, view) <= MAX_PAYLOAD_BYTES:
+            raise _fail("view", "version 3, but the plan fits version 2 (not canonical)")
+    else:
+        view = _decode_view(buf[at:], state, version == VERSION_COMPACT)
+        if version == VERSION_COMPACT and (
+                size + _KNOWN_SAVING * len(view.known) <= MAX_PAYLOAD_BYTES):
+            raise _fail("view", "version 2, but the plan fits version 1 (not canonical)")
+    return Plan(sender=sender, seq=seq, t0_s=t0_s, dt_s=dt_s, state0=state0, states=states,
+                view=view)
