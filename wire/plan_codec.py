@@ -354,11 +354,12 @@ def encode_plan(plan: Plan) -> bytes:
     version = VERSION
     view = _encode_view(plan.view)
     body = states.tobytes()
-    if HEADER_SIZE + _STATE * (n + 1) + len(view) > MAX_PAYLOAD_BYTES:
-        version, view = VERSION_COMPACT, _encode_view(plan.view, compact=True)
-    if HEADER_SIZE + _STATE * (n + 1) + len(view) > MAX_PAYLOAD_BYTES:
+    size = HEADER_SIZE + _STATE * (n + 1) + len(view)
+    if size - _KNOWN_SAVING * len(plan.view.known) > MAX_PAYLOAD_BYTES:  # not even version 2
         version, body, view = VERSION_GOSSIP, _states_v3(states, state0), _encode_view_v3(
             plan.view, (float(state0[0]), float(state0[1])), dt_s)
+    elif size > MAX_PAYLOAD_BYTES:
+        version, view = VERSION_COMPACT, _encode_view(plan.view, compact=True)
     if len(view) > 0xFFFF:
         raise _fail("oversize", f"view of {len(view)} bytes")
     data = b"".join((
