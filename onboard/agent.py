@@ -294,6 +294,10 @@ class OnboardAgent:
                         self.cfg.uav_id, k)
             self.stopped_by_clock = k
             self.done = True
+            # from the step before on it hears nothing (Mesh.hears): what came before it
+            # stopped is a race in `up`, and `sim`'s bus would go on handing it plans
+            self.mesh.end_step = k - 1 if self.mesh.end_step is None else min(
+                self.mesh.end_step, k - 1)
             return False
         # what it hears of what the tick names (the cells of step k - 1, wire/cells.py)
         def hears(cell: Any) -> bool:

@@ -537,9 +537,21 @@ def sim_times(tlog: Path) -> Iterator[tuple[float | None, Any]]:
 
 
 def same_run(a: dict[str, Any], b: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """The report fields (host measurements aside) in which two runs differ."""
+    """The report fields (host measurements aside) in which two runs differ; of the
+    agents', the mesh counters of what was sent and heard (not the liveliness samples:
+    `sim` has no tokens)."""
     keys = (set(a) | set(b)) - WALL_CLOCK_KEYS
-    return {k: (a.get(k), b.get(k)) for k in sorted(keys) if a.get(k) != b.get(k)}
+    out = {k: (a.get(k), b.get(k)) for k in sorted(keys) if a.get(k) != b.get(k)}
+    mesh_a, mesh_b = _mesh_counters(a), _mesh_counters(b)
+    if mesh_a != mesh_b:
+        out["agents.mesh"] = (mesh_a, mesh_b)
+    return out
+
+
+def _mesh_counters(report: dict[str, Any]) -> dict[str, dict[str, int]]:
+    skip = {"liveliness_put", "liveliness_delete", "callback_errors"}
+    return {i: {k: n for k, n in a["mesh"].items() if k not in skip}
+            for i, a in report.get("agents", {}).items()}
 
 
 def assert_same_record(a_path: Path, b: Any) -> None:
@@ -861,7 +873,8 @@ def test_plot_makes_the_figures_and_summary_from_the_tlog(run_paper, tmp_path) -
 
 def test_agents_sharing_one_process_give_sims_run(tmp_path: Path) -> None:
     """`up --agents-per-process 5`: one agent process hosts all five (`agent --count 5`),
-    each its own zenoh participant and MAVLink link; the run is still `sim`'s bit for bit."""
+    each its own MAVLink link, all on one zenoh session; the run is still `sim`'s bit for
+    bit, mesh counters included."""
     # through the EWR task and into the detour
     short = paper_until(tmp_path / "paper45.toml", 45.0)
     sim = run_sim(short, tmp_path / "sim")
