@@ -32,7 +32,8 @@ def test_the_grid_of_a_scenario_covers_range_and_the_flight_before_the_judging_p
     grid = CellGrid.of(sc)
     flight = (LEAD_STEPS + 1) * sc.dt_s * sc.limits.v_max_mps
     assert grid.reach_m > sc.formation.d_com_m + flight
-    assert grid.width_m == grid.reach_m and grid.dt_s == sc.dt_s
+    assert grid.width_m == grid.reach_m / 2 and grid.dt_s == sc.dt_s
+    assert 16 <= len(grid.around(0.3, 0.7)) <= 25
     assert CellGrid().cell(1e9, -1e9) == Cell(0, 0)  # no partition: one cell
     assert CellGrid().around(5.0, 5.0) == frozenset({Cell(0, 0)})
     with pytest.raises(ValueError, match="width_m"):

@@ -60,15 +60,16 @@ class CellGrid:
 
     @classmethod
     def of(cls, scenario: Scenario) -> CellGrid:
-        """The grid of a scenario: cells as wide as a receiver's reach (d_com_m and the
-        flight of LEAD_STEPS + 1 steps at the fastest allowed speed), so that a receiver
-        hears at most 3 x 3 cells."""
+        """The grid of a scenario: a receiver's reach is d_com_m and the flight of
+        LEAD_STEPS + 1 steps at the fastest allowed speed; cells half as wide, so that a
+        receiver hears at most 5 x 5 cells (21.6 on average), an area 1.7 times its
+        reach's disk (3 x 3 cells as wide as the reach: 2.9 times)."""
         d_com = scenario.formation.d_com_m
         if not math.isfinite(d_com):
             return cls(dt_s=scenario.dt_s)
         speed = max([scenario.limits.v_max_mps, *(v.speed_mps for v in scenario.vehicles)])
         reach = d_com + (LEAD_STEPS + 1) * scenario.dt_s * speed * _FLIGHT_MARGIN + _SLACK_M
-        return cls(width_m=reach, reach_m=reach, dt_s=scenario.dt_s)
+        return cls(width_m=reach / 2, reach_m=reach, dt_s=scenario.dt_s)
 
     @property
     def partitioned(self) -> bool:
