@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from formation_core.agent import radar_keys
+from formation_core.jamming import radar_keys
 from formation_core.metrics import views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario

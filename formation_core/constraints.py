@@ -6,10 +6,8 @@ Like `threats`, each function runs on numpy arrays and compiled on scalars.
 from __future__ import annotations
 
 import numpy as np
-from numba.extending import register_jitable
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+
+from formation_core.jitable import register_jitable
 
 KD_TREE_FROM = 64  # points per step from which range links are found by a k-d tree
 
@@ -85,6 +83,11 @@ def link_components(points_ne: np.ndarray, d_com_m: float) -> np.ndarray:
                      pts[:, None, :, 1] - pts[None, :, :, 1])  # (K, K, N)
         # every point its own neighbour, even one whose distances are NaN
         return _closure_labels(np.moveaxis(d <= d_com_m, 2, 0) | np.eye(k, dtype=bool))
+    # scipy only here: the processes that never link this many points do not load it
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
     ii, jj, ss = [], [], []
     for step in range(n):
         cand = cKDTree(pts[:, step]).query_pairs(d_com_m * (1 + 1e-9) + 1e-6,

@@ -44,6 +44,7 @@ from formation_core.constraints import (
     collision_violation,
     comm_violation,
 )
+from formation_core.jitable import register_pending
 from formation_core.jitcache import stamp_with_sources
 from formation_core.optimizers import pso, qpso, rqpso
 from formation_core.paper import B_DIVERGENCE, D_LOW, MUTATION_L
@@ -57,6 +58,9 @@ from formation_core.vehicle import VehicleParams, discrete_step, predict, wrap
 
 if TYPE_CHECKING:
     from formation_core.scenario import DmpcConfig
+
+# the formulas of vehicle, threats and constraints, noted without numba, join the kernel
+register_pending()
 
 # Constraint priority: communication is weighted below safety (collision, zones, radars), so
 # that a plan which cannot satisfy everything gives up connectivity first.

@@ -11,7 +11,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import linear_sum_assignment
 
 EARTH_RADIUS_M = 6371000.0  # mean radius, as PX4's map projection; flat-earth LTP is fine
 # over the ~100 km of a scenario
@@ -65,6 +64,9 @@ def assign_slots(
     Ties are broken deterministically by scipy's Hungarian solver, so agents with the same
     data reach the same assignment.
     """
+    # scipy only where an assignment is solved: a vehicle process never loads it
+    from scipy.optimize import linear_sum_assignment
+
     p = np.asarray(positions_ne, float)
     s = np.asarray(slots_ne, float)
     cost = ((p[:, None, :] - s[None, :, :]) ** 2).sum(axis=2)

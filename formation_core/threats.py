@@ -10,7 +10,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba.extending import register_jitable
+
+from formation_core.jitable import register_jitable
 
 
 @register_jitable

@@ -17,9 +17,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba.extending import register_jitable
 from numpy.typing import NDArray
 
+from formation_core.jitable import register_jitable
 from formation_core.scenario import Limits
 
 NORTH, EAST, SPEED, HEADING = 0, 1, 2, 3

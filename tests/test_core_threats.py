@@ -19,6 +19,7 @@ from formation_core.constraints import (
     comm_violation,
     components,
 )
+from formation_core.jitable import register_pending
 from formation_core.threats import (
     adr_violation,
     cos_between,
@@ -237,6 +238,8 @@ def test_components() -> None:
 
 
 # --------------------------------------------------------------------------- compiled
+
+register_pending()  # the formulas were noted without numba (formation_core.jitable)
 
 
 @numba.njit(cache=False)
