@@ -10,6 +10,14 @@ agent PSS, PSS per agent, and the memory each agent beyond a process's first cos
 
     python benchmarks/bench_memory.py [--scenario scenarios/paper.toml] [--per-process 5]
         [--duration-s 60] [--speedup 3]
+
+With `--processes [--baseline-tree DIR]`: the start-up footprint of single processes
+instead, each started on its own (with a zenoh router) and measured once it printed its
+readiness lines: a lockstep vehicle process hosting 1, 10 and 25 vehicles (grid100's) and
+a lockstep agent process hosting 1 and 5 agents (the paper's): PSS (MB) and the wall s to
+readiness. With `--baseline-tree`, each also run from that source tree (PYTHONPATH; e.g. an
+export of the previous commit: `git archive HEAD~1 | tar -x -C DIR`), printed beside.
+Run it in a network namespace of its own (the agents bind their default MAVLink ports).
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +46,16 @@ def pss_kb(pid: int) -> int:
         return 0
     m = re.search(r"^Pss:\s+(\d+) kB", text, re.M)
     return int(m.group(1)) if m else 0
+
+
+def uss_kb(pid: int) -> int:
+    """Private (unshared) memory of `pid`: unlike PSS, not lowered by other processes that
+    map the same libraries."""
+    try:
+        text = Path(f"/proc/{pid}/smaps_rollup").read_text()
+    except OSError:
+        return 0
+    return sum(int(m) for m in re.findall(r"^Private_(?:Clean|Dirty):\s+(\d+) kB", text, re.M))
 
 
 def cmdline(pid: int) -> str:
@@ -107,13 +126,98 @@ def run(scenario: Path, per_process: int, speedup: float) -> dict[str, Any]:
             "peak_mb": {k: round(v / 1024, 1) for k, v in peak.items()}, "agents": n}
 
 
+@dataclass(frozen=True)
+class Footprint:
+    pss_mb: float
+    uss_mb: float
+    ready_s: float
+
+
+def start_router(tree: Path, env: dict[str, str]) -> tuple[subprocess.Popen[str], str]:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "formation_sitl_cli", "router", "--listen",
+                             endpoint], cwd=tree, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if '"ready"' in line:
+            return proc, endpoint
+    raise RuntimeError("the zenoh router did not start")
+
+
+def stop(proc: subprocess.Popen[str]) -> None:
+    proc.terminate()
+    try:
+        proc.wait(10.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def footprint(tree: Path, args: list[str], ready_lines: int) -> Footprint:
+    """PSS of `formation-sitl ARGS --zenoh-connect R` from source tree `tree`, once it
+    printed `ready_lines` readiness lines (and a second more to settle)."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONUNBUFFERED": "1"}
+    router, endpoint = start_router(tree, env)
+    try:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "formation_sitl_cli", *args,
+                                 "--zenoh-connect", endpoint], cwd=tree, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert proc.stdout is not None
+        seen = 0
+        for line in proc.stdout:
+            seen += line.startswith("{") and '"ready"' in line
+            if seen >= ready_lines:
+                break
+        ready_s = time.perf_counter() - t0
+        if seen < ready_lines:
+            raise RuntimeError(f"{' '.join(args)}: exited before it was ready")
+        time.sleep(1.0)
+        kb, private_kb = pss_kb(proc.pid), uss_kb(proc.pid)
+        stop(proc)
+        return Footprint(round(kb / 1024, 1), round(private_kb / 1024, 1), round(ready_s, 2))
+    finally:
+        stop(router)
+
+
+def process_rows() -> list[tuple[str, list[str], int]]:
+    grid = str(ROOT / "scenarios" / "grid100.toml")
+    paper = str(ROOT / "scenarios" / "paper.toml")
+    rows = [(f"vehicle --count {k}", ["vehicle", "--id", "1", "--count", str(k), "--scenario",
+                                      grid, "--lockstep", "--duration", "10"], 1)
+            for k in (1, 10, 25)]
+    rows += [(f"agent --count {k}", ["agent", "--id", "1", "--count", str(k), "--scenario",
+                                     paper, "--lockstep", "--zenoh-mode", "client"], k)
+             for k in (1, 5)]
+    return rows
+
+
+def processes_main(baseline: Path | None) -> int:
+    trees = [("this tree", ROOT)] + ([("baseline", baseline)] if baseline else [])
+    head = "".join(f" {name + ' PSS MB':>20} {'USS MB':>7} {'ready s':>8}"
+                   for name, _ in trees)
+    print(f"{'process':<20}{head}")
+    for name, args, ready in process_rows():
+        cells = [footprint(tree, args, ready) for _, tree in trees]
+        print(f"{name:<20}" + "".join(f" {f.pss_mb:>20.1f} {f.uss_mb:>7.1f} {f.ready_s:>8.2f}"
+                                      for f in cells))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--processes", action="store_true",
+                    help="single processes' start-up PSS instead of up runs")
+    ap.add_argument("--baseline-tree", type=Path, default=None,
+                    help="with --processes: also from this source tree, side by side")
     ap.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "paper.toml")
     ap.add_argument("--per-process", type=int, default=5)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--speedup", type=float, default=3.0)
     args = ap.parse_args()
+    if args.processes:
+        return processes_main(args.baseline_tree)
     text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {args.duration_s:.1f}",
                   args.scenario.read_text())
     scen = Path(tempfile.mkdtemp(prefix="bench_memory_")) / args.scenario.name

@@ -79,6 +79,7 @@ class Child:
                                        repr=False)
     _tee: threading.Thread | None = field(default=None, init=False, repr=False)
     _eof: bool = field(default=False, init=False)  # its output has ended
+    _terminated: bool = field(default=False, init=False)  # SIGTERM sent
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -159,14 +160,23 @@ class Child:
                     self._cond.wait(min(0.1, max(0.0, deadline - time.monotonic())))
         return False
 
+    def terminate(self) -> None:
+        """SIGTERM, once (a second one could cut its own clean stop short), if it runs."""
+        p = self.proc
+        if p is None or self._terminated or p.poll() is not None:
+            return
+        self._terminated = True
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(signal.SIGTERM)
+
     def stop(self, grace_s: float = 5.0) -> int | None:
-        """SIGTERM, then SIGKILL after `grace_s` (wall); its output drained into its log."""
+        """SIGTERM (unless sent already), then SIGKILL after `grace_s` (wall); its output
+        drained into its log."""
         p = self.proc
         if p is None:
             return None
         if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
+            self.terminate()
             try:
                 p.wait(grace_s)
             except subprocess.TimeoutExpired:

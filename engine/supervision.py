@@ -1,12 +1,14 @@
-"""`up`'s supervision of its children: start them stage by stage, each once the previous
-stage said it is ready; watch them; stop them all, in order.
+"""`up`'s supervision of its children: start them stage by stage, each once what it needs
+said it is ready; watch them; stop them all, in order.
 
-Stages (docs/SITL.md): the solver warm-up and meanwhile the zenoh router; the recording
-ground station; lockstep: the clock and the agents, then the vehicles once every agent is
-ready; real time: the agents, then the vehicles on one common epoch. A child that exits
+Stages (docs/SITL.md): the solver warm-up, the zenoh router and the recording ground station
+at once; once the router and the warm-up are ready, lockstep: the clock and the agents, then
+the vehicles once every agent is ready (and the warm-up exited 0, the ground station
+listens); real time: the agents, then the vehicles on one common epoch. A child that exits
 before the run's end is a death (`deaths`); the scenario's end, Ctrl-C, SIGTERM, an error
-and a stall (lockstep) or a timeout (real time) stop everything: agents and vehicles
-first, then the ground station (so its tlog holds everything), the router last.
+and a stall (lockstep) or a timeout (real time) stop everything: the clock, then agents
+and vehicles together, then the ground station (so its tlog holds everything; in lockstep
+told to stop as soon as every vehicle has ended), the router last.
 """
 
 from __future__ import annotations
@@ -79,8 +81,7 @@ class Supervisor:
         run = plan(c, self.logs)
         wall0 = time.monotonic()
         try:
-            deadline = self._start_mesh(run, env)
-            self._start_gcs(run, env, deadline)
+            deadline = self._start_services(run, env)
             if run.clock is not None:
                 self._run_lockstep(run, run.clock, env, deadline)
             else:
@@ -96,30 +97,41 @@ class Supervisor:
                 self._stop()
         return time.monotonic() - wall0
 
-    def _start_mesh(self, run: UpPlan, env: dict[str, str]) -> float:
-        """The warm-up and meanwhile the router, until both are done; the start-up
-        deadline (monotonic s) for what follows."""
+    def _start_services(self, run: UpPlan, env: dict[str, str]) -> float:
+        """The warm-up, the router and the recording ground station at once (none needs
+        another; the warm-up's one core leaves the other free for them), until the router
+        is ready; the start-up deadline (monotonic s)."""
         deadline = time.monotonic() + self.cfg.startup_timeout_s
         self._warm = run.warmup
         run.warmup.start(env)
-        if run.router is not None:
-            self._start(run.router, env)
-            if not run.router.wait_ready(deadline):
-                raise ConfigError(f"the zenoh router did not start (see {run.router.log_path})")
-        # compiling on a cold cache may take minutes on a slow host: its own limit, and the
-        # start-up timeout counts from when it is done
-        if not run.warmup.wait_ready(time.monotonic() + WARMUP_TIMEOUT_S, exits=True):
-            run.warmup.stop()
-            raise ConfigError(f"the solver warm-up failed (see {run.warmup.log_path})")
-        return time.monotonic() + self.cfg.startup_timeout_s
+        for ch in (run.router, run.gcs):
+            if ch is not None:
+                self._start(ch, env)
+        if run.router is not None and not run.router.wait_ready(deadline):
+            raise ConfigError(f"the zenoh router did not start (see {run.router.log_path})")
+        return deadline
 
-    def _start_gcs(self, run: UpPlan, env: dict[str, str], deadline: float) -> None:
+    def _await_warmup(self, warmup: Child, deadline: float) -> float:
+        """Until the warm-up said it is ready (the compiled solver is in the cache then, and
+        the agents can load it; its exit status is checked before the vehicles start); the
+        start-up deadline for what follows, later if the compilation took long."""
+        # compiling on a cold cache may take minutes on a slow host: its own limit
+        limit = time.monotonic() + WARMUP_TIMEOUT_S
+        # the line, or (it exited already) the line and exit status 0
+        if not (warmup.wait_ready(limit) or warmup.wait_ready(limit, exits=True)):
+            warmup.stop()
+            raise ConfigError(f"the solver warm-up failed (see {warmup.log_path})")
+        return max(deadline, time.monotonic() + self.cfg.startup_timeout_s)
+
+    def _await_before_vehicles(self, run: UpPlan, deadline: float) -> None:
+        """What the vehicles need first: the warm-up ended with status 0, and the recording
+        ground station listens (or the tlog loses the start of the run)."""
+        if not run.warmup.wait_ready(max(deadline, time.monotonic() + WARMUP_TIMEOUT_S),
+                                     exits=True):
+            raise ConfigError(f"the solver warm-up failed (see {run.warmup.log_path})")
         gcs = run.gcs
         if gcs is None:
             return
-        self._start(gcs, env)
-        # the recording ground station must be listening before the first vehicle packet,
-        # or the tlog loses the start of the run
         if not gcs.wait_ready(deadline):
             raise ConfigError(f"gcs did not start (see {gcs.log_path})")
         if self.cfg.http is not None:
@@ -132,23 +144,27 @@ class Supervisor:
         # vehicles start once every agent said it is ready, so an agent that cannot start
         # stops the run before any vehicle exists
         self._view = self._open_view()
+        deadline = self._await_warmup(run.warmup, deadline)
         self._start(clock, env)
         for a in run.agents:
             self._start(a, env)
         for ch in (clock, *run.agents):
             if not ch.wait_ready(deadline):
                 raise ConfigError(f"{ch.name} did not start (see {ch.log_path})")
+        self._await_before_vehicles(run, deadline)
         for v in run.vehicles:
             self._start(v, env)
-        self._supervise_lockstep(clock, run.agents, self._view)
+        self._supervise_lockstep(clock, run.agents, run.vehicles, self._view)
         _wait_exit([*run.agents, *run.vehicles], AGENT_EXIT_GRACE_S)
 
     def _run_realtime(self, run: UpPlan, env: dict[str, str], deadline: float) -> None:
+        deadline = self._await_warmup(run.warmup, deadline)
         for a in run.agents:
             self._start(a, env)
         for a in run.agents:
             if not a.wait_ready(deadline):
                 raise ConfigError(f"{a.name} did not start (see {a.log_path})")
+        self._await_before_vehicles(run, deadline)
         # one epoch for all vehicles: their simulated clocks (and so the agents') agree.
         # Every vehicle must be up before it (~0.7 s of CPU to start one, all at once on a
         # small machine): a vehicle that starts late begins at t > 0 without its agent
@@ -207,10 +223,14 @@ class Supervisor:
                 return
             time.sleep(0.1)
 
-    def _supervise_lockstep(self, clock: Child, agents: list[Child], view: TickView) -> None:
+    def _supervise_lockstep(self, clock: Child, agents: list[Child], vehicles: list[Child],
+                            view: TickView) -> None:
         """Lockstep: until the clock is done. Kills happen at simulated times (the ticks);
-        with no new tick for longer than the clock's own start-up and hang limits, stop."""
+        with no new tick for longer than the clock's own start-up and hang limits, stop.
+        Once every vehicle has ended, nothing more comes to the ground station: it is told
+        to stop then, so that its drain overlaps the clock writing the run's record."""
         c = self.cfg
+        gcs = [ch for ch in self.children if ch.role == "gcs"]
         t0 = time.monotonic()
         kills = sorted(c.kill_agent, key=lambda k: k[1])
         reported: set[str] = set()
@@ -226,6 +246,11 @@ class Supervisor:
                     last_k, last_change = tick.k, now
             self._check_children(t0, reported)
             view.refresh()
+            if gcs and all(v.returncode == 0 for v in vehicles):
+                for g in gcs:
+                    g.expected_exit = True
+                    g.terminate()
+                gcs = []
             if clock.returncode is not None:
                 return
             if now - last_change > stall_s:
@@ -244,11 +269,17 @@ class Supervisor:
             self._view.close()
         if self._warm is not None:  # a start-up cut short while it compiles
             self._warm.stop()
-        # agents and vehicles first; the ground station then, so its tlog holds everything;
-        # the router last, so the others leave the mesh cleanly
-        order = [ch for ch in self.children if ch.role not in LAST_STOPPED] + [
-            ch for role in LAST_STOPPED for ch in self.children if ch.role == role]
-        for ch in order:
-            ch.expected_exit = True
-            # the ground station first reads its backlog into the tlog (gcs.station.drain)
-            ch.stop(GCS_STOP_GRACE_S if ch.role == "gcs" else 5.0)
+        # the clock first (it must not see the UAVs leave, as deaths); agents and vehicles
+        # then; the ground station then, so its tlog holds everything; the router last, so
+        # the others leave the mesh cleanly. Each stage is told at once and then waited for
+        # (its children take their time to stop in parallel)
+        for stage in ([ch for ch in self.children if ch.role == "clock"],
+                      [ch for ch in self.children if ch.role not in ("clock", *LAST_STOPPED)],
+                      *([ch for ch in self.children if ch.role == role]
+                        for role in LAST_STOPPED)):
+            for ch in stage:
+                ch.expected_exit = True
+                ch.terminate()
+            for ch in stage:
+                # the ground station first reads its backlog into the tlog (gcs.station.drain)
+                ch.stop(GCS_STOP_GRACE_S if ch.role == "gcs" else 5.0)

@@ -101,3 +101,65 @@ def test_the_plan_names_each_child_with_its_role_and_uavs(tmp_path: Path) -> Non
                        gcs=False, zenoh_connect=["tcp/10.0.0.1:7447"]), tmp_path / "logs")
     assert rt.clock is None and rt.gcs is None and rt.router is None
     assert "{epoch}" in rt.vehicles[0].argv
+
+
+class _NoTicks:
+    latest = None
+
+    def refresh(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def _waits_for(paths: list[Path], then: str) -> str:
+    """Code of a child that waits (at most 30 s) for `paths` to exist, then runs `then`."""
+    names = [str(p) for p in paths]
+    return ("import os, sys, time\nend = time.monotonic() + 30\n"
+            f"while not all(os.path.exists(p) for p in {names!r}) and time.monotonic() < end:\n"
+            "    time.sleep(0.02)\n" + then)
+
+
+def test_start_up_waits_only_for_what_each_stage_needs(tmp_path: Path, monkeypatch) -> None:
+    """The router and the ground station start with the warm-up; the clock and the agents on
+    the warm-up's readiness line (not its exit); the vehicles once it exited 0. Each child
+    marks when it started; the warm-up exits only once it saw the clock's and the ground
+    station's marks, so a supervisor that waited for its exit first would never see them."""
+    import engine.supervision as supervision
+    from engine.up_plan import UpPlan
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    logs = tmp_path / "logs"
+
+    def child(name: str, role: str, code: str) -> Child:
+        mark = f"open({str(marks / name)!r}, 'w').close()\n"
+        return Child(name, role, [sys.executable, "-c", mark + code], logs / f"{name}.log")
+
+    def ready(role: str) -> str:
+        return f"print('{{\"ready\": \"{role}\"}}', flush=True)\n"
+
+    warm = child("warmup", "warmup", ready("warmup") + _waits_for(
+        [marks / "clock", marks / "gcs"],
+        f"open({str(marks / 'warm_saw')!r}, 'w').write("
+        f"str(os.path.exists({str(marks / 'clock')!r})))\n"))
+    vehicle = child("vehicle1", "vehicle",
+                    "import os\n" + f"open({str(marks / 'vehicle_saw')!r}, 'w').write("
+                    f"str(os.path.exists({str(marks / 'warm_saw')!r})))\n" + ready("vehicle"))
+    run = UpPlan(warmup=warm,
+                 router=child("router", "router", ready("router") + "import time\ntime.sleep(60)"),
+                 gcs=child("gcs", "gcs", ready("gcs") + "import time\ntime.sleep(60)"),
+                 clock=child("clock", "clock", ready("clock") + _waits_for(
+                     [marks / "vehicle_saw"], "")),
+                 agents=[child("agent1", "agent", ready("agent") + _waits_for(
+                     [marks / "vehicle_saw"], ""))],
+                 vehicles=[vehicle])
+    monkeypatch.setattr(supervision, "plan", lambda c, logs_dir: run)
+    cfg = UpConfig(scenario_path=PAPER, scenario=load_scenario(PAPER), out=tmp_path / "out",
+                   startup_timeout_s=60.0)
+    sup = supervision.Supervisor(cfg, _NoTicks)
+    sup.supervise()
+    assert sup.start_error is None and sup.deaths == [], (sup.start_error, sup.deaths)
+    assert (marks / "warm_saw").read_text() == "True"  # the clock started before it exited
+    assert (marks / "vehicle_saw").read_text() == "True"  # the vehicle after it exited
+    assert warm.returncode == 0
+    assert all(ch.returncode is not None for ch in sup.children)  # all stopped
