@@ -163,3 +163,25 @@ def test_start_up_waits_only_for_what_each_stage_needs(tmp_path: Path, monkeypat
     assert (marks / "vehicle_saw").read_text() == "True"  # the vehicle after it exited
     assert warm.returncode == 0
     assert all(ch.returncode is not None for ch in sup.children)  # all stopped
+
+
+def test_terminate_signals_once_and_stop_does_not_repeat_it(tmp_path: Path) -> None:
+    # a stage is told at once (terminate) and waited for later (stop): a child that takes
+    # its time to stop cleanly must get one SIGTERM, not a second that could cut it short
+    seen = tmp_path / "sigterms"
+    code = ("import signal, sys, time\n"
+            "got = []\n"
+            f"def on(s, f): got.append(s); open({str(seen)!r}, 'a').write('x')\n"
+            "signal.signal(signal.SIGTERM, on)\n"
+            "print('{\"ready\": \"agent\"}', flush=True)\n"
+            "end = time.monotonic() + 30\n"
+            "while not got and time.monotonic() < end:\n"
+            "    time.sleep(0.05)\n"
+            "time.sleep(0.3)  # a clean stop that takes its time\n")
+    ch = _child(tmp_path, code)
+    ch.start({})
+    assert ch.wait_ready(time.monotonic() + 30.0)
+    ch.terminate()
+    ch.terminate()
+    assert ch.stop(grace_s=10.0) == 0
+    assert seen.read_text() == "x"
