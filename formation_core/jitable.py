@@ -1,8 +1,9 @@
 """numba's ``register_jitable`` without importing numba where nothing is compiled.
 
 The model's formulas (vehicle, threats, constraints) run as plain numpy in the vehicle
-processes, the clock and the report, and compiled by numba inside the DMPC kernel. Importing
-numba costs ~0.2 s and tens of MB per process, so a vehicle process must not pay it: this
+processes, the clock and the report, and compiled by numba inside the DMPC kernel. A vehicle
+process that imported numba (and scipy) measured 0.85 s of imports and 67 MB private memory,
+against 0.26 s and 25 MB without (benchmarks/bench_memory.py --processes), so: this
 decorator only notes the function, and `register_pending` (called by the modules that
 compile, dmpc and optimizers, before anything is compiled) hands every noted function to
 numba. Once numba is loaded, later decorations register at once. The function itself is
