@@ -4,10 +4,10 @@ The model's formulas (vehicle, threats, constraints) run as plain numpy in the v
 processes, the clock and the report, and compiled by numba inside the DMPC kernel. A vehicle
 process that imported numba (and scipy) measured 0.85 s of imports and 67 MB private memory,
 against 0.26 s and 25 MB without (benchmarks/bench_memory.py --processes), so: this
-decorator only notes the function, and `register_pending` (called by the modules that
-compile, dmpc and optimizers, before anything is compiled) hands every noted function to
-numba. Once numba is loaded, later decorations register at once. The function itself is
-returned unchanged, as numba's decorator does.
+decorator only notes the function, and `register_pending` (called by dmpc, which compiles
+the kernel, before anything is compiled) hands every noted function to numba. Once numba
+is loaded, later decorations register at once. The function itself is returned unchanged,
+as numba's decorator does.
 """
 
 from __future__ import annotations
