@@ -34,7 +34,7 @@ from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port  #
 from wire.runfile import load_record  # noqa: E402
 
 HOST_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
-             "deaths", "mode", "lockstep", "speedup", "network", "interrupted"}
+             "deaths", "mode", "lockstep", "speedup", "network", "interrupted", "layout"}
 
 
 @contextlib.contextmanager

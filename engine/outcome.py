@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from engine.up_plan import UpConfig
+from engine.up_plan import UpConfig, layout_facts
 from formation_core.errors import PayloadError
 from formation_core.metrics import compute_report, report_extras
 from formation_core.record import RunRecord
@@ -90,7 +90,7 @@ def finish_run(run: Supervised, wall_s: float) -> int:
     error = _error(run, got)
     facts = RunFacts(
         mode="sitl", lockstep=lockstep, speedup=c.speedup, wall_s=round(wall_s, 2),
-        processes=processes, deaths=run.deaths,
+        processes=processes, layout=layout_facts(c), deaths=run.deaths,
         network={"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
         agents=agents,
         # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
@@ -302,17 +302,28 @@ def _agent_summaries(logs: Path, ids: Sequence[int]) -> dict[str, Any]:
 
 
 def vehicle_summaries(logs: Path, ids: Sequence[int]) -> dict[str, dict[str, Any]]:
-    """Each vehicle's counters from the JSON line it prints at exit (DIR/logs/vehicleI.log).
+    """Each vehicle's counters from the JSON line its process prints at exit
+    (DIR/logs/vehicleI.log, or vehiclesI-J.log for a process hosting several).
 
     {"I": {"mode": ..., "failsafe": n, "sp_clamped": n, ...}}; a vehicle whose log or exit
     line is missing or unreadable is left out.
     """
+    hosts = {logs / f"vehicle{vid}.log": (vid, vid) for vid in ids}
+    for path in logs.glob("vehicles*-*.log"):
+        first, _, last = path.stem.removeprefix("vehicles").partition("-")
+        if first.isdigit() and last.isdigit():
+            hosts[path] = (int(first), int(last))
+    lines: dict[str, Any] = {}  # each log speaks only for the vehicles its process hosted
+    for path, (first, last) in hosts.items():
+        line = _exit_line(path, '"vehicle_exit"')
+        with contextlib.suppress(AttributeError, TypeError):
+            lines.update((k, v) for k, v in line["vehicles"].items()  # type: ignore[index]
+                         if k.isdigit() and first <= int(k) <= last)
     out: dict[str, dict[str, Any]] = {}
     for vid in ids:
         key = str(vid)
-        line = _exit_line(logs / f"vehicle{vid}.log", '"vehicle_exit"')
         try:
-            entry = line["vehicles"][key]  # type: ignore[index]
+            entry = lines[key]
             counters = entry["counters"]
         except (KeyError, TypeError):
             continue

@@ -2,8 +2,8 @@
 
 Every child is the `formation-sitl ...` command a user would type (docs/SITL.md, "What
 runs"): the solver warm-up, the zenoh router, the recording ground station, the lockstep
-clock, one agent process per UAV (or per run of K consecutive UAVs) and one vehicle process
-per UAV.
+clock, one agent process and one vehicle process per UAV in small formations, runs of
+consecutive UAVs per process in large ones (:func:`default_layout`).
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ class UpConfig:
     live: bool = False  # a live view in the terminal
     http: tuple[str, int] | None = None  # the ground station's browser map
     agents_per_process: int = 1  # `agent --count K`: K agents share one process (lockstep)
+    vehicles_per_process: int = 1  # `vehicle --count K`: K vehicles share one process
+    layout_rule: str = "flags"  # how the two were chosen: "flags" or default_layout's rule
     argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
 
     @property
@@ -78,16 +80,64 @@ def cli_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "formation_sitl_cli", *args]
 
 
-def agent_groups(ids: Sequence[int], per_process: int) -> list[list[int]]:
-    """The agents of each agent process: runs of consecutive ids (`agent --id I --count K`
-    hosts I..I+K-1), at most `per_process` each."""
+# the default process layout (docs/SITL.md "Process layout", measured there): small
+# formations one process per agent and per vehicle, as the paper's scenario always ran
+SMALL_FLEET_UAVS = 10
+AGENT_PROCESSES_PER_CORE = 3  # above SMALL_FLEET_UAVS: about this many agent processes a core
+VEHICLES_PER_PROCESS = 25  # above SMALL_FLEET_UAVS
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How many agents and vehicles share a process, and the rule that chose it."""
+
+    agents_per_process: int
+    vehicles_per_process: int
+    rule: str  # "one per process", "grouped" or "flags"
+
+
+def default_layout(n_uavs: int, cores: int, realtime: bool) -> Layout:
+    """The layout `up` uses without --agents-per-process/--vehicles-per-process: one process
+    each up to SMALL_FLEET_UAVS UAVs and in real time (agents sharing an interpreter take
+    turns on it and would be late); above, the agents in about AGENT_PROCESSES_PER_CORE
+    processes per core and VEHICLES_PER_PROCESS vehicles a process."""
+    if realtime or n_uavs <= SMALL_FLEET_UAVS:
+        return Layout(1, 1, "one per process")
+    agent_processes = AGENT_PROCESSES_PER_CORE * max(1, cores)
+    return Layout(math.ceil(n_uavs / agent_processes), VEHICLES_PER_PROCESS, "grouped")
+
+
+def process_groups(ids: Sequence[int], per_process: int,
+                   alone: Sequence[int] = ()) -> list[list[int]]:
+    """The UAVs of each agent (or vehicle) process: runs of consecutive ids (`--id I --count
+    K` hosts I..I+K-1), at most `per_process` each; an id in `alone` (an agent --kill-agent
+    kills) gets a process of its own, the runs split around it."""
     groups: list[list[int]] = []
+    single = set(alone)
     for vid in sorted(ids):
-        if groups and vid == groups[-1][-1] + 1 and len(groups[-1]) < per_process:
+        if (groups and vid == groups[-1][-1] + 1 and len(groups[-1]) < per_process
+                and vid not in single and groups[-1][-1] not in single):
             groups[-1].append(vid)
         else:
             groups.append([vid])
     return groups
+
+
+def agent_process_groups(c: UpConfig) -> list[list[int]]:
+    """The agents of each agent process of run `c` (each agent --kill-agent kills alone)."""
+    return process_groups(c.scenario.ids, c.agents_per_process, [vid for vid, _ in c.kill_agent])
+
+
+def vehicle_process_groups(c: UpConfig) -> list[list[int]]:
+    return process_groups(c.scenario.ids, c.vehicles_per_process)
+
+
+def layout_facts(c: UpConfig) -> dict[str, int | str]:
+    """The process layout of run `c`, for report.json's "layout"."""
+    return {"rule": c.layout_rule, "agents_per_process": c.agents_per_process,
+            "agent_processes": len(agent_process_groups(c)),
+            "vehicles_per_process": c.vehicles_per_process,
+            "vehicle_processes": len(vehicle_process_groups(c))}
 
 
 def plan(c: UpConfig, logs: Path) -> UpPlan:
@@ -110,7 +160,7 @@ def _agents(c: UpConfig, logs: Path) -> list[Child]:
     scen = str(c.scenario_path)
     duration = f"{c.scenario.duration_s:g}"
     agents = []
-    for group in agent_groups(c.scenario.ids, c.agents_per_process):
+    for group in agent_process_groups(c):
         vid = group[0]
         api = api_port(vid, c.api_base_port)
         argv = ["agent", "--id", str(vid), "--scenario", scen, "--duration", duration]
@@ -141,12 +191,17 @@ def _agents(c: UpConfig, logs: Path) -> list[Child]:
 
 def _vehicles(c: UpConfig, logs: Path) -> list[Child]:
     vehicles = []
-    for vid in c.scenario.ids:
-        api = api_port(vid, c.api_base_port)
+    for group in vehicle_process_groups(c):
+        vid = group[0]
         vargv = ["vehicle", "--id", str(vid), "--scenario", str(c.scenario_path),
-                 "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}",
-                 "--api-url", f"udpout:127.0.0.1:{api}",
-                 "--duration", f"{c.scenario.duration_s:g}"]
+                 "--gcs-url", f"udpout:127.0.0.1:{c.gcs_port}"]
+        # each vehicle its own API port, as alone: with --count the vehicle's default
+        # (wire.ports, not contiguous at UAV 11) or the first's +1 per vehicle (a base)
+        if len(group) == 1 or c.api_base_port is not None:
+            vargv += ["--api-url", f"udpout:127.0.0.1:{api_port(vid, c.api_base_port)}"]
+        if len(group) > 1:
+            vargv += ["--count", str(len(group))]
+        vargv += ["--duration", f"{c.scenario.duration_s:g}"]
         if c.realtime:  # {epoch}: filled in when the vehicles start (one for all)
             vargv += ["--speedup", f"{c.pace:g}", "--epoch", "{epoch}"]
         else:
@@ -155,8 +210,9 @@ def _vehicles(c: UpConfig, logs: Path) -> list[Child]:
                 vargv += ["--zenoh-connect", ep]
         for url in c.extra_gcs_url:
             vargv += ["--gcs-url", url]
-        vehicles.append(Child(f"vehicle{vid}", "vehicle", cli_argv(*vargv),
-                              logs / f"vehicle{vid}.log", uav_ids=(vid,)))
+        name = f"vehicle{vid}" if len(group) == 1 else f"vehicles{vid}-{group[-1]}"
+        vehicles.append(Child(name, "vehicle", cli_argv(*vargv), logs / f"{name}.log",
+                              uav_ids=tuple(group)))
     return vehicles
 
 

@@ -27,7 +27,14 @@ from pathlib import Path
 
 from engine.outcome import finish_run
 from engine.supervision import Supervisor
-from engine.up_plan import UpConfig
+from engine.up_plan import (
+    AGENT_PROCESSES_PER_CORE,
+    SMALL_FLEET_UAVS,
+    VEHICLES_PER_PROCESS,
+    Layout,
+    UpConfig,
+    default_layout,
+)
 from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
 from launcher import OneLineParser, out_problem, resolve_scenario, shipped_scenario
@@ -132,9 +139,17 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
                    help="kill agent ID at simulated time S (dropout test)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+    p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
                    help="host up to K agents (consecutive ids) in each agent process, sharing "
-                        "its runtime (`agent --count K`; lockstep only; default 1)")
+                        "its runtime (`agent --count K`; lockstep only). Default: 1 up to "
+                        f"{SMALL_FLEET_UAVS} UAVs and with --realtime; above, about "
+                        f"{AGENT_PROCESSES_PER_CORE} agent processes per core. An agent "
+                        "--kill-agent names always gets a process of its own")
+    p.add_argument("--vehicles-per-process", type=int, default=None, metavar="K",
+                   help="host up to K vehicles (consecutive ids) in each vehicle process "
+                        "(`vehicle --count K`: each keeps its own system id and ports). "
+                        f"Default: 1 up to {SMALL_FLEET_UAVS} UAVs and with --realtime; "
+                        f"{VEHICLES_PER_PROCESS} above (docs/SITL.md, \"Process layout\")")
     if demo:
         p.add_argument("--http", default=DEMO_HTTP, metavar="HOST:PORT|none",
                        help=f"the live map in a browser (default {DEMO_HTTP}, another free "
@@ -238,16 +253,29 @@ def _check_links(args: argparse.Namespace, ids: Sequence[int]) -> None:
             raise ConfigError(f"--relay-port: {args.relay_port} is also --gcs-port")
 
 
-def _check_grouping(args: argparse.Namespace) -> None:
-    if not 1 <= args.agents_per_process <= MAX_UAVS:
-        raise ConfigError(f"--agents-per-process: must be in 1..{MAX_UAVS} "
-                          f"(got {args.agents_per_process})")
-    if args.agents_per_process > 1 and args.realtime:
+def _layout(args: argparse.Namespace, n_uavs: int) -> Layout:
+    """How many agents and vehicles share a process: the flags given, else the default rule
+    (engine.up_plan.default_layout)."""
+    for flag, k in (("--agents-per-process", args.agents_per_process),
+                    ("--vehicles-per-process", args.vehicles_per_process)):
+        if k is not None and not 1 <= k <= MAX_UAVS:
+            raise ConfigError(f"{flag}: must be in 1..{MAX_UAVS} (got {k})")
+    if args.agents_per_process is not None and args.agents_per_process > 1 and args.realtime:
         raise ConfigError("--agents-per-process: lockstep only (agents sharing a process take "
                           "turns on its interpreter; a real-time run would be late)")
-    if args.agents_per_process > 1 and args.kill_agent:
-        raise ConfigError("--kill-agent: needs --agents-per-process 1 (it kills one agent's "
-                          "process)")
+    from engine.shards import available_cores
+
+    default = default_layout(n_uavs, available_cores(), args.realtime)
+    given = [f for f, k in (("--agents-per-process", args.agents_per_process),
+                            ("--vehicles-per-process", args.vehicles_per_process))
+             if k is not None]
+    rule = default.rule if not given else "flags" if len(given) == 2 \
+        else f"{default.rule}; {given[0]} given"
+    return Layout(
+        default.agents_per_process if args.agents_per_process is None
+        else args.agents_per_process,
+        default.vehicles_per_process if args.vehicles_per_process is None
+        else args.vehicles_per_process, rule)
 
 
 def _http(args: argparse.Namespace) -> tuple[str, int] | None:
@@ -295,7 +323,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
     _check_mesh(args, scenario)
     kills = _kills(args, scenario)
     _check_links(args, scenario.ids)
-    _check_grouping(args)
+    layout = _layout(args, len(scenario.ids))
     http = _http(args)
     out = args.out.resolve()  # the children run in the repository, not in this directory
     cfg = UpConfig(
@@ -308,7 +336,9 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
         kill_agent=kills, figures=not args.no_figures,
         extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
         hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(), http=http,
-        agents_per_process=args.agents_per_process, argv=list(argv),
+        agents_per_process=layout.agents_per_process,
+        vehicles_per_process=layout.vehicles_per_process, layout_rule=layout.rule,
+        argv=list(argv),
     )
     problem = out_problem(out)
     if problem is not None:

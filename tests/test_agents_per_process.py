@@ -10,7 +10,16 @@ from pathlib import Path
 
 import pytest
 
-from engine.up_plan import agent_groups
+from engine.up_plan import (
+    SMALL_FLEET_UAVS,
+    Layout,
+    UpConfig,
+    default_layout,
+    layout_facts,
+    plan,
+    process_groups,
+)
+from formation_core.scenario import load_scenario
 from onboard.cli import build_parser, config_from_args, configs_for_count
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -18,10 +27,51 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 
 
 def test_groups_are_runs_of_consecutive_ids_of_at_most_k() -> None:
-    assert agent_groups([1, 2, 3, 5, 6, 7, 8], 3) == [[1, 2, 3], [5, 6, 7], [8]]
-    assert agent_groups([3, 1, 2], 1) == [[1], [2], [3]]
-    assert agent_groups(list(range(1, 13)), 5) == [[1, 2, 3, 4, 5], [6, 7, 8, 9, 10],
+    assert process_groups([1, 2, 3, 5, 6, 7, 8], 3) == [[1, 2, 3], [5, 6, 7], [8]]
+    assert process_groups([3, 1, 2], 1) == [[1], [2], [3]]
+    assert process_groups(list(range(1, 13)), 5) == [[1, 2, 3, 4, 5], [6, 7, 8, 9, 10],
                                                    [11, 12]]
+
+
+def test_a_killed_agent_gets_a_process_of_its_own_the_runs_split_around_it() -> None:
+    assert process_groups(range(1, 11), 4, alone=[3]) == [[1, 2], [3], [4, 5, 6, 7],
+                                                          [8, 9, 10]]
+    assert process_groups(range(1, 6), 5, alone=[1, 5]) == [[1], [2, 3, 4], [5]]
+    assert process_groups(range(1, 4), 1, alone=[2]) == [[1], [2], [3]]
+
+
+def test_small_formations_and_real_time_one_per_process_large_ones_grouped() -> None:
+    one = Layout(1, 1, "one per process")
+    assert default_layout(5, 2, realtime=False) == one  # the paper's layout
+    assert default_layout(SMALL_FLEET_UAVS, 2, realtime=False) == one
+    assert default_layout(250, 2, realtime=True) == one  # agents would share the GIL late
+    # above: about 3 agent processes a core, 25 vehicles a process
+    assert default_layout(20, 2, realtime=False) == Layout(4, 25, "grouped")
+    assert default_layout(250, 2, realtime=False) == Layout(42, 25, "grouped")
+    assert default_layout(250, 4, realtime=False) == Layout(21, 25, "grouped")
+    for n in (11, 50, 100, 250):
+        lay = default_layout(n, 2, realtime=False)
+        assert len(process_groups(range(1, n + 1), lay.agents_per_process)) <= 6
+
+
+def test_the_plan_hosts_k_vehicles_per_process_each_on_its_own_api_port(tmp_path: Path
+                                                                       ) -> None:
+    sc = load_scenario(PAPER)
+    cfg = UpConfig(scenario_path=PAPER, scenario=sc, out=tmp_path, agents_per_process=5,
+                   vehicles_per_process=3, kill_agent=[(2, 30.0)], layout_rule="flags")
+    p = plan(cfg, tmp_path)
+    assert [a.uav_ids for a in p.agents] == [(1,), (2,), (3, 4, 5)]  # agent 2 alone
+    assert [v.uav_ids for v in p.vehicles] == [(1, 2, 3), (4, 5)]
+    assert [v.name for v in p.vehicles] == ["vehicles1-3", "vehicles4-5"]
+    argv = p.vehicles[0].argv
+    # no --api-url: each hosted vehicle takes its own default API port (wire.ports)
+    assert "--api-url" not in argv and argv[argv.index("--count") + 1] == "3"
+    assert layout_facts(cfg) == {"rule": "flags", "agents_per_process": 5, "agent_processes": 3,
+                                 "vehicles_per_process": 3, "vehicle_processes": 2}
+    based = plan(UpConfig(scenario_path=PAPER, scenario=sc, out=tmp_path,
+                          vehicles_per_process=3, api_base_port=30000), tmp_path)
+    argv = based.vehicles[1].argv  # a base: the first's port, +1 per hosted vehicle
+    assert argv[argv.index("--api-url") + 1] == "udpout:127.0.0.1:30003"
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -45,8 +95,12 @@ def test_each_hosted_agent_gets_its_own_link_log_and_mesh_id(tmp_path: Path) -> 
     (["agent", "--id", "1", "--count", "2", "--log-jsonl", "x.jsonl", "--check"],
      "--log-jsonl: with --count the path needs {id}"),
     (["agent", "--id", "1", "--count", "0", "--check"], "--count: must be >= 1"),
-    (["up", "paper", "--agents-per-process", "5", "--kill-agent", "2@50"],
-     "--kill-agent: needs --agents-per-process 1"),
+    (["up", "paper", "--vehicles-per-process", "0"],
+     "--vehicles-per-process: must be in 1..250"),
+    (["up", "paper", "--vehicles-per-process", "251"],
+     "--vehicles-per-process: must be in 1..250"),
+    (["up", "paper", "--vehicles-per-process", "x"],
+     "--vehicles-per-process: invalid int value"),
     (["up", "paper", "--agents-per-process", "5", "--realtime"],
      "--agents-per-process: lockstep only"),
     (["up", "paper", "--agents-per-process", "0"], "--agents-per-process: must be in 1..250"),

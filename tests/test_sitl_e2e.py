@@ -54,7 +54,8 @@ COMMANDS_SPEEDUP = 5.0  # the dissolve/form run is paced so that a test can foll
 STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
 # report fields that measure the host (wall time, solver time, process bookkeeping)
 WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
-                   "deaths", "mode", "lockstep", "speedup", "network", "interrupted"}
+                   "deaths", "mode", "lockstep", "speedup", "network", "interrupted",
+                   "layout"}
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
@@ -876,6 +877,32 @@ def test_agents_sharing_one_process_give_sims_run(tmp_path: Path) -> None:
     assert_same_record(run.out / "trajectories.npz", sim["record"])
     assert run.leftovers == [] and run.busy_ports == []
     print(f"agents per process 5: wall {rep['wall_s']} s")
+
+
+def test_vehicles_sharing_a_process_give_sims_run_and_the_gcs_sees_no_difference(
+        tmp_path: Path) -> None:
+    """`up --vehicles-per-process 3` (issue 24): vehicles 1-3 in one process, 4-5 in another
+    (`vehicle --count K`), each with its own system id, API port and GCS link; the run is
+    `sim`'s bit for bit, and every vehicle streams on the same time grid as alone."""
+    short = paper_until(tmp_path / "paper45.toml", 45.0)
+    sim = run_sim(short, tmp_path / "sim")
+    run = run_to_end(short, tmp_path / "up", "--vehicles-per-process", "3")
+    assert run.returncode == sim["returncode"], run.stderr()
+    logs = run.out / "logs"
+    assert (logs / "vehicles1-3.log").exists() and (logs / "vehicles4-5.log").exists()
+    assert not list(logs.glob("vehicle[0-9].log"))
+    rep = run.report
+    assert rep["layout"]["vehicle_processes"] == 2 and rep["layout"]["agent_processes"] == 5
+    assert sorted(map(int, rep["vehicle_counters"])) == IDS  # each vehicle's exit counters
+    assert same_run(rep, sim["report"]) == {}
+    assert_same_record(run.out / "trajectories.npz", sim["record"])
+    grid: dict[int, set[int]] = {}
+    for _, m in iter_tlog(run.out / "run.tlog"):
+        if m.get_type() == "GLOBAL_POSITION_INT":
+            grid.setdefault(m.get_srcSystem(), set()).add(m.time_boot_ms)
+    assert sorted(grid) == IDS
+    assert all(grid[v] == grid[1] for v in IDS), {v: min(grid[v]) for v in IDS}
+    assert run.leftovers == [] and run.busy_ports == []
 
 
 # --------------------------------------------------------------------------- issue 13

@@ -155,8 +155,11 @@ def main(argv: list[str]) -> int:
                 for lk in links:
                     lk.close()
                 raise
-            ap = Autopilot(vehicle_config(scenario, vid, n_links=len(links), index=k,
-                                          hosted=len(ids)))
+            # lockstep: no stream spread (each streams as if alone, as the GCS and `sim` see
+            # it; a phase would also hold a first HEARTBEAT past step 0, which waits for it)
+            ap = Autopilot(vehicle_config(scenario, vid, n_links=len(links),
+                                          index=0 if args.lockstep else k,
+                                          hosted=1 if args.lockstep else len(ids)))
             nodes.append(VehicleNode(ap, links, key=key))
     except FormationError as exc:
         for n in nodes:
