@@ -63,16 +63,24 @@ def one(scenario: Path, tmp: Path, k: int) -> dict[str, Any]:
              "--zenoh-port", str(free_tcp_port())]
     up_s, up_rc = timed([*cli, "up", str(scenario), "--out", str(up_out), "--no-figures",
                          *ports])
+    differ, same_states = compare_runs(sim_out, up_out)
+    b = json.loads((up_out / "report.json").read_text())
+    return {"sim_wall_s": sim_s, "up_wall_s": up_s, "ratio": up_s / sim_s,
+            "sim_rc": sim_rc, "up_rc": up_rc, "report_fields_differing": differ,
+            "trajectories_bit_for_bit": same_states,
+            "clock_step_wall_ms": b.get("clock", {}).get("step_wall_ms")}
+
+
+def compare_runs(sim_out: Path, up_out: Path) -> tuple[list[str], bool]:
+    """The report fields (host measurements aside) in which two run directories differ, and
+    whether their trajectories are the same bit for bit."""
     a = json.loads((sim_out / "report.json").read_text())
     b = json.loads((up_out / "report.json").read_text())
     differ = sorted(k for k in (set(a) | set(b)) - HOST_KEYS if a.get(k) != b.get(k))
     ra, rb = load_record(sim_out / "trajectories.npz"), load_record(up_out / "trajectories.npz")
     same_states = ra.states.shape == rb.states.shape and bool(
         np.array_equal(ra.states, rb.states, equal_nan=True))
-    return {"sim_wall_s": sim_s, "up_wall_s": up_s, "ratio": up_s / sim_s,
-            "sim_rc": sim_rc, "up_rc": up_rc, "report_fields_differing": differ,
-            "trajectories_bit_for_bit": same_states,
-            "clock_step_wall_ms": b.get("clock", {}).get("step_wall_ms")}
+    return differ, same_states
 
 
 def load_ids(scenario: Path) -> list[int]:

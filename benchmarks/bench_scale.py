@@ -1,37 +1,51 @@
-"""Scale: `sim` and lockstep `up` at 5, 20, 50 and 100 UAVs, the 5-UAV numbers beside.
+"""Scale: `sim` and lockstep `up` from 5 to 250 UAVs, timed from outside, side by side.
 
 Formations are generated (scenarios/grid100.toml's sky: a no-fly zone, an early-warning
-radar; a grid 600 m apart of N UAVs). For each N, printed:
+radar; a grid 600 m apart of N UAVs). Printed:
 
-- `sim` (its UAVs shared over a process per core): wall seconds per simulated second, the
-  agents' step compute p50 (report `solve_ms`), the mean number of neighbours a solve kept
-  (`DmpcProblem.interacting`), the peak resident memory of the first process plus the
-  largest of the other shards' (forked: shared pages count in each);
-- lockstep `up` (agents 5 per process, no port flag): wall seconds per simulated second of
-  the run (start-up excluded), the peak PSS of all its processes together, and whether its
-  safety results and FSM timeline are `sim`'s;
-- the same-neighbourhood comparison: a line abreast 1.5 km apart (about 4 neighbours within
-  reach) of 5 and of 100 UAVs, step compute p50 and compiled-solve p50, and their ratio;
+- `up` against `sim` (the "up" part), for each size and for a line abreast of 100 UAVs
+  1.5 km apart: `formation-sitl sim` then `formation-sitl up` of the same scenario, both with
+  --no-figures and otherwise default flags, back to back, each timed from process start to
+  exit as a user would (start-up, numba cache load, the run, the report; as
+  benchmarks/bench_lockstep.py); their ratio; the wall per UAV-step of each (wall / (UAVs x
+  control steps)); the plans each agent received per step (report.json
+  agents.<i>.mesh.received / steps; '-' where a report has no such counters, `sim`'s today);
+  the peak PSS of up's process tree (sampled every 0.5 s), in all and per UAV; up's process
+  layout (agent and vehicle processes); and whether up's results are sim's (the report's
+  fields, host measurements aside, and the trajectories bit for bit). A run whose tree nears
+  --max-pss-gb is stopped (SIGTERM) and marked;
+- `sim` alone (the "sim" part, its UAVs shared over a process per core): wall seconds per
+  simulated second, the agents' step compute p50 (report `solve_ms`), the peak resident
+  memory of the first process plus the largest of the other shards';
+- the same-neighbourhood comparison ("neighbours"): a line abreast 1.5 km apart (about 4
+  neighbours within reach) of 5 and of 100 UAVs, the mean number of neighbours a solve kept
+  (`DmpcProblem.interacting`), step compute p50 and compiled-solve p50, and their ratio;
 - `sim` of the 20-UAV grid in one process on one thread, in a process per core, and in one
-  process with a thread per core: wall and the ratios to the first, and whether the reports
-  are the same (wall-clock fields aside).
+  process with a thread per core ("cores"): wall and the ratios to the first, and whether
+  the reports are the same (wall-clock fields aside).
 
-Each measurement runs in its own process, one after another.
+`up` binds its default ports (UDP 14540+, 14550, zenoh 7447): run it where they are free
+(e.g. in a network namespace of its own). Each measurement runs in its own process, one after
+another.
 
-    python benchmarks/bench_scale.py [--sizes 5,20,50,100] [--sim-s 20] [--up-s 10]
-        [--no-up]
+    python benchmarks/bench_scale.py [--sizes 5,20,50,100,250] [--up-s 10] [--sim-s 20]
+        [--parts up,line,sim,neighbours,cores] [--max-pss-gb 11] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import re
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +53,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from bench_lockstep import compare_runs  # noqa: E402
 from bench_memory import snapshot  # noqa: E402
 
 from engine.shards import available_cores  # noqa: E402
+from wire.runfile import load_record  # noqa: E402
 
 GRID100 = ROOT / "scenarios" / "grid100.toml"
 WALL_KEYS = ("solve_ms", "wall_s")
+DEFAULT_SIZES = "5,20,50,100,250"
+LINE_UAVS, LINE_SPACING_M = 100, 1500.0  # the issue's same-neighbourhood case
+PSS_SAMPLE_S = 0.5
 
 
 def scenario_text(count: int, duration_s: float, *, pattern: str = "grid",
@@ -107,26 +126,95 @@ def run_child(*argv: str) -> dict[str, Any]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def run_up(path: Path, out: Path) -> dict[str, Any]:
-    # no port flag: the default layout must carry any formation size (issue 12)
-    argv = [sys.executable, "-m", "formation_sitl_cli", "up", str(path), "--out", str(out),
-            "--no-figures", "--agents-per-process", "5"]
+@dataclass(frozen=True)
+class Timed:
+    """One command timed from outside: wall s, exit status, peak PSS of its tree (MB)."""
+
+    wall_s: float
+    rc: int
+    pss_mb: float
+    stopped: bool  # stopped for nearing the PSS limit
+
+
+def timed(argv: list[str], max_pss_mb: float = math.inf) -> Timed:
+    """Run `argv` (stdout/stderr discarded), sampling its process tree's PSS (itself and its
+    children); SIGTERM it once the tree passes `max_pss_mb`."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    peak = 0
-    by_kind: dict[str, int] = {"agent": 0, "vehicle": 0, "other": 0}
+    peak_kb, stopped = 0, False
     while proc.poll() is None:
         sums, _ = snapshot(proc.pid)
-        if sum(sums.values()) > peak:
-            peak, by_kind = sum(sums.values()), sums
-        time.sleep(1.0)
-    total_wall = time.perf_counter() - t0
-    report_path = out / "report.json"
-    report = json.loads(report_path.read_text()) if report_path.exists() else {}
-    return {"rc": proc.returncode, "total_wall_s": total_wall,
-            "run_wall_s": report.get("wall_s"), "pss_mb": peak / 1024,
-            "pss_by_kind_mb": {k: v / 1024 for k, v in by_kind.items()}, "report": report}
+        peak_kb = max(peak_kb, sum(sums.values()))
+        if peak_kb / 1024 > max_pss_mb and not stopped:
+            proc.send_signal(signal.SIGTERM)  # up stops its children and reports
+            stopped = True
+        time.sleep(PSS_SAMPLE_S)
+    return Timed(time.perf_counter() - t0, proc.returncode, peak_kb / 1024, stopped)
+
+
+def plans_per_agent_step(report: dict[str, Any]) -> float | None:
+    """Plans an agent received per step, over all agents (agents.<i>.mesh.received /
+    steps); None when the report has no such counters."""
+    received = steps = 0
+    for a in (report.get("agents") or {}).values():
+        mesh = a.get("mesh") if isinstance(a, dict) else None
+        if isinstance(mesh, dict) and "received" in mesh and a.get("steps"):
+            received += mesh["received"]
+            steps += a["steps"]
+    return received / steps if steps else None
+
+
+def versus(path: Path, out: Path, max_pss_mb: float) -> dict[str, Any]:
+    """`sim` then `up` of `path`, back to back, timed from outside; what the table prints."""
+    cli = [sys.executable, "-m", "formation_sitl_cli"]
+    sim = timed([*cli, "sim", str(path), "--out", str(out / "sim"), "--no-figures"])
+    up = timed([*cli, "up", str(path), "--out", str(out / "up"), "--no-figures",
+                "--http", "none"], max_pss_mb)
+    row: dict[str, Any] = {"sim": sim, "up": up, "same": None, "layout": {}}
+    rep: dict[str, dict[str, Any]] = {}
+    for name in ("sim", "up"):
+        report_path = out / name / "report.json"
+        rep[name] = json.loads(report_path.read_text()) if report_path.exists() else {}
+    row["layout"] = rep["up"].get("layout", {})
+    row["plans"] = {k: plans_per_agent_step(rep[k]) for k in rep}
+    with contextlib.suppress(OSError, ValueError, KeyError):
+        record = load_record(out / "sim" / "trajectories.npz")
+        row["uav_steps"] = record.states.shape[0] * record.states.shape[1]
+    if sim.rc in (0, 4) and up.rc in (0, 4) and not up.stopped:
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            differ, same_states = compare_runs(out / "sim", out / "up")
+            row["same"] = "yes" if not differ and same_states else \
+                ("tracks differ" if not differ else "differ: " + ",".join(differ[:3]))
+    return row
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "-" if x is None or not math.isfinite(x) else format(x, fmt)
+
+
+def up_table(tmp: Path, cases: list[tuple[str, int, str]], max_pss_mb: float) -> None:
+    """The "up against sim" table: one row per (name, UAVs, scenario text)."""
+    print("\nsim then lockstep up, default flags, --no-figures, timed from outside")
+    print(f"{'case':>14} {'UAVs':>5} {'sim s':>7} {'up s':>7} {'up/sim':>7} "
+          f"{'sim ms/UAV-step':>16} {'up ms/UAV-step':>15} {'plans/agent-step':>17} "
+          f"{'up PSS MB':>10} {'MB/UAV':>7} {'agent/veh procs':>16}  same as sim")
+    for name, n, text in cases:
+        path = write(tmp, name, text)
+        r = versus(path, tmp / name, max_pss_mb)
+        sim, up = r["sim"], r["up"]
+        steps = r.get("uav_steps")
+        per = {k: None if not steps else t.wall_s * 1000.0 / steps
+               for k, t in (("sim", sim), ("up", up))}
+        plans = f"{_num(r['plans']['sim'], '.1f')} / {_num(r['plans']['up'], '.1f')}"
+        lay = r["layout"]
+        procs = f"{lay.get('agent_processes', '-')}/{lay.get('vehicle_processes', '-')}"
+        same = r["same"] or (f"up stopped at {up.pss_mb:.0f} MB" if up.stopped
+                             else f"rc sim {sim.rc} up {up.rc}")
+        print(f"{name:>14} {n:>5} {sim.wall_s:>7.1f} {up.wall_s:>7.1f} "
+              f"{up.wall_s / sim.wall_s:>7.2f} {_num(per['sim'], '.3f'):>16} "
+              f"{_num(per['up'], '.3f'):>15} {plans:>17} {up.pss_mb:>10.0f} "
+              f"{up.pss_mb / n:>7.1f} {procs:>16}  {same}", flush=True)
 
 
 # --------------------------------------------------------------------------- main
@@ -135,34 +223,48 @@ def run_up(path: Path, out: Path) -> dict[str, Any]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--child", nargs="*", help=argparse.SUPPRESS)
-    ap.add_argument("--sizes", default="5,20,50,100")
-    ap.add_argument("--sim-s", type=float, default=20.0)
-    ap.add_argument("--up-s", type=float, default=10.0)
-    ap.add_argument("--no-up", action="store_true")
-    ap.add_argument("--parts", default="sim,neighbours,cores,up",
+    ap.add_argument("--sizes", default=DEFAULT_SIZES,
+                    help="grid sizes, comma-separated (default %(default)s)")
+    ap.add_argument("--sim-s", type=float, default=20.0, help="simulated s of the sim part")
+    ap.add_argument("--up-s", type=float, default=10.0, help="simulated s of the up part")
+    ap.add_argument("--parts", default="up,line,sim,neighbours,cores",
                     help="which measurements (default: all)")
+    ap.add_argument("--max-pss-gb", type=float, default=11.0,
+                    help="stop an up whose process tree passes this PSS (default %(default)g)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke run: sizes 5,20, 5 simulated s, the up part only")
     args = ap.parse_args()
     if args.child is not None:
         path, threads, jobs, sample = args.child
         print(json.dumps(child_sim(Path(path), int(threads), int(jobs), int(sample))))
         return 0
+    if args.quick:
+        args.sizes, args.up_s, args.sim_s, args.parts = "5,20", 5.0, 5.0, "up"
     cores = available_cores()
     sizes = [int(x) for x in args.sizes.split(",")]
-    tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
-    print(f"host: {cores} cores; sim {args.sim_s:g} simulated s, up {args.up_s:g} s; "
-          f"grid 600 m apart, grid100.toml's threats")
-
     parts = set(args.parts.split(","))
-    if args.no_up:
-        parts.discard("up")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
+    print(f"host: {cores} cores; sim part {args.sim_s:g} simulated s, up part {args.up_s:g} "
+          f"s; grid 600 m apart, grid100.toml's threats; runs in {tmp}")
+    # the numba cache, once, so that no timed run compiles
+    timed([sys.executable, "-m", "formation_sitl_cli", "sim",
+           str(write(tmp, "warm", scenario_text(5, 2.0))), "--out", str(tmp / "warm"),
+           "--no-figures"])
+    cases = [(f"grid{n}", n, scenario_text(n, args.up_s)) for n in sizes] if "up" in parts \
+        else []
+    if "line" in parts:
+        cases.append((f"line{LINE_UAVS} 1.5km", LINE_UAVS,
+                      scenario_text(LINE_UAVS, args.up_s, pattern="line",
+                                    spacing_m=LINE_SPACING_M)))
+    if cases:
+        up_table(tmp, [(name.replace(" ", "_"), n, text) for name, n, text in cases],
+                 args.max_pss_gb * 1024)
     if "sim" in parts:
         sim_table(tmp, sizes, args.sim_s, cores)
     if "neighbours" in parts:
         neighbour_table(tmp, args.sim_s)
     if "cores" in parts:
         cores_line(tmp, args.sim_s, cores)
-    if "up" in parts:
-        up_table(tmp, sizes, args.up_s, cores)
     return 0
 
 
@@ -217,25 +319,6 @@ def cores_line(tmp: Path, sim_s: float, cores: int) -> None:
           f"{cores} threads {threads['wall_s']:.1f} s ({threads['wall_s'] / one['wall_s']:.2f}x)"
           f"; reports {'the same' if same else 'DIFFER'}")
 
-
-def up_table(tmp: Path, sizes: list[int], up_s: float, cores: int) -> None:
-    print(f"\nlockstep up, agents 5 per process, {up_s:g} simulated s")
-    print(f"{'UAVs':>5} {'rc':>3} {'run wall s/sim s':>17} {'PSS MB':>8} "
-          f"{'agents MB':>10} {'vehicles MB':>12} {'other MB':>9} {'same as sim':>12}")
-    for n in sizes:
-        path = write(tmp, f"up{n}", scenario_text(n, up_s))
-        up = run_up(path, tmp / f"up{n}")
-        sim = run_child(str(path), "1", str(cores), "0")["report"]
-        rep = up["report"]
-        same = all(rep.get(k) == sim[k] for k in ("separation_violations", "nfz_incursions",
-                                                 "radar_detections", "comm_violations",
-                                                 "min_separation_m", "fsm_timeline"))
-        k = up["pss_by_kind_mb"]
-        per = (up["run_wall_s"] or float("nan")) / up_s
-        print(f"{n:>5} {up['rc']:>3} {per:>17.2f} {up['pss_mb']:>8.0f} {k['agent']:>10.0f} "
-              f"{k['vehicle']:>12.0f} {k['other']:>9.0f} {'yes' if same else 'no':>12}")
-        if rep.get("deaths"):
-            print(f"      {len(rep['deaths'])} deaths, first: {rep['deaths'][0]}")
 
 if __name__ == "__main__":
     sys.exit(main())
