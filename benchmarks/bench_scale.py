@@ -29,7 +29,7 @@ radar; a grid 600 m apart of N UAVs). Printed:
 another.
 
     python benchmarks/bench_scale.py [--sizes 5,20,50,100,250] [--up-s 10] [--sim-s 20]
-        [--parts up,line,sim,neighbours,cores] [--max-pss-gb 11] [--quick]
+        [--parts up,line,sim,neighbours,cores] [--max-pss-gb 11] [--up-flags FLAGS] [--quick]
 """
 
 from __future__ import annotations
@@ -40,11 +40,13 @@ import json
 import math
 import re
 import resource
+import shlex
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -165,12 +167,14 @@ def plans_per_agent_step(report: dict[str, Any]) -> float | None:
     return received / steps if steps else None
 
 
-def versus(path: Path, out: Path, max_pss_mb: float) -> dict[str, Any]:
-    """`sim` then `up` of `path`, back to back, timed from outside; what the table prints."""
+def versus(path: Path, out: Path, max_pss_mb: float, up_flags: Sequence[str] = ()
+           ) -> dict[str, Any]:
+    """`sim` then `up` of `path` (and `up_flags`), back to back, timed from outside; what the
+    table prints."""
     cli = [sys.executable, "-m", "formation_sitl_cli"]
     sim = timed([*cli, "sim", str(path), "--out", str(out / "sim"), "--no-figures"])
     up = timed([*cli, "up", str(path), "--out", str(out / "up"), "--no-figures",
-                "--http", "none"], max_pss_mb)
+                "--http", "none", *up_flags], max_pss_mb)
     row: dict[str, Any] = {"sim": sim, "up": up, "same": None, "layout": {}}
     rep: dict[str, dict[str, Any]] = {}
     for name in ("sim", "up"):
@@ -193,15 +197,17 @@ def _num(x: float | None, fmt: str) -> str:
     return "-" if x is None or not math.isfinite(x) else format(x, fmt)
 
 
-def up_table(tmp: Path, cases: list[tuple[str, int, str]], max_pss_mb: float) -> None:
+def up_table(tmp: Path, cases: list[tuple[str, int, str]], max_pss_mb: float,
+             up_flags: Sequence[str] = ()) -> None:
     """The "up against sim" table: one row per (name, UAVs, scenario text)."""
-    print("\nsim then lockstep up, default flags, --no-figures, timed from outside")
+    print(f"\nsim then lockstep up, {' '.join(up_flags) or 'default flags'}, --no-figures, "
+          "timed from outside")
     print(f"{'case':>14} {'UAVs':>5} {'sim s':>7} {'up s':>7} {'up/sim':>7} "
           f"{'sim ms/UAV-step':>16} {'up ms/UAV-step':>15} {'plans/agent-step':>17} "
           f"{'up PSS MB':>10} {'MB/UAV':>7} {'agent/veh procs':>16}  same as sim")
     for name, n, text in cases:
         path = write(tmp, name, text)
-        r = versus(path, tmp / name, max_pss_mb)
+        r = versus(path, tmp / name, max_pss_mb, up_flags)
         sim, up = r["sim"], r["up"]
         steps = r.get("uav_steps")
         per = {k: None if not steps else t.wall_s * 1000.0 / steps
@@ -231,6 +237,9 @@ def main() -> int:
                     help="which measurements (default: all)")
     ap.add_argument("--max-pss-gb", type=float, default=11.0,
                     help="stop an up whose process tree passes this PSS (default %(default)g)")
+    ap.add_argument("--up-flags", default="", metavar="FLAGS",
+                    help="extra flags for up, e.g. '--agents-per-process 1' (a layout to "
+                         "compare with the default)")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: sizes 5,20, 5 simulated s, the up part only")
     args = ap.parse_args()
@@ -258,7 +267,7 @@ def main() -> int:
                                     spacing_m=LINE_SPACING_M)))
     if cases:
         up_table(tmp, [(name.replace(" ", "_"), n, text) for name, n, text in cases],
-                 args.max_pss_gb * 1024)
+                 args.max_pss_gb * 1024, shlex.split(args.up_flags))
     if "sim" in parts:
         sim_table(tmp, sizes, args.sim_s, cores)
     if "neighbours" in parts:

@@ -1,17 +1,18 @@
 """`formation-sitl up`: the real SITL on one machine, and `formation-sitl demo`.
 
-Starts the solver warm-up and a zenoh router (`formation-sitl router`), the
-recording ground station, the lockstep clock, one agent process and one vehicle process per
-UAV — each as the same `formation-sitl ...` command a user would type — and supervises them
-(engine/supervision.py): a child that dies is reported, not hidden; everything is stopped on
-the scenario's end, on Ctrl-C, on SIGTERM, on error and on timeout (children also get
-SIGTERM if this process dies, via PR_SET_PDEATHSIG). Lockstep (the default): simulated time
-advances one control step at a time when every live UAV has acted (clock/, docs/SITL.md), so
-the run is the same on any host and at any load, and the same as `sim`. `--realtime`: the
-free-running SITL paced by the wall clock, which measures its own lateness. Afterwards it
-writes DIR/report.json (same keys as `sim`; from the clock's record in lockstep, from the
-ground station's tlog in real time), DIR/run.tlog, DIR/trajectories.npz, per-process logs in
-DIR/logs/, and the figures.
+Starts the solver warm-up and a zenoh router (`formation-sitl router`), the recording ground
+station, the lockstep clock, the agent and vehicle processes (one per UAV in small
+formations, runs of consecutive UAVs per process in large ones: engine/up_plan.py's
+default_layout) — each as the same `formation-sitl ...` command a user would type — and
+supervises them (engine/supervision.py): a child that dies is reported, not hidden;
+everything is stopped on the scenario's end, on Ctrl-C, on SIGTERM, on error and on timeout
+(children also get SIGTERM if this process dies, via PR_SET_PDEATHSIG). Lockstep (the
+default): simulated time advances one control step at a time when every live UAV has acted
+(clock/, docs/SITL.md), so the run is the same on any host and at any load, and the same as
+`sim`. `--realtime`: the free-running SITL paced by the wall clock, which measures its own
+lateness. Afterwards it writes DIR/report.json (same keys as `sim`; from the clock's record
+in lockstep, from the ground station's tlog in real time), DIR/run.tlog,
+DIR/trajectories.npz, per-process logs in DIR/logs/, and the figures.
 """
 
 from __future__ import annotations
