@@ -84,6 +84,7 @@ def cli_argv(*args: str) -> list[str]:
 # formations one process per agent and per vehicle, as the paper's scenario always ran
 SMALL_FLEET_UAVS = 10
 AGENT_PROCESSES_PER_CORE = 3  # above SMALL_FLEET_UAVS: about this many agent processes a core
+MAX_AGENTS_PER_PROCESS = 8  # ... but no more agents a process (17 stalled a 100-UAV run)
 VEHICLES_PER_PROCESS = 25  # above SMALL_FLEET_UAVS
 
 
@@ -100,11 +101,13 @@ def default_layout(n_uavs: int, cores: int, realtime: bool) -> Layout:
     """The layout `up` uses without --agents-per-process/--vehicles-per-process: one process
     each up to SMALL_FLEET_UAVS UAVs and in real time (agents sharing an interpreter take
     turns on it and would be late); above, the agents in about AGENT_PROCESSES_PER_CORE
-    processes per core and VEHICLES_PER_PROCESS vehicles a process."""
+    processes per core, at most MAX_AGENTS_PER_PROCESS a process, and VEHICLES_PER_PROCESS
+    vehicles a process."""
     if realtime or n_uavs <= SMALL_FLEET_UAVS:
         return Layout(1, 1, "one per process")
     agent_processes = AGENT_PROCESSES_PER_CORE * max(1, cores)
-    return Layout(math.ceil(n_uavs / agent_processes), VEHICLES_PER_PROCESS, "grouped")
+    return Layout(min(math.ceil(n_uavs / agent_processes), MAX_AGENTS_PER_PROCESS),
+                  VEHICLES_PER_PROCESS, "grouped")
 
 
 def process_groups(ids: Sequence[int], per_process: int,

@@ -30,6 +30,7 @@ from engine.outcome import finish_run
 from engine.supervision import Supervisor
 from engine.up_plan import (
     AGENT_PROCESSES_PER_CORE,
+    MAX_AGENTS_PER_PROCESS,
     SMALL_FLEET_UAVS,
     VEHICLES_PER_PROCESS,
     Layout,
@@ -144,7 +145,8 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
                    help="host up to K agents (consecutive ids) in each agent process, sharing "
                         "its runtime (`agent --count K`; lockstep only). Default: 1 up to "
                         f"{SMALL_FLEET_UAVS} UAVs and with --realtime; above, about "
-                        f"{AGENT_PROCESSES_PER_CORE} agent processes per core. An agent "
+                        f"{AGENT_PROCESSES_PER_CORE} agent processes per core, at most "
+                        f"{MAX_AGENTS_PER_PROCESS} agents a process. An agent "
                         "--kill-agent names always gets a process of its own")
     p.add_argument("--vehicles-per-process", type=int, default=None, metavar="K",
                    help="host up to K vehicles (consecutive ids) in each vehicle process "

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from engine.up_plan import (
+    MAX_AGENTS_PER_PROCESS,
     SMALL_FLEET_UAVS,
     Layout,
     UpConfig,
@@ -45,11 +46,13 @@ def test_small_formations_and_real_time_one_per_process_large_ones_grouped() -> 
     assert default_layout(5, 2, realtime=False) == one  # the paper's layout
     assert default_layout(SMALL_FLEET_UAVS, 2, realtime=False) == one
     assert default_layout(250, 2, realtime=True) == one  # agents would share the GIL late
-    # above: about 3 agent processes a core, 25 vehicles a process
+    # above: about 3 agent processes a core, at most 8 agents a process, 25 vehicles a process
     assert default_layout(20, 2, realtime=False) == Layout(4, 25, "grouped")
-    assert default_layout(250, 2, realtime=False) == Layout(42, 25, "grouped")
-    assert default_layout(250, 4, realtime=False) == Layout(21, 25, "grouped")
-    for n in (11, 50, 100, 250):
+    assert default_layout(50, 2, realtime=False) == Layout(8, 25, "grouped")
+    assert default_layout(250, 2, realtime=False) == Layout(MAX_AGENTS_PER_PROCESS, 25,
+                                                            "grouped")
+    assert default_layout(20, 8, realtime=False) == Layout(1, 25, "grouped")
+    for n in (11, 20, 40, 48):
         lay = default_layout(n, 2, realtime=False)
         assert len(process_groups(range(1, n + 1), lay.agents_per_process)) <= 6
 
