@@ -905,6 +905,23 @@ def test_vehicles_sharing_a_process_give_sims_run_and_the_gcs_sees_no_difference
     assert run.leftovers == [] and run.busy_ports == []
 
 
+def test_a_killed_agent_has_a_process_of_its_own_among_grouped_agents(tmp_path: Path) -> None:
+    """`--agents-per-process 5 --kill-agent 2@T` (issue 24): agent 2 alone in its process
+    (agents 1, 2, 3-5), so the kill ends it and no other agent."""
+    short = paper_until(tmp_path / "paper30.toml", 30.0)
+    run = run_to_end(short, tmp_path / "up", "--agents-per-process", "5",
+                     "--kill-agent", "2@20")
+    assert run.returncode == 0, run.stderr()
+    rep = run.report
+    assert [d["process"] for d in rep["deaths"]] == ["agent2"], rep["deaths"]
+    assert rep["processes"]["agent2"] == -signal.SIGKILL
+    assert rep["processes"]["agent1"] == 0 and rep["processes"]["agents3-5"] == 0
+    assert sorted(map(int, rep["agents"])) == [1, 3, 4, 5]  # each exit summary but 2's
+    assert all(a["steps"] == 30 for a in rep["agents"].values())
+    assert rep["layout"]["agent_processes"] == 3
+    assert run.leftovers == [] and run.busy_ports == []
+
+
 # --------------------------------------------------------------------------- issue 13
 
 
