@@ -23,7 +23,7 @@ from formation_core.metrics import views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
 from wire.cells import Cell, CellGrid
-from wire.lockstep import AgentStep, Tick, VehicleStep
+from wire.lockstep import AgentStep, Tick, VehicleStep, crash_steps
 
 __all__ = ["Death", "LockstepClock", "RecordBuilder"]
 
@@ -142,12 +142,11 @@ class LockstepClock:
         # the scenario's agent_crash events, enacted here so that `sim` and lockstep `up`
         # lose the agent at the same step: gone from the tick of the first step at or after
         # t_s (the rule of the agents' own events); the agent stops when it sees that tick
-        self._crashes = sorted((e.t_s, int(e.id)) for e in scenario.events
-                               if e.event == "agent_crash" and e.id is not None)
+        self._crashes = crash_steps(scenario)
         self._enact_crashes()
 
     def _enact_crashes(self) -> None:
-        while self._crashes and self._crashes[0][0] <= self.t_s + 1e-9:
+        while self._crashes and self._crashes[0][0] <= self.k:
             self.mark_dead(self._crashes.pop(0)[1], "agent", "agent_crash")
 
     @property

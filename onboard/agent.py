@@ -47,7 +47,7 @@ from onboard.mesh_hub import MeshHub
 from wire.cli import print_line
 from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
-from wire.lockstep import AgentStep
+from wire.lockstep import AgentStep, crash_steps
 from wire.mavlink import (
     FAILSAFE,
     GUIDED,
@@ -193,8 +193,11 @@ class OnboardAgent:
         self.duration_s = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
         home = sc.vehicle(cfg.uav_id)  # the cells it hears until its first steps say
         mesh.listen_from_start(home.north_m, home.east_m)
-        if cfg.lockstep:  # its last step: what is sent from then on no poll takes
-            mesh.end_step = max(math.ceil(self.duration_s / sc.dt_s - 1e-9) - 1, 0)
+        if cfg.lockstep:  # its last step (the run's, or its crash's): what is sent from
+            # then on no poll of it takes
+            ends = [k for k, uav in crash_steps(sc) if uav == cfg.uav_id]
+            mesh.end_step = max(min([math.ceil(self.duration_s / sc.dt_s - 1e-9), *ends]) - 1,
+                                0)
         self.tel = _Telemetry()
         self.stats = _Stats()
         self.pending_commands: list[str | tuple[str, int]] = []

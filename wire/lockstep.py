@@ -33,6 +33,7 @@ from typing import Any
 
 from formation_core.errors import PayloadError
 from formation_core.limits import MAX_UAV_ID
+from formation_core.scenario import Scenario
 from wire.cells import ORIGIN, Cell
 
 __all__ = [
@@ -42,6 +43,7 @@ __all__ = [
     "Tick",
     "TickBox",
     "VehicleStep",
+    "crash_steps",
     "decode_agent_step",
     "decode_tick",
     "decode_vehicle_step",
@@ -274,6 +276,14 @@ def decode_agent_step(data: bytes) -> AgentStep:
         else _float(obj.get("fcost"), "fcost", finite=False),
         cell=_cell(obj.get("cell", [0, 0]), "cell"),
     )
+
+
+def crash_steps(scenario: Scenario) -> list[tuple[int, int]]:
+    """The scenario's agent_crash events as (step, uav), in order: the clock counts the
+    agent gone from the tick of the first step at or after the event's t_s (the rule of the
+    agents' own events); its last step is the one before."""
+    return sorted((max(math.ceil(e.t_s / scenario.dt_s - 1e-9), 0), int(e.id))
+                  for e in scenario.events if e.event == "agent_crash" and e.id is not None)
 
 
 class TickBox:
