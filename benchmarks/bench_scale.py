@@ -9,7 +9,7 @@ radar; a grid 600 m apart of N UAVs). Printed:
   exit as a user would (start-up, numba cache load, the run, the report; as
   benchmarks/bench_lockstep.py); their ratio; the wall per UAV-step of each (wall / (UAVs x
   control steps)); the plans each agent received per step (report.json
-  agents.<i>.mesh.received / steps; '-' where a report has no such counters, `sim`'s today);
+  agents.<i>.mesh.received / steps; '-' where a report has no such counters);
   the peak PSS of up's process tree (sampled every 0.5 s), in all and per UAV; up's process
   layout (agent and vehicle processes); and whether up's results are sim's (the report's
   fields, host measurements aside, and the trajectories bit for bit). A run whose tree nears
@@ -157,13 +157,15 @@ def timed(argv: list[str], max_pss_mb: float = math.inf) -> Timed:
 
 def plans_per_agent_step(report: dict[str, Any]) -> float | None:
     """Plans an agent received per step, over all agents (agents.<i>.mesh.received /
-    steps); None when the report has no such counters."""
+    steps; `sim`'s report has no steps, but an agent publishes one plan a step); None when
+    the report has no such counters."""
     received = steps = 0
     for a in (report.get("agents") or {}).values():
         mesh = a.get("mesh") if isinstance(a, dict) else None
-        if isinstance(mesh, dict) and "received" in mesh and a.get("steps"):
+        n = a.get("steps") or (mesh or {}).get("published") if isinstance(a, dict) else None
+        if isinstance(mesh, dict) and "received" in mesh and n:
             received += mesh["received"]
-            steps += a["steps"]
+            steps += n
     return received / steps if steps else None
 
 
