@@ -39,7 +39,9 @@ class MeshHub(SessionLifetime):
 
     def __init__(self, config: MeshConfig) -> None:
         self.config = config
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # the meshes and tokens (zenoh's callbacks take it)
+        # declarations (never while holding _lock: an undeclare may wait for a callback)
+        self._declare_lock = threading.Lock()
         self._meshes: dict[int, Receiver] = {}
         self._tokens: dict[int, Any] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -75,7 +77,7 @@ class MeshHub(SessionLifetime):
         rest, then close the session."""
         self._closed.set()
         session, self._session = self._session, None
-        with self._lock:
+        with self._declare_lock, self._lock:
             tokens, self._tokens = list(self._tokens.values()), {}
             pubs, self._publishers = list(self._publishers.values()), {}
             subs = [s for group in self._cells.values() for s in group]
@@ -122,8 +124,9 @@ class MeshHub(SessionLifetime):
         """Subscribe to the cells some mesh hears now, drop the cells none does."""
         if self._session is None:
             return
-        with self._lock:
-            want = union(m.listening for m in self._meshes.values())
+        with self._declare_lock:
+            with self._lock:
+                want = union(m.listening for m in self._meshes.values())
             for cell in sorted(want - self._cells.keys()):
                 self._cells[cell] = self._subscribe(cell)
                 self.counters["cell_subscriptions"] += 1
@@ -146,7 +149,7 @@ class MeshHub(SessionLifetime):
 
     def put_plan(self, mesh: Receiver, key: str, data: bytes) -> None:
         """Put a plan on zenoh and hand it to this process's other meshes."""
-        with self._lock:
+        with self._declare_lock:
             pub = self._publishers.get(key)
             if pub is None:
                 pub = self._publishers[key] = declare_publisher(
