@@ -197,3 +197,26 @@ def zenoh_client(endpoint: str) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
     return conf
+
+
+def test_agents_of_one_process_see_each_other_join_and_leave(endpoint: str) -> None:
+    """Free-running presence needs the tokens: those of the hub's own meshes reach its
+    other meshes (zenoh or not), each change once; a late mesh hears those alive before."""
+    fid = unique_formation()
+    cfg = MeshConfig(fid, 1, mode="client", connect=(endpoint,))
+    with MeshHub(cfg) as hub:
+        one = Mesh(cfg, RadioModel(), transport=hub).open()
+        two = Mesh(MeshConfig(fid, 2, mode="client", connect=(endpoint,)), RadioModel(),
+                   transport=hub).open()
+        one.publish(make_plan(1, 1, 0.0))
+        two.publish(make_plan(2, 1, 0.0))
+        assert two.poll(0.0, (0.0, 0.0)).members == {1}
+        assert one.poll(0.0, (0.0, 0.0)).members == {2}
+        wait_for(lambda: hub.counters["callback_errors"] == 0 and len(hub._alive) == 2, 5.0,
+                 "both tokens")
+        assert one.counters["liveliness_put"] == 1 == two.counters["liveliness_put"]
+        two.close()
+        events = one.poll(0.5, (0.0, 0.0)).events
+        assert [(e.kind, e.uav_id, e.reason) for e in events] == [("leave", 2, "liveliness")]
+        assert one.counters["liveliness_delete"] == 1
+        one.close()
