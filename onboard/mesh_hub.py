@@ -24,7 +24,7 @@ from wire.cells import Cell, union
 from wire.keys import ANY, alive_key, parse_uav_key, plan_key, tick_key, vehicle_step_key
 from wire.lockstep import Tick, decode_tick
 from wire.plan_codec import MAX_PAYLOAD_BYTES
-from wire.session import SessionLifetime, declare_publisher, undeclare_all
+from wire.session import SessionLifetime, put_undeclared, undeclare_all
 
 __all__ = ["MeshHub"]
 
@@ -44,7 +44,6 @@ class MeshHub(SessionLifetime):
         self._declare_lock = threading.Lock()
         self._meshes: dict[int, Receiver] = {}
         self._tokens: dict[int, Any] = {}
-        self._publishers: dict[str, zenoh.Publisher] = {}
         self._cells: dict[Cell, list[Any]] = {}  # subscribed cell -> its subscribers
         self._entities: list[Any] = []
         self._alive: set[str] = set()  # liveliness keys alive now (remote or local)
@@ -79,12 +78,11 @@ class MeshHub(SessionLifetime):
         session, self._session = self._session, None
         with self._declare_lock, self._lock:
             tokens, self._tokens = list(self._tokens.values()), {}
-            pubs, self._publishers = list(self._publishers.values()), {}
             subs = [s for group in self._cells.values() for s in group]
             self._cells = {}
             entities, self._entities = self._entities, []
             self._meshes = {}
-        undeclare_all([*tokens, *pubs, *subs, *entities])
+        undeclare_all([*tokens, *subs, *entities])
         if session is not None:
             session.close()
 
@@ -148,13 +146,9 @@ class MeshHub(SessionLifetime):
     # ------------------------------------------------------------------ out
 
     def put_plan(self, mesh: Receiver, key: str, data: bytes) -> None:
-        """Put a plan on zenoh and hand it to this process's other meshes."""
-        with self._declare_lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._publishers[key] = declare_publisher(
-                    self.session, key, lockstep=self.config.lockstep)
-        pub.put(data)
+        """Put a plan on zenoh (no declared publisher: wire.session.put_undeclared) and hand
+        it to this process's other meshes."""
+        put_undeclared(self.session, key, data, lockstep=self.config.lockstep)
         route_plan(self._others(mesh.config.uav_id), key, data, mesh.config.uav_id)
 
     def _others(self, uav: int) -> list[Receiver]:

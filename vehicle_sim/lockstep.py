@@ -25,7 +25,7 @@ from wire.cells import NO_CELLS, CellGrid
 from wire.keys import clock_alive_key, tick_key, vehicle_alive_key, vehicle_step_key
 from wire.link import WakePipe
 from wire.lockstep import Tick, TickBox, VehicleStep, encode
-from wire.session import client_config, declare_publisher, undeclare_all
+from wire.session import client_config, put_undeclared, undeclare_all
 
 __all__ = ["ClockLink", "LockstepFleet", "run_lockstep"]
 
@@ -87,7 +87,6 @@ class ClockLink:
                  config_file: str | None = None, grid: CellGrid = NO_CELLS) -> None:
         self.ticks = TickBox()
         self._fid, self._grid = formation_id, grid
-        self._pubs: dict[str, Any] = {}  # a vehicle's step key in each cell it was in
         self.clock_seen = self.clock_gone = False
         self._wake = WakePipe()
         self.session = zenoh.open(client_config(connect, config_file))
@@ -126,15 +125,11 @@ class ClockLink:
         cells only; the clock hears every cell)."""
         key = vehicle_step_key(self._fid, step.uav,
                                self._grid.cell(step.state[0], step.state[1]))
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = declare_publisher(self.session, key)
-        pub.put(encode(step))
+        put_undeclared(self.session, key, encode(step))  # its subscribers change
         self.ticks.counters["reports"] += 1
 
     def close(self) -> None:
-        undeclare_all(reversed([*self._entities, *self._pubs.values()]))
-        self._pubs = {}
+        undeclare_all(reversed(self._entities))
         self._entities = []
         self.session.close()
         self._wake.close()

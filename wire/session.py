@@ -29,6 +29,7 @@ __all__ = [
     "SessionLifetime",
     "client_config",
     "declare_publisher",
+    "put_undeclared",
     "session_config",
     "undeclare_all",
 ]
@@ -108,6 +109,20 @@ def declare_publisher(session: zenoh.Session, key: str, *, lockstep: bool = True
     return session.declare_publisher(
         key, congestion_control=zenoh.CongestionControl.BLOCK if lockstep else PLAN_CONGESTION,
         priority=PLAN_PRIORITY, express=True)
+
+
+def put_undeclared(session: zenoh.Session, key: str, data: bytes, *, lockstep: bool = True
+                   ) -> None:
+    """Put `data` on `key` with declare_publisher's QoS, without a declared publisher: for
+    keys whose subscribers change during a run (the cells, wire/cells.py). A declared
+    publisher turns on zenoh 1.x's writer-side filtering, which drops a put while this
+    session has not yet heard from its router of a subscriber declared meanwhile (a
+    250-UAV lockstep run lost two plans so: the router had the subscription, the sender's
+    session not yet). Undeclared, every put goes to the router, which routes it by what it
+    knows: every subscription declared before the clock's tick that released the put."""
+    session.put(key, data,
+                congestion_control=zenoh.CongestionControl.BLOCK if lockstep
+                else PLAN_CONGESTION, priority=PLAN_PRIORITY, express=True)
 
 
 def undeclare_all(entities: Iterable[Any]) -> None:
