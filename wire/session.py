@@ -115,11 +115,10 @@ def put_undeclared(session: zenoh.Session, key: str, data: bytes, *, lockstep: b
                    ) -> None:
     """Put `data` on `key` with declare_publisher's QoS, without a declared publisher: for
     keys whose subscribers change during a run (the cells, wire/cells.py). A declared
-    publisher turns on zenoh 1.x's writer-side filtering, which drops a put while this
-    session has not yet heard from its router of a subscriber declared meanwhile (a
-    250-UAV lockstep run lost two plans so: the router had the subscription, the sender's
-    session not yet). Undeclared, every put goes to the router, which routes it by what it
-    knows: every subscription declared before the clock's tick that released the put."""
+    publisher turns on zenoh 1.x's writer-side filtering, which can drop a put while this
+    session has not yet heard from its router of a subscriber declared meanwhile.
+    Undeclared, every put goes to the router, which routes it by what it knows: every
+    subscription declared before the clock's tick that released the put."""
     session.put(key, data,
                 congestion_control=zenoh.CongestionControl.BLOCK if lockstep
                 else PLAN_CONGESTION, priority=PLAN_PRIORITY, express=True)
