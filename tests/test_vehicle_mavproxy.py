@@ -106,7 +106,9 @@ def test_mavproxy_sees_the_vehicle_its_modes_and_parameters(console) -> None:
     # the user switches to GUIDED; with no setpoint coming, the failsafe takes over after 1 s
     mp.type("mode GUIDED")
     mp.expect("DO_SET_MODE: ACCEPTED")
-    mp.expect("Mode GUIDED")
     mp.expect("FAILSAFE: no setpoint")  # the vehicle's STATUSTEXT, shown by MAVProxy
+    # MAVProxy saw GUIDED in the heartbeat before: a "Mode GUIDED" line, or (its prompt
+    # redrawn first, as on a busy host) the prompt alone
+    assert any("Mode GUIDED" in ln or "GUIDED>" in ln for ln in mp.lines), mp.lines[-20:]
     mp.expect(f"Mode Mode({FAILSAFE})")
     assert vehicle.proc.poll() is None
