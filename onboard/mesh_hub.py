@@ -47,6 +47,9 @@ class MeshHub(SessionLifetime):
         self._cells: dict[Cell, list[Any]] = {}  # subscribed cell -> its subscribers
         self._entities: list[Any] = []
         self._alive: set[str] = set()  # liveliness keys alive now (remote or local)
+        # keys of tokens this hub declared: its own word on them is final, and zenoh's
+        # echo of them may come late (a put after the local delete would revive a leaver)
+        self._own_keys: set[str] = set()
         self._tick_listeners: list[Callable[[Tick], None]] = []
         self._closed = threading.Event()
         self.counters = {"ticks": 0, "dropped_tick": 0, "callback_errors": 0,
@@ -98,9 +101,11 @@ class MeshHub(SessionLifetime):
             alive = sorted(self._alive)
         for key in alive:
             mesh.handle_liveliness(key, True)
-        self._tokens[uav] = self.session.liveliness().declare_token(
-            alive_key(self.config.formation_id, uav))
-        self._alive_change(alive_key(self.config.formation_id, uav), True)
+        key = alive_key(self.config.formation_id, uav)
+        with self._lock:
+            self._own_keys.add(key)
+        self._tokens[uav] = self.session.liveliness().declare_token(key)
+        self._alive_change(key, True)
         self.listening_changed()
 
     def detach(self, mesh: Receiver) -> None:
@@ -211,7 +216,11 @@ class MeshHub(SessionLifetime):
         if self._closed.is_set():
             return
         try:
-            self._alive_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            key = str(sample.key_expr)
+            with self._lock:
+                if key in self._own_keys:
+                    return  # an echo of this hub's own token
+            self._alive_change(key, sample.kind == zenoh.SampleKind.PUT)
         except Exception:
             self.counters["callback_errors"] += 1
 

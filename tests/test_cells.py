@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from onboard.mesh_hub import MeshHub
 from onboard.mesh_memory import MemoryBus, MemoryMesh
 from onboard.router import EmbeddedRouter
 from wire.cells import LEAD_STEPS, Cell, CellGrid, ListenPlan
-from wire.keys import parse_uav_key, plan_key
+from wire.keys import alive_key, parse_uav_key, plan_key
 from wire.lockstep import Tick, decode_tick, encode
 from wire.plan_codec import encode_plan
 
@@ -219,4 +220,14 @@ def test_agents_of_one_process_see_each_other_join_and_leave(endpoint: str) -> N
         events = one.poll(0.5, (0.0, 0.0)).events
         assert [(e.kind, e.uav_id, e.reason) for e in events] == [("leave", 2, "liveliness")]
         assert one.counters["liveliness_delete"] == 1
+        # zenoh's echo of the token may come after the local delete (seen on a loaded CI
+        # host): it must not revive the leaver nor count a second leave
+        two_key = alive_key(fid, 2)
+        hub._on_alive_sample(SimpleNamespace(key_expr=two_key, kind=zenoh.SampleKind.PUT))
+        hub._on_alive_sample(SimpleNamespace(key_expr=two_key, kind=zenoh.SampleKind.DELETE))
+        assert (one.counters["liveliness_put"], one.counters["liveliness_delete"]) == (1, 1)
+        # a token of another process still counts
+        hub._on_alive_sample(SimpleNamespace(key_expr=alive_key(fid, 3),
+                                             kind=zenoh.SampleKind.PUT))
+        assert one.counters["liveliness_put"] == 2
         one.close()
