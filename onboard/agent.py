@@ -633,7 +633,8 @@ def run_agent(cfg: AgentConfig, stop: threading.Event, hub: MeshHub | None = Non
                 agent.feed()
                 if agent.pump():
                     break
-            print_line(agent.summary())
+            # the process's hub, shared with its other agents (the same counters in each)
+            print_line({**agent.summary(), "mesh_hub": hub.snapshot()})
             if gate is not None:
                 gate.close()
     finally:

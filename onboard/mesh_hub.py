@@ -12,6 +12,7 @@ own checks, radio model, presence and counters.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -26,7 +27,15 @@ from wire.lockstep import Tick, decode_tick
 from wire.plan_codec import MAX_PAYLOAD_BYTES
 from wire.session import SessionLifetime, put_undeclared, undeclare_all
 
-__all__ = ["MeshHub"]
+__all__ = ["HUB_COUNTER_KEYS", "MeshHub"]
+
+log = logging.getLogger(__name__)
+
+# what a hub counts (an agent's summary and the report carry them as "mesh_hub"): samples
+# zenoh handed it, ticks, and what it dropped (a callback that raised: logged, first few)
+HUB_COUNTER_KEYS = ("plan_samples", "traffic_samples", "ticks", "dropped_tick",
+                    "callback_errors", "cell_subscriptions", "cell_unsubscriptions")
+_LOGGED_ERRORS = 5
 
 
 class MeshHub(SessionLifetime):
@@ -52,8 +61,7 @@ class MeshHub(SessionLifetime):
         self._own_keys: set[str] = set()
         self._tick_listeners: list[Callable[[Tick], None]] = []
         self._closed = threading.Event()
-        self.counters = {"ticks": 0, "dropped_tick": 0, "callback_errors": 0,
-                         "cell_subscriptions": 0, "cell_unsubscriptions": 0}
+        self.counters = dict.fromkeys(HUB_COUNTER_KEYS, 0)
 
     # ------------------------------------------------------------------ lifetime
 
@@ -132,10 +140,10 @@ class MeshHub(SessionLifetime):
                 want = union(m.listening for m in self._meshes.values())
             for cell in sorted(want - self._cells.keys()):
                 self._cells[cell] = self._subscribe(cell)
-                self.counters["cell_subscriptions"] += 1
+                self._count("cell_subscriptions")
             for cell in sorted(self._cells.keys() - want):
                 undeclare_all(self._cells.pop(cell))
-                self.counters["cell_unsubscriptions"] += 1
+                self._count("cell_unsubscriptions")
 
     def _subscribe(self, cell: Cell) -> list[Any]:
         cfg, session = self.config, self.session
@@ -182,17 +190,19 @@ class MeshHub(SessionLifetime):
                 # an oversize payload is not copied out: the meshes count it by its size
                 data = (sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES
                         else bytes(MAX_PAYLOAD_BYTES + 1))
+            self._count("plan_samples")
             route_plan(self.meshes(), key, data, None)
         except Exception:  # never let a payload take the agents down
-            self.counters["callback_errors"] += 1
+            self._callback_error("plan")
 
     def _on_traffic_sample(self, sample: zenoh.Sample) -> None:
         if self._closed.is_set():
             return
         try:
+            self._count("traffic_samples")
             route_traffic(self.meshes(), str(sample.key_expr), sample.payload.to_bytes())
         except Exception:
-            self.counters["callback_errors"] += 1
+            self._callback_error("vehicle step")
 
     def _on_tick_sample(self, sample: zenoh.Sample) -> None:
         if self._closed.is_set():
@@ -200,7 +210,7 @@ class MeshHub(SessionLifetime):
         try:
             tick = decode_tick(sample.payload.to_bytes())
         except Exception:  # never let a payload take the agents down
-            self.counters["dropped_tick"] += 1
+            self._count("dropped_tick")
             tick = None
         with self._lock:
             listeners = list(self._tick_listeners)
@@ -222,7 +232,25 @@ class MeshHub(SessionLifetime):
                     return  # an echo of this hub's own token
             self._alive_change(key, sample.kind == zenoh.SampleKind.PUT)
         except Exception:
+            self._callback_error("liveliness")
+
+    def _count(self, key: str) -> None:
+        with self._lock:  # zenoh calls back on several threads
+            self.counters[key] += 1
+
+    def snapshot(self) -> dict[str, int]:
+        """The counters now (:data:`HUB_COUNTER_KEYS`)."""
+        with self._lock:
+            return dict(self.counters)
+
+    def _callback_error(self, what: str) -> None:
+        """Count a sample a callback could not hand on; log the first few with their cause
+        (called in an except block)."""
+        with self._lock:
             self.counters["callback_errors"] += 1
+            n = self.counters["callback_errors"]
+        if n <= _LOGGED_ERRORS:
+            log.exception("mesh hub: a %s sample was dropped (%d so far)", what, n)
 
     def _alive_change(self, key: str, put: bool) -> None:
         """A token appeared or went (a remote one, or a mesh of this process): each mesh

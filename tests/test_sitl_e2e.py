@@ -886,6 +886,11 @@ def test_agents_sharing_one_process_give_sims_run(tmp_path: Path) -> None:
     rep = run.report
     assert sorted(map(int, rep["agents"])) == IDS  # every agent's exit summary
     assert all(a["steps"] == 45 for a in rep["agents"].values())
+    # the one hub's counters, in each agent's summary: the vehicles' step broadcasts came
+    # over zenoh (no plan did: all five senders share the process), none was dropped
+    hubs = [a["mesh_hub"] for a in rep["agents"].values()]
+    assert all(h["traffic_samples"] > 0 and h["callback_errors"] == 0 for h in hubs), hubs
+    assert all(h["ticks"] >= 45 for h in hubs), hubs
     assert same_run(rep, sim["report"]) == {}
     assert_same_record(run.out / "trajectories.npz", sim["record"])
     assert run.leftovers == [] and run.busy_ports == []

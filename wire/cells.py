@@ -116,10 +116,11 @@ class ListenPlan:
 
     def listen(self, from_step: int, cells: frozenset[Cell]) -> None:
         """Hear `cells` in the steps from `from_step` on (replacing what was set for them)."""
-        kept = [(s, c) for s, c in self._entries if s < from_step]
-        self._entries = [*kept, (from_step, cells)]
-        while len(self._entries) > 1 and self._entries[1][0] <= from_step - self.KEEP:
-            self._entries.pop(0)
+        entries = [*((s, c) for s, c in self._entries if s < from_step), (from_step, cells)]
+        while len(entries) > 1 and entries[1][0] <= from_step - self.KEEP:
+            entries.pop(0)
+        # one assignment of a finished list: a transport's thread reads it meanwhile
+        self._entries = entries
 
     def cells_at(self, step: int | None) -> frozenset[Cell]:
         """The cells heard in `step` (None: the newest set)."""
