@@ -140,6 +140,26 @@ def test_zenoh_config_defaults_and_overrides(tmp_path: Path) -> None:
     assert json.loads(over.get_json("connect/endpoints")) == ["tcp/10.0.0.2:7447"]
 
 
+def test_no_session_puts_payloads_in_shared_memory(tmp_path: Path) -> None:
+    """zenoh 1.x hands payloads of 3072 bytes and more over shared memory between local
+    processes; plans of 200 UAVs and more are that big, and a 250-UAV `up` on 2 cores lost
+    such plans when the SHM watchdogs starved. Every session of ours goes over its link,
+    a config file asking for SHM notwithstanding."""
+    from onboard.router import router_config
+    from wire.session import client_config
+
+    file = tmp_path / "shm.json5"
+    file.write_text("{ transport: { shared_memory: { enabled: true } } }")
+    confs = [zenoh_config(MeshConfig("f", 1)), zenoh_config(MeshConfig("f", 1, lockstep=True)),
+             zenoh_config(MeshConfig("f", 1, config_file=file)),
+             client_config(["tcp/127.0.0.1:7447"]),
+             client_config(["tcp/127.0.0.1:7447"], config_file=str(file)),
+             router_config(["tcp/127.0.0.1:7447"]),
+             router_config(["tcp/127.0.0.1:7447"], config_file=file)]
+    assert [json.loads(c.get_json("transport/shared_memory/enabled")) for c in confs] == [
+        False] * len(confs)
+
+
 def test_lockstep_sessions_are_not_given_up_for_seconds_of_silence() -> None:
     """In lockstep a starved process is slow, not dead (a dead one goes with its TCP
     connection): the agents, the vehicles and the clock take the 30 s lockstep lease."""

@@ -26,6 +26,7 @@ __all__ = [
     "PLAN_CONGESTION",
     "PLAN_PRIORITY",
     "PLAN_QUEUE_BATCHES",
+    "SHARED_MEMORY",
     "SessionLifetime",
     "client_config",
     "declare_publisher",
@@ -54,6 +55,12 @@ PLAN_CONGESTION = zenoh.CongestionControl.DROP
 # (benchmarks/bench_mesh.py); 16 dropped none. Always set, a config file notwithstanding.
 PLAN_QUEUE_BATCHES = 16
 _RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+# zenoh 1.x copies any payload of 3072 bytes or more into shared memory between processes of
+# a host. Plans of 200 UAVs and more are that big: a 250-UAV lockstep `up` on 2 cores lost
+# 10 of 3,139 plans (every one of 3,833 bytes, in one step), their SHM watchdogs starved
+# ("timer overrun"), and puts waited up to 4.2 s for the pool. Over TCP none was lost.
+# Always off, a config file notwithstanding.
+SHARED_MEMORY = False
 
 
 def _put(conf: zenoh.Config, key: str, value: Any) -> None:
@@ -85,6 +92,7 @@ def session_config(
         _put(conf, "transport/link/tx/keep_alive", KEEP_ALIVES_PER_LEASE)
     if plan_queue:
         _put(conf, "transport/link/tx/queue/size/interactive_high", PLAN_QUEUE_BATCHES)
+    _put(conf, "transport/shared_memory/enabled", SHARED_MEMORY)
     if connect:
         _put(conf, "connect/endpoints", list(connect))
     if listen:
