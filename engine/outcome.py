@@ -33,7 +33,7 @@ __all__ = ["VEHICLE_COUNTERS", "finish_run", "vehicle_summaries"]
 # the counters of each vehicle's exit line that go into report.json's "vehicle_counters"
 VEHICLE_COUNTERS = (
     "rx_frames", "bad_crc", "bad_payload", "unknown_msg", "wrong_target", "bad_signature",
-    "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value", "sp_not_guided",
+    "unsigned", "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value", "sp_not_guided",
     "failsafe",
 )
 EXIT_LATE = 3  # a real-time run that missed deadlines (without --allow-late)
@@ -90,7 +90,8 @@ def finish_run(run: Supervised, wall_s: float) -> int:
     error = _error(run, got)
     facts = RunFacts(
         mode="sitl", lockstep=lockstep, speedup=c.speedup, wall_s=round(wall_s, 2),
-        processes=processes, layout=layout_facts(c), deaths=run.deaths,
+        processes=processes, layout=layout_facts(c), signing=c.signing_key is not None,
+        deaths=run.deaths,
         network={"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
         agents=agents,
         # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report

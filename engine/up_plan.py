@@ -47,6 +47,7 @@ class UpConfig:
     agents_per_process: int = 1  # `agent --count K`: K agents share one process (lockstep)
     vehicles_per_process: int = 1  # `vehicle --count K`: K vehicles share one process
     layout_rule: str = "flags"  # how the two were chosen: "flags" or default_layout's rule
+    signing_key: Path | None = None  # MAVLink 2 signing: vehicles, agents and the GCS share it
     argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
 
     @property
@@ -177,7 +178,7 @@ def _agents(c: UpConfig, logs: Path) -> list[Child]:
                 argv += ["--mavlink-url", f"udpin:127.0.0.1:{api}"]
         for ep in c.zenoh_endpoints:
             argv += ["--zenoh-connect", ep]
-        argv += ["--zenoh-mode", "client"]
+        argv += ["--zenoh-mode", "client", *_signing(c)]
         if not c.realtime:
             argv += ["--lockstep"]
         if c.loss is not None:
@@ -213,6 +214,7 @@ def _vehicles(c: UpConfig, logs: Path) -> list[Child]:
                 vargv += ["--zenoh-connect", ep]
         for url in c.extra_gcs_url:
             vargv += ["--gcs-url", url]
+        vargv += _signing(c)
         name = f"vehicle{vid}" if len(group) == 1 else f"vehicles{vid}-{group[-1]}"
         vehicles.append(Child(name, "vehicle", cli_argv(*vargv), logs / f"{name}.log",
                               uav_ids=tuple(group)))
@@ -227,8 +229,12 @@ def _gcs(c: UpConfig, logs: Path) -> Child | None:
         str(c.out / "run.tlog"), "--scenario", str(c.scenario_path), "--no-view",
         "--relay", f"udpin:127.0.0.1:{c.relay_port}",
         "--snapshot", str(c.out / "gcs_snapshot.json"),
-        *(["--http", f"{c.http[0]}:{c.http[1]}"] if c.http else [])),
+        *(["--http", f"{c.http[0]}:{c.http[1]}"] if c.http else []), *_signing(c)),
         logs / "gcs.log", background=True)
+
+
+def _signing(c: UpConfig) -> list[str]:
+    return [] if c.signing_key is None else ["--signing-key", str(c.signing_key)]
 
 
 def _clock(c: UpConfig, logs: Path) -> Child | None:

@@ -33,6 +33,7 @@ from gcs.station import GroundStation
 from gcs.view import render
 from gcs.web import MapServer, parse_http_address
 from wire.cli import OneLineParser, UsageError, print_line
+from wire.signing import load_key
 
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
 DEFAULT_RELAY = "udpin:127.0.0.1:14551"
@@ -94,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between summary lines without the live view (default 5)")
     p.add_argument("--http", metavar="HOST:PORT",
                    help="serve the live map in a browser at http://HOST:PORT/ (port 0: any)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key (the vehicles'): what the station sends is signed")
     p.add_argument("--check", action="store_true",
                    help="validate flags and scenario, open nothing, exit 0")
     return p
@@ -116,6 +119,7 @@ class MonitorConfig:
     log_interval_s: float
     check: bool
     http: tuple[str, int] | None = None
+    signing_key: bytes | None = None
 
 
 def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
@@ -150,7 +154,17 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
         snapshot=Path(args.snapshot) if args.snapshot else None,
         duration_s=args.duration, view=not args.no_view, sysid=args.sysid,
         log_interval_s=args.log_interval, check=args.check, http=http,
+        signing_key=_signing_key(args.signing_key),
     )
+
+
+def _signing_key(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        return load_key(path)
+    except ConfigError as exc:
+        raise UsageError(f"gcs: --signing-key {exc}") from None
 
 
 def _output_file(flag: str, path: Path) -> None:
@@ -181,7 +195,8 @@ def _open_station(cfg: MonitorConfig) -> GroundStation:
     model = GcsModel(cfg.scenario, own_sysid=cfg.sysid)
     try:
         return GroundStation(cfg.listen, model, relay=cfg.relay, tlog=cfg.tlog,
-                             forwards=cfg.forwards, sysid=cfg.sysid)
+                             forwards=cfg.forwards, sysid=cfg.sysid,
+                             signing_key=cfg.signing_key)
     except OSError as exc:
         if exc.errno != errno.EADDRINUSE:
             raise
@@ -195,7 +210,7 @@ def _open_station(cfg: MonitorConfig) -> GroundStation:
     # the default relay port is taken (another gcs?): run without a relay
     print(f"gcs: relay {cfg.relay} in use; running without a relay", file=sys.stderr)
     return GroundStation(cfg.listen, model, relay=None, tlog=cfg.tlog,
-                         forwards=cfg.forwards, sysid=cfg.sysid)
+                         forwards=cfg.forwards, sysid=cfg.sysid, signing_key=cfg.signing_key)
 
 
 def _client_urls(station: GroundStation) -> list[str]:
@@ -335,6 +350,9 @@ def build_send_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", metavar="FILE",
                    help="with --target all: wait for exactly the scenario's UAVs")
     p.add_argument("--sysid", type=int, default=255, help="own MAVLink system id (default 255)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key (the vehicles'): sign the command; a vehicle "
+                        "with a key refuses (and counts) an unsigned one")
     p.add_argument("--check", action="store_true", help="validate, open nothing, exit 0")
     return p
 
@@ -379,13 +397,14 @@ def send_main(argv: Sequence[str]) -> int:
             if not 1 <= target <= MAX_UAV_ID:
                 raise UsageError(f"gcs send: --target: must be in 1..{MAX_UAV_ID} (got {target})")
         scenario = _scenario(args.scenario)
+        key = _signing_key(args.signing_key)
     except UsageError as exc:
-        print(exc, file=sys.stderr)
+        print(str(exc).replace("gcs: --signing-key", "gcs send: --signing-key"), file=sys.stderr)
         return 2
     if args.check:
         print(f"gcs send: ok: {cmd.name} (I{cmd.event}) to {args.target}")
         return 0
-    codec = Codec(args.sysid, 190)
+    codec = Codec(args.sysid, 190, key)
     try:
         link = _open_send_link(args.listen, codec)
     except OSError as exc:

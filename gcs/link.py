@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from wire.link import LinkUrl, open_udp, parse_url, recv_datagrams
 from wire.mavlink import Decoder, Encoder
+from wire.signing import signing_timestamp
 
 Address = tuple[str, int]
 
@@ -61,8 +62,9 @@ class Codec:
     as unknown and dropped (the station can neither show nor check it).
     """
 
-    def __init__(self, src_system: int = GCS_SYSID, src_component: int = GCS_COMPID) -> None:
-        self._tx = Encoder(src_system, src_component)
+    def __init__(self, src_system: int = GCS_SYSID, src_component: int = GCS_COMPID,
+                 key: bytes | None = None) -> None:
+        self._tx = Encoder(src_system, src_component, key=key)  # a key: every frame signed
         self._src = (src_system, src_component)
         self._rx = Decoder()
         self.stats = CodecStats()
@@ -77,7 +79,7 @@ class Codec:
 
     def encode(self, msg: mavlink2.MAVLink_message) -> bytes:
         """Pack one message with this codec's sysid/compid and the next sequence number."""
-        return bytes(self._tx.encode(msg))
+        return bytes(self._tx.encode(msg, signing_timestamp(time.time())))
 
     def decode(self, data: bytes) -> list[mavlink2.MAVLink_message]:
         """All well-formed packets of one datagram; malformed bytes are dropped and counted."""

@@ -104,12 +104,13 @@ class GroundStation:
         forwards: tuple[Endpoint, ...] = (),
         sysid: int = 255,
         compid: int = 190,
+        signing_key: bytes | None = None,
         heartbeat_period_s: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
     ) -> None:
         self.model = model
-        self.codec = Codec(sysid, compid)
+        self.codec = Codec(sysid, compid, signing_key)  # what the station itself sends
         self.clock = clock
         self.wall = wall
         self.heartbeat_period_s = heartbeat_period_s

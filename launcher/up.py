@@ -42,6 +42,7 @@ from formation_core.scenario import Scenario, load_scenario
 from launcher import OneLineParser, out_problem, resolve_scenario, shipped_scenario
 from launcher.live import LiveView
 from wire.ports import MAX_UAVS, api_port
+from wire.signing import load_key
 
 PAPER = shipped_scenario("paper")
 DEMO_SPEEDUP = 10.0
@@ -141,6 +142,10 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
                    help="kill agent ID at simulated time S (dropout test)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes, 64 hex digits or a passphrase) for "
+                        "the vehicles, the agents and the ground station; `gcs send` then "
+                        "needs it too")
     p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
                    help="host up to K agents (consecutive ids) in each agent process, sharing "
                         "its runtime (`agent --count K`; lockstep only). Default: 1 up to "
@@ -298,6 +303,17 @@ def _http(args: argparse.Namespace) -> tuple[str, int] | None:
     return http
 
 
+def _signing_key(path: Path | None) -> Path | None:
+    """The key file the children read, checked now (a bad one: one line, exit 2)."""
+    if path is None:
+        return None
+    try:
+        load_key(path)
+    except ConfigError as exc:
+        raise ConfigError(f"--signing-key {exc}") from None
+    return path.resolve()
+
+
 def _check_ports_free(cfg: UpConfig) -> None:
     busy = []
     if cfg.gcs and not port_free(cfg.gcs_port):
@@ -328,6 +344,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
     _check_links(args, scenario.ids)
     layout = _layout(args, len(scenario.ids))
     http = _http(args)
+    key = _signing_key(args.signing_key)
     out = args.out.resolve()  # the children run in the repository, not in this directory
     cfg = UpConfig(
         scenario_path=args.scenario.resolve(), scenario=scenario, out=out,
@@ -341,7 +358,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
         hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(), http=http,
         agents_per_process=layout.agents_per_process,
         vehicles_per_process=layout.vehicles_per_process, layout_rule=layout.rule,
-        argv=list(argv),
+        signing_key=key, argv=list(argv),
     )
     problem = out_problem(out)
     if problem is not None:

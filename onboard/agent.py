@@ -57,6 +57,7 @@ from wire.mavlink import (
     Encoder,
     param_name,
 )
+from wire.signing import signing_timestamp
 from wire.telemetry import (
     FLOAT_NAMES,
     HEARD_ARRAY,
@@ -99,17 +100,18 @@ class VehicleLink:
     """MAVLink 2 to the vehicle over a UDP or memory link; malformed bytes are dropped and
     counted."""
 
-    def __init__(self, link: UdpLink | MemoryLink, sysid: int) -> None:
+    def __init__(self, link: UdpLink | MemoryLink, sysid: int, key: bytes | None = None) -> None:
         self.link = link
-        self.encoder = Encoder(sysid, COMPID)
+        # with a key every frame is signed (a vehicle with the key refuses unsigned ones)
+        self.encoder = Encoder(sysid, COMPID, key=key)
         self.decoder = Decoder()
         self.vehicle_addr: tuple[str, int] | None = None
         self.sysid = sysid
         self.counters = {"rx": 0, "bad": 0, "tx": 0}
 
     @classmethod
-    def udp(cls, url: str, sysid: int) -> VehicleLink:
-        return cls(UdpLink(parse_url(url), "vehicle"), sysid)
+    def udp(cls, url: str, sysid: int, key: bytes | None = None) -> VehicleLink:
+        return cls(UdpLink(parse_url(url), "vehicle"), sysid, key)
 
     def fileno(self) -> int:
         return self.link.sock.fileno()  # type: ignore[union-attr]
@@ -134,7 +136,7 @@ class VehicleLink:
         return out
 
     def send(self, msg: Any) -> None:
-        buf = self.encoder.encode(msg)
+        buf = self.encoder.encode(msg, signing_timestamp(time.time()))
         dest = self.vehicle_addr or self.link.remote
         if dest is not None and self.link.send_to(buf, dest):
             self.counters["tx"] += 1
@@ -597,10 +599,12 @@ def radio_model(cfg: AgentConfig) -> RadioModel:
                       seed=sc.seed if cfg.seed is None else cfg.seed)
 
 
-def run_agent(cfg: AgentConfig, stop: threading.Event, hub: MeshHub | None = None) -> int:
+def run_agent(cfg: AgentConfig, stop: threading.Event, hub: MeshHub | None = None,
+              signing_key: bytes | None = None) -> int:
     """The agent process: UDP to its vehicle, zenoh to the others (and to the clock in
     lockstep), until the scenario's end or `stop`. Prints its summary as one JSON line.
-    `hub`: the process's zenoh session, shared with its other agents (None: its own)."""
+    `hub`: the process's zenoh session, shared with its other agents (None: its own);
+    `signing_key`: MAVLink 2 signing of everything it sends its vehicle."""
     sc = cfg.scenario
     warmup(sc)
     # the ~140k objects of the imports and the solver never die: out of the collector's
@@ -608,7 +612,7 @@ def run_agent(cfg: AgentConfig, stop: threading.Event, hub: MeshHub | None = Non
     # every agent at about the same moment)
     gc.freeze()
     radio = radio_model(cfg)
-    link = VehicleLink.udp(cfg.mavlink_url, cfg.uav_id)
+    link = VehicleLink.udp(cfg.mavlink_url, cfg.uav_id, signing_key)
     jsonl = None
     if cfg.log_jsonl is not None:
         # line-buffered: a killed agent's log still holds its last step

@@ -32,6 +32,7 @@ from wire.cli import OneLineParser, print_line, write_line
 from wire.flags import parse_blackout
 from wire.link import parse_url
 from wire.ports import api_port
+from wire.signing import load_key
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
@@ -66,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="act on each control step only when the clock (formation-sitl clock) "
                         "has released it, and report each step to it (docs/SITL.md)")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key (the vehicle's): 32 bytes, 64 hex digits or a "
+                        "passphrase; every frame to the vehicle is signed")
     p.add_argument("--check", action="store_true",
                    help="validate flags and scenario, then exit 0 without running")
     p.add_argument("--warmup", action="store_true",
@@ -148,6 +152,7 @@ def main(argv: Sequence[str]) -> int:
         return 2
     try:
         cfgs = configs_for_count(args, cfg)
+        key = load_key(args.signing_key) if args.signing_key is not None else None
     except ConfigError as exc:
         print(f"formation-sitl agent: {exc}", file=sys.stderr)
         return 2
@@ -161,11 +166,11 @@ def main(argv: Sequence[str]) -> int:
     if len(cfgs) == 1:
         threading.current_thread().name = f"agent{cfg.uav_id}"
         try:
-            return run_agent(cfg, stop)
+            return run_agent(cfg, stop, signing_key=key)
         except ConfigError as exc:
             print(f"formation-sitl agent: {exc}", file=sys.stderr)
             return 2
-    code = run_agents(cfgs, stop)
+    code = run_agents(cfgs, stop, key)
     # Every session is closed and every agent thread joined: end here, without the
     # interpreter's teardown, during which zenoh's runtime threads can still drop Python
     # callbacks. A 50-UAV lockstep run lost a 5-agent process to that (SIGABRT, "FATAL:
@@ -203,7 +208,8 @@ def configs_for_count(args: argparse.Namespace, first: AgentConfig) -> list[Agen
     return out
 
 
-def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
+def run_agents(cfgs: list[AgentConfig], stop: threading.Event,
+               signing_key: bytes | None = None) -> int:
     """Agents in threads of this process, on one zenoh session, until each ends (the
     scenario's end) or `stop`; the worst exit status. An agent that fails stops only itself,
     as a process would."""
@@ -214,16 +220,16 @@ def run_agents(cfgs: list[AgentConfig], stop: threading.Event) -> int:
         write_line(f"formation-sitl agent: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     try:
-        return _run_threads(cfgs, stop, hub, codes)
+        return _run_threads(cfgs, stop, hub, codes, signing_key)
     finally:
         hub.close()
 
 
 def _run_threads(cfgs: list[AgentConfig], stop: threading.Event, hub: MeshHub,
-                 codes: dict[int, int]) -> int:
+                 codes: dict[int, int], signing_key: bytes | None) -> int:
     def one(cfg: AgentConfig) -> None:
         try:
-            codes[cfg.uav_id] = run_agent(cfg, stop, hub)
+            codes[cfg.uav_id] = run_agent(cfg, stop, hub, signing_key)
         except ConfigError as exc:
             write_line(f"formation-sitl agent {cfg.uav_id}: {exc}", file=sys.stderr)
             codes[cfg.uav_id] = 2

@@ -55,7 +55,7 @@ STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
 # report fields that measure the host (wall time, solver time, process bookkeeping)
 WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
                    "deaths", "mode", "lockstep", "speedup", "network", "interrupted",
-                   "layout"}
+                   "layout", "signing"}
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
@@ -1094,3 +1094,39 @@ def test_up_leaves_no_process_or_port_behind(name, request) -> None:
     assert len(run.children) >= 2 * len(IDS) + 1, "saw up's children while it ran"
     assert run.leftovers == [], f"left behind by `up`: {run.leftovers}"
     assert run.busy_ports == [], f"ports still in use after `up`: {run.busy_ports}"
+
+
+# --------------------------------------------------------------------------- issue 25
+
+
+def test_signed_up_is_sims_run_and_an_unsigned_command_is_refused_by_every_vehicle(
+        tmp_path: Path) -> None:
+    """`up --signing-key K`: the vehicles, the agents and the ground station sign every
+    frame with K and the run is `sim`'s bit for bit. A `gcs send dissolve` without the key,
+    sent mid-run through the relay, is refused and counted (`unsigned`) by every vehicle:
+    no agent answers it and the run does not change (a dissolve taken would leave S3)."""
+    key = tmp_path / "signing.key"
+    key.write_text("formation secret\n")  # a passphrase: its SHA-256 is the key
+    short = paper_until(tmp_path / "paper100.toml", 100.0)
+    sim = run_sim(short, tmp_path / "sim")
+    run = start_up(short, tmp_path / "up", "--signing-key", str(key), "--speedup", "5")
+    try:
+        run.wait_for(lambda: all(run.jsonl(v) for v in IDS), RUN_TIMEOUT_S, "every agent steps")
+        rc, out, _ = gcs_send("dissolve", run.ports.relay)
+        assert rc != 0 and "ACCEPTED" not in out, out
+        done_t = max(r[-1]["t_s"] for r in map(run.jsonl, IDS))
+        assert done_t < 100.0, "the run ended before the command went out: nothing tested"
+        run.finish(timeout_s=RUN_TIMEOUT_S)
+    finally:
+        run.kill()
+    rep = run.report
+    assert run.returncode == sim["returncode"], run.stderr()
+    assert rep["signing"] is True
+    counters = rep["vehicle_counters"]
+    assert all(counters[str(v)]["unsigned"] > 0 for v in IDS), counters
+    assert all(counters[str(v)]["bad_signature"] == 0 == counters[str(v)]["replay"]
+               for v in IDS), counters
+    assert all(counters[str(v)]["sp_accepted"] > 0 for v in IDS)  # the agents' setpoints
+    assert same_run(rep, sim["report"]) == {}
+    assert_same_record(run.out / "trajectories.npz", sim["record"])
+    assert run.leftovers == [] and run.busy_ports == []

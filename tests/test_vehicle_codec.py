@@ -11,7 +11,7 @@ from formation_core.errors import ConfigError
 from formation_core.geometry import ned_to_geodetic
 from vehicle_sim import messages as msgs
 from vehicle_sim.messages import Encoder, Snapshot, mavlink, split_datagram, target_of
-from vehicle_sim.signing import SigningVerifier, load_key, signing_timestamp
+from wire.signing import SigningVerifier, load_key, signing_timestamp
 
 M = mavlink
 KEY = bytes(range(32))

@@ -23,8 +23,8 @@ import pytest
 from formation_core.scenario import load_scenario
 from formation_core.vehicle import VehicleParams, plant_advance
 from vehicle_sim.messages import GUIDED, Encoder, mavlink
-from vehicle_sim.signing import SigningVerifier, signing_timestamp
 from vehicle_sim.testing import MavClient, Received, VehicleProcess
+from wire.signing import SigningVerifier, signing_timestamp
 
 M = mavlink
 ROOT = Path(__file__).resolve().parents[1]

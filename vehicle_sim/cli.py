@@ -27,11 +27,11 @@ from vehicle_sim.clock import SimClock
 from vehicle_sim.config import vehicle_config
 from vehicle_sim.host import SendLateness, VehicleNode, run
 from vehicle_sim.messages import CUSTOM_MODE_NAMES, mavlink
-from vehicle_sim.signing import load_key
 from wire.cells import CellGrid
 from wire.cli import OneLineParser, UsageError, print_line
 from wire.link import LinkUrl, UdpLink, parse_url
 from wire.ports import api_port
+from wire.signing import load_key
 
 __all__ = ["main"]
 

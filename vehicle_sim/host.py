@@ -29,8 +29,8 @@ from vehicle_sim.messages import (
     target_of,
 )
 from vehicle_sim.router import Router
-from vehicle_sim.signing import SigningVerifier, signing_timestamp
 from wire.link import Addr, UdpLink
+from wire.signing import SigningVerifier, signing_timestamp
 
 __all__ = ["API", "GCS", "DueQueue", "SendLateness", "VehicleNode", "catch_up", "run"]
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from vehicle_sim.messages import Encoder, mavlink, split_datagram
-from vehicle_sim.signing import signing_timestamp
+from wire.signing import signing_timestamp
 
 __all__ = [
     "MavClient",

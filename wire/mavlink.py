@@ -65,7 +65,7 @@ class Encoder:
     """Packs messages as one (sysid, compid) on one link: own sequence, optional signing.
 
     Signing uses pymavlink's packer (`MAVLink_message.sign_packet`); the caller passes the
-    current signing timestamp (10 µs units since 2015-01-01, see :mod:`vehicle_sim.signing`)
+    current signing timestamp (10 µs units since 2015-01-01, see :mod:`wire.signing`)
     and the encoder keeps its outgoing timestamps strictly increasing.
     """
 
@@ -184,7 +184,7 @@ def decode_frame(fr: Frame, decoder: mavlink.MAVLink) -> Frame:
     """The frame with its decoded `msg`, or with error ``bad_payload``; never raises.
 
     `decoder` is a `mavlink.MAVLink` without a signing key (signatures are checked by
-    :mod:`vehicle_sim.signing`, which, unlike pymavlink's parser, never lets a badly signed
+    :mod:`wire.signing`, which, unlike pymavlink's parser, never lets a badly signed
     frame advance a stream's timestamp).
     """
     try:

@@ -83,6 +83,7 @@ class RunFacts:
     wall_s: float = UNSET
     processes: dict[str, int | None] = UNSET  # each child's return code
     layout: dict[str, Any] = UNSET  # up: how many agents/vehicles share a process, and why
+    signing: bool = UNSET  # up: MAVLink 2 signing on every vehicle link (--signing-key)
     deaths: list[dict[str, Any]] = UNSET
     network: dict[str, Any] = UNSET  # up's network flags, as given
     agents: dict[str, Any] = UNSET  # each agent's exit summary line

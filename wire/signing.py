@@ -2,7 +2,7 @@
 
 A signed frame carries a 13-byte trailer: link id (u8), timestamp (u48, 10 µs units since
 2015-01-01 00:00 UTC) and the first 6 bytes of SHA-256(key ‖ frame up to and including the
-timestamp). Outgoing frames are signed by pymavlink's packer (:class:`messages.Encoder`).
+timestamp). Outgoing frames are signed by pymavlink's packer (:class:`wire.mavlink.Encoder`).
 Incoming frames are checked here, not by pymavlink's parser, because that parser records a
 stream's timestamp *before* it compares the signature, so one forged frame with a huge
 timestamp would lock the real sender out; here a timestamp is only recorded after the
