@@ -33,8 +33,8 @@ __all__ = ["VEHICLE_COUNTERS", "finish_run", "vehicle_summaries"]
 # the counters of each vehicle's exit line that go into report.json's "vehicle_counters"
 VEHICLE_COUNTERS = (
     "rx_frames", "bad_crc", "bad_payload", "unknown_msg", "wrong_target", "bad_signature",
-    "unsigned", "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value", "sp_not_guided",
-    "failsafe",
+    "unsigned", "replay", "cmd_denied", "sp_accepted", "sp_clamped", "sp_bad_value",
+    "sp_not_guided", "failsafe",
 )
 EXIT_LATE = 3  # a real-time run that missed deadlines (without --allow-late)
 

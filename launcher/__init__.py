@@ -37,8 +37,12 @@ def out_problem(out: Path) -> str | None:
 SHIPPED = resources.files("scenarios")
 
 
+SHIPPED_NAMES = ("paper", "turns", "swarm", "grid20", "grid100")
+SCENARIO_HELP = f"scenario TOML file, or a shipped one by name ({', '.join(SHIPPED_NAMES)})"
+
+
 def shipped_scenario(name: str) -> Path:
-    """The shipped scenario `name` (paper, turns, swarm, grid20) as a file path."""
+    """The shipped scenario `name` (one of SHIPPED_NAMES) as a file path."""
     return Path(str(SHIPPED / f"{name}.toml"))
 
 

@@ -21,7 +21,7 @@ from engine.shards import run_sim
 from formation_core import dmpc
 from formation_core.errors import ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, out_problem, resolve_scenario
+from launcher import SCENARIO_HELP, OneLineParser, out_problem, resolve_scenario
 
 OPTIMIZERS = ("rqpso", "qpso", "pso")
 
@@ -150,7 +150,7 @@ def render_bench_figure(bench: dict[str, Any], path: Path) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="formation-sitl bench", description=__doc__.split("\n")[0])
     p.add_argument("scenario", type=Path,
-                   help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
+                   help=SCENARIO_HELP)
     p.add_argument("--out", type=Path, default=Path("out/bench"),
                    help="output directory (default %(default)s)")
     p.add_argument("--instances", type=int, default=40,

@@ -19,7 +19,7 @@ from formation_core.errors import ScenarioError
 from formation_core.geometry import assign_slots, pairwise_distances
 from formation_core.reference import mission_reference, slot_positions
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, resolve_scenario
+from launcher import SCENARIO_HELP, OneLineParser, resolve_scenario
 from wire.ports import GCS_PORT, RELAY_PORT, api_port
 
 __all__ = ["ascii_layout", "main", "report_lines"]
@@ -148,7 +148,7 @@ def draw_picture(scenario: Scenario, path: Path) -> Path:
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog="formation-sitl check", description=__doc__.splitlines()[0])
     p.add_argument("scenario", type=Path,
-                   help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
+                   help=SCENARIO_HELP)
     p.add_argument("--api-base-port", type=int, default=None, metavar="B",
                    help="as `up --api-base-port` (default: the documented layout)")
     p.add_argument("--zenoh-port", type=int, default=ZENOH_PORT, metavar="P",

@@ -48,7 +48,7 @@ from formation_core.montecarlo import (
     run_summary,
 )
 from formation_core.scenario import Scenario, load_scenario, parse_scenario
-from launcher import OneLineParser, out_problem, resolve_scenario
+from launcher import SCENARIO_HELP, OneLineParser, out_problem, resolve_scenario
 from wire.rundir import EXIT_SAFETY, write_provenance
 
 __all__ = ["Store", "main", "run_document"]
@@ -278,7 +278,7 @@ def write_figures(out: Path, cert: dict[str, Any], scenario: Scenario) -> None:
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog="formation-sitl mc", description=__doc__.split("\n")[0])
     p.add_argument("scenario", type=Path,
-                   help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
+                   help=SCENARIO_HELP)
     p.add_argument("--runs", type=int, required=True, help="number of runs N")
     p.add_argument("--out", type=Path, required=True, help="study directory (resumable)")
     p.add_argument("--workers", type=int, default=None,

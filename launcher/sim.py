@@ -31,14 +31,14 @@ from engine.shards import ShardError, available_cores, run_sim
 from engine.stepping import SimResult, convergence_traces
 from formation_core.errors import ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, out_problem, resolve_scenario
+from launcher import SCENARIO_HELP, OneLineParser, out_problem, resolve_scenario
 from wire.rundir import RunFacts, RunResult, exit_status, summary_line, write_run
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="formation-sitl sim", description=__doc__.split("\n")[0])
     p.add_argument("scenario", type=Path,
-                   help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
+                   help=SCENARIO_HELP)
     p.add_argument("--out", type=Path, default=Path("out/sim"),
                    help="output directory (default %(default)s)")
     p.add_argument("--optimizer", choices=("rqpso", "qpso", "pso"), default=None,

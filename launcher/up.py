@@ -39,7 +39,7 @@ from engine.up_plan import (
 )
 from formation_core.errors import ConfigError, ScenarioError
 from formation_core.scenario import Scenario, load_scenario
-from launcher import OneLineParser, out_problem, resolve_scenario, shipped_scenario
+from launcher import SCENARIO_HELP, OneLineParser, out_problem, resolve_scenario, shipped_scenario
 from launcher.live import LiveView
 from wire.ports import MAX_UAVS, api_port
 from wire.signing import load_key
@@ -97,7 +97,7 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     else:
         p = OneLineParser(prog=prog, description=__doc__.split("\n")[0])
         p.add_argument("scenario", type=Path,
-                       help="scenario TOML file, or a shipped one by name (paper, turns, swarm)")
+                       help=SCENARIO_HELP)
     p.add_argument("--out", type=Path, default=DEMO_OUT if demo else Path("out/up"),
                    help="run directory: report.json, run.tlog, logs/, figures "
                         "(default %(default)s)")
