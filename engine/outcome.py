@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from engine.up_plan import UpConfig, layout_facts
+from engine.refused import refused_input
+from engine.up_plan import UpConfig, agent_process_groups, layout_facts
 from formation_core.errors import PayloadError
 from formation_core.metrics import compute_report, report_extras
 from formation_core.record import RunRecord
@@ -88,6 +89,7 @@ def finish_run(run: Supervised, wall_s: float) -> int:
         _merge_clock_deaths(run.deaths, got.clock_summary.get("deaths", []))
     late = None if lockstep else _late(run, agents, got.record)
     error = _error(run, got)
+    vehicles = vehicle_summaries(run.logs, c.scenario.ids)
     facts = RunFacts(
         mode="sitl", lockstep=lockstep, speedup=c.speedup, wall_s=round(wall_s, 2),
         processes=processes, layout=layout_facts(c), signing=c.signing_key is not None,
@@ -95,7 +97,8 @@ def finish_run(run: Supervised, wall_s: float) -> int:
         network={"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
         agents=agents,
         # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
-        vehicle_counters=vehicle_summaries(run.logs, c.scenario.ids),
+        vehicle_counters=vehicles,
+        refused=refused_input(agents, vehicles, agent_process_groups(c)),
         # stopped by Ctrl-C / SIGTERM before the scenario's end: the numbers cover less
         interrupted=run.stop_signal is not None,
         seed=UNSET if "seed" in safety else c.scenario.seed,  # every agent's (up passes none)

@@ -55,7 +55,7 @@ STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
 # report fields that measure the host (wall time, solver time, process bookkeeping)
 WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
                    "deaths", "mode", "lockstep", "speedup", "network", "interrupted",
-                   "layout", "signing"}
+                   "layout", "signing", "refused"}
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
@@ -1127,6 +1127,11 @@ def test_signed_up_is_sims_run_and_an_unsigned_command_is_refused_by_every_vehic
     assert all(counters[str(v)]["bad_signature"] == 0 == counters[str(v)]["replay"]
                for v in IDS), counters
     assert all(counters[str(v)]["sp_accepted"] > 0 for v in IDS)  # the agents' setpoints
+    # what was refused, in the report and on the summary line
+    unsigned = sum(counters[str(v)]["unsigned"] for v in IDS)
+    assert rep["refused"]["mavlink"] == {"unsigned": unsigned}, rep["refused"]
+    assert rep["refused"]["mesh"] == {} and rep["refused"]["total"] == unsigned
+    assert f"REFUSED {unsigned} (MAVLink: unsigned {unsigned})" in run.stderr()
     assert same_run(rep, sim["report"]) == {}
     assert_same_record(run.out / "trajectories.npz", sim["record"])
     assert run.leftovers == [] and run.busy_ports == []

@@ -58,7 +58,17 @@ def summary_line(name: str, r: dict, out: Path) -> str:
             f"{r['radar_detections']}, comm {r['comm_violations']}, disconnected "
             f"{r['disconnected_steps']}; solve p50 {r['solve_ms']['p50']:.1f} ms"
             + (f"; wall {r['wall_s']:.1f} s" if "wall_s" in r else "")
+            + _refused_note(r.get("refused"))
             + f" -> {out}/report.json{flag}")
+
+
+def _refused_note(refused: dict | None) -> str:
+    """`up`'s note of refused input, e.g. "; REFUSED 12 (MAVLink: unsigned 12)"."""
+    if not refused or not refused.get("total"):
+        return ""
+    parts = [f"{label}: " + ", ".join(f"{k} {n}" for k, n in refused[key].items())
+             for key, label in (("mesh", "mesh"), ("mavlink", "MAVLink")) if refused.get(key)]
+    return f"; REFUSED {refused['total']} ({'; '.join(parts)})"
 
 
 class _Unset:
@@ -88,6 +98,7 @@ class RunFacts:
     network: dict[str, Any] = UNSET  # up's network flags, as given
     agents: dict[str, Any] = UNSET  # each agent's exit summary line
     vehicle_counters: dict[str, dict[str, Any]] = UNSET
+    refused: dict[str, Any] = UNSET  # up: bad or forged input refused (engine/refused.py)
     interrupted: bool = UNSET
     seed: int = UNSET
     clock: dict[str, Any] | None = UNSET  # lockstep: the clock's summary (clock.json)
