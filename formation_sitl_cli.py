@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("launcher.up", "`up` on the paper's scenario with sensible defaults"),
     "vehicle": ("vehicle_sim.cli", "one (or --count K) simulated MAVLink vehicle(s)"),
     "agent": ("onboard.cli", "one onboard agent (companion computer, compid 191)"),
+    "keys": ("launcher.keys", "the mesh's certificates for runs across hosts and compose"),
     "router": ("onboard.router", "a zenoh router for the mesh (up starts one; one per host)"),
     "clock": ("clock.cli", "the lockstep clock authority (up starts it; compose runs it)"),
     "gcs": ("gcs.cli", "the ground station: live view, tlog, formation commands"),

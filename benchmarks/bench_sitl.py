@@ -64,8 +64,10 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 class SideSubscriber:
     """A bare zenoh client on the run's router: (sender, seq) -> first rx monotonic time."""
 
-    def __init__(self, endpoint: str, formation_id: str) -> None:
-        self.endpoint, self.fid = endpoint, formation_id
+    def __init__(self, endpoint: str, formation_id: str, config_file: Path | None = None
+                 ) -> None:
+        """`config_file`: the run's observer certificate (OUT/keys/observer.json5)."""
+        self.endpoint, self.fid, self.config_file = endpoint, formation_id, config_file
         self.rx: dict[tuple[int, int], float] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -83,8 +85,8 @@ class SideSubscriber:
             self.rx.setdefault(key, rx)
 
     def _run(self) -> None:
-        conf = session_config("client", connect=[self.endpoint], plan_queue=False,
-                              connect_timeout_ms=30000)
+        conf = session_config("client", config_file=self.config_file, connect=[self.endpoint],
+                              plan_queue=False, connect_timeout_ms=30000)
         try:
             with zenoh.open(conf) as session:
                 sub = session.declare_subscriber(all_plans_key(self.fid), self._on_sample)
@@ -144,7 +146,8 @@ def run_up(scenario: Path, speedup: float, out: Path, ids: list[int]) -> dict[st
         # the router is up once the agents are connected: subscribe before the vehicles start
         agent_logs = [out / "logs" / f"agent{i}.log" for i in ids]
         if _wait_lines(agent_logs, "mesh open", proc, 120):
-            side = SideSubscriber(f"tcp/127.0.0.1:{zport}", load_scenario(scenario).name)
+            side = SideSubscriber(f"tls/127.0.0.1:{zport}", load_scenario(scenario).name,
+                                  out / "keys" / "observer.json5")
             side.start()
         proc.wait(timeout=duration / speedup + 180)
     finally:

@@ -2,15 +2,44 @@
 # docker compose -f docker/docker-compose.yml up   (docs/GCS.md, section Docker)
 name: "formation-sitl"
 services:
+  keys:
+    image: "formation-sitl:latest"
+    build:
+      context: ".."
+      dockerfile: "docker/Dockerfile"
+    pull_policy: "build"
+    command:
+      - "keys"
+      - "/app/scenarios/paper.toml"
+      - "--out"
+      - "/keys"
+      - "--host"
+      - "zenoh"
+      - "--host"
+      - "172.28.0.3"
+      - "--agents-per-process"
+      - "1"
+      - "--vehicles-per-process"
+      - "1"
+    networks:
+      formation:
+        ipv4_address: "172.28.0.5"
+    volumes: ["keys:/keys"]
   zenoh:
     image: "eclipse/zenoh:1.10.1"
     command:
+      - "--config"
+      - "/keys/router.json5"
       - "--listen"
-      - "tcp/0.0.0.0:7447"
+      - "tls/0.0.0.0:7447"
       - "--no-multicast-scouting"
       - "--rest-http-port"
       - "none"
     init: true
+    depends_on:
+      keys:
+        condition: "service_completed_successfully"
+    volumes: ["keys:/keys:ro"]
     networks:
       formation:
         ipv4_address: "172.28.0.3"
@@ -54,7 +83,9 @@ services:
       - "--scenario"
       - "/app/scenarios/paper.toml"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/clock.json5"
       - "--speedup"
       - "1"
       - "--out"
@@ -63,7 +94,7 @@ services:
       formation:
         ipv4_address: "172.28.0.4"
     depends_on: ["zenoh"]
-    volumes: ["../runs/docker:/data"]
+    volumes: ["../runs/docker:/data", "keys:/keys:ro"]
   agent1:
     image: "formation-sitl:latest"
     build:
@@ -79,12 +110,15 @@ services:
       - "--mavlink-url"
       - "udpin:0.0.0.0:14540"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/agent1.json5"
       - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.1"
     depends_on: ["zenoh"]
+    volumes: ["keys:/keys:ro"]
   vehicle1:
     image: "formation-sitl:latest"
     build:
@@ -103,11 +137,14 @@ services:
       - "udpout:172.28.2.1:14540"
       - "--lockstep"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/vehicle1.json5"
     networks:
       formation:
         ipv4_address: "172.28.1.1"
     depends_on: ["gcs", "agent1"]
+    volumes: ["keys:/keys:ro"]
   agent2:
     image: "formation-sitl:latest"
     build:
@@ -123,12 +160,15 @@ services:
       - "--mavlink-url"
       - "udpin:0.0.0.0:14541"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/agent2.json5"
       - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.2"
     depends_on: ["zenoh"]
+    volumes: ["keys:/keys:ro"]
   vehicle2:
     image: "formation-sitl:latest"
     build:
@@ -147,11 +187,14 @@ services:
       - "udpout:172.28.2.2:14541"
       - "--lockstep"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/vehicle2.json5"
     networks:
       formation:
         ipv4_address: "172.28.1.2"
     depends_on: ["gcs", "agent2"]
+    volumes: ["keys:/keys:ro"]
   agent3:
     image: "formation-sitl:latest"
     build:
@@ -167,12 +210,15 @@ services:
       - "--mavlink-url"
       - "udpin:0.0.0.0:14542"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/agent3.json5"
       - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.3"
     depends_on: ["zenoh"]
+    volumes: ["keys:/keys:ro"]
   vehicle3:
     image: "formation-sitl:latest"
     build:
@@ -191,11 +237,14 @@ services:
       - "udpout:172.28.2.3:14542"
       - "--lockstep"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/vehicle3.json5"
     networks:
       formation:
         ipv4_address: "172.28.1.3"
     depends_on: ["gcs", "agent3"]
+    volumes: ["keys:/keys:ro"]
   agent4:
     image: "formation-sitl:latest"
     build:
@@ -211,12 +260,15 @@ services:
       - "--mavlink-url"
       - "udpin:0.0.0.0:14543"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/agent4.json5"
       - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.4"
     depends_on: ["zenoh"]
+    volumes: ["keys:/keys:ro"]
   vehicle4:
     image: "formation-sitl:latest"
     build:
@@ -235,11 +287,14 @@ services:
       - "udpout:172.28.2.4:14543"
       - "--lockstep"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/vehicle4.json5"
     networks:
       formation:
         ipv4_address: "172.28.1.4"
     depends_on: ["gcs", "agent4"]
+    volumes: ["keys:/keys:ro"]
   agent5:
     image: "formation-sitl:latest"
     build:
@@ -255,12 +310,15 @@ services:
       - "--mavlink-url"
       - "udpin:0.0.0.0:14544"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/agent5.json5"
       - "--lockstep"
     networks:
       formation:
         ipv4_address: "172.28.2.5"
     depends_on: ["zenoh"]
+    volumes: ["keys:/keys:ro"]
   vehicle5:
     image: "formation-sitl:latest"
     build:
@@ -279,14 +337,19 @@ services:
       - "udpout:172.28.2.5:14544"
       - "--lockstep"
       - "--zenoh-connect"
-      - "tcp/zenoh:7447"
+      - "tls/zenoh:7447"
+      - "--zenoh-config"
+      - "/keys/vehicle5.json5"
     networks:
       formation:
         ipv4_address: "172.28.1.5"
     depends_on: ["gcs", "agent5"]
+    volumes: ["keys:/keys:ro"]
 networks:
   formation:
     driver: "bridge"
     ipam:
       config:
         - subnet: "172.28.0.0/16"
+volumes:
+  keys: {}

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from engine.refused import refused_input
-from engine.up_plan import UpConfig, agent_process_groups, layout_facts
+from engine.up_plan import UpConfig, agent_process_groups, layout_facts, mesh_security_facts
 from formation_core.errors import PayloadError
 from formation_core.metrics import compute_report, report_extras
 from formation_core.record import RunRecord
@@ -93,6 +93,7 @@ def finish_run(run: Supervised, wall_s: float) -> int:
     facts = RunFacts(
         mode="sitl", lockstep=lockstep, speedup=c.speedup, wall_s=round(wall_s, 2),
         processes=processes, layout=layout_facts(c), signing=c.signing_key is not None,
+        mesh_security=mesh_security_facts(c),
         deaths=run.deaths,
         network={"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
         agents=agents,

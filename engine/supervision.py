@@ -14,14 +14,16 @@ told to stop as soon as every vehicle has ended), the router last.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 from engine.children import Child
-from engine.up_plan import UpConfig, UpPlan, plan
+from engine.up_plan import UpConfig, UpPlan, plan, run_identities
 from formation_core.errors import ConfigError
 from wire.lockstep import Tick
 
@@ -78,6 +80,8 @@ class Supervisor:
             (c.out / name).unlink(missing_ok=True)
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        if c.keys is not None and c.keys_dir is None:
+            self._issue_keys(c.keys)
         run = plan(c, self.logs)
         wall0 = time.monotonic()
         try:
@@ -96,6 +100,14 @@ class Supervisor:
             if not self._stopped:
                 self._stop()
         return time.monotonic() - wall0
+
+    def _issue_keys(self, directory: Path) -> None:
+        """A throw-away CA and a certificate for every process of the run (wire/mesh_keys.py),
+        in place of an earlier run's."""
+        from wire.mesh_keys import issue_keys
+
+        shutil.rmtree(directory, ignore_errors=True)
+        issue_keys(directory, self.cfg.scenario.name, run_identities(self.cfg))
 
     def _start_services(self, run: UpPlan, env: dict[str, str]) -> float:
         """The warm-up, the router and the recording ground station at once (none needs

@@ -13,9 +13,11 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from engine.children import Child
 from formation_core.scenario import Scenario
+from wire.mesh_keys import Identity, identities, process_name
 from wire.ports import api_port
 from wire.session import LOCKSTEP_LEASE_MS
 
@@ -48,6 +50,8 @@ class UpConfig:
     vehicles_per_process: int = 1  # `vehicle --count K`: K vehicles share one process
     layout_rule: str = "flags"  # how the two were chosen: "flags" or default_layout's rule
     signing_key: Path | None = None  # MAVLink 2 signing: vehicles, agents and the GCS share it
+    insecure_mesh: bool = False  # plain TCP, no certificates, no access control
+    keys_dir: Path | None = None  # `formation-sitl keys`'s directory (None: up issues OUT/keys)
     argv: list[str] = field(default_factory=list)  # the command line, for provenance.json
 
     @property
@@ -60,7 +64,19 @@ class UpConfig:
     @property
     def zenoh_endpoints(self) -> list[str]:
         """The routers every child connects to: the embedded one unless --zenoh-connect."""
-        return self.zenoh_connect or [f"tcp/127.0.0.1:{self.zenoh_port}"]
+        proto = "tcp" if self.insecure_mesh else "tls"
+        return self.zenoh_connect or [f"{proto}/127.0.0.1:{self.zenoh_port}"]
+
+    @property
+    def keys(self) -> Path | None:
+        """The run's key directory (wire/mesh_keys.py), None with --insecure-mesh."""
+        if self.insecure_mesh:
+            return None
+        return self.keys_dir or self.out / "keys"
+
+    def zenoh_config(self, name: str) -> list[str]:
+        """The --zenoh-config flag of process `name` (its certificate), if any."""
+        return [] if self.keys is None else ["--zenoh-config", str(self.keys / f"{name}.json5")]
 
 
 @dataclass(frozen=True)
@@ -136,6 +152,20 @@ def vehicle_process_groups(c: UpConfig) -> list[list[int]]:
     return process_groups(c.scenario.ids, c.vehicles_per_process)
 
 
+def run_identities(c: UpConfig) -> list[Identity]:
+    """Every process of run `c` that joins the mesh, by the name up gives it."""
+    return identities(agent_process_groups(c), vehicle_process_groups(c))
+
+
+def mesh_security_facts(c: UpConfig) -> dict[str, Any]:
+    """report.json's "mesh_security": how the mesh's processes were authenticated."""
+    if c.keys is None:
+        return {"mode": "insecure", "tls": False, "access_control": False}
+    # an external router runs the access control its own config gives (keys' router.json5)
+    return {"mode": "mtls", "tls": True, "keys": str(c.keys),
+            "access_control": "embedded router" if not c.zenoh_connect else "external router"}
+
+
 def layout_facts(c: UpConfig) -> dict[str, int | str]:
     """The process layout of run `c`, for report.json's "layout"."""
     return {"rule": c.layout_rule, "agents_per_process": c.agents_per_process,
@@ -152,7 +182,7 @@ def plan(c: UpConfig, logs: Path) -> UpPlan:
                                                 str(c.scenario_path)), logs / "warmup.log")
     router = None
     if not c.zenoh_connect:
-        rargv = ["router", "--listen", f"tcp/127.0.0.1:{c.zenoh_port}"]
+        rargv = ["router", "--listen", c.zenoh_endpoints[0], *c.zenoh_config("router")]
         if not c.realtime:  # a starved router must not take everyone's tokens
             rargv += ["--lease-ms", str(LOCKSTEP_LEASE_MS)]
         router = Child("router", "router", cli_argv(*rargv), logs / "router.log")
@@ -178,7 +208,8 @@ def _agents(c: UpConfig, logs: Path) -> list[Child]:
                 argv += ["--mavlink-url", f"udpin:127.0.0.1:{api}"]
         for ep in c.zenoh_endpoints:
             argv += ["--zenoh-connect", ep]
-        argv += ["--zenoh-mode", "client", *_signing(c)]
+        name = process_name("agent", group)
+        argv += ["--zenoh-mode", "client", *c.zenoh_config(name), *_signing(c)]
         if not c.realtime:
             argv += ["--lockstep"]
         if c.loss is not None:
@@ -187,7 +218,6 @@ def _agents(c: UpConfig, logs: Path) -> list[Child]:
             argv += ["--latency-ms", f"{c.latency_ms:g}"]
         for b in c.blackouts:
             argv += ["--blackout", b]
-        name = f"agent{vid}" if len(group) == 1 else f"agents{vid}-{group[-1]}"
         agents.append(Child(name, "agent", cli_argv(*argv), logs / f"{name}.log",
                             uav_ids=tuple(group), ready_count=len(group)))
     return agents
@@ -212,10 +242,11 @@ def _vehicles(c: UpConfig, logs: Path) -> list[Child]:
             vargv += ["--lockstep"]
             for ep in c.zenoh_endpoints:
                 vargv += ["--zenoh-connect", ep]
+            vargv += c.zenoh_config(process_name("vehicle", group))
         for url in c.extra_gcs_url:
             vargv += ["--gcs-url", url]
         vargv += _signing(c)
-        name = f"vehicle{vid}" if len(group) == 1 else f"vehicles{vid}-{group[-1]}"
+        name = process_name("vehicle", group)
         vehicles.append(Child(name, "vehicle", cli_argv(*vargv), logs / f"{name}.log",
                               uav_ids=tuple(group)))
     return vehicles
@@ -246,4 +277,5 @@ def _clock(c: UpConfig, logs: Path) -> Child | None:
         cargv += ["--speedup", f"{c.pace:g}"]
     for ep in c.zenoh_endpoints:
         cargv += ["--zenoh-connect", ep]
+    cargv += c.zenoh_config("clock")
     return Child("clock", "clock", cli_argv(*cargv), logs / "clock.log")

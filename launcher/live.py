@@ -12,6 +12,7 @@ import contextlib
 import sys
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -27,7 +28,8 @@ __all__ = ["LiveView"]
 
 class LiveView:
     def __init__(self, scenario: Scenario, endpoints: Sequence[str], *, live: bool,
-                 formation_id: str | None = None) -> None:
+                 formation_id: str | None = None, config_file: Path | None = None) -> None:
+        """`config_file`: a zenoh config (the run's observer certificate, wire/mesh_keys.py)."""
         self.scenario = scenario
         self.steps = scenario.steps
         self._lock = threading.Lock()
@@ -38,7 +40,7 @@ class LiveView:
         self._session: zenoh.Session | None = None
         self._sub: Any = None
         try:
-            self._session = zenoh.open(client_config(list(endpoints)))
+            self._session = zenoh.open(client_config(list(endpoints), config_file))
             self._sub = self._session.declare_subscriber(
                 tick_key(formation_id or scenario.name), self._on_tick)
         except Exception as exc:  # the view is a convenience: never stop the run for it

@@ -66,7 +66,9 @@ class Launcher(Supervisor):
     """`up`'s run: the engine supervises its children, then `_finish` reports."""
 
     def __init__(self, cfg: UpConfig) -> None:
-        super().__init__(cfg, lambda: LiveView(cfg.scenario, cfg.zenoh_endpoints, live=cfg.live))
+        view = None if cfg.keys is None else cfg.keys / "observer.json5"
+        super().__init__(cfg, lambda: LiveView(cfg.scenario, cfg.zenoh_endpoints, live=cfg.live,
+                                               config_file=view))
 
     def run(self) -> int:
         return self._finish(self.supervise())
@@ -146,6 +148,12 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
                    help="MAVLink 2 signing key (32 bytes, 64 hex digits or a passphrase) for "
                         "the vehicles, the agents and the ground station; `gcs send` then "
                         "needs it too")
+    p.add_argument("--insecure-mesh", action="store_true",
+                   help="plain TCP on the mesh: no certificates, no access control (anyone "
+                        "who reaches the router can put any key); recorded in report.json")
+    p.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                   help="the mesh's certificates from `formation-sitl keys` (needed with "
+                        "--zenoh-connect; default: a throw-away set in OUT/keys)")
     p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
                    help="host up to K agents (consecutive ids) in each agent process, sharing "
                         "its runtime (`agent --count K`; lockstep only). Default: 1 up to "
@@ -261,7 +269,7 @@ def _check_links(args: argparse.Namespace, ids: Sequence[int]) -> None:
             raise ConfigError(f"--relay-port: {args.relay_port} is also --gcs-port")
 
 
-def _layout(args: argparse.Namespace, n_uavs: int) -> Layout:
+def layout_from_flags(args: argparse.Namespace, n_uavs: int) -> Layout:
     """How many agents and vehicles share a process: the flags given, else the default rule
     (engine.up_plan.default_layout)."""
     for flag, k in (("--agents-per-process", args.agents_per_process),
@@ -314,6 +322,37 @@ def _signing_key(path: Path | None) -> Path | None:
     return path.resolve()
 
 
+def _check_keys(args: argparse.Namespace, cfg: UpConfig) -> UpConfig:
+    """The mesh's credentials: --insecure-mesh, --keys DIR (checked against the run's
+    processes) or up's own throw-away set; an external router needs the user's set."""
+    from dataclasses import replace
+
+    from engine.up_plan import run_identities
+    from wire.mesh_keys import read_keys
+
+    if args.insecure_mesh:
+        if args.keys is not None:
+            raise ConfigError("--keys: not with --insecure-mesh")
+        return replace(cfg, insecure_mesh=True)
+    if args.keys is None:
+        if args.zenoh_connect:
+            raise ConfigError("--zenoh-connect: the routers need the run's certificates: "
+                              "make them with `formation-sitl keys SCENARIO --out DIR`, "
+                              "start the routers with DIR/router.json5 and pass --keys DIR "
+                              "(or --insecure-mesh)")
+        return cfg
+    keys = read_keys(args.keys.resolve())
+    if keys.formation_id != cfg.scenario.name:
+        raise ConfigError(f"--keys {args.keys}: issued for formation {keys.formation_id!r}, "
+                          f"not {cfg.scenario.name!r}")
+    missing = keys.missing(run_identities(cfg))
+    if missing:
+        raise ConfigError(f"--keys {args.keys}: no certificate for {', '.join(missing[:4])}"
+                          f"{' ...' if len(missing) > 4 else ''} (issue them with "
+                          "`formation-sitl keys` and the same layout flags)")
+    return replace(cfg, keys_dir=keys.directory)
+
+
 def _check_ports_free(cfg: UpConfig) -> None:
     busy = []
     if cfg.gcs and not port_free(cfg.gcs_port):
@@ -342,7 +381,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
     _check_mesh(args, scenario)
     kills = _kills(args, scenario)
     _check_links(args, scenario.ids)
-    layout = _layout(args, len(scenario.ids))
+    layout = layout_from_flags(args, len(scenario.ids))
     http = _http(args)
     key = _signing_key(args.signing_key)
     out = args.out.resolve()  # the children run in the repository, not in this directory
@@ -360,6 +399,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
         vehicles_per_process=layout.vehicles_per_process, layout_rule=layout.rule,
         signing_key=key, argv=list(argv),
     )
+    cfg = _check_keys(args, cfg)
     problem = out_problem(out)
     if problem is not None:
         raise ConfigError(f"--out {args.out}: {problem}")
@@ -373,6 +413,10 @@ def _run(args: argparse.Namespace, prog: str, argv: list[str]) -> int:
     except (ScenarioError, ConfigError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    if cfg.insecure_mesh:
+        print(f"{prog}: WARNING: --insecure-mesh: the mesh is plain TCP without "
+              "certificates or access control; anyone who reaches the router can forge "
+              "plans, ticks and steps", file=sys.stderr)
     launcher = Launcher(cfg)
 
     def on_signal(signum: int, _frame: object) -> None:

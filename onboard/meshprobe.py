@@ -1,6 +1,7 @@
 """A mesh endpoint without a controller, for tests and for looking at a live mesh.
 
     python -m onboard.meshprobe --formation F --id 3 --connect tcp/127.0.0.1:7447
+        [--zenoh-config KEYS/agent3.json5]   (a mesh with mutual TLS: its certificate)
 
 Publishes a plan at ``--rate-hz`` (simulated time = ``time.monotonic()``, which every process
 on one machine shares, network namespaces included) from a fixed position, polls its
@@ -44,6 +45,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--connect", action="append", default=[])
     parser.add_argument("--listen", action="append", default=[])
     parser.add_argument("--lease-ms", type=float, default=None)
+    parser.add_argument("--zenoh-config", default=None,
+                        help="zenoh JSON5 file, e.g. an agent's of `formation-sitl keys` to "
+                             "join a mesh with mutual TLS")
     parser.add_argument("--plan-timeout-s", type=float, default=3.0)
     parser.add_argument("--rate-hz", type=float, default=10.0)
     parser.add_argument("--status-s", type=float, default=0.5)
@@ -55,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             formation_id=args.formation, uav_id=args.id, mode=args.mode,
             connect=tuple(args.connect), listen=tuple(args.listen),
             lease_s=None if args.lease_ms is None else args.lease_ms / 1000.0,
-            plan_timeout_s=args.plan_timeout_s,
+            plan_timeout_s=args.plan_timeout_s, config_file=args.zenoh_config,
         )
     except ConfigError as exc:
         print(f"meshprobe: {exc}", file=sys.stderr)

@@ -84,7 +84,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="another router to connect to (repeatable)")
     parser.add_argument("--lease-ms", type=float, default=DEFAULT_LEASE_S * 1000,
                         help="transport lease in ms (default %(default)g)")
-    parser.add_argument("--config", default=None, help="zenoh JSON5 config file as the base")
+    parser.add_argument("--config", "--zenoh-config", dest="config", default=None,
+                        help="zenoh JSON5 config file as the base (e.g. `formation-sitl keys`'s "
+                             "router.json5: TLS and the access control)")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     if not args.listen and args.config is None:
         args.listen = ["tcp/127.0.0.1:7447"]

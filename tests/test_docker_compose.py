@@ -20,6 +20,7 @@ import yaml
 from formation_core.scenario import load_scenario
 from formation_sitl_cli import SUBCOMMANDS
 from gcs import cli as gcs_cli
+from launcher import keys as keys_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -60,7 +61,7 @@ def test_generator_scales_with_the_scenario(tmp_path) -> None:
     # lockstep: the clock service paces the run, the vehicles follow its ticks over zenoh
     cmd = data["services"]["clock"]["command"]
     assert cmd[cmd.index("--speedup") + 1] == "4"
-    assert cmd[cmd.index("--zenoh-connect") + 1] == "tcp/zenoh:7447"
+    assert cmd[cmd.index("--zenoh-connect") + 1] == "tls/zenoh:7447"
     vehicle = data["services"]["vehicle3"]["command"]
     assert "--lockstep" in vehicle and "--speedup" not in vehicle
     assert "--lockstep" in data["services"]["agent3"]["command"]
@@ -77,7 +78,8 @@ def test_generator_scales_with_the_scenario(tmp_path) -> None:
 def test_services_images_ports_networks(compose) -> None:
     ids = load_scenario(PAPER).ids
     services = compose["services"]
-    want = {"zenoh", "gcs", "clock"} | {f"vehicle{i}" for i in ids} | {f"agent{i}" for i in ids}
+    want = {"keys", "zenoh", "gcs", "clock"} | {f"vehicle{i}" for i in ids} \
+        | {f"agent{i}" for i in ids}
     assert set(services) == want
     # the network: one user-defined bridge with a subnet every fixed address lies in
     (net_name,) = compose["networks"]
@@ -139,12 +141,18 @@ def test_links_meet(compose) -> None:
             assert flag(cmd, "--api-url") == f"udpout:{ip(f'agent{i}')}:{agent_port}"
             assert set(svc["depends_on"]) == {"gcs", f"agent{i}"}
         if cmd[0] in ("vehicle", "agent", "clock"):  # the lockstep participants
-            assert flag(cmd, "--zenoh-connect") == "tcp/zenoh:" + zenoh_listen.rsplit(":", 1)[1]
+            assert flag(cmd, "--zenoh-connect") == "tls/zenoh:" + zenoh_listen.rsplit(":", 1)[1]
+            name = "clock" if cmd[0] == "clock" else f"{cmd[0]}{flag(cmd, '--id')}"
+            assert flag(cmd, "--zenoh-config") == f"/keys/{name}.json5"  # its own certificate
+            assert "keys:/keys:ro" in svc["volumes"]
         if cmd[0] in ("agent", "clock"):
             assert svc["depends_on"] == ["zenoh"]
     zcmd = services["zenoh"]["command"]
     assert {a for a in zcmd if a.startswith("-")} <= ZENOHD_FLAGS
-    assert re.match(r"^tcp/0\.0\.0\.0:7447$", zenoh_listen)
+    assert re.match(r"^tls/0\.0\.0\.0:7447$", zenoh_listen)
+    assert flag(zcmd, "--config") == "/keys/router.json5"
+    assert services["zenoh"]["depends_on"] == {
+        "keys": {"condition": "service_completed_successfully"}}
 
 
 def _local_args(args: list[str], tmp_path: Path) -> list[str]:
@@ -156,11 +164,13 @@ def _local_args(args: list[str], tmp_path: Path) -> list[str]:
             assert Path(a).exists(), a
         elif a.startswith("/data/"):
             a = str(tmp_path / a[len("/data/"):])
+        elif a == "/keys" or a.startswith("/keys/"):
+            a = str(tmp_path / "keys") + a[len("/keys"):]
         out.append(a)
     return out
 
 
-@pytest.mark.parametrize("role", ["gcs", "vehicle", "agent", "clock"])
+@pytest.mark.parametrize("role", ["gcs", "vehicle", "agent", "clock", "keys"])
 def test_each_service_command_is_a_valid_command_of_this_project(compose, role, tmp_path
                                                                  ) -> None:
     cmds = [svc["command"] for svc in compose["services"].values()
@@ -168,6 +178,8 @@ def test_each_service_command_is_a_valid_command_of_this_project(compose, role, 
     assert cmds, role
     for cmd in cmds:
         assert cmd[0] in SUBCOMMANDS
+    # the keys service's volume first: the mesh services' --zenoh-config files
+    assert keys_cli.main(_local_args(compose["services"]["keys"]["command"][1:], tmp_path)) == 0
     if role == "gcs":
         for cmd in cmds:
             assert gcs_cli.main([*_local_args(cmd[1:], tmp_path), "--check"]) == 0, cmd
@@ -194,6 +206,9 @@ def test_each_service_command_is_a_valid_command_of_this_project(compose, role, 
         except Exception as exc:  # parsers that raise their own usage error
             pytest.fail(f"{role} rejects {cmd}: {exc}")
         assert Path(ns.scenario).exists()
+        zconf = getattr(ns, "zenoh_config", None)
+        if zconf is not None:  # a path in the keys volume
+            assert Path(zconf).parent == tmp_path / "keys", cmd
         if role == "vehicle":
             link = importlib.import_module("wire.link")
             for url in (*ns.gcs_url, ns.api_url):  # parsed only: nothing is opened
@@ -215,3 +230,32 @@ def test_dockerfile() -> None:
                 "scenarios",
                 "pyproject.toml", "formation_sitl_cli.py"):
         assert pkg in copied, pkg
+
+
+def test_the_keys_service_issues_every_certificate_the_mesh_services_use(compose, tmp_path
+                                                                           ) -> None:
+    """The keys service's command, run here (its volume a temporary directory), writes a
+    config for every --zenoh-config of the compose file, and those configs work: a router on
+    router.json5 (the zenoh service's) takes each mesh service's certificate over TLS, and
+    its certificate names the host the services connect to."""
+    import zenoh
+    from cryptography import x509
+
+    from vehicle_sim.testing import free_tcp_port
+    from wire.session import session_config
+
+    services = compose["services"]
+    assert keys_cli.main(_local_args(services["keys"]["command"][1:], tmp_path)) == 0
+    keys = tmp_path / "keys"
+    used = [Path(_local_args([c[c.index("--zenoh-config") + 1]], tmp_path)[0])
+            for c in (s["command"] for s in services.values()) if "--zenoh-config" in c]
+    assert len(used) == 1 + 2 * len(load_scenario(PAPER).ids)  # the clock, agents, vehicles
+    router_conf = Path(_local_args([services["zenoh"]["command"][1]], tmp_path)[0])
+    cert = x509.load_pem_x509_certificate((keys / "router.pem").read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "zenoh" in san.get_values_for_type(x509.DNSName)
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    with zenoh.open(session_config("router", config_file=router_conf, listen=[ep])):
+        for conf in used:
+            zenoh.open(session_config("client", config_file=conf, connect=[ep],
+                                      connect_timeout_ms=5000)).close()

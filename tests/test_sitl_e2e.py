@@ -42,6 +42,7 @@ from formation_core.scenario import load_scenario
 from gcs.tlog import iter_tlog
 from launcher.up import port_free
 from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
+from wire.rundir import RUN_FACT_KEYS
 from wire.runfile import load_record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,9 +54,7 @@ PLAN_TIMEOUT_S = SCENARIO.fsm.plan_timeout_s  # 5 s: silent this long = gone (I6
 COMMANDS_SPEEDUP = 5.0  # the dissolve/form run is paced so that a test can follow it
 STATE = {"S1": 1, "S2": 2, "S3": 3, "S4": 4, "S5": 5}
 # report fields that measure the host (wall time, solver time, process bookkeeping)
-WALL_CLOCK_KEYS = {"wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock",
-                   "deaths", "mode", "lockstep", "speedup", "network", "interrupted",
-                   "layout", "signing", "refused"}
+WALL_CLOCK_KEYS = RUN_FACT_KEYS  # up = sim in every other key
 
 BLACKOUT_ID, BLACKOUT_START_S, BLACKOUT_END_S = 3, 80.0, 90.0  # in S3, away from I3/I7
 KILL_ID, KILL_AT_S = 5, 140.0  # in S3 again, before the ADR is sensed (~155 s)
@@ -1134,4 +1133,72 @@ def test_signed_up_is_sims_run_and_an_unsigned_command_is_refused_by_every_vehic
     assert f"REFUSED {unsigned} (MAVLink: unsigned {unsigned})" in run.stderr()
     assert same_run(rep, sim["report"]) == {}
     assert_same_record(run.out / "trajectories.npz", sim["record"])
+    assert run.leftovers == [] and run.busy_ports == []
+
+
+def _intruded_up(tmp_path: Path, *flags: str) -> tuple[SitlRun, dict[str, Any], dict]:
+    """A 100 s paper `up` with tests/mesh_intruder.py on its router the whole run: the run,
+    `sim`'s, and the intruder's last line."""
+    short = paper_until(tmp_path / "paper100.toml", 100.0)
+    sim = run_sim(short, tmp_path / "sim")
+    run = start_up(short, tmp_path / "up", "--speedup", "5", *flags)
+    plain = "--insecure-mesh" in flags
+    intruder = subprocess.Popen(
+        [sys.executable, str(ROOT / "tests" / "mesh_intruder.py"), "--endpoint",
+         f"{'tcp' if plain else 'tls'}/127.0.0.1:{run.ports.zenoh}",
+         "--keys", str(run.out / "keys"), "--formation", load_scenario(short).name,
+         *(["--plain"] if plain else [])],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        run.finish(timeout_s=RUN_TIMEOUT_S)
+    finally:
+        intruder.terminate()
+        out, _ = intruder.communicate(timeout=30)
+        run.kill()
+    done = [json.loads(x) for x in out.splitlines() if x.startswith('{"event": "done"')]
+    assert done and done[0]["forged"] > 10, out  # it heard UAV 3 and forged all the while
+    return run, sim, done[0]
+
+
+def test_default_up_keeps_intruders_out_and_stays_sims_run(tmp_path: Path) -> None:
+    """Default `up` (mutual TLS, access control on its router), with two intruders on the
+    router the whole run (tests/mesh_intruder.py): one without a certificate does not
+    connect; one holding UAV 2's certificate hears UAV 3's plans but its forgeries on UAV 3's
+    key, on the clock's tick and on UAV 3's token are denied by the router, and its
+    forgeries on UAV 2's own key naming UAV 3 are dropped by every agent that hears them and
+    counted in report.json's "refused". The run is `sim`'s bit for bit."""
+    run, sim, intruder = _intruded_up(tmp_path)
+    assert intruder["no_cert"] == "refused", intruder
+    rep = run.report
+    assert run.returncode == sim["returncode"], run.stderr()
+    assert rep["mesh_security"]["mode"] == "mtls" and rep["mesh_security"]["tls"] is True
+    mismatch = sum(a["mesh"]["dropped_key_mismatch"] for a in rep["agents"].values())
+    assert mismatch > 0, rep["agents"]
+    assert rep["refused"]["mesh"].get("dropped_key_mismatch") == mismatch, rep["refused"]
+    assert f"REFUSED {rep['refused']['total']}" in run.stderr()
+    # UAV 3's forged plans never arrived as newer ones (the issue's 87 'restarts')
+    assert all(a["mesh"].get("restarts", 0) == 0 for a in rep["agents"].values())
+    diff = same_run(rep, sim["report"])
+    mesh_up, mesh_sim = diff.pop("agents.mesh", ({}, {}))
+    for i, m in mesh_up.items():  # the refused forgeries aside, each agent heard sim's plans
+        n = m.pop("dropped_key_mismatch")
+        m["received"] -= n
+        m["decoded"] -= n
+        assert mesh_sim[i].pop("dropped_key_mismatch") == 0
+    assert diff == {} and mesh_up == mesh_sim
+    assert_same_record(run.out / "trajectories.npz", sim["record"])
+    assert run.leftovers == [] and run.busy_ports == []
+
+
+def test_the_same_forger_on_an_insecure_mesh_changes_the_run(tmp_path: Path) -> None:
+    """The control: with --insecure-mesh (loudly warned, recorded) the same forger, without
+    any certificate, gets UAV 3's forged plans taken (restarts counted) and the run is no
+    longer `sim`'s: what the certificates and the router's rules stop above."""
+    run, sim, _ = _intruded_up(tmp_path, "--insecure-mesh")
+    rep = run.report
+    assert rep["mesh_security"] == {"mode": "insecure", "tls": False, "access_control": False}
+    assert "WARNING: --insecure-mesh" in run.stderr()
+    assert not (run.out / "keys").exists()
+    assert sum(a["mesh"].get("restarts", 0) for a in rep["agents"].values()) > 0
+    assert same_run(rep, sim["report"]) != {}
     assert run.leftovers == [] and run.busy_ports == []

@@ -35,8 +35,8 @@ from formation_core.metrics import json_ready
 from formation_core.record import RunRecord
 from wire.runfile import save_record
 
-__all__ = ["EXIT_SAFETY", "SAFETY_KEYS", "UNSET", "RunFacts", "RunResult", "exit_status",
-           "provenance", "summary_line", "write_provenance", "write_run"]
+__all__ = ["EXIT_SAFETY", "RUN_FACT_KEYS", "SAFETY_KEYS", "UNSET", "RunFacts", "RunResult",
+           "exit_status", "provenance", "summary_line", "write_provenance", "write_run"]
 
 # the report's safety counts: any of them non-zero makes `sim`, `up` and `mc` exit 4
 SAFETY_KEYS = ("separation_violations", "nfz_incursions", "radar_detections",
@@ -80,6 +80,14 @@ class _Unset:
 
 UNSET: Any = _Unset()
 
+# report.json keys that say how a run ran (host, processes, wall time, the flags that change
+# no number), not what it computed: a lockstep `up` and `sim` of one scenario differ in these
+# alone, and are compared in every other key, bit for bit
+RUN_FACT_KEYS = frozenset({
+    "wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock", "deaths",
+    "mode", "lockstep", "speedup", "network", "interrupted", "layout", "signing",
+    "mesh_security", "refused"})
+
 
 @dataclass(frozen=True)
 class RunFacts:
@@ -94,6 +102,7 @@ class RunFacts:
     processes: dict[str, int | None] = UNSET  # each child's return code
     layout: dict[str, Any] = UNSET  # up: how many agents/vehicles share a process, and why
     signing: bool = UNSET  # up: MAVLink 2 signing on every vehicle link (--signing-key)
+    mesh_security: dict[str, Any] = UNSET  # up: mutual TLS and access control, or insecure
     deaths: list[dict[str, Any]] = UNSET
     network: dict[str, Any] = UNSET  # up's network flags, as given
     agents: dict[str, Any] = UNSET  # each agent's exit summary line

@@ -103,7 +103,7 @@ def session_config(
     return conf
 
 
-def client_config(connect: Sequence[str], config_file: str | None = None,
+def client_config(connect: Sequence[str], config_file: str | Path | None = None,
                   lease_ms: int = LOCKSTEP_LEASE_MS) -> zenoh.Config:
     """A lockstep participant's (not an agent's): a client of the routers `connect`."""
     return session_config("client", config_file=config_file or None, connect=connect,
