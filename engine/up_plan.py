@@ -100,8 +100,11 @@ def cli_argv(*args: str) -> list[str]:
 # the default process layout (docs/SITL.md "Process layout", measured there): small
 # formations one process per agent and per vehicle, as the paper's scenario always ran
 SMALL_FLEET_UAVS = 10
-AGENT_PROCESSES_PER_CORE = 3  # above SMALL_FLEET_UAVS: about this many agent processes a core
-MAX_AGENTS_PER_PROCESS = 8  # ... but no more agents a process (17 stalled a 100-UAV run)
+# above SMALL_FLEET_UAVS, one agent process a core: with one zenoh session a process and the
+# cells, fewer processes cost less start-up and memory (2 processes of 25 ran a 50-UAV grid in
+# 14.8-16.6 s and 512 MB, 7 of 8 in 18.2-19.8 s and 1,020 MB)
+AGENT_PROCESSES_PER_CORE = 1
+MAX_AGENTS_PER_PROCESS = 64  # ... and no more agents a process than measured (63 at 250 UAVs)
 VEHICLES_PER_PROCESS = 25  # above SMALL_FLEET_UAVS
 
 

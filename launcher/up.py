@@ -157,8 +157,8 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
     p.add_argument("--agents-per-process", type=int, default=None, metavar="K",
                    help="host up to K agents (consecutive ids) in each agent process, sharing "
                         "its runtime (`agent --count K`; lockstep only). Default: 1 up to "
-                        f"{SMALL_FLEET_UAVS} UAVs and with --realtime; above, about "
-                        f"{AGENT_PROCESSES_PER_CORE} agent processes per core, at most "
+                        f"{SMALL_FLEET_UAVS} UAVs and with --realtime; above, "
+                        f"{AGENT_PROCESSES_PER_CORE} agent process(es) per core, at most "
                         f"{MAX_AGENTS_PER_PROCESS} agents a process. An agent "
                         "--kill-agent names always gets a process of its own")
     p.add_argument("--vehicles-per-process", type=int, default=None, metavar="K",

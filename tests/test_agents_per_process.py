@@ -46,15 +46,16 @@ def test_small_formations_and_real_time_one_per_process_large_ones_grouped() -> 
     assert default_layout(5, 2, realtime=False) == one  # the paper's layout
     assert default_layout(SMALL_FLEET_UAVS, 2, realtime=False) == one
     assert default_layout(250, 2, realtime=True) == one  # agents would share the GIL late
-    # above: about 3 agent processes a core, at most 8 agents a process, 25 vehicles a process
-    assert default_layout(20, 2, realtime=False) == Layout(4, 25, "grouped")
-    assert default_layout(50, 2, realtime=False) == Layout(8, 25, "grouped")
+    # above: one agent process a core, at most 64 agents a process, 25 vehicles a process
+    assert default_layout(20, 2, realtime=False) == Layout(10, 25, "grouped")
+    assert default_layout(50, 2, realtime=False) == Layout(25, 25, "grouped")
     assert default_layout(250, 2, realtime=False) == Layout(MAX_AGENTS_PER_PROCESS, 25,
                                                             "grouped")
-    assert default_layout(20, 8, realtime=False) == Layout(1, 25, "grouped")
-    for n in (11, 20, 40, 48):
+    assert len(process_groups(range(1, 251), MAX_AGENTS_PER_PROCESS)) == 4
+    assert default_layout(20, 8, realtime=False) == Layout(3, 25, "grouped")
+    for n in (11, 20, 40, 128):
         lay = default_layout(n, 2, realtime=False)
-        assert len(process_groups(range(1, n + 1), lay.agents_per_process)) <= 6
+        assert len(process_groups(range(1, n + 1), lay.agents_per_process)) == 2
 
 
 def test_the_plan_hosts_k_vehicles_per_process_each_on_its_own_api_port(tmp_path: Path
