@@ -171,6 +171,8 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
             last_put = progress = t_put
             while not clock.complete() and not stop.is_set():
                 for kind, value in inbox.take(POLL_S):
+                    if stop.is_set():  # what goes after a stop was asked for (a terminal's
+                        break  # Ctrl-C reaches every process) is the shutdown, not a death
                     progress = time.monotonic()
                     if kind == "vehicle":
                         clock.on_vehicle(value)
