@@ -181,7 +181,7 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
                     else:
                         clock.mark_dead(value[1], value[0], "liveliness")
                 now = time.monotonic()
-                if clock.complete():
+                if clock.complete() or stop.is_set():
                     break
                 if now - progress > hang_grace_s:
                     for what, uav in clock.waiting_for():

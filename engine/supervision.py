@@ -14,7 +14,6 @@ told to stop as soon as every vehicle has ended), the router last.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import sys
 import time
@@ -103,11 +102,11 @@ class Supervisor:
 
     def _issue_keys(self, directory: Path) -> None:
         """A throw-away CA and a certificate for every process of the run (wire/mesh_keys.py),
-        in place of an earlier run's."""
+        in place of an earlier run's (launcher.up checked it is one)."""
         from wire.mesh_keys import issue_keys
 
-        shutil.rmtree(directory, ignore_errors=True)
-        issue_keys(directory, self.cfg.scenario.name, run_identities(self.cfg))
+        issue_keys(directory, self.cfg.scenario.name, run_identities(self.cfg),
+                   issued_by="up")
 
     def _start_services(self, run: UpPlan, env: dict[str, str]) -> float:
         """The warm-up, the router and the recording ground station at once (none needs

@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> str:
     """Issue the set `args` asks for; the line that says what was written."""
-    from launcher.up import _parse_kill, layout_from_flags
+    from launcher.up import layout_from_flags, parse_kill
 
     scenario = load_scenario(resolve_scenario(args.scenario))
     problem = formation_id_problem(scenario.name)
@@ -67,16 +67,20 @@ def run(args: argparse.Namespace) -> str:
         raise ConfigError(f"--mount: must be an absolute path (got {args.mount})")
     hosts = list(dict.fromkeys([*DEFAULT_HOSTS, *args.host]))
     layout = layout_from_flags(args, len(scenario.ids))
-    alone = [_parse_kill(k)[0] for k in args.kill_agent]
+    alone = [parse_kill(k)[0] for k in args.kill_agent]
     who = identities(process_groups(scenario.ids, layout.agents_per_process, alone),
                      process_groups(scenario.ids, layout.vehicles_per_process))
     problem = out_problem(args.out)
     if problem is not None:
         raise ConfigError(f"--out {args.out}: {problem}")
     try:
-        issue_keys(args.out, scenario.name, who, hosts, args.mount, args.days)
+        issue_keys(args.out, scenario.name, who, hosts, args.mount, args.days,
+                   layout={"agents_per_process": layout.agents_per_process,
+                           "vehicles_per_process": layout.vehicles_per_process})
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: {exc.strerror or exc}") from None
     return (f"formation-sitl keys: {len(who)} certificates for formation {scenario.name!r} "
             f"in {args.out} (agents {layout.agents_per_process} a process, vehicles "
             f"{layout.vehicles_per_process}; router hosts {', '.join(hosts)}; "

@@ -77,7 +77,7 @@ class Launcher(Supervisor):
         return finish_run(self, wall_s)
 
 
-def _parse_kill(text: str) -> tuple[int, float]:
+def parse_kill(text: str) -> tuple[int, float]:
     try:
         vid_s, t_s = text.split("@")
         vid, t = int(vid_s), float(t_s)
@@ -228,7 +228,7 @@ def _check_mesh(args: argparse.Namespace, scenario: Scenario) -> None:
 def _kills(args: argparse.Namespace, scenario: Scenario) -> list[tuple[int, float]]:
     """The agents up kills, (UAV id, simulated s): --kill-agent, and in real time the
     scenario's agent_crash events too."""
-    kills = [_parse_kill(k) for k in args.kill_agent]
+    kills = [parse_kill(k) for k in args.kill_agent]
     for text, (vid, t_kill) in zip(args.kill_agent, kills, strict=True):
         _vehicle(f"--kill-agent {text!r}: ID", vid, scenario.ids)
         if t_kill >= scenario.duration_s:
@@ -327,9 +327,6 @@ def _check_keys(args: argparse.Namespace, cfg: UpConfig) -> UpConfig:
     processes) or up's own throw-away set; an external router needs the user's set."""
     from dataclasses import replace
 
-    from engine.up_plan import run_identities
-    from wire.mesh_keys import read_keys
-
     if args.insecure_mesh:
         if args.keys is not None:
             raise ConfigError("--keys: not with --insecure-mesh")
@@ -340,14 +337,64 @@ def _check_keys(args: argparse.Namespace, cfg: UpConfig) -> UpConfig:
                               "make them with `formation-sitl keys SCENARIO --out DIR`, "
                               "start the routers with DIR/router.json5 and pass --keys DIR "
                               "(or --insecure-mesh)")
+        _check_own_keys_dir(cfg.out / "keys")
         return cfg
-    keys = read_keys(args.keys.resolve())
+    plain = [ep for ep in args.zenoh_connect if not ep.startswith("tls/")]
+    if plain:
+        raise ConfigError(f"--zenoh-connect {plain[0]}: the mesh is TLS (a tls/HOST:PORT "
+                          "endpoint), or plain with --insecure-mesh")
+    return _users_keys(args, cfg)
+
+
+def _check_own_keys_dir(directory: Path) -> None:
+    """up replaces OUT/keys with each run's set: never a link, nor a set of `keys`."""
+    from wire.mesh_keys import MANIFEST
+
+    if directory.is_symlink():
+        raise ConfigError(f"--out: {directory} is a symbolic link; up writes each run's "
+                          "certificates there (pass a set with --keys)")
+    manifest = directory / MANIFEST
+    if manifest.is_file() and '"issued_by": "up"' not in manifest.read_text(errors="replace"):
+        raise ConfigError(f"--out: {directory} holds a set of `formation-sitl keys`, which "
+                          f"up would replace: pass it with --keys {directory}, or another --out")
+
+
+def _users_keys(args: argparse.Namespace, cfg: UpConfig) -> UpConfig:
+    """--keys DIR: for this formation, seen where its configs say, valid now, naming the
+    routers' hosts, with a certificate for every process this host starts (in the layout
+    it was issued for, unless a layout flag says otherwise)."""
+    import datetime
+    from dataclasses import replace
+
+    from engine.up_plan import run_identities
+    from wire.mesh_keys import read_keys
+
+    where = f"--keys {args.keys}"
+    try:
+        keys = read_keys(args.keys.resolve())
+    except ConfigError as exc:
+        raise ConfigError(f"--keys: {exc}") from None
     if keys.formation_id != cfg.scenario.name:
-        raise ConfigError(f"--keys {args.keys}: issued for formation {keys.formation_id!r}, "
+        raise ConfigError(f"{where}: issued for formation {keys.formation_id!r}, "
                           f"not {cfg.scenario.name!r}")
-    missing = keys.missing(run_identities(cfg))
+    if keys.mount is not None and keys.mount != keys.directory:
+        raise ConfigError(f"{where}: its configs name the files at {keys.mount} (issued "
+                          f"with --mount, or moved): issue it again where it is used")
+    if keys.not_after is not None and keys.not_after <= datetime.datetime.now(datetime.UTC):
+        raise ConfigError(f"{where}: expired {keys.not_after:%Y-%m-%d %H:%M} UTC")
+    for ep in args.zenoh_connect:
+        host = ep.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+        if host not in keys.hosts:
+            raise ConfigError(f"--zenoh-connect {ep}: the router's certificate names "
+                              f"{', '.join(keys.hosts)}, not {host} (keys --host {host})")
+    if keys.layout and args.agents_per_process is None and args.vehicles_per_process is None:
+        cfg = replace(cfg, agents_per_process=keys.layout["agents_per_process"],
+                      vehicles_per_process=keys.layout["vehicles_per_process"],
+                      layout_rule="the key set's")
+    wanted = [i for i in run_identities(cfg) if not (cfg.zenoh_connect and i.role == "router")]
+    missing = keys.missing(wanted)
     if missing:
-        raise ConfigError(f"--keys {args.keys}: no certificate for {', '.join(missing[:4])}"
+        raise ConfigError(f"{where}: no certificate for {', '.join(missing[:4])}"
                           f"{' ...' if len(missing) > 4 else ''} (issue them with "
                           "`formation-sitl keys` and the same layout flags)")
     return replace(cfg, keys_dir=keys.directory)

@@ -22,14 +22,16 @@ __all__ = ["MeshConfig", "zenoh_config"]
 class MeshConfig:
     """How an agent joins the mesh.
 
-    Without ``config_file``: ``mode`` None means "peer", ``lease_s`` None means
-    :data:`DEFAULT_LEASE_S` (2 s, for fast leave detection; zenoh's own default is 10 s), or
-    in lockstep ``wire.session.LOCKSTEP_LEASE_MS`` (30 s: presence follows the clock there),
-    multicast scouting is off unless ``multicast_scouting`` is True. With ``config_file`` (a
-    zenoh JSON5 file) the file is the base and only the fields given here (not None, not
-    empty) are written over it. ``connect``/``listen`` are zenoh endpoints
-    (``tcp/10.0.0.1:7447``). In client mode, open() waits up to ``connect_timeout_s`` for a
-    router. ``plan_timeout_s`` is FsmConfig.plan_timeout_s.
+    ``mode`` None means "peer", ``lease_s`` None means :data:`DEFAULT_LEASE_S` (2 s, for
+    fast leave detection; zenoh's own default is 10 s), or in lockstep
+    ``wire.session.LOCKSTEP_LEASE_MS`` (30 s: presence follows the clock there), multicast
+    scouting is off unless ``multicast_scouting`` is True. With ``config_file`` (a zenoh
+    JSON5 file) the file is the base: the fields given here (not None, not empty) are
+    written over it, and so are those defaults where the file leaves zenoh's own (a file of
+    `formation-sitl keys` adds TLS only); ``mode`` None then keeps the file's.
+    ``connect``/``listen`` are zenoh endpoints (``tcp/10.0.0.1:7447``). In client mode,
+    open() waits up to ``connect_timeout_s`` for a router. ``plan_timeout_s`` is
+    FsmConfig.plan_timeout_s.
     """
 
     formation_id: str
@@ -78,15 +80,27 @@ class MeshConfig:
 
 
 
+_LEASE_KEY, _MULTICAST_KEY = "transport/link/tx/lease", "scouting/multicast/enabled"
+
+
+def _file_sets(path: str | Path, key: str) -> bool:
+    """Whether the zenoh config file at `path` gives `key` a value other than zenoh's own
+    default (a file that only adds TLS, as `formation-sitl keys` writes, sets neither)."""
+    return zenoh.Config.from_file(str(path)).get_json(key) != zenoh.Config().get_json(key)
+
+
 def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
     """The zenoh Config of ``cfg`` (see :class:`MeshConfig` for the precedence rules)."""
-    if cfg.config_file is not None:
-        mode, lease_s, multicast = cfg.mode, cfg.lease_s, cfg.multicast_scouting
-    else:
-        mode = cfg.mode or "peer"
-        lease_s = cfg.lease_s if cfg.lease_s is not None else (
-            LOCKSTEP_LEASE_MS / 1000.0 if cfg.lockstep else DEFAULT_LEASE_S)
-        multicast = bool(cfg.multicast_scouting)
+    lease_s = cfg.lease_s if cfg.lease_s is not None else (
+        LOCKSTEP_LEASE_MS / 1000.0 if cfg.lockstep else DEFAULT_LEASE_S)
+    multicast: bool | None = bool(cfg.multicast_scouting)
+    mode = cfg.mode or "peer"
+    if cfg.config_file is not None:  # what the file leaves at zenoh's default gets ours
+        mode = cfg.mode  # None: the file's (zenoh's default is peer, as ours)
+        if cfg.lease_s is None and _file_sets(cfg.config_file, _LEASE_KEY):
+            lease_s = None
+        if cfg.multicast_scouting is None and _file_sets(cfg.config_file, _MULTICAST_KEY):
+            multicast = None
     return session_config(
         mode, config_file=cfg.config_file, connect=cfg.connect, listen=cfg.listen,
         lease_ms=None if lease_s is None else round(lease_s * 1000), multicast=multicast,

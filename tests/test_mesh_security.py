@@ -58,8 +58,10 @@ def test_a_key_set_holds_every_identity_and_reads_back(tmp_path: Path) -> None:
                              (tmp_path / "k" / f"{ident.name}.pem").read_bytes()) == ident.name
         zenoh.Config.from_file(str(back.config(ident.name)))  # zenoh takes each config
     assert not list((tmp_path / "k").glob("ca.key"))  # the CA's key is never kept
-    (tmp_path / "k" / "agent3.pem").unlink()
-    with pytest.raises(ConfigError, match=r"agent3\.pem is missing"):
+    (tmp_path / "k" / "agent3.key").unlink()  # a host holds its own processes' keys only
+    assert read_keys(tmp_path / "k").missing(who) == ["agent3"]
+    (tmp_path / "k" / "ca.pem").unlink()
+    with pytest.raises(ConfigError, match=r"ca\.pem: No such file"):
         read_keys(tmp_path / "k")
 
 
@@ -184,10 +186,22 @@ def test_keys_command_and_ups_checks_of_it(tmp_path: Path) -> None:
         return subprocess.run([*cli, "up", "paper", "--out", str(tmp_path / "up"), *flags],
                               capture_output=True, text=True, cwd=ROOT, timeout=60)
 
+    moved = tmp_path / "moved"
+    (tmp_path / "k").rename(moved)  # a copy elsewhere: its configs name the old place
+    subprocess.run([*cli, "keys", "paper", "--out", str(tmp_path / "k"), "--host", "10.0.0.7"],
+                   capture_output=True, check=True, cwd=ROOT)
+    subprocess.run([*cli, "keys", "paper", "--out", str(tmp_path / "up" / "keys")],
+                   capture_output=True, check=True, cwd=ROOT)
     for flags, want in [
         (("--zenoh-connect", "tls/10.0.0.7:7447"), "--zenoh-connect: the routers need"),
+        ((), "holds a set of `formation-sitl keys`, which up would replace"),
+        (("--keys", str(moved)), "its configs name the files at"),
+        (("--keys", str(tmp_path / "k"), "--zenoh-connect", "tls/10.0.0.8:7447"),
+         "names localhost, 127.0.0.1, 10.0.0.7, not 10.0.0.8"),
         (("--keys", str(tmp_path / "k"), "--insecure-mesh"), "--keys: not with"),
-        (("--keys", str(tmp_path / "nowhere")), "make it with `formation-sitl keys`"),
+        (("--keys", str(tmp_path / "k"), "--zenoh-connect", "tcp/10.0.0.7:7447"),
+         "the mesh is TLS"),
+        (("--keys", str(tmp_path / "nowhere")), "--keys: " + str(tmp_path / "nowhere")),
         (("--keys", str(tmp_path / "k"), "--vehicles-per-process", "5"),
          "no certificate for vehicles1-5"),
     ]:
@@ -197,3 +211,29 @@ def test_keys_command_and_ups_checks_of_it(tmp_path: Path) -> None:
     bad = subprocess.run([*cli, "keys", "paper", "--out", str(tmp_path / "k2"), "--mount",
                           "rel/path"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "--mount" in bad.stderr
+
+
+def test_an_agents_key_config_adds_tls_and_keeps_the_agents_lease_and_scouting(
+        tmp_path: Path) -> None:
+    """A keys config sets TLS only: the agent keeps its lease (30 s in lockstep, 2 s free
+    running) and multicast scouting off; a file that sets them keeps its own."""
+    from onboard.mesh_config import MeshConfig, zenoh_config
+
+    keys = issue_keys(tmp_path / "k", FID, identities(PAPER_IDS, PAPER_IDS))
+    ep = ("tls/127.0.0.1:7447",)
+
+    def got(conf: zenoh.Config, key: str) -> object:
+        return json.loads(conf.get_json(key))
+
+    for lockstep, lease_ms in ((True, 30000), (False, 2000)):
+        conf = zenoh_config(MeshConfig(FID, 2, mode="client", connect=ep, lockstep=lockstep,
+                                       config_file=keys.config("agent2")))
+        assert got(conf, "transport/link/tx/lease") == lease_ms
+        assert got(conf, "scouting/multicast/enabled") is False
+        assert got(conf, "transport/link/tls/connect_certificate").endswith("agent2.pem")
+    own = tmp_path / "own.json5"
+    own.write_text('{transport: {link: {tx: {lease: 5000}}}, scouting: {multicast: '
+                   '{enabled: true}}}')
+    conf = zenoh_config(MeshConfig(FID, 2, mode="client", connect=ep, config_file=own))
+    assert got(conf, "transport/link/tx/lease") == 5000
+    assert got(conf, "scouting/multicast/enabled") is True

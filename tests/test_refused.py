@@ -37,3 +37,11 @@ def test_forged_payloads_and_unsigned_frames_are_summed_and_named() -> None:
     line = summary_line("x", {**REPORT, "refused": refused}, Path("/o"))
     assert ("; REFUSED 24 (mesh: dropped_malformed 1, dropped_key_mismatch 4, "
             "hub_callback_errors 6; MAVLink: bad_crc 1, unsigned 12) -> /o/report.json") in line
+
+
+def test_an_insecure_mesh_is_named_on_the_line_a_secure_one_is_not() -> None:
+    insecure = {"mode": "insecure", "tls": False, "access_control": False}
+    line = summary_line("x", {**REPORT, "mesh_security": insecure}, Path("/o"))
+    assert line.endswith("; INSECURE MESH (plain TCP, no access control) -> /o/report.json")
+    secure = {"mode": "mtls", "tls": True, "keys": "/o/keys", "access_control": "embedded router"}
+    assert "INSECURE" not in summary_line("x", {**REPORT, "mesh_security": secure}, Path("/o"))

@@ -1198,6 +1198,7 @@ def test_the_same_forger_on_an_insecure_mesh_changes_the_run(tmp_path: Path) -> 
     rep = run.report
     assert rep["mesh_security"] == {"mode": "insecure", "tls": False, "access_control": False}
     assert "WARNING: --insecure-mesh" in run.stderr()
+    assert "; INSECURE MESH (plain TCP, no access control) -> " in run.stderr()  # the summary
     assert not (run.out / "keys").exists()
     assert sum(a["mesh"].get("restarts", 0) for a in rep["agents"].values()) > 0
     assert same_run(rep, sim["report"]) != {}

@@ -20,11 +20,15 @@ A key directory (``up``'s OUT/keys/, or `formation-sitl keys`'s) holds::
 
 from __future__ import annotations
 
+import datetime
 import json
+import shutil
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from cryptography import x509
 
 from formation_core.errors import ConfigError
 from wire.keys import (
@@ -144,6 +148,10 @@ class KeySet:
     formation_id: str
     identities: tuple[Identity, ...]
     hosts: tuple[str, ...] = DEFAULT_HOSTS
+    mount: Path | None = None  # where its configs say the files are (None: `directory`)
+    issued_by: str = "keys"  # "up" (a run's throw-away set) or "keys" (the command)
+    layout: dict[str, int] = field(default_factory=dict)  # agents/vehicles_per_process
+    not_after: datetime.datetime | None = None  # the CA's end of validity
     by_name: dict[str, Identity] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -156,51 +164,65 @@ class KeySet:
         return self.directory / f"{name}.json5"
 
     def missing(self, wanted: Sequence[Identity]) -> list[str]:
-        """The names of `wanted` this set has not issued as they are (role and UAVs)."""
-        return [w.name for w in wanted if self.by_name.get(w.name) != w]
+        """The names of `wanted` this set has not issued as they are (role and UAVs), or
+        whose files are not here (a host needs only its own processes' files)."""
+        return [w.name for w in wanted if self.by_name.get(w.name) != w or not all(
+            (self.directory / f"{w.name}{ext}").is_file() for ext in (".pem", ".key", ".json5"))]
 
 
 def issue_keys(directory: Path, fid: str, who: Sequence[Identity],
                hosts: Sequence[str] = DEFAULT_HOSTS, mount: Path | None = None,
-               days: float = 30.0) -> KeySet:
-    """A new CA and one certificate, key and zenoh config per identity in `directory`
-    (created; files of an earlier set replaced); `mount`: where the processes see the
-    directory (compose: a volume), default `directory` itself."""
-    directory.mkdir(parents=True, exist_ok=True)
-    seen = mount or directory.resolve()
+               days: float = 30.0, issued_by: str = "keys",
+               layout: dict[str, int] | None = None) -> KeySet:
+    """A new CA and one certificate, key and zenoh config per identity in `directory`, in
+    place of whatever it held (written beside it, then moved in: a process never reads half
+    a set); `mount`: where the processes see the directory (compose: a volume), default
+    `directory` itself."""
+    final = directory.resolve()
+    seen = mount or final
+    fresh = final.with_name(f".{final.name}.new")
+    shutil.rmtree(fresh, ignore_errors=True)
+    fresh.mkdir(parents=True)
     ca = CertificateAuthority(f"formation-sitl {fid} mesh CA", days)
-    (directory / CA_FILE).write_bytes(ca.cert_pem)
+    (fresh / CA_FILE).write_bytes(ca.cert_pem)
     for ident in who:
-        ca.issue(ident.name, hosts).write(directory / f"{ident.name}.pem",
-                                          directory / f"{ident.name}.key")
+        ca.issue(ident.name, hosts).write(fresh / f"{ident.name}.pem",
+                                          fresh / f"{ident.name}.key")
         conf: dict[str, Any] = {"transport": {"link": {
             "tls": tls_config(seen, ident.name, listen=ident.role == "router")}}}
         if ident.role == "router":
             conf["transport"]["link"]["protocols"] = ["tls"]
             conf["access_control"] = access_control(fid, who)
-        (directory / f"{ident.name}.json5").write_text(json.dumps(conf, indent=2) + "\n")
-    manifest = {"formation_id": fid, "hosts": list(hosts), "mount": str(seen),
+        (fresh / f"{ident.name}.json5").write_text(json.dumps(conf, indent=2) + "\n")
+    manifest = {"formation_id": fid, "issued_by": issued_by, "hosts": list(hosts),
+                "mount": str(seen), "layout": layout or {},
                 "identities": [{"name": i.name, "role": i.role, "uav_ids": list(i.uav_ids)}
                                for i in who]}
-    (directory / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    return KeySet(directory, fid, tuple(who), tuple(hosts))
+    (fresh / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    fresh.rename(final)
+    return read_keys(final)
 
 
 def read_keys(directory: Path) -> KeySet:
-    """The key set in `directory` (a ConfigError naming what is wrong)."""
+    """The key set in `directory` (a ConfigError naming what is wrong); each identity's
+    files are checked where they are needed (:meth:`KeySet.missing`)."""
     path = directory / MANIFEST
     try:
         obj = json.loads(path.read_text())
         who = tuple(Identity(str(i["name"]), str(i["role"]), tuple(int(u) for u in i["uav_ids"]))
                     for i in obj["identities"])
+        ca = x509.load_pem_x509_certificate((directory / CA_FILE).read_bytes())
         keys = KeySet(directory, str(obj["formation_id"]), who,
-                      tuple(str(h) for h in obj.get("hosts", DEFAULT_HOSTS)))
+                      tuple(str(h) for h in obj.get("hosts", DEFAULT_HOSTS)),
+                      Path(obj["mount"]) if obj.get("mount") else None,
+                      str(obj.get("issued_by", "keys")),
+                      {str(k): int(v) for k, v in (obj.get("layout") or {}).items()},
+                      ca.not_valid_after_utc)
     except OSError as exc:
-        raise ConfigError(f"{path}: {exc.strerror} (make it with `formation-sitl keys`)"
-                          ) from None
+        raise ConfigError(f"{exc.filename or path}: {exc.strerror} (make the set with "
+                          "`formation-sitl keys`)") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise ConfigError(f"{path}: not a key manifest ({exc})") from None
-    for name in (CA_FILE, *(f"{i.name}{ext}" for i in who for ext in (".pem", ".key", ".json5"))):
-        if not (directory / name).is_file():
-            raise ConfigError(f"{directory}: {name} is missing")
     return keys

@@ -59,6 +59,8 @@ def summary_line(name: str, r: dict, out: Path) -> str:
             f"{r['disconnected_steps']}; solve p50 {r['solve_ms']['p50']:.1f} ms"
             + (f"; wall {r['wall_s']:.1f} s" if "wall_s" in r else "")
             + _refused_note(r.get("refused"))
+            + ("; INSECURE MESH (plain TCP, no access control)"
+               if (r.get("mesh_security") or {}).get("mode") == "insecure" else "")
             + f" -> {out}/report.json{flag}")
 
 
