@@ -112,9 +112,11 @@ class MeshHub(SessionLifetime):
         key = alive_key(self.config.formation_id, uav)
         with self._lock:
             self._own_keys.add(key)
+        # its cells first: zenoh keeps a session's declarations in order, so whoever sees
+        # the token can already reach it (a plan put on seeing the join is not lost)
+        self.listening_changed()
         self._tokens[uav] = self.session.liveliness().declare_token(key)
         self._alive_change(key, True)
-        self.listening_changed()
 
     def detach(self, mesh: Receiver) -> None:
         uav = mesh.config.uav_id
