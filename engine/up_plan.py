@@ -74,9 +74,14 @@ class UpConfig:
             return None
         return self.keys_dir or self.out / "keys"
 
+    def zenoh_config_file(self, name: str) -> Path | None:
+        """Process `name`'s zenoh config (its certificate), None with --insecure-mesh."""
+        return None if self.keys is None else self.keys / f"{name}.json5"
+
     def zenoh_config(self, name: str) -> list[str]:
-        """The --zenoh-config flag of process `name` (its certificate), if any."""
-        return [] if self.keys is None else ["--zenoh-config", str(self.keys / f"{name}.json5")]
+        """The --zenoh-config flag of process `name`, if any."""
+        path = self.zenoh_config_file(name)
+        return [] if path is None else ["--zenoh-config", str(path)]
 
 
 @dataclass(frozen=True)

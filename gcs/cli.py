@@ -158,13 +158,13 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
     )
 
 
-def _signing_key(path: str | None) -> bytes | None:
+def _signing_key(path: str | None, prog: str = "gcs") -> bytes | None:
     if path is None:
         return None
     try:
         return load_key(path)
     except ConfigError as exc:
-        raise UsageError(f"gcs: --signing-key {exc}") from None
+        raise UsageError(f"{prog}: --signing-key {exc}") from None
 
 
 def _output_file(flag: str, path: Path) -> None:
@@ -397,9 +397,9 @@ def send_main(argv: Sequence[str]) -> int:
             if not 1 <= target <= MAX_UAV_ID:
                 raise UsageError(f"gcs send: --target: must be in 1..{MAX_UAV_ID} (got {target})")
         scenario = _scenario(args.scenario)
-        key = _signing_key(args.signing_key)
+        key = _signing_key(args.signing_key, "gcs send")
     except UsageError as exc:
-        print(str(exc).replace("gcs: --signing-key", "gcs send: --signing-key"), file=sys.stderr)
+        print(exc, file=sys.stderr)
         return 2
     if args.check:
         print(f"gcs send: ok: {cmd.name} (I{cmd.event}) to {args.target}")

@@ -18,6 +18,7 @@ DIR/trajectories.npz, per-process logs in DIR/logs/, and the figures.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import re
 import signal
@@ -66,9 +67,8 @@ class Launcher(Supervisor):
     """`up`'s run: the engine supervises its children, then `_finish` reports."""
 
     def __init__(self, cfg: UpConfig) -> None:
-        view = None if cfg.keys is None else cfg.keys / "observer.json5"
         super().__init__(cfg, lambda: LiveView(cfg.scenario, cfg.zenoh_endpoints, live=cfg.live,
-                                               config_file=view))
+                                               config_file=cfg.zenoh_config_file("observer")))
 
     def run(self) -> int:
         return self._finish(self.supervise())
@@ -354,7 +354,13 @@ def _check_own_keys_dir(directory: Path) -> None:
         raise ConfigError(f"--out: {directory} is a symbolic link; up writes each run's "
                           "certificates there (pass a set with --keys)")
     manifest = directory / MANIFEST
-    if manifest.is_file() and '"issued_by": "up"' not in manifest.read_text(errors="replace"):
+    if not manifest.is_file():
+        return
+    try:
+        issued_by = json.loads(manifest.read_text()).get("issued_by")
+    except (OSError, ValueError, AttributeError):
+        issued_by = None  # not up's own, as far as can be told: kept
+    if issued_by != "up":
         raise ConfigError(f"--out: {directory} holds a set of `formation-sitl keys`, which "
                           f"up would replace: pass it with --keys {directory}, or another --out")
 

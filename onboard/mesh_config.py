@@ -83,10 +83,11 @@ class MeshConfig:
 _LEASE_KEY, _MULTICAST_KEY = "transport/link/tx/lease", "scouting/multicast/enabled"
 
 
-def _file_sets(path: str | Path, key: str) -> bool:
-    """Whether the zenoh config file at `path` gives `key` a value other than zenoh's own
-    default (a file that only adds TLS, as `formation-sitl keys` writes, sets neither)."""
-    return zenoh.Config.from_file(str(path)).get_json(key) != zenoh.Config().get_json(key)
+def _set_by(path: str | Path) -> set[str]:
+    """Which of the lease and multicast keys the zenoh config file at `path` gives a value
+    other than zenoh's own default (a file of `formation-sitl keys` adds TLS only: neither)."""
+    base, default = zenoh.Config.from_file(str(path)), zenoh.Config()
+    return {k for k in (_LEASE_KEY, _MULTICAST_KEY) if base.get_json(k) != default.get_json(k)}
 
 
 def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
@@ -97,9 +98,10 @@ def zenoh_config(cfg: MeshConfig) -> zenoh.Config:
     mode = cfg.mode or "peer"
     if cfg.config_file is not None:  # what the file leaves at zenoh's default gets ours
         mode = cfg.mode  # None: the file's (zenoh's default is peer, as ours)
-        if cfg.lease_s is None and _file_sets(cfg.config_file, _LEASE_KEY):
+        in_file = _set_by(cfg.config_file)
+        if cfg.lease_s is None and _LEASE_KEY in in_file:
             lease_s = None
-        if cfg.multicast_scouting is None and _file_sets(cfg.config_file, _MULTICAST_KEY):
+        if cfg.multicast_scouting is None and _MULTICAST_KEY in in_file:
             multicast = None
     return session_config(
         mode, config_file=cfg.config_file, connect=cfg.connect, listen=cfg.listen,

@@ -152,10 +152,10 @@ class KeySet:
     issued_by: str = "keys"  # "up" (a run's throw-away set) or "keys" (the command)
     layout: dict[str, int] = field(default_factory=dict)  # agents/vehicles_per_process
     not_after: datetime.datetime | None = None  # the CA's end of validity
-    by_name: dict[str, Identity] = field(default_factory=dict, compare=False, repr=False)
 
-    def __post_init__(self) -> None:
-        self.by_name.update({i.name: i for i in self.identities})
+    @property
+    def by_name(self) -> dict[str, Identity]:
+        return {i.name: i for i in self.identities}
 
     def config(self, name: str) -> Path:
         """The zenoh config file of identity `name`."""
@@ -166,7 +166,8 @@ class KeySet:
     def missing(self, wanted: Sequence[Identity]) -> list[str]:
         """The names of `wanted` this set has not issued as they are (role and UAVs), or
         whose files are not here (a host needs only its own processes' files)."""
-        return [w.name for w in wanted if self.by_name.get(w.name) != w or not all(
+        issued = self.by_name
+        return [w.name for w in wanted if issued.get(w.name) != w or not all(
             (self.directory / f"{w.name}{ext}").is_file() for ext in (".pem", ".key", ".json5"))]
 
 
