@@ -20,7 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "router": ("onboard.router", "a zenoh router for the mesh (up starts one; one per host)"),
     "clock": ("clock.cli", "the lockstep clock authority (up starts it; compose runs it)"),
     "gcs": ("gcs.cli", "the ground station: live view, tlog, formation commands"),
-    "plot": ("gcs.plot", "figures and a summary from a run directory or a tlog"),
+    "plot": ("launcher.plot", "figures and a summary from a run directory or a tlog"),
 }
 
 USAGE = "usage: formation-sitl {" + ",".join(SUBCOMMANDS) + "} ...\n\n" + "\n".join(

@@ -1,6 +1,7 @@
 """`formation-sitl clock`: the lockstep clock authority, over zenoh.
 
     formation-sitl clock --scenario FILE [--zenoh-connect EP] [--speedup X] [--out DIR]
+                         [--journal FILE] [--resume]
 
 Waits until every vehicle and agent of the scenario is on the mesh (their liveliness tokens),
 then releases the control steps one by one (wire/lockstep.py, docs/SITL.md): step k+1 only
@@ -11,8 +12,14 @@ without progress. Either way it counts as gone, the run goes on and the summary 
 fast as the CPU allows. With --out it writes the run directory as `sim` does: DIR/report.json,
 DIR/trajectories.npz (the run record: exact plant states, commands, FSM states), a copy of
 the scenario, and DIR/clock.json (its summary, also printed as the last line of stdout);
-`formation-sitl plot DIR` then works on it. Exit status: 0 at the scenario's end, 1 when the
-participants never all came or the run did not finish, 2 for bad flags.
+`formation-sitl plot DIR` then works on it. It journals its record step by step
+(DIR/journal.jsonl or --journal FILE, clock/journal.py); with --resume it continues the run a
+journal holds (a clock that died: the participants wait for it) and asks for the step in
+flight's reports again. A token lost while the clock has no router is an outage, not a death:
+once it is back, whoever did not return within RECONNECT_GRACE_S is dead, and the clock asks
+for what the outage lost (Tick.resend). Exit status: 0 at the scenario's end, 1 when the
+participants never all came or the run did not finish, 2 for bad flags or a journal that
+cannot be resumed.
 """
 
 from __future__ import annotations
@@ -32,6 +39,14 @@ import numpy as np
 import zenoh
 
 from clock.core import LockstepClock
+from clock.journal import (
+    JOURNAL_NAME,
+    JournalError,
+    JournalWriter,
+    read_journal,
+    resume,
+    scenario_hash,
+)
 from formation_core.errors import FormationError
 from formation_core.metrics import compute_report, report_extras
 from formation_core.scenario import Scenario, load_scenario
@@ -74,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hang-grace-s", type=float, default=60.0,
                    help="wall s without progress before a participant counts as hung "
                         "(default %(default)g)")
+    p.add_argument("--journal", type=Path, default=None, metavar="FILE",
+                   help=f"append the record step by step to FILE (default: DIR/{JOURNAL_NAME} "
+                        "with --out; clock/journal.py)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run the journal holds (a clock that died) instead of "
+                        "starting one: its steps are kept, the participants wait for it")
     return p
 
 
@@ -130,9 +151,84 @@ class _Inbox:
         return items
 
 
+RECONNECT_GRACE_S = 10.0  # wall: after a router outage, how long a token may take to come back
+RESEND_S = 2.0  # wall: after an outage, a step still incomplete asks for its reports again
+
+
+class _Mesh:
+    """The clock's view of its router: whether it is connected, and an outage's course. A
+    token that goes while the clock has no router is no death: every token goes then. Once
+    the clock is back, a token that does not return within RECONNECT_GRACE_S is one."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.gone: set[tuple[str, int]] = set()  # tokens lost in the outage, not back yet
+        self.down_since: float | None = None
+        self.back_since: float | None = None
+        self.outages: list[dict[str, float]] = []
+
+    def connected(self) -> bool:
+        return any(True for _ in self.session.info.routers_zid())
+
+    def lost(self, kind: str, uav: int, now: float) -> bool:
+        """A token went: True if that is an outage's doing (judged later), not a death."""
+        if self.down_since is None and self.connected():
+            return False
+        if self.down_since is None:
+            self.down_since, self.back_since = now, None
+        self.gone.add((kind, uav))
+        return True
+
+    def settle(self, inbox: _Inbox, now: float) -> list[tuple[str, int]] | None:
+        """During an outage: None while it lasts; once the router is back and every lost
+        token returned (or the grace ran out), the ones that did not (deaths)."""
+        if self.down_since is None:
+            return None
+        if self.back_since is None:
+            if not self.connected():
+                return None
+            self.back_since = now
+        with inbox.cond:
+            self.gone = {(k, u) for k, u in self.gone
+                         if u not in (inbox.vehicles if k == "vehicle" else inbox.agents)}
+        if self.gone and now - self.back_since < RECONNECT_GRACE_S:
+            return None
+        self.outages.append({"down_wall_s": round(self.back_since - self.down_since, 3),
+                             "settled_wall_s": round(now - self.down_since, 3)})
+        dead, self.gone = sorted(self.gone), set()
+        self.down_since = self.back_since = None
+        return dead
+
+
+def _await_participants(clock: LockstepClock, inbox: _Inbox, deadline: float, resumed: bool,
+                        stop: threading.Event) -> str | None:
+    """Until every vehicle and agent the clock counts alive is on the mesh; an error, or
+    None. A resumed clock counts one still missing at the deadline gone: it died while no
+    clock ran."""
+    want_v = set(clock.ids) - clock.dead_vehicles
+    want_a = set(clock.ids) - clock.dead_agents
+    while not stop.is_set():
+        with inbox.cond:
+            missing_v, missing_a = want_v - inbox.vehicles, want_a - inbox.agents
+        if not missing_v and not missing_a:
+            return None
+        if time.monotonic() > deadline:
+            if resumed:
+                for uav in sorted(missing_v):
+                    clock.mark_dead(uav, "vehicle", "liveliness")
+                for uav in sorted(missing_a):
+                    clock.mark_dead(uav, "agent", "liveliness")
+                return None
+            return ("startup: still no "
+                    + ", ".join([f"vehicle {i}" for i in sorted(missing_v)]
+                                + [f"agent {i}" for i in sorted(missing_a)]))
+        inbox.take(POLL_S)
+    return None
+
+
 def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: float,
               startup_timeout_s: float, hang_grace_s: float, stop: threading.Event,
-              ) -> dict[str, Any]:
+              resumed: bool = False) -> dict[str, Any]:
     inbox = _Inbox(fid, clock.ids)
     ents: list[Any] = [
         session.declare_subscriber(all_vehicle_steps_key(fid), inbox.on_vehicle),
@@ -145,20 +241,13 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
     ents.append(session.liveliness().declare_token(clock_alive_key(fid)))
     out: dict[str, Any] = {"clock": True}
     step_wall: list[float] = []
+    mesh = _Mesh(session)
     try:
-        deadline = time.monotonic() + startup_timeout_s
-        want = set(clock.ids)
-        while not stop.is_set():
-            with inbox.cond:
-                missing_v, missing_a = want - inbox.vehicles, want - inbox.agents
-            if not missing_v and not missing_a:
-                break
-            if time.monotonic() > deadline:
-                out["error"] = (f"startup: after {startup_timeout_s:g} s still no "
-                                + ", ".join([f"vehicle {i}" for i in sorted(missing_v)]
-                                            + [f"agent {i}" for i in sorted(missing_a)]))
-                return out
-            inbox.take(POLL_S)
+        wait_s = hang_grace_s if resumed else startup_timeout_s
+        error = _await_participants(clock, inbox, time.monotonic() + wait_s, resumed, stop)
+        if error is not None:
+            out["error"] = error.replace("startup: ", f"startup: after {wait_s:g} s ")
+            return out
         inbox.take(0.0)  # liveliness history: everyone is here, nobody died yet
         wall0 = time.monotonic()
         tick = clock.tick()
@@ -168,28 +257,7 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
                     time.sleep(max(0.0, wall0 + tick.t_s / speedup - time.monotonic()))
             t_put = time.monotonic()
             pub.put(encode(tick))
-            last_put = progress = t_put
-            while not clock.complete() and not stop.is_set():
-                for kind, value in inbox.take(POLL_S):
-                    if stop.is_set():  # what goes after a stop was asked for (a terminal's
-                        break  # Ctrl-C reaches every process) is the shutdown, not a death
-                    progress = time.monotonic()
-                    if kind == "vehicle":
-                        clock.on_vehicle(value)
-                    elif kind == "agent":
-                        clock.on_agent(value)
-                    else:
-                        clock.mark_dead(value[1], value[0], "liveliness")
-                now = time.monotonic()
-                if clock.complete() or stop.is_set():
-                    break
-                if now - progress > hang_grace_s:
-                    for what, uav in clock.waiting_for():
-                        clock.mark_dead(uav, "vehicle" if what == "vehicle" else "agent", "hang")
-                    progress = now
-                elif now - last_put > REPUT_S:
-                    pub.put(encode(clock.tick()))  # the same step: receivers keep it once
-                    last_put = now
+            _complete_step(clock, inbox, mesh, pub, hang_grace_s, stop)
             if stop.is_set():
                 break
             step_wall.append(time.monotonic() - t_put)
@@ -199,6 +267,7 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
         undeclare_all(reversed(ents))
     out.update(clock.summary())
     out["dropped_payloads"] = inbox.dropped
+    out["outages"] = mesh.outages
     if step_wall:
         w = np.asarray(step_wall) * 1000.0
         out["step_wall_ms"] = {"p50": float(np.percentile(w, 50)),
@@ -208,6 +277,47 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
     elif not clock.done and "error" not in out:
         out["error"] = f"stopped at step {clock.k} of {clock.last_k}"
     return out
+
+
+def _complete_step(clock: LockstepClock, inbox: _Inbox, mesh: _Mesh, pub: Any,
+                   hang_grace_s: float, stop: threading.Event) -> None:
+    """Until the current step is complete (or a stop): feed the clock what comes, judge the
+    tokens that go, put the tick again while nobody answers, and after a router outage ask
+    for the reports again (Tick.resend) until the step completes."""
+    last_put = progress = time.monotonic()
+    resend_at: float | None = None
+    while not clock.complete() and not stop.is_set():
+        for kind, value in inbox.take(POLL_S):
+            if stop.is_set():  # what goes after a stop was asked for (a terminal's
+                break  # Ctrl-C reaches every process) is the shutdown, not a death
+            progress = time.monotonic()
+            if kind == "vehicle":
+                clock.on_vehicle(value)
+            elif kind == "agent":
+                clock.on_agent(value)
+            elif not mesh.lost(value[0], value[1], progress):
+                clock.mark_dead(value[1], value[0], "liveliness")
+        now = time.monotonic()
+        dead = mesh.settle(inbox, now)
+        if dead is not None:  # an outage is over: what it lost is asked for again
+            for kind, uav in dead:
+                clock.mark_dead(uav, kind, "liveliness")
+            resend_at = progress = now
+        if clock.complete() or stop.is_set():
+            break
+        if mesh.down_since is not None:
+            progress = now  # an outage is no hang
+        elif resend_at is not None and now >= resend_at:
+            clock.resend += 1
+            pub.put(encode(clock.tick()))
+            last_put, resend_at = now, now + RESEND_S
+        elif now - progress > hang_grace_s:
+            for what, uav in clock.waiting_for():
+                clock.mark_dead(uav, "vehicle" if what == "vehicle" else "agent", "hang")
+            progress = now
+        elif now - last_put > REPUT_S:
+            pub.put(encode(clock.tick()))  # the same step: receivers keep it once
+            last_put = now
 
 
 def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: LockstepClock,
@@ -223,6 +333,31 @@ def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: Lockste
         report["deaths"] = summary.get("deaths", [])
     write_rundir(out, RunResult(safety=report, record=record, scenario_path=scenario_path,
                                 clock_summary=summary))
+
+
+def _journal(args: argparse.Namespace, scenario: Scenario, clock: LockstepClock,
+             ) -> tuple[JournalWriter | None, int]:
+    """The journal the clock writes (None: neither --journal nor --out) and, with --resume,
+    the clock replayed from it; the number of this clock's restart (0: a fresh run)."""
+    path = args.journal or (args.out / JOURNAL_NAME if args.out is not None else None)
+    if path is None:
+        if args.resume:
+            raise JournalError("--resume: needs --journal FILE or --out DIR")
+        return None, 0
+    sha = scenario_hash(args.scenario)
+    restart = 0
+    if args.resume:
+        replayed = read_journal(path, scenario, sha)
+        resume(clock, replayed)
+        restart = replayed.restarts + 1
+    elif path.exists():
+        path.unlink()  # an earlier run's: this one starts afresh
+    writer = JournalWriter(path, scenario, sha)
+    if restart:
+        writer.resumed(clock.k, restart)
+        clock.resend = 1000 * restart  # what every participant last saw differs
+    clock.on_step, clock.on_death = writer.step, writer.death
+    return writer, restart
 
 
 def main(argv: Sequence[str]) -> int:
@@ -241,6 +376,12 @@ def main(argv: Sequence[str]) -> int:
         if not (math.isfinite(v) and v > 0):
             print(f"formation-sitl clock: {flag}: must be > 0 (got {v:g})", file=sys.stderr)
             return 2
+    clock = LockstepClock(scenario)
+    try:
+        journal, restart = _journal(args, scenario, clock)
+    except (JournalError, OSError) as exc:
+        print(f"formation-sitl clock: {exc}", file=sys.stderr)
+        return 2
     fid = args.formation_id or scenario.name
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -251,13 +392,17 @@ def main(argv: Sequence[str]) -> int:
     except Exception as exc:
         print(f"formation-sitl clock: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
-    clock = LockstepClock(scenario)
-    print_line({"ready": "clock", "formation": fid, "steps": scenario.steps})
+    print_line({"ready": "clock", "formation": fid, "steps": scenario.steps,
+                **({"resumed_at_step": clock.k, "restart": restart} if restart else {})})
     try:
         summary = run_clock(clock, session, fid, args.speedup, args.startup_timeout_s,
-                            args.hang_grace_s, stop)
+                            args.hang_grace_s, stop, resumed=restart > 0)
     finally:
         session.close()
+        if journal is not None:
+            journal.close()
+    if restart:
+        summary["restart"] = restart
     if args.out is not None:
         write_run(args.out, args.scenario, scenario, clock, summary)
     print_line(summary)

@@ -13,7 +13,7 @@ its UAV out: its agent cannot act any more.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -139,6 +139,10 @@ class LockstepClock:
         self.record = RecordBuilder(scenario)
         self.counters = {"stale": 0, "unknown": 0, "late_dead": 0}
         self.done = False
+        # the journal's ears (clock/journal.py): each completed step's messages, each death
+        self.on_step: Callable[[int, list[VehicleStep], list[AgentStep]], None] | None = None
+        self.on_death: Callable[[Death], None] | None = None
+        self.resend = 0  # Tick.resend: changed by the clock process to have reports put again
         # the scenario's agent_crash events, enacted here so that `sim` and lockstep `up`
         # lose the agent at the same step: gone from the tick of the first step at or after
         # t_s (the rule of the agents' own events); the agent stops when it sees that tick
@@ -160,7 +164,8 @@ class LockstepClock:
         """The tick releasing the current step."""
         return Tick(k=self.k, t_s=self.t_s, alive=self.alive_agents(), plans=self._manifest,
                     end=self.k >= self.last_k, view=self._view, vehicles=self._broadcast,
-                    plan_cells=self._plan_cells, vehicle_cells=self._vehicle_cells)
+                    plan_cells=self._plan_cells, vehicle_cells=self._vehicle_cells,
+                    resend=self.resend)
 
     # ------------------------------------------------------------------ input
 
@@ -193,6 +198,8 @@ class LockstepClock:
                 continue
             dead.add(uav)
             self.deaths.append(Death(uav, what, self.k, self.t_s, reason))
+            if self.on_death is not None:
+                self.on_death(self.deaths[-1])
 
     # ------------------------------------------------------------------ progress
 
@@ -222,6 +229,9 @@ class LockstepClock:
         """Record the completed step and move to the next; its tick, or None at the end."""
         states = {i: v.state for i, v in self._vehicle.items()}
         agents = {i: a for i, a in self._agent.items() if i not in self.dead_agents}
+        if self.on_step is not None:
+            self.on_step(self.k, [self._vehicle[i] for i in sorted(self._vehicle)],
+                         [agents[i] for i in sorted(agents)])
         self.record.add(states, agents)
         self._manifest = tuple(sorted((i, a.seq) for i, a in agents.items()))
         self._plan_cells = tuple(agents[i].cell for i, _ in self._manifest)
@@ -230,8 +240,8 @@ class LockstepClock:
                                     for i in self._broadcast)
         self._view = tuple((i, a.fsm, a.heard) for i, a in sorted(agents.items()))
         self._vehicle, self._agent = {}, {}
-        if self.k >= self.last_k:
-            self.done = True
+        if self.k >= self.last_k or self.dead_vehicles >= set(self.ids):
+            self.done = True  # the scenario's end, or no vehicle is left to fly it
             return None
         self.k += 1
         self._enact_crashes()
@@ -239,5 +249,6 @@ class LockstepClock:
 
     def summary(self) -> dict[str, object]:
         return {"steps": self.k, "last_k": self.last_k, "done": self.done,
+                "ended_early": self.done and self.k < self.last_k,
                 "deaths": [d.as_dict() for d in self.deaths], "counters": dict(self.counters),
                 "t_s": self.t_s}

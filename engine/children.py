@@ -168,6 +168,7 @@ class Child:
         self._terminated = True
         with contextlib.suppress(ProcessLookupError):
             p.send_signal(signal.SIGTERM)
+            p.send_signal(signal.SIGCONT)  # a stopped one (--stop-agent) must see it
 
     def stop(self, grace_s: float = 5.0) -> int | None:
         """SIGTERM (unless sent already), then SIGKILL after `grace_s` (wall); its output

@@ -7,7 +7,8 @@ each agent's and vehicle's exit line in DIR/logs/ - and hands the run directory'
 (wire/rundir.py) a typed result: the record, the safety report and the process facts.
 
 It reads only these attributes of the launcher: `cfg` (UpConfig), `children` (each `.name`
-and `.returncode`), `deaths`, `logs`, `stop_signal`, `start_error`, `timed_out`.
+and `.returncode`), `deaths`, `recovered`, `logs`, `stop_signal`, `start_error`,
+`timed_out`.
 """
 
 from __future__ import annotations
@@ -21,7 +22,13 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from engine.refused import refused_input
-from engine.up_plan import UpConfig, agent_process_groups, layout_facts, mesh_security_facts
+from engine.up_plan import (
+    UpConfig,
+    agent_process_groups,
+    layout_facts,
+    mesh_security_facts,
+    vehicle_process_groups,
+)
 from formation_core.errors import PayloadError
 from formation_core.metrics import compute_report, report_extras
 from formation_core.record import RunRecord
@@ -53,6 +60,7 @@ class Supervised(Protocol):
     cfg: UpConfig
     children: Sequence[_Child]
     deaths: list[dict[str, Any]]
+    recovered: list[dict[str, Any]]
     logs: Path
     stop_signal: int | None
     start_error: str | None
@@ -66,6 +74,7 @@ class _Recorded:
     record: RunRecord | None
     clock_summary: dict[str, Any] | None  # lockstep: clock.json
     error: str | None  # why there are no safety numbers
+    from_journal: bool = False  # lockstep: the clock died for good, its journal has the steps
 
 
 def finish_run(run: Supervised, wall_s: float) -> int:
@@ -86,15 +95,26 @@ def finish_run(run: Supervised, wall_s: float) -> int:
         except Exception as exc:  # figures must never lose the report
             print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
     if got.clock_summary is not None:
-        _merge_clock_deaths(run.deaths, got.clock_summary.get("deaths", []))
+        _merge_clock_deaths(run.deaths, got.clock_summary.get("deaths", []), _hosts(c))
     late = None if lockstep else _late(run, agents, got.record)
-    error = _error(run, got)
+    reached = _reached(c.scenario, got.record) if lockstep else None
+    waited = sum(int((a.get("lockstep") or {}).get("manifest_timeouts") or 0)
+                 for a in agents.values())
+    error = _error(run, got, reached)
+    if error is None and waited:
+        error = (f"{waited} plan(s) a tick named never came within 30 s (the agents went on "
+                 "without them): this run may differ from sim's")
     vehicles = vehicle_summaries(run.logs, c.scenario.ids)
     facts = RunFacts(
         mode="sitl", lockstep=lockstep, speedup=c.speedup, wall_s=round(wall_s, 2),
         processes=processes, layout=layout_facts(c), signing=c.signing_key is not None,
         mesh_security=mesh_security_facts(c),
         deaths=run.deaths,
+        recovered=_recovered(run) if lockstep else UNSET,
+        incomplete=UNSET if reached is None else True,
+        sim_time_reached_s=UNSET if reached is None else reached,
+        scenario_duration_s=UNSET if reached is None else c.scenario.duration_s,
+        manifest_timeouts=waited or UNSET,
         network={"loss": c.loss, "latency_ms": c.latency_ms, "blackouts": c.blackouts},
         agents=agents,
         # not "vehicles": that is the count of UAVs, a key shared with `sim`'s report
@@ -107,9 +127,11 @@ def finish_run(run: Supervised, wall_s: float) -> int:
         realtime_valid=UNSET if lockstep else late is None,
         realtime_late=UNSET if late is None else late,
         error=UNSET if error is None else error)
-    # the clock wrote the lockstep record; the real-time one is made here, from the tlog
+    # the clock wrote the lockstep record (but from its journal, when it died for good); the
+    # real-time one is made here, from the tlog
     report = write_run(c.out, RunResult(
-        safety=safety, facts=facts, record=None if lockstep else got.record,
+        safety=safety, facts=facts,
+        record=got.record if not lockstep or got.from_journal else None,
         scenario_path=c.scenario_path, argv=c.argv)) or {}
     if "min_separation_m" in report:
         print(summary_line(c.scenario.name, report, c.out))
@@ -125,19 +147,11 @@ def finish_run(run: Supervised, wall_s: float) -> int:
 
 
 def _recorded(run: Supervised) -> _Recorded:
-    """The run's record: the clock's (lockstep), or the ground station's tlog (real time)."""
+    """The run's record: the clock's (lockstep; from its journal if it died for good), or
+    the ground station's tlog (real time)."""
     c = run.cfg
     if not c.realtime:
-        clock_summary = _read_json(c.out / "clock.json")
-        try:
-            return _Recorded(load_record(c.out / "trajectories.npz"), clock_summary, None)
-        except PayloadError:
-            log = run.logs / "clock.log"
-            return _Recorded(None, clock_summary, (
-                "no safety numbers: the clock recorded no run"
-                + (f" (see {log})" if log.exists() else
-                   " (it never started)" if run.stop_signal is None else
-                   ": interrupted before it started")))
+        return _clock_record(run)
     tlog = c.out / "run.tlog"
     if not (c.gcs and tlog.exists()):
         return _Recorded(None, None, None)
@@ -147,6 +161,25 @@ def _recorded(run: Supervised) -> _Recorded:
         return _Recorded(record_from_tlog(tlog, c.scenario), None, None)
     except PayloadError as exc:  # e.g. no vehicle ever flew: no safety numbers
         return _Recorded(None, None, f"no safety numbers: {exc}")
+
+
+def _clock_record(run: Supervised) -> _Recorded:
+    from clock.journal import JOURNAL_NAME, JournalError, record_from_journal
+
+    c = run.cfg
+    clock_summary = _read_json(c.out / "clock.json")
+    with contextlib.suppress(PayloadError):
+        return _Recorded(load_record(c.out / "trajectories.npz"), clock_summary, None)
+    with contextlib.suppress(JournalError):  # every step the clock journaled
+        record = record_from_journal(c.out / JOURNAL_NAME, c.scenario)
+        if len(record.t_s):
+            return _Recorded(record, clock_summary, None, from_journal=True)
+    log = run.logs / "clock.log"
+    return _Recorded(None, clock_summary, (
+        "no safety numbers: the clock recorded no run"
+        + (f" (see {log})" if log.exists() else
+           " (it never started)" if run.stop_signal is None else
+           ": interrupted before it started")))
 
 
 def _safety(c: Any, record: RunRecord | None, radios: list[dict[str, int]],
@@ -160,7 +193,8 @@ def _safety(c: Any, record: RunRecord | None, radios: list[dict[str, int]],
                               extra=report_extras(record, sc.seed, radios))
     # the clock's, computed from its whole record (the solve timings included: they are
     # in no other file); recomputed without them if it is missing
-    safety = _read_json(c.out / "report.json") or compute_report(record, sc, sc.dmpc.optimizer)
+    safety = _read_json(c.out / "report.json") or compute_report(
+        record, sc, sc.dmpc.optimizer, extra=report_extras(record, sc.seed, []))
     safety["radio"] = report_extras(record, sc.seed, radios)["radio"]
     return safety
 
@@ -180,7 +214,26 @@ def _late(run: Supervised, agents: dict[str, Any], record: RunRecord | None,
     return late
 
 
-def _error(run: Supervised, got: _Recorded) -> str | None:
+def _reached(sc: Scenario, record: RunRecord | None) -> float | None:
+    """Lockstep: the simulated time a run that ended early reached (None: it did not)."""
+    if record is None or len(record.t_s) > sc.steps:
+        return None
+    return float(record.t_s[-1]) if len(record.t_s) else 0.0
+
+
+def _recovered(run: Supervised) -> list[dict[str, Any]]:
+    """report.json's "recovered", a ground station's restart with the gap in its tlog."""
+    entries = [dict(e) for e in getattr(run, "recovered", [])]
+    tlog = run.cfg.out / "run.tlog"
+    for e in entries:
+        if e["process"] == "gcs" and isinstance(e.get("tlog_offset"), int) and tlog.exists():
+            from gcs.tlog import tlog_gap
+
+            e["gap_sim_s"] = tlog_gap(tlog, e["tlog_offset"])
+    return entries
+
+
+def _error(run: Supervised, got: _Recorded, reached: float | None = None) -> str | None:
     """What went wrong, the first cause first; None for a run that went as asked."""
     c = run.cfg
     lockstep = not c.realtime
@@ -201,6 +254,10 @@ def _error(run: Supervised, got: _Recorded) -> str | None:
     summary = got.clock_summary
     if error is None and summary is not None and "error" in summary:
         error = f"clock: {summary['error']}"
+    if error is None and reached is not None and run.stop_signal is None:
+        error = (f"incomplete: the run ended at {reached:g} of {c.scenario.duration_s:g} "
+                 "simulated s" + (" (the clock died; its journal holds the steps flown)"
+                                  if got.from_journal else ""))
     return error
 
 
@@ -242,21 +299,48 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return None
 
 
-def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]]) -> None:
+def _hosts(c: UpConfig) -> dict[tuple[str, int], str]:
+    """(kind, uav) -> the name of the process that hosts it."""
+    from wire.mesh_keys import process_name
+
+    out = {}
+    for kind, groups in (("agent", agent_process_groups(c)),
+                         ("vehicle", vehicle_process_groups(c))):
+        for group in groups:
+            out.update(((kind, uav), process_name(kind, group)) for uav in group)
+    return out
+
+
+def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]],
+                        hosts: dict[tuple[str, int], str] | None = None) -> None:
     """The clock's view of each death (step, simulated time, how it was seen) joins up's
-    (return code); a hang the clock gave up on is a death of its own."""
+    (return code, or the fault asked for). One up never saw end is a fault of its own: a
+    hang the clock gave up on ("hang"), a token gone while its process ran ("lease")."""
     by_name = {d["process"]: d for d in deaths}
+    lost_vehicles = {d.get("uav") for d in seen if str(d.get("process")).startswith("vehicle")}
     for d in seen:
-        name = d.get("process")
-        if name in by_name:
-            by_name[name].setdefault("at_sim_s", d.get("at_sim_s"))
-            by_name[name]["seen_by_clock"] = d.get("reason")
-        elif d.get("reason") == "agent_crash":  # asked for by the scenario: not a crash
-            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
-                           "killed_by": "scenario agent_crash", "seen_by_clock": "agent_crash"})
-        elif d.get("reason") == "hang" or str(name).startswith("vehicle"):
-            deaths.append({"process": name, "uav": d.get("uav"), "at_sim_s": d.get("at_sim_s"),
-                           "seen_by_clock": d.get("reason")})
+        uav, reason = d.get("uav"), d.get("reason")
+        kind = "vehicle" if str(d.get("process")).startswith("vehicle") else "agent"
+        if kind == "agent" and uav in lost_vehicles:
+            continue  # its vehicle's death took it (clock.core: a vehicle takes its agent)
+        name = (hosts or {}).get((kind, uav), d.get("process"))  # type: ignore[arg-type]
+        mine = by_name.get(name)
+        if mine is not None:
+            mine.setdefault("at_sim_s", d.get("at_sim_s"))
+            stopped = mine.get("signal") == "SIGSTOP"
+            mine.setdefault("seen_by_clock",
+                            "lease" if stopped and reason == "liveliness" else reason)
+            continue
+        if reason == "agent_crash":  # asked for by the scenario: not a crash
+            entry = {"killed_by": "scenario agent_crash", "seen_by_clock": "agent_crash"}
+        elif reason == "hang" or kind == "vehicle":
+            entry = {"seen_by_clock": reason}
+        elif reason == "liveliness":  # up saw no exit: alive, silent, its lease ran out
+            entry = {"seen_by_clock": "lease"}
+        else:
+            continue
+        deaths.append({"process": name, "uav": uav, "at_sim_s": d.get("at_sim_s"), **entry})
+        by_name[name] = deaths[-1]
 
 
 def _lateness(agents: dict[str, Any], scenario: Scenario, pace: float,

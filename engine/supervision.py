@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from engine.children import Child
+from engine.recovery import Recovery
 from engine.up_plan import UpConfig, UpPlan, plan, run_identities
 from formation_core.errors import ConfigError
 from wire.lockstep import Tick
@@ -69,13 +70,20 @@ class Supervisor:
         self._view: TickView | None = None
         self._warm: Child | None = None
         self._stopped = False
+        self.recovery: Recovery | None = None  # lockstep: restarts and faults
+
+    @property
+    def recovered(self) -> list[dict[str, Any]]:
+        """report.json's "recovered": each restart of a child and what it cost."""
+        return [] if self.recovery is None else self.recovery.recovered
 
     def supervise(self) -> float:
         """Start, watch and stop every child; the wall s it took."""
         c = self.cfg
         c.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(parents=True, exist_ok=True)
-        for name in ("report.json", "trajectories.npz", "clock.json"):  # not a stale run's
+        for name in ("report.json", "trajectories.npz", "clock.json", "journal.jsonl",
+                     "run.tlog"):  # not a stale run's (a restarted station appends to it)
             (c.out / name).unlink(missing_ok=True)
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -165,7 +173,9 @@ class Supervisor:
         self._await_before_vehicles(run, deadline)
         for v in run.vehicles:
             self._start(v, env)
-        self._supervise_lockstep(clock, run.agents, run.vehicles, self._view)
+        self.recovery = Recovery(self.cfg, self.children, lambda ch: self._start(ch, env),
+                                 self.deaths)
+        self._supervise_lockstep(run.agents, run.vehicles, self._view, self.recovery)
         _wait_exit([*run.agents, *run.vehicles], AGENT_EXIT_GRACE_S)
 
     def _run_realtime(self, run: UpPlan, env: dict[str, str], deadline: float) -> None:
@@ -234,14 +244,15 @@ class Supervisor:
                 return
             time.sleep(0.1)
 
-    def _supervise_lockstep(self, clock: Child, agents: list[Child], vehicles: list[Child],
-                            view: TickView) -> None:
-        """Lockstep: until the clock is done. Kills happen at simulated times (the ticks);
-        with no new tick for longer than the clock's own start-up and hang limits, stop.
-        Once every vehicle has ended, nothing more comes to the ground station: it is told
-        to stop then, so that its drain overlaps the clock writing the run's record."""
+    def _supervise_lockstep(self, agents: list[Child], vehicles: list[Child],
+                            view: TickView, rec: Recovery) -> None:
+        """Lockstep: until the clock is done. Kills and faults happen at simulated times
+        (the ticks); the router, the clock and the ground station are restarted when they
+        die (engine/recovery.py); with no new tick for longer than the clock's own start-up
+        and hang limits, stop. Once every vehicle has ended, nothing more comes to the
+        ground station: it is told to stop then, so that its drain overlaps the clock
+        writing the run's record."""
         c = self.cfg
-        gcs = [ch for ch in self.children if ch.role == "gcs"]
         t0 = time.monotonic()
         kills = sorted(c.kill_agent, key=lambda k: k[1])
         reported: set[str] = set()
@@ -253,16 +264,22 @@ class Supervisor:
             if tick is not None:
                 while kills and tick.t_s >= kills[0][1]:
                     self._kill(agents, *kills.pop(0))
+                rec.inject(tick)
                 if tick.k != last_k:
                     last_k, last_change = tick.k, now
+            vehicles_done = all(v.returncode == 0 for v in vehicles)
+            if rec.revive(tick, vehicles_done):
+                last_change = now  # a restart is progress: the stall clock starts again
+            rec.settle(tick)
             self._check_children(t0, reported)
             view.refresh()
-            if gcs and all(v.returncode == 0 for v in vehicles):
-                for g in gcs:
-                    g.expected_exit = True
-                    g.terminate()
-                gcs = []
-            if clock.returncode is not None:
+            gcs = rec.current("gcs")
+            if vehicles_done and not rec.gcs_done and gcs is not None:
+                rec.gcs_done = gcs.expected_exit = True
+                gcs.terminate()
+            clock = rec.current("clock")
+            if clock is None or (clock.returncode is not None
+                                 and not rec.restartable(clock, vehicles_done)):
                 return
             if now - last_change > stall_s:
                 print("formation-sitl up: no step for "

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from engine.children import Child
+from engine.faults import Fault
 from formation_core.scenario import Scenario
 from wire.mesh_keys import Identity, identities, process_name
 from wire.ports import api_port
@@ -40,6 +41,7 @@ class UpConfig:
     zenoh_port: int = 7447
     zenoh_connect: list[str] = field(default_factory=list)
     kill_agent: list[tuple[int, float]] = field(default_factory=list)
+    faults: list[Fault] = field(default_factory=list)  # engine/faults.py: at simulated times
     figures: bool = True
     startup_timeout_s: float = 120.0
     extra_gcs_url: list[str] = field(default_factory=list)
@@ -153,7 +155,8 @@ def process_groups(ids: Sequence[int], per_process: int,
 
 def agent_process_groups(c: UpConfig) -> list[list[int]]:
     """The agents of each agent process of run `c` (each agent --kill-agent kills alone)."""
-    return process_groups(c.scenario.ids, c.agents_per_process, [vid for vid, _ in c.kill_agent])
+    alone = [vid for vid, _ in c.kill_agent] + [f.uav for f in c.faults if f.uav is not None]
+    return process_groups(c.scenario.ids, c.agents_per_process, alone)
 
 
 def vehicle_process_groups(c: UpConfig) -> list[list[int]]:

@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default=DEFAULT_LISTEN, metavar="URL",
                    help=f"vehicle-facing link (default {DEFAULT_LISTEN})")
     p.add_argument("--tlog", metavar="FILE", help="record a telemetry log (tlog) to FILE")
+    p.add_argument("--tlog-append", action="store_true",
+                   help="append to an existing --tlog FILE (a restarted station: its readiness "
+                        "line says where its records begin, tlog_offset)")
     p.add_argument("--scenario", metavar="FILE",
                    help="scenario: map origin, d_safe/d_com alarms, radar names, UAV list")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
@@ -120,6 +123,7 @@ class MonitorConfig:
     check: bool
     http: tuple[str, int] | None = None
     signing_key: bytes | None = None
+    tlog_append: bool = False
 
 
 def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
@@ -141,6 +145,8 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
     for flag, path in (("--tlog", args.tlog), ("--snapshot", args.snapshot)):
         if path:
             _output_file(flag, Path(path))
+    if args.tlog_append and not args.tlog:
+        raise UsageError("gcs: --tlog-append: needs --tlog FILE")
     http = None
     if args.http is not None:
         try:
@@ -154,7 +160,7 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
         snapshot=Path(args.snapshot) if args.snapshot else None,
         duration_s=args.duration, view=not args.no_view, sysid=args.sysid,
         log_interval_s=args.log_interval, check=args.check, http=http,
-        signing_key=_signing_key(args.signing_key),
+        signing_key=_signing_key(args.signing_key), tlog_append=args.tlog_append,
     )
 
 
@@ -195,8 +201,8 @@ def _open_station(cfg: MonitorConfig) -> GroundStation:
     model = GcsModel(cfg.scenario, own_sysid=cfg.sysid)
     try:
         return GroundStation(cfg.listen, model, relay=cfg.relay, tlog=cfg.tlog,
-                             forwards=cfg.forwards, sysid=cfg.sysid,
-                             signing_key=cfg.signing_key)
+                             tlog_append=cfg.tlog_append, forwards=cfg.forwards,
+                             sysid=cfg.sysid, signing_key=cfg.signing_key)
     except OSError as exc:
         if exc.errno != errno.EADDRINUSE:
             raise
@@ -210,7 +216,8 @@ def _open_station(cfg: MonitorConfig) -> GroundStation:
     # the default relay port is taken (another gcs?): run without a relay
     print(f"gcs: relay {cfg.relay} in use; running without a relay", file=sys.stderr)
     return GroundStation(cfg.listen, model, relay=None, tlog=cfg.tlog,
-                         forwards=cfg.forwards, sysid=cfg.sysid, signing_key=cfg.signing_key)
+                         tlog_append=cfg.tlog_append, forwards=cfg.forwards, sysid=cfg.sysid,
+                         signing_key=cfg.signing_key)
 
 
 def _client_urls(station: GroundStation) -> list[str]:
@@ -259,6 +266,8 @@ def monitor_main(argv: Sequence[str]) -> int:
         # the readiness contract (up waits for it): listening, the tlog open
         ready = {"ready": "gcs", "listen": station.vehicles.local_url,
                  "clients": _client_urls(station)}
+        if station.tlog is not None:
+            ready["tlog_offset"] = station.tlog.start_offset
         if web is not None:
             ready["http"] = web.url
         print_line(ready, file=sys.stderr)

@@ -262,13 +262,42 @@ def open_link(url: str, codec: Codec | None = None) -> UdpLink:
 _TS = struct.Struct(">Q")
 
 
-class TlogWriter:
-    """Appends ``[uint64 BE µs][raw packet]`` records; flushed at least once a second."""
+def whole_records(data: bytes) -> int:
+    """The length of `data`'s leading whole tlog records: where a record cut short (a
+    station killed while writing it) begins, or the end. Framing only (marker and length),
+    as far as it is well formed."""
+    pos, n = 0, len(data)
+    while pos + 8 + 2 <= n:
+        marker, length = data[pos + 8], data[pos + 9]
+        if marker == 0xFD:  # MAVLink 2: signed when incompat_flags says so
+            if pos + 11 > n:
+                return pos
+            size = 12 + length + (13 if data[pos + 10] & 0x01 else 0)
+        elif marker == 0xFE:
+            size = 8 + length
+        else:
+            return n  # not framing it knows: left as it is, the reader resynchronises
+        if pos + 8 + size > n:
+            return pos
+        pos += 8 + size
+    return pos
 
-    def __init__(self, path: str | Path, flush_s: float = 1.0) -> None:
+
+class TlogWriter:
+    """Writes ``[uint64 BE µs][raw packet]`` records; flushed at least once a second. With
+    `append`, after the whole records of an existing tlog (a restarted station: one record
+    cut short by its predecessor's death is dropped); `start_offset` is where this
+    writer's records begin."""
+
+    def __init__(self, path: str | Path, flush_s: float = 1.0, append: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self.start_offset = 0
+        if append and self.path.exists():
+            with open(self.path, "r+b") as f:
+                self.start_offset = whole_records(f.read())
+                f.truncate(self.start_offset)
+        self._f: BinaryIO = open(self.path, "ab" if append else "wb")  # noqa: SIM115
         self._flush_s = flush_s
         self._last_flush = time.monotonic()
         self.records = 0

@@ -1,8 +1,10 @@
 """`formation-sitl plot RUN`: figures and `summary.md` from a run directory or a tlog.
 
 RUN is either a directory written by `sim`/`up` (``trajectories.npz``, ``scenario.toml``,
-``report.json``; a directory holding only a ``.tlog`` works too) or a ``.tlog`` file, whose
-scenario comes from ``--scenario`` or a ``scenario.toml`` next to it. Figures and the
+``report.json``; a directory holding only the clock's ``journal.jsonl`` or a ``.tlog`` works
+too) or a ``.tlog`` or journal file, whose scenario comes from ``--scenario`` or a
+``scenario.toml`` next to it. A journal is read by the loader `main` is given (the
+command's: launcher/plot.py, the clock's record of the steps it journaled). Figures and the
 summary go to ``--out`` (default: the run directory, or the tlog's directory).
 
 With ``--http HOST:PORT`` it writes nothing and serves the run in the browser map instead
@@ -16,7 +18,7 @@ import argparse
 import json
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,8 @@ from wire.cli import OneLineParser, UsageError
 from wire.runfile import load_record
 
 RUN_FILE = "trajectories.npz"
+JOURNAL_FILE = "journal.jsonl"  # the lockstep clock's (clock/journal.py)
+JournalLoader = Callable[[Path, Scenario], RunRecord]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,18 +58,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(run: Path, scenario_flag: str | None, dt: float | None
+def _load(run: Path, scenario_flag: str | None, dt: float | None,
+          journal_loader: JournalLoader | None = None,
           ) -> tuple[RunRecord, Scenario, str, dict[str, Any] | None, Path, Path | None]:
+    journal: Path | None = None
     if run.is_dir():
         base = run
         npz = run / RUN_FILE
         tlogs = sorted(run.glob("*.tlog"))
-        if not npz.exists() and not tlogs:
-            raise UsageError(f"plot: {run}: no {RUN_FILE} and no .tlog in the directory")
+        if journal_loader is not None and (run / JOURNAL_FILE).exists():
+            journal = run / JOURNAL_FILE
+        if not npz.exists() and not tlogs and journal is None:
+            raise UsageError(f"plot: {run}: no {RUN_FILE}, no {JOURNAL_FILE} and no .tlog "
+                             "in the directory")
     elif run.is_file() and run.suffix == ".tlog":
         base, npz, tlogs = run.parent, None, [run]
+    elif run.is_file() and run.suffix == ".jsonl" and journal_loader is not None:
+        base, npz, tlogs, journal = run.parent, None, [], run
     else:
-        raise UsageError(f"plot: {run}: not a run directory or a .tlog file")
+        raise UsageError(f"plot: {run}: not a run directory, a .tlog or a journal file")
     scen_path = Path(scenario_flag) if scenario_flag else base / "scenario.toml"
     if not scen_path.exists():
         raise UsageError(f"plot: {run}: needs --scenario FILE (no {scen_path})")
@@ -79,10 +90,13 @@ def _load(run: Path, scenario_flag: str | None, dt: float | None
     tlog = tlogs[0] if tlogs else None
     if npz is not None and npz.exists():
         return load_record(npz), scenario, str(npz), report, base, tlog
+    if journal is not None and journal_loader is not None:  # the clock's record, as flown
+        return journal_loader(journal, scenario), scenario, str(journal), report, base, tlog
     return record_from_tlog(tlogs[0], scenario, dt), scenario, str(tlogs[0]), report, base, tlog
 
 
-def main(argv: Sequence[str]) -> int:
+def main(argv: Sequence[str], journal_loader: JournalLoader | None = None) -> int:
+    """`plot`; `journal_loader` reads a clock's journal (None: journals are not read)."""
     try:
         args = build_parser().parse_args(list(argv))
         if args.dt is not None and not args.dt > 0:
@@ -91,7 +105,7 @@ def main(argv: Sequence[str]) -> int:
             raise UsageError(f"plot: --duration: must be > 0 (got {args.duration:g})")
         http = None if args.http is None else parse_http_address("plot: --http", args.http)
         record, scenario, source, report, base, tlog = _load(Path(args.run), args.scenario,
-                                                             args.dt)
+                                                             args.dt, journal_loader)
         if args.uav is not None and args.uav not in set(record.ids.tolist()):
             raise UsageError(f"plot: --uav: UAV {args.uav} is not in the run "
                               f"(ids {record.ids.tolist()})")

@@ -100,6 +100,7 @@ class GroundStation:
         model: GcsModel,
         *,
         tlog: Path | None = None,
+        tlog_append: bool = False,
         relay: Endpoint | None = None,
         forwards: tuple[Endpoint, ...] = (),
         sysid: int = 255,
@@ -124,7 +125,7 @@ class GroundStation:
                 self.clients.append(UdpLink(relay, Codec(sysid, compid), clock))
             for f in forwards:
                 self.clients.append(UdpLink(f, Codec(sysid, compid), clock))
-            self.tlog = TlogWriter(tlog) if tlog is not None else None
+            self.tlog = TlogWriter(tlog, append=tlog_append) if tlog is not None else None
         except Exception:
             self.close()
             raise

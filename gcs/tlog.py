@@ -75,7 +75,31 @@ class TlogStats:
 def iter_tlog(path: str | Path, stats: TlogStats | None = None
               ) -> Iterator[tuple[float, mavlink2.MAVLink_message]]:
     """(wall-clock s, message) for every well-formed record; bad bytes skipped, counted."""
+    return iter_tlog_bytes(Path(path).read_bytes(), stats)
+
+
+def tlog_gap(path: str | Path, offset: int) -> list[float | None]:
+    """Around byte `offset` of a tlog (where a restarted ground station began appending),
+    the closed interval of simulated time [lo, hi] (s) whose telemetry may be missing: lo
+    is the earliest of each vehicle's last `time_boot_ms` before the offset, hi the latest of
+    each one's first after it; every sample outside it is in the tlog. None: no such time."""
     data = Path(path).read_bytes()
+
+    def times(chunk: bytes) -> dict[int, list[float]]:
+        out: dict[int, list[float]] = defaultdict(list)
+        for _, m in iter_tlog_bytes(chunk):
+            if hasattr(m, "time_boot_ms"):
+                out[m.get_srcSystem()].append(m.time_boot_ms / 1000.0)
+        return out
+
+    before, after = times(data[:offset]), times(data[offset:])
+    return [min((max(t) for t in before.values()), default=None),
+            max((min(t) for t in after.values()), default=None)]
+
+
+def iter_tlog_bytes(data: bytes, stats: TlogStats | None = None
+                    ) -> Iterator[tuple[float, mavlink2.MAVLink_message]]:
+    """iter_tlog over a tlog's bytes."""
     st = stats if stats is not None else TlogStats()
     mav = mavlink2.MAVLink(None)
     pos, n = 0, len(data)

@@ -143,6 +143,15 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
                    help="use these zenoh routers instead of the embedded one")
     p.add_argument("--kill-agent", action="append", default=[], metavar="ID@SIM_S",
                    help="kill agent ID at simulated time S (dropout test)")
+    p.add_argument("--stop-agent", action="append", default=[], metavar="ID@SIM_S",
+                   help="SIGSTOP agent ID at simulated time S (a hang, asked for: the clock "
+                        "gives it up by its lease; lockstep)")
+    for what, does in (("router", "the embedded zenoh router (up restarts it)"),
+                       ("clock", "the lockstep clock (up restarts it from its journal)"),
+                       ("gcs", "the recording ground station (up restarts it, the tlog "
+                               "goes on)")):
+        p.add_argument(f"--kill-{what}", action="append", default=[], metavar="SIM_S",
+                       help=f"SIGKILL {does} at simulated time S; repeatable (lockstep)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                    help="MAVLink 2 signing key (32 bytes, 64 hex digits or a passphrase) for "
@@ -238,6 +247,26 @@ def _kills(args: argparse.Namespace, scenario: Scenario) -> list[tuple[int, floa
         kills += [(int(e.id), e.t_s) for e in scenario.events
                   if e.event == "agent_crash" and e.id is not None]
     return kills
+
+
+def _faults(args: argparse.Namespace, scenario: Scenario,
+            kills: Sequence[tuple[int, float]]) -> list:
+    """--stop-agent and --kill-router/clock/gcs (engine/faults.py), checked."""
+    from engine.faults import FAULT_KINDS, parse_fault
+
+    faults = [parse_fault(kind, text, tuple(scenario.ids), scenario.duration_s)
+              for kind in FAULT_KINDS
+              for text in getattr(args, kind.replace("-", "_"))]
+    for f in faults:
+        if args.realtime:
+            raise ConfigError(f"{f.flag}: lockstep only (its time is the clock's ticks)")
+        if f.kind == "kill-router" and args.zenoh_connect:
+            raise ConfigError(f"{f.flag}: the routers of --zenoh-connect are not up's")
+        if f.kind == "kill-gcs" and args.no_gcs:
+            raise ConfigError(f"{f.flag}: there is no ground station (--no-gcs)")
+        if f.uav is not None and f.uav in {vid for vid, _ in kills}:
+            raise ConfigError(f"{f.flag}: agent {f.uav} is killed by --kill-agent too")
+    return faults
 
 
 def _check_links(args: argparse.Namespace, ids: Sequence[int]) -> None:
@@ -445,7 +474,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
         relay_port=args.relay_port,
         api_base_port=args.api_base_port, zenoh_port=args.zenoh_port,
         zenoh_connect=list(args.zenoh_connect),
-        kill_agent=kills, figures=not args.no_figures,
+        kill_agent=kills, faults=_faults(args, scenario, kills), figures=not args.no_figures,
         extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
         hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(), http=http,
         agents_per_process=layout.agents_per_process,

@@ -314,8 +314,8 @@ class OnboardAgent:
                         self.mesh.missing_traffic(tick.heard_vehicles(hears), k - 1)]
         if missing:
             now = self.wall()
-            if self.waiting_since_wall is None:
-                self.waiting_since_wall = now
+            if self.waiting_since_wall is None or not self.mesh.linked():
+                self.waiting_since_wall = now  # a router outage is waited out, not timed
             if now - self.waiting_since_wall < self.cfg.manifest_grace_s:
                 return False
             self.stats.manifest_timeouts += 1

@@ -40,13 +40,25 @@ class ClockGate(TickBox):
         self._hub = hub
         self._publisher: Any = declare_publisher(hub.session, agent_step_key(formation_id,
                                                                              uav_id))
+        self._last: bytes | None = None  # the last report, put again on a tick's request
         hub.add_tick_listener(self.add)
+        hub.add_resend_listener(self.say_again)
 
     def report(self, step: AgentStep) -> None:
-        self._publisher.put(encode(step))
+        self._last = encode(step)
+        self._publisher.put(self._last)
         self.counters["reports"] += 1
 
+    def say_again(self) -> None:
+        """The last report again (Tick.resend: a router outage or a clock restart may have
+        lost it in flight; the clock keeps one per step)."""
+        last, publisher = self._last, self._publisher
+        if last is not None and publisher is not None:
+            publisher.put(last)
+            self.counters["resends"] += 1
+
     def close(self) -> None:
+        self._hub.remove_resend_listener(self.say_again)
         self._hub.remove_tick_listener(self.add)
         undeclare_all([self._publisher])
         self._publisher = None

@@ -250,6 +250,12 @@ class Mesh:
     def is_open(self) -> bool:
         return self._attached
 
+    def linked(self) -> bool:
+        """Whether the transport reaches the others now (a zenoh session: a router or a
+        peer; a memory bus: always)."""
+        linked = getattr(self._transport, "linked", None)
+        return True if linked is None else bool(linked())
+
     @property
     def transport(self) -> MeshTransport:
         if self._transport is None:

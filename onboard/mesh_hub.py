@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -34,7 +35,7 @@ log = logging.getLogger(__name__)
 # what a hub counts (an agent's summary and the report carry them as "mesh_hub"): samples
 # zenoh handed it, ticks, and what it dropped (a callback that raised: logged, first few)
 HUB_COUNTER_KEYS = ("plan_samples", "traffic_samples", "ticks", "dropped_tick",
-                    "callback_errors", "cell_subscriptions", "cell_unsubscriptions")
+                    "callback_errors", "cell_subscriptions", "cell_unsubscriptions", "resends")
 _LOGGED_ERRORS = 5
 
 
@@ -60,6 +61,11 @@ class MeshHub(SessionLifetime):
         # echo of them may come late (a put after the local delete would revive a leaver)
         self._own_keys: set[str] = set()
         self._tick_listeners: list[Callable[[Tick], None]] = []
+        # lockstep: each mesh's last two plan puts and the reporters, put again when a tick
+        # asks (Tick.resend: after a router outage or a clock restart)
+        self._said: dict[int, deque[tuple[str, bytes]]] = {}
+        self._resend_listeners: list[Callable[[], None]] = []
+        self._resend = 0
         self._closed = threading.Event()
         self.counters = dict.fromkeys(HUB_COUNTER_KEYS, 0)
 
@@ -129,6 +135,14 @@ class MeshHub(SessionLifetime):
         self._alive_change(alive_key(self.config.formation_id, uav), False)
         self.listening_changed()
 
+    def linked(self) -> bool:
+        """Whether the session reaches a router or a peer now (not during an outage)."""
+        session = self._session
+        if session is None:
+            return False
+        info = session.info
+        return any(True for _ in info.routers_zid()) or any(True for _ in info.peers_zid())
+
     def meshes(self) -> list[Receiver]:
         with self._lock:
             return list(self._meshes.values())
@@ -164,6 +178,9 @@ class MeshHub(SessionLifetime):
         """Put a plan on zenoh (no declared publisher: wire.session.put_undeclared) and hand
         it to this process's other meshes."""
         put_undeclared(self.session, key, data, lockstep=self.config.lockstep)
+        if self.config.lockstep:
+            with self._lock:
+                self._said.setdefault(mesh.config.uav_id, deque(maxlen=2)).append((key, data))
         route_plan(self._others(mesh.config.uav_id), key, data, mesh.config.uav_id)
 
     def _others(self, uav: int) -> list[Receiver]:
@@ -179,6 +196,30 @@ class MeshHub(SessionLifetime):
         with self._lock:
             if listener in self._tick_listeners:
                 self._tick_listeners.remove(listener)
+
+    def add_resend_listener(self, listener: Callable[[], None]) -> None:
+        """`listener()` when a tick asks for the reports again (after the plans went)."""
+        with self._lock:
+            self._resend_listeners.append(listener)
+
+    def remove_resend_listener(self, listener: Callable[[], None]) -> None:
+        with self._lock:
+            if listener in self._resend_listeners:
+                self._resend_listeners.remove(listener)
+
+    def _say_again(self) -> None:
+        """Put each mesh's last two plans again, then have the reporters report again."""
+        with self._lock:
+            plans = [p for said in self._said.values() for p in said]
+            listeners = list(self._resend_listeners)
+        try:
+            for key, data in plans:
+                put_undeclared(self.session, key, data)
+            for listener in listeners:
+                listener()
+        except Exception:  # a session closing under it
+            self._callback_error("resend")
+        self._count("resends")
 
     # ------------------------------------------------------------------ zenoh side
 
@@ -218,6 +259,11 @@ class MeshHub(SessionLifetime):
             listeners = list(self._tick_listeners)
             if tick is not None:
                 self.counters["ticks"] += 1
+            again = tick is not None and tick.resend != self._resend
+            if again:
+                self._resend = tick.resend  # type: ignore[union-attr]
+        if again:  # not on zenoh's thread: Block puts may wait
+            threading.Thread(target=self._say_again, name="resend", daemon=True).start()
         for listener in listeners:
             if tick is not None:
                 listener(tick)

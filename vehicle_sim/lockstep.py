@@ -45,6 +45,10 @@ class LockstepFleet:
         self.t_s = 0.0
         self.applied = {n.sysid: -1 for n in self.nodes}
         self.ended = False
+        # each vehicle's last word on its last two steps: put again on the clock's request
+        # (Tick.resend: a router outage or a clock restart may have lost them in flight)
+        self._said: dict[int, dict[int, VehicleStep]] = {n.sysid: {} for n in self.nodes}
+        self.resend = 0
 
     def release(self, tick: Tick) -> None:
         """Step `tick.k`: streams and plants up to t_k, the step sample, the status."""
@@ -74,10 +78,26 @@ class LockstepFleet:
         if ap.mode == FAILSAFE and ap.loiter is not None:
             cn, ce, radius, _ = ap.loiter  # radius signed: negative is counter-clockwise
             loiter = (cn, ce, radius * ap.loiter_direction)
-        self.publish(VehicleStep(uav=node.sysid, k=self.k,
-                                 state=tuple(map(float, ap.state)),  # type: ignore[arg-type]
-                                 applied=self.applied[node.sysid], mode=ap.mode,
-                                 t_s=self.t_s, loiter=loiter))
+        step = VehicleStep(uav=node.sysid, k=self.k,
+                           state=tuple(map(float, ap.state)),  # type: ignore[arg-type]
+                           applied=self.applied[node.sysid], mode=ap.mode,
+                           t_s=self.t_s, loiter=loiter)
+        said = self._said[node.sysid]
+        said[self.k] = step
+        for k in [k for k in said if k < self.k - 1]:
+            del said[k]
+        self.publish(step)
+
+    def say_again(self, resend: int) -> int:
+        """Put each vehicle's last word on its last two steps again, once per request
+        (`resend`, the ticks' Tick.resend); how many messages went."""
+        if resend == self.resend:
+            return 0
+        self.resend = resend
+        steps = [said[k] for said in self._said.values() for k in sorted(said)]
+        for step in steps:
+            self.publish(step)
+        return len(steps)
 
 
 class ClockLink:
@@ -150,6 +170,8 @@ def run_lockstep(nodes: Sequence[VehicleNode], clock: ClockLink,
         # after the last tick the vehicles stay (MAVLink up, state final) until the clock is
         # gone: it has their last states then, whatever order zenoh delivers things in
         while not should_stop() and not (fleet.ended and clock.clock_gone):
+            if fleet.say_again(clock.ticks.resend):
+                clock.ticks.counters["resends"] += 1
             tick = clock.ticks.tick(fleet.k + 1)
             if tick is not None:
                 fleet.release(tick)

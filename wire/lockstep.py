@@ -74,6 +74,9 @@ class Tick:
     # not known, every one counts as heard (a clock without cells)
     plan_cells: tuple[Cell, ...] = ()
     vehicle_cells: tuple[Cell, ...] = ()
+    # a new value asks every participant to put its last reports and plans again: what a
+    # router outage or a clock restart lost in flight (clock/cli.py); never in the record
+    resend: int = 0
 
     def __post_init__(self) -> None:
         if len(self.plan_cells) not in (0, len(self.plans)) or len(self.vehicle_cells) not in (
@@ -140,7 +143,7 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                                 "view": [list(v) for v in msg.view],
                                 "vehicles": list(msg.vehicles),
                                 "pc": [list(c) for c in msg.plan_cells],
-                                "vc": [list(c) for c in msg.vehicle_cells]}
+                                "vc": [list(c) for c in msg.vehicle_cells], "r": msg.resend}
     elif isinstance(msg, VehicleStep):
         body = {"id": msg.uav, "k": msg.k, "x": list(msg.state), "applied": msg.applied,
                 "mode": msg.mode, "t": msg.t_s,
@@ -234,7 +237,8 @@ def decode_tick(data: bytes) -> Tick:
                 plans=plans,  # type: ignore[arg-type]
                 end=end, view=_rows(obj.get("view", []), "view", 3),  # type: ignore[arg-type]
                 vehicles=vehicles, plan_cells=_cells(obj.get("pc", []), "pc", len(plans)),
-                vehicle_cells=_cells(obj.get("vc", []), "vc", len(vehicles)))
+                vehicle_cells=_cells(obj.get("vc", []), "vc", len(vehicles)),
+                resend=_int({"r": obj.get("r", 0)}, "r", 0, 2**31))
 
 
 def decode_vehicle_step(data: bytes) -> VehicleStep:
@@ -294,12 +298,14 @@ class TickBox:
         self._lock = threading.Lock()
         self._ticks: dict[int, Tick] = {}
         self._keep = keep
-        self.counters = {"ticks": 0, "dropped_tick": 0, "reports": 0}
+        self.counters = {"ticks": 0, "dropped_tick": 0, "reports": 0, "resends": 0}
+        self.resend = 0  # the newest tick's resend request (Tick.resend)
 
     def add(self, tick: Tick) -> None:
         with self._lock:
             self._ticks[tick.k] = tick
             self.counters["ticks"] += 1
+            self.resend = tick.resend
             for k in [k for k in self._ticks if k < tick.k - self._keep]:
                 del self._ticks[k]
 

@@ -52,13 +52,19 @@ def exit_status(report: dict) -> int:
 def summary_line(name: str, r: dict, out: Path) -> str:
     """The one-line safety summary `sim` and `up` end with."""
     flag = "" if not exit_status(r) else "  [SAFETY VIOLATIONS]"
-    return (f"{name}: {r['vehicles']} UAVs, {r['duration_s']:.0f} s, {r['optimizer']}; "
+    flown = (f"INCOMPLETE: {r['sim_time_reached_s']:.0f} of {r['scenario_duration_s']:.0f} s "
+             "flown, the counts cover those" if r.get("incomplete")
+             else f"{r['duration_s']:.0f} s")
+    return (f"{name}: {r['vehicles']} UAVs, {flown}, {r['optimizer']}; "
             f"min separation {r['min_separation_m']:.0f} m, separation violations "
             f"{r['separation_violations']}, NFZ {r['nfz_incursions']}, radar "
             f"{r['radar_detections']}, comm {r['comm_violations']}, disconnected "
             f"{r['disconnected_steps']}; solve p50 {r['solve_ms']['p50']:.1f} ms"
             + (f"; wall {r['wall_s']:.1f} s" if "wall_s" in r else "")
             + _refused_note(r.get("refused"))
+            + (f"; RECOVERED {len(r['recovered'])} restart(s) "
+               f"({', '.join(sorted({e['process'] for e in r['recovered']}))})"
+               if r.get("recovered") else "")
             + ("; INSECURE MESH (plain TCP, no access control)"
                if (r.get("mesh_security") or {}).get("mode") == "insecure" else "")
             + f" -> {out}/report.json{flag}")
@@ -88,7 +94,7 @@ UNSET: Any = _Unset()
 RUN_FACT_KEYS = frozenset({
     "wall_s", "solve_ms", "processes", "agents", "vehicle_counters", "clock", "deaths",
     "mode", "lockstep", "speedup", "network", "interrupted", "layout", "signing",
-    "mesh_security", "refused"})
+    "mesh_security", "refused", "recovered"})
 
 
 @dataclass(frozen=True)
@@ -106,6 +112,16 @@ class RunFacts:
     signing: bool = UNSET  # up: MAVLink 2 signing on every vehicle link (--signing-key)
     mesh_security: dict[str, Any] = UNSET  # up: mutual TLS and access control, or insecure
     deaths: list[dict[str, Any]] = UNSET
+    # up: each restart of a child that holds no flight state, and what it cost
+    recovered: list[dict[str, Any]] = UNSET
+    # an early end: the run's numbers cover the simulated time reached only (not in
+    # RUN_FACT_KEYS: a complete run has neither key, as `sim`)
+    incomplete: bool = UNSET
+    sim_time_reached_s: float = UNSET
+    scenario_duration_s: float = UNSET
+    # lockstep up: plans a tick named that never came (an agent went on without them after
+    # 30 s): the run may differ from `sim`'s; only when there were any
+    manifest_timeouts: int = UNSET
     network: dict[str, Any] = UNSET  # up's network flags, as given
     agents: dict[str, Any] = UNSET  # each agent's exit summary line
     vehicle_counters: dict[str, dict[str, Any]] = UNSET
