@@ -206,3 +206,24 @@ def test_a_run_that_loses_every_vehicle_ends_incomplete_and_keeps_what_was_flown
     assert rec.t_s[-1] == reached and rec.alive[: int(reached) - 1].all()
     assert {d["process"] for d in rep["deaths"]} >= {f"vehicle{i}" for i in IDS}
     assert run.leftovers == [], run.leftovers
+
+
+def test_a_clock_dead_for_good_leaves_its_journal_and_up_keeps_every_step_flown(tmp_path):
+    """Killed once more than up restarts it (MAX_RESTARTS): the run ends at the step in
+    flight, and its record is the journal's."""
+    from engine.recovery import MAX_RESTARTS
+
+    kills = [f"{10 + i}" for i in range(MAX_RESTARTS + 1)]
+    run = run_to_end(paper_until(tmp_path / "paper40.toml", 40.0), tmp_path / "run",
+                     *[a for t in kills for a in ("--kill-clock", t)])
+    assert run.returncode == 1, run.stderr()[-2000:]
+    rep = run.report
+    assert len(rep["recovered"]) == MAX_RESTARTS
+    assert rep["incomplete"] is True and rep["sim_time_reached_s"] < 40.0
+    assert "clock" in rep["error"]
+    reached = rep["sim_time_reached_s"]
+    assert f"INCOMPLETE: {reached:.0f} of 40 s flown" in run.stderr()
+    rec = load_record(run.out / "trajectories.npz")  # rebuilt from the journal
+    assert rec.t_s[-1] == reached and rec.alive.all() and len(rec.t_s) == reached + 1
+    assert not (run.out / "clock.json").exists()
+    assert run.leftovers == [], run.leftovers
