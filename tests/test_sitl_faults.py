@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 from proc_support import proc_cmdline
 from test_sitl_e2e import (
+    DT,
     IDS,
     RUN_TIMEOUT_S,
     WALL_CLOCK_KEYS,
@@ -74,20 +75,21 @@ def test_a_killed_router_is_restarted_and_the_run_is_sims(at_s, tmp_path, sim_pa
         try:
             when_agent_reached(run, 1, at_s)
             os.kill(pid_of(run, "router"), signal.SIGKILL)
+            seen_s = run.jsonl(1)[-1]["t_s"]  # a loaded host runs on meanwhile
             run.finish(timeout_s=RUN_TIMEOUT_S)
         finally:
             run.kill()
         cause = "died unasked"
     else:
         run = run_to_end(PAPER, tmp_path / "run", "--kill-router", f"{at_s:g}")
-        cause = f"--kill-router {at_s:g}"
+        cause, seen_s = f"--kill-router {at_s:g}", at_s
     clean_end(run)
     same_as_sim(run, sim_paper_out)
     rep = run.report
     assert rep["deaths"] == []
     [entry] = rep["recovered"]
     assert entry["process"] == "router" and entry["cause"] == cause, entry
-    assert at_s <= entry["at_sim_s"] <= at_s + 5 and entry["returncode"] == -signal.SIGKILL
+    assert at_s <= entry["at_sim_s"] <= seen_s + 5 and entry["returncode"] == -signal.SIGKILL
     assert entry["wall_s"] >= 0 and entry["steps_redone"] == 0
     assert (run.out / entry["log"]).exists()
     assert rep["clock"]["outages"], rep["clock"]  # the clock saw its router go and come back
@@ -153,6 +155,7 @@ def test_an_agent_stopped_unasked_is_a_hang_seen_by_its_lease(tmp_path):
     try:
         when_agent_reached(run, HANG_ID, HANG_AT_S)
         os.kill(pid_of(run, "agent", f"--id {HANG_ID} "), signal.SIGSTOP)
+        stopped_after = run.jsonl(HANG_ID)[-1]["t_s"]  # a loaded host runs on meanwhile
         run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
         run.kill()
@@ -161,7 +164,7 @@ def test_an_agent_stopped_unasked_is_a_hang_seen_by_its_lease(tmp_path):
     [death] = [d for d in rep["deaths"] if d.get("uav") == HANG_ID]
     assert death["process"] == f"agent{HANG_ID}" and "killed_by" not in death
     assert death["seen_by_clock"] == "lease", death
-    assert HANG_AT_S <= death["at_sim_s"] <= HANG_AT_S + 3
+    assert HANG_AT_S <= death["at_sim_s"] <= stopped_after + 2 * DT
     assert f"agent{HANG_ID}" in rep["error"]
     assert run.leftovers == [], run.leftovers  # a stopped child is stopped too
 
@@ -192,6 +195,7 @@ def test_a_run_that_loses_every_vehicle_ends_incomplete_and_keeps_what_was_flown
         when_agent_reached(run, 1, 50.0)
         for vid in IDS:
             os.kill(pid_of(run, "vehicle", f"--id {vid} "), signal.SIGKILL)
+        killed_after = run.jsonl(1)[-1]["t_s"]  # a loaded host runs on meanwhile
         run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
         run.kill()
@@ -199,7 +203,7 @@ def test_a_run_that_loses_every_vehicle_ends_incomplete_and_keeps_what_was_flown
     rep = run.report
     assert rep["incomplete"] is True and rep["scenario_duration_s"] == 100.0
     reached = rep["sim_time_reached_s"]
-    assert 50.0 <= reached < 60.0, reached
+    assert 50.0 <= reached <= killed_after + 2 * DT, (reached, killed_after)
     assert f"INCOMPLETE: {reached:.0f} of 100 s flown" in run.stderr()
     assert "incomplete" in rep["error"] or "death" in rep["error"]
     rec = load_record(run.out / "trajectories.npz")
