@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_core.geometry import body_to_map
+from formation_core.mission import turn_rate_limit_rps
 from formation_core.scenario import NFZ, Limits, Scenario
 from formation_core.vehicle import clamp_heading, clamp_heading_float, wrap, wrap_float
 
@@ -72,9 +73,8 @@ def formation_turn_rate_limit_rps(scenario: Scenario, speed_mps: float) -> float
     tracking), and omega cannot exceed the vehicle's own heading-rate limit.
     """
     lim = scenario.limits
-    r = max(scenario.formation.radius_m, 1.0)
-    room = min(lim.v_max_mps - speed_mps, speed_mps - lim.v_min_mps)
-    return max(0.0, min(math.radians(lim.dheading_max_dps), 0.8 * room / r))
+    return turn_rate_limit_rps(lim.v_min_mps, lim.v_max_mps, lim.dheading_max_dps,
+                               scenario.formation.radius_m, speed_mps)
 
 
 def mission_reference(scenario: Scenario, extra_s: float) -> ReferenceSamples:

@@ -24,6 +24,7 @@ from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import is_connected, min_enclosing_circle, pairwise_distances
 from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
+from formation_core.scenario_reference import Flight, ReferenceConfig, Segment, parse_reference
 from formation_core.tomlreader import Reader, dataclass_from, optional_table, table, tables
 
 __all__ = [
@@ -101,21 +102,6 @@ class FormationConfig:
     def radius_m(self) -> float:
         """Largest slot distance from the reference point."""
         return max(math.hypot(s.right_m, s.forward_m) for s in self.slots)
-
-
-@dataclass(frozen=True)
-class Segment:
-    until_s: float
-    speed_mps: float
-    turn_rate_dps: float
-
-
-@dataclass(frozen=True)
-class ReferenceConfig:
-    east_m: float
-    north_m: float
-    heading_deg: float
-    segments: tuple[Segment, ...]
 
 
 @dataclass(frozen=True)
@@ -342,7 +328,11 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     origin = _origin(root)
     limits = _limits(root)
     formation = _formation(root)
-    reference = _reference(root, limits)
+    bounds = None if limits.heading_min_deg is None or limits.heading_max_deg is None \
+        else (limits.heading_min_deg, limits.heading_max_deg)
+    reference = parse_reference(root, Flight(
+        limits.v_min_mps, limits.v_max_mps, limits.dheading_max_dps, bounds,
+        formation.radius_m, origin.lat_deg, origin.lon_deg, dt_s, duration_s), source)
     vehicles, seen = _vehicles(root, limits, formation, reference, seed)
     ewr, adr, nfz = _threats(root)
     events = _events(root, seen)
@@ -453,28 +443,6 @@ def _formation(root: Reader) -> FormationConfig:
     )
     t.done()
     return formation
-
-
-def _reference(root: Reader, limits: Limits) -> ReferenceConfig:
-    t = table(root, "reference")
-    segments = []
-    last = 0.0
-    for s in tables(t, "segments"):
-        seg = Segment(until_s=s.number("until_s", gt=last),
-                      speed_mps=s.number("speed_mps", gt=0),
-                      turn_rate_dps=s.number("turn_rate_dps", ge=-90, le=90))
-        if not limits.v_min_mps <= seg.speed_mps <= limits.v_max_mps:
-            s.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {seg.speed_mps:g})")
-        last = seg.until_s
-        segments.append(seg)
-        s.done()
-    if not segments:
-        t.fail("segments", "needs at least one segment")
-    reference = ReferenceConfig(east_m=t.number("east_m"), north_m=t.number("north_m"),
-                                heading_deg=t.number("heading_deg", ge=-360, le=360),
-                                segments=tuple(segments))
-    t.done()
-    return reference
 
 
 def _vehicles(root: Reader, limits: Limits, formation: FormationConfig,

@@ -67,6 +67,19 @@ def ascii_layout(scenario: Scenario, cols: int = PICTURE_COLS, rows: int = PICTU
             "(digit: UAV id mod 10 at its start; +: slot; R: reference point)", *body]
 
 
+def _legs(scenario: Scenario) -> list[str]:
+    """A mission reference's legs: each waypoint, its acceptance radius, when it is reached."""
+    ref = scenario.reference
+    if ref.plan is None:
+        return []
+    out = [f"reference: mission {ref.plan}, {len(ref.waypoints)} waypoint(s), "
+           f"{len(ref.segments)} segment(s)"]
+    for w, t in zip(ref.waypoints, ref.reached_s, strict=True):
+        out.append(f"  item {w.seq}: north {w.north_m:.0f} m, east {w.east_m:.0f} m, "
+                   f"within {w.accept_m:.0f} m at {t:g} s, {w.speed_mps:g} m/s")
+    return out
+
+
 def report_lines(scenario: Scenario, api_base_port: int | None = None,
                  zenoh_port: int = ZENOH_PORT) -> list[str]:
     f = scenario.formation
@@ -81,6 +94,7 @@ def report_lines(scenario: Scenario, api_base_port: int | None = None,
         f"radius {f.radius_m:.0f} m",
         f"threats: {len(scenario.ewr)} EWR, {len(scenario.adr)} ADR, "
         f"{len(scenario.nfz)} no-fly zone(s)",
+        *_legs(scenario),
     ]
     d = pairwise_distances(starts[:, 0], starts[:, 1])
     if len(starts) > 1:

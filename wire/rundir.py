@@ -178,12 +178,30 @@ def write_run(out: Path, result: RunResult) -> dict[str, Any] | None:
         if result.scenario_path is not None and \
                 result.scenario_path.resolve() != (out / "scenario.toml").resolve():
             shutil.copyfile(result.scenario_path, out / "scenario.toml")
+            for name in _companions(result.scenario_path):  # so that the copy loads
+                (out / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(result.scenario_path.parent / name, out / name)
     if result.clock_summary is not None:
         (out / "clock.json").write_text(json.dumps(result.clock_summary, indent=2) + "\n")
     if result.argv is not None:
         with contextlib.suppress(OSError):
             write_provenance(out, result.argv)
     return report
+
+
+def _companions(scenario_path: Path) -> list[str]:
+    """The files a scenario names by a path relative to itself (`[reference] plan`), that a
+    copy of it beside them needs; none that would land outside the run directory."""
+    import tomllib
+
+    try:
+        plan = tomllib.loads(scenario_path.read_text(encoding="utf-8")) \
+            .get("reference", {}).get("plan")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, AttributeError):
+        return []
+    if not isinstance(plan, str) or Path(plan).is_absolute() or ".." in Path(plan).parts:
+        return []
+    return [plan] if (scenario_path.parent / plan).is_file() else []
 
 
 def provenance(argv: list[str]) -> dict:
