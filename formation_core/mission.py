@@ -32,11 +32,13 @@ __all__ = [
     "DEFAULT_ACCEPT_M",
     "MAX_ITEMS",
     "CompiledMission",
+    "FenceZone",
     "MissionError",
     "MissionItem",
     "Waypoint",
     "compile_mission",
     "parse_mission_text",
+    "parse_plan_fences",
     "turn_rate_limit_rps",
     "waypoints",
 ]
@@ -86,6 +88,17 @@ class Waypoint:
 
 
 @dataclass(frozen=True)
+class FenceZone:
+    """An exclusion fence in the local frame: a polygon's (east_m, north_m) vertices, or a
+    circle (polygon None)."""
+
+    east_m: float
+    north_m: float
+    radius_m: float
+    polygon_en: tuple[tuple[float, float], ...] | None = None
+
+
+@dataclass(frozen=True)
 class CompiledMission:
     """The leader's path: equation (4)'s segments (until_s, speed_mps, turn_rate_dps), and
     when it reached each waypoint (simulated s) and how close it came (m)."""
@@ -131,6 +144,44 @@ def _plan_items(text: str, source: str) -> list[MissionItem]:
                                tuple(map(float, vals[:4])),  # type: ignore[arg-type]
                                float(vals[4]), float(vals[5]), float(vals[6])))
     return out
+
+
+def parse_plan_fences(text: str, lat0_deg: float, lon0_deg: float,
+                      source: str = "<plan>") -> list[FenceZone]:
+    """A QGC ``.plan`` file's geoFence (version 2) as exclusion zones about the origin (a
+    WPL file has none). An inclusion fence is refused: the formation's model has no-fly zones,
+    not boundaries."""
+    if not text.lstrip().startswith("{"):
+        return []
+    try:
+        fence = json.loads(text).get("geoFence") or {}
+        polygons, circles = fence.get("polygons", []), fence.get("circles", [])
+        out = []
+        for n, p in enumerate(polygons):
+            _exclusion(p, f"{source}: geoFence polygon {n}")
+            if len(p["polygon"]) < 3:
+                raise ValueError
+            lat, lon = zip(*((float(a), float(b)) for a, b in p["polygon"]), strict=True)
+            north, east = geodetic_to_ned(lat0_deg, lon0_deg, lat, lon)
+            out.append(FenceZone(math.nan, math.nan, math.nan, tuple(
+                (float(e), float(nn)) for e, nn in zip(east, north, strict=True))))
+        for n, c in enumerate(circles):
+            _exclusion(c, f"{source}: geoFence circle {n}")
+            (lat, lon), radius = c["circle"]["center"], float(c["circle"]["radius"])
+            north, east = geodetic_to_ned(lat0_deg, lon0_deg, float(lat), float(lon))
+            if not radius > 0:
+                raise ValueError
+            out.append(FenceZone(float(east), float(north), radius))
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise MissionError(f"{source}: geoFence: not QGC's form (polygons of [lat, lon], "
+                           "circles with center and radius)") from None
+    return out
+
+
+def _exclusion(fence: dict, where: str) -> None:
+    if fence.get("inclusion", False):
+        raise MissionError(f"{where}: an inclusion fence is not flown (exclusion fences are "
+                           "no-fly zones)", MAV_MISSION_UNSUPPORTED)
 
 
 def _wpl_items(text: str, source: str) -> list[MissionItem]:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from formation_core import limits as lim
+from formation_core import mission as ms
 from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
@@ -335,6 +336,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         formation.radius_m, origin.lat_deg, origin.lon_deg, dt_s, duration_s), source)
     vehicles, seen = _vehicles(root, limits, formation, reference, seed)
     ewr, adr, nfz = _threats(root)
+    nfz += [_fence_zone(z) for z in reference.fences]  # after the scenario's own zones
     events = _events(root, seen)
     dmpc = _dmpc(root, source, dt_s)
     # a plan fits with every vehicle known, radar jammed, zone detoured (docs/WIRE.md v3)
@@ -539,6 +541,15 @@ def _nfz(r: Reader) -> NFZ:
     if not rad > 0:
         r.fail("polygon_m", "vertices must span an area (enclosing radius is 0)")
     return NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=tuple(poly))
+
+
+def _fence_zone(z: ms.FenceZone) -> NFZ:
+    """A mission's exclusion fence as a no-fly zone (a polygon within its enclosing circle,
+    as `[[threats.nfz]]`'s)."""
+    if z.polygon_en is None:
+        return NFZ(east_m=z.east_m, north_m=z.north_m, radius_m=z.radius_m)
+    ce, cn, rad = min_enclosing_circle(list(z.polygon_en))
+    return NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=z.polygon_en)
 
 
 def _events(root: Reader, seen: set[int]) -> list[ScenarioEvent]:

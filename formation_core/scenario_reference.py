@@ -48,6 +48,7 @@ class ReferenceConfig:
     plan: str | None = None
     waypoints: tuple[ms.Waypoint, ...] = ()
     reached_s: tuple[float, ...] = ()
+    fences: tuple[ms.FenceZone, ...] = ()  # a .plan's exclusion geoFence: no-fly zones
 
 
 def parse_reference(root: Reader, flight: Flight, source: str) -> ReferenceConfig:
@@ -103,10 +104,12 @@ def _planned_reference(t: Reader, f: Flight, source: str, start: dict[str, float
         flown = ms.compile_mission((start["north_m"], start["east_m"],
                                     math.radians(start["heading_deg"])), wps, f.dt_s,
                                    f.duration_s, rates, f.heading_bounds_deg)
+        fences = ms.parse_plan_fences(text, f.lat0_deg, f.lon0_deg, str(path))
     except ms.MissionError as exc:
         t.fail("plan", str(exc))
     if len(flown.reached_s) < len(wps):
         t.fail("plan", f"the leader reaches {len(flown.reached_s)} of its {len(wps)} "
                        f"waypoints in {f.duration_s:g} s")
     return ReferenceConfig(**start, segments=tuple(Segment(*s) for s in flown.segments),
-                           plan=plan, waypoints=tuple(wps), reached_s=flown.reached_s)
+                           plan=plan, waypoints=tuple(wps), reached_s=flown.reached_s,
+                           fences=tuple(fences))

@@ -181,3 +181,41 @@ def test_lockstep_up_of_a_qgc_plan_mission_is_sims_run(tmp_path) -> None:
     assert {k for k in set(a) | set(b) if a.get(k) != b.get(k)} <= WALL_CLOCK_KEYS
     assert_same_record(sim / "trajectories.npz", load_record(run.out / "trajectories.npz"))
     assert run.leftovers == [], run.leftovers
+
+
+def test_a_plans_exclusion_geofence_is_a_no_fly_zone_the_formation_avoids(tmp_path) -> None:
+    fenced = DATA / "mission_fenced.toml"
+    sc = load_scenario(fenced)
+    [zone] = sc.nfz
+    assert zone.polygon_m is not None and len(zone.polygon_m) == 4
+    assert abs(zone.north_m - 4500.0) < 1 and abs(zone.east_m - 750.0) < 1
+    out = tmp_path / "sim"
+    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(fenced),
+                        "--out", str(out), "--no-figures"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["nfz_incursions"] == 0 and rep["separation_violations"] == 0
+    assert any(t["event"] == "I3" for t in rep["fsm_timeline"])  # it detoured
+    from wire.runfile import load_record
+
+    rec = load_record(out / "trajectories.npz")
+    d = np.hypot(rec.states[..., 0] - zone.north_m, rec.states[..., 1] - zone.east_m)
+    assert np.nanmin(d) > zone.radius_m
+
+
+def test_an_inclusion_fence_or_a_malformed_one_is_refused(tmp_path) -> None:
+    plan = json.loads((DATA / "three_waypoints_fenced.plan").read_text())
+    plan["geoFence"]["polygons"][0]["inclusion"] = True
+    text = json.dumps(plan)
+    with pytest.raises(ms.MissionError, match="inclusion fence") as err:
+        ms.parse_plan_fences(text, LAT0, LON0)
+    assert err.value.result == ms.MAV_MISSION_UNSUPPORTED
+    plan["geoFence"]["polygons"] = [{"inclusion": False, "polygon": [[LAT0, LON0]]}]
+    with pytest.raises(ms.MissionError, match="not QGC's form"):
+        ms.parse_plan_fences(json.dumps(plan), LAT0, LON0)
+    plan["geoFence"] = {"polygons": [], "circles": [
+        {"inclusion": False, "circle": {"center": [LAT0, LON0], "radius": 500.0}}]}
+    [z] = ms.parse_plan_fences(json.dumps(plan), LAT0, LON0)
+    assert z.polygon_en is None and z.radius_m == 500.0 and abs(z.north_m) < 1e-6
+    assert ms.parse_plan_fences(WPL.read_text(), LAT0, LON0) == []  # a WPL file has none
