@@ -19,11 +19,13 @@ from typing import Any
 import numpy as np
 
 from formation_core import limits as lim
+from formation_core import mission as ms
 from formation_core import paper
 from formation_core.errors import ScenarioError
 from formation_core.fsm import EVENT_BY_COMMAND
 from formation_core.geometry import is_connected, min_enclosing_circle, pairwise_distances
 from formation_core.patterns import PATTERNS, pattern_offsets, start_positions
+from formation_core.scenario_reference import Flight, ReferenceConfig, Segment, parse_reference
 from formation_core.tomlreader import Reader, dataclass_from, optional_table, table, tables
 
 __all__ = [
@@ -101,21 +103,6 @@ class FormationConfig:
     def radius_m(self) -> float:
         """Largest slot distance from the reference point."""
         return max(math.hypot(s.right_m, s.forward_m) for s in self.slots)
-
-
-@dataclass(frozen=True)
-class Segment:
-    until_s: float
-    speed_mps: float
-    turn_rate_dps: float
-
-
-@dataclass(frozen=True)
-class ReferenceConfig:
-    east_m: float
-    north_m: float
-    heading_deg: float
-    segments: tuple[Segment, ...]
 
 
 @dataclass(frozen=True)
@@ -342,9 +329,14 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     origin = _origin(root)
     limits = _limits(root)
     formation = _formation(root)
-    reference = _reference(root, limits)
+    bounds = None if limits.heading_min_deg is None or limits.heading_max_deg is None \
+        else (limits.heading_min_deg, limits.heading_max_deg)
+    reference = parse_reference(root, Flight(
+        limits.v_min_mps, limits.v_max_mps, limits.dheading_max_dps, bounds,
+        formation.radius_m, origin.lat_deg, origin.lon_deg, dt_s, duration_s), source)
     vehicles, seen = _vehicles(root, limits, formation, reference, seed)
     ewr, adr, nfz = _threats(root)
+    nfz += [_fence_zone(z) for z in reference.fences]  # after the scenario's own zones
     events = _events(root, seen)
     dmpc = _dmpc(root, source, dt_s)
     # a plan fits with every vehicle known, radar jammed, zone detoured (docs/WIRE.md v3)
@@ -455,28 +447,6 @@ def _formation(root: Reader) -> FormationConfig:
     return formation
 
 
-def _reference(root: Reader, limits: Limits) -> ReferenceConfig:
-    t = table(root, "reference")
-    segments = []
-    last = 0.0
-    for s in tables(t, "segments"):
-        seg = Segment(until_s=s.number("until_s", gt=last),
-                      speed_mps=s.number("speed_mps", gt=0),
-                      turn_rate_dps=s.number("turn_rate_dps", ge=-90, le=90))
-        if not limits.v_min_mps <= seg.speed_mps <= limits.v_max_mps:
-            s.fail("speed_mps", f"must lie in [v_min_mps, v_max_mps] (got {seg.speed_mps:g})")
-        last = seg.until_s
-        segments.append(seg)
-        s.done()
-    if not segments:
-        t.fail("segments", "needs at least one segment")
-    reference = ReferenceConfig(east_m=t.number("east_m"), north_m=t.number("north_m"),
-                                heading_deg=t.number("heading_deg", ge=-360, le=360),
-                                segments=tuple(segments))
-    t.done()
-    return reference
-
-
 def _vehicles(root: Reader, limits: Limits, formation: FormationConfig,
               reference: ReferenceConfig, seed: int) -> tuple[list[VehicleInit], set[int]]:
     """`[[vehicles]]`, or the pattern's when there are none; and the ids of those given
@@ -571,6 +541,15 @@ def _nfz(r: Reader) -> NFZ:
     if not rad > 0:
         r.fail("polygon_m", "vertices must span an area (enclosing radius is 0)")
     return NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=tuple(poly))
+
+
+def _fence_zone(z: ms.FenceZone) -> NFZ:
+    """A mission's exclusion fence as a no-fly zone (a polygon within its enclosing circle,
+    as `[[threats.nfz]]`'s)."""
+    if z.polygon_en is None:
+        return NFZ(east_m=z.east_m, north_m=z.north_m, radius_m=z.radius_m)
+    ce, cn, rad = min_enclosing_circle(list(z.polygon_en))
+    return NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=z.polygon_en)
 
 
 def _events(root: Reader, seen: set[int]) -> list[ScenarioEvent]:
