@@ -109,6 +109,7 @@ class _Inbox:
         self.agents: set[int] = set()
         self.vehicles: set[int] = set()
         self.dropped = 0
+        self.linked: Any = lambda: True  # the clock's link to its router (_Mesh.connected)
 
     def _push(self, kind: str, value: Any) -> None:
         with self.cond:
@@ -138,8 +139,8 @@ class _Inbox:
         put = sample.kind == zenoh.SampleKind.PUT
         with self.cond:
             (live.add if put else live.discard)(parsed.uav_id)
-        if not put:
-            self._push("dead", (kind, parsed.uav_id))
+        if not put:  # whether the clock had its router then: after a sleep it may be back
+            self._push("dead", (kind, parsed.uav_id, self.linked()))
         with self.cond:
             self.cond.notify()
 
@@ -170,9 +171,10 @@ class _Mesh:
     def connected(self) -> bool:
         return any(True for _ in self.session.info.routers_zid())
 
-    def lost(self, kind: str, uav: int, now: float) -> bool:
-        """A token went: True if that is an outage's doing (judged later), not a death."""
-        if self.down_since is None and self.connected():
+    def lost(self, kind: str, uav: int, now: float, linked: bool) -> bool:
+        """A token went (`linked`: the clock had its router when it went): True if that is
+        an outage's doing (judged later), not a death."""
+        if self.down_since is None and linked:
             return False
         if self.down_since is None:
             self.down_since, self.back_since = now, None
@@ -184,9 +186,10 @@ class _Mesh:
         token returned (or the grace ran out), the ones that did not (deaths)."""
         if self.down_since is None:
             return None
+        if not self.connected():  # (again: a router that flaps restarts the grace)
+            self.back_since = None
+            return None
         if self.back_since is None:
-            if not self.connected():
-                return None
             self.back_since = now
         with inbox.cond:
             self.gone = {(k, u) for k, u in self.gone
@@ -242,7 +245,12 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
     out: dict[str, Any] = {"clock": True}
     step_wall: list[float] = []
     mesh = _Mesh(session)
+    inbox.linked = mesh.connected
     try:
+        if clock.done:  # resumed after its predecessor journaled the last step
+            pub.put(encode(clock.tick(done=True)))
+            out["wall_s"] = 0.0
+            return out
         wait_s = hang_grace_s if resumed else startup_timeout_s
         error = _await_participants(clock, inbox, time.monotonic() + wait_s, resumed, stop)
         if error is not None:
@@ -251,10 +259,12 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
         inbox.take(0.0)  # liveliness history: everyone is here, nobody died yet
         wall0 = time.monotonic()
         tick = clock.tick()
+        t0_s = tick.t_s  # a resumed clock paces from where it took over
         while tick is not None and not stop.is_set():
             if math.isfinite(speedup):  # the pace cap: never before t_k / speedup
                 with contextlib.suppress(ValueError):
-                    time.sleep(max(0.0, wall0 + tick.t_s / speedup - time.monotonic()))
+                    time.sleep(max(0.0, wall0 + (tick.t_s - t0_s) / speedup
+                                   - time.monotonic()))
             t_put = time.monotonic()
             pub.put(encode(tick))
             _complete_step(clock, inbox, mesh, pub, hang_grace_s, stop)
@@ -262,6 +272,8 @@ def run_clock(clock: LockstepClock, session: zenoh.Session, fid: str, speedup: f
                 break
             step_wall.append(time.monotonic() - t_put)
             tick = clock.advance()
+        if clock.done:  # the record is whole: the vehicles may leave
+            pub.put(encode(clock.tick(done=True)))
         out["wall_s"] = round(time.monotonic() - wall0, 3)
     finally:
         undeclare_all(reversed(ents))
@@ -295,7 +307,7 @@ def _complete_step(clock: LockstepClock, inbox: _Inbox, mesh: _Mesh, pub: Any,
                 clock.on_vehicle(value)
             elif kind == "agent":
                 clock.on_agent(value)
-            elif not mesh.lost(value[0], value[1], progress):
+            elif not mesh.lost(value[0], value[1], progress, value[2]):
                 clock.mark_dead(value[1], value[0], "liveliness")
         now = time.monotonic()
         dead = mesh.settle(inbox, now)
@@ -354,7 +366,6 @@ def _journal(args: argparse.Namespace, scenario: Scenario, clock: LockstepClock,
         path.unlink()  # an earlier run's: this one starts afresh
     writer = JournalWriter(path, scenario, sha)
     if restart:
-        writer.resumed(clock.k, restart)
         clock.resend = 1000 * restart  # what every participant last saw differs
     clock.on_step, clock.on_death = writer.step, writer.death
     return writer, restart
@@ -392,6 +403,8 @@ def main(argv: Sequence[str]) -> int:
     except Exception as exc:
         print(f"formation-sitl clock: zenoh: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
+    if journal is not None and restart:
+        journal.resumed(clock.k, restart)  # once it can run: a clock that cannot says nothing
     print_line({"ready": "clock", "formation": fid, "steps": scenario.steps,
                 **({"resumed_at_step": clock.k, "restart": restart} if restart else {})})
     try:

@@ -160,12 +160,13 @@ class LockstepClock:
     def alive_agents(self) -> tuple[int, ...]:
         return tuple(i for i in self.ids if i not in self.dead_agents)
 
-    def tick(self) -> Tick:
-        """The tick releasing the current step."""
+    def tick(self, done: bool = False) -> Tick:
+        """The tick releasing the current step (`done`: the run's record is whole, the
+        participants may leave)."""
         return Tick(k=self.k, t_s=self.t_s, alive=self.alive_agents(), plans=self._manifest,
-                    end=self.k >= self.last_k, view=self._view, vehicles=self._broadcast,
-                    plan_cells=self._plan_cells, vehicle_cells=self._vehicle_cells,
-                    resend=self.resend)
+                    end=self.k >= self.last_k or done, view=self._view,
+                    vehicles=self._broadcast, plan_cells=self._plan_cells,
+                    vehicle_cells=self._vehicle_cells, resend=self.resend, done=done)
 
     # ------------------------------------------------------------------ input
 

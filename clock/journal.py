@@ -57,6 +57,8 @@ class JournalWriter:
     def __init__(self, path: Path, scenario: Scenario, scenario_sha256: str) -> None:
         self.path = Path(path)
         fresh = not self.path.exists() or self.path.stat().st_size == 0
+        if not fresh:
+            _drop_cut_line(self.path)  # what a writer killed mid-line left: read_journal skips it
         self._file: IO[str] | None = self.path.open("a", encoding="utf-8")
         if fresh:
             self._line({"journal": VERSION, "scenario": scenario.name,
@@ -89,6 +91,14 @@ class JournalWriter:
         f, self._file = self._file, None
         if f is not None:
             f.close()
+
+
+def _drop_cut_line(path: Path) -> None:
+    """Truncate `path` after its last whole line."""
+    with path.open("r+b") as f:
+        data = f.read()
+        if data and not data.endswith(b"\n"):
+            f.truncate(data.rfind(b"\n") + 1)
 
 
 @dataclass(frozen=True)
@@ -148,6 +158,9 @@ def resume(clock: LockstepClock, journal: Replayed) -> LockstepClock:
     the journal's clock was in, with its record and its deaths."""
     if clock.k != 0 or len(clock.record):
         raise ValueError("resume: the clock must be fresh")
+    # a step's deaths are applied after its messages: the row holds what the clock kept,
+    # a message that came before the death too (one after it was refused, so is not there)
+    deaths: list[dict[str, Any]] = []
     for n, line in enumerate(journal.lines, 2):
         try:
             if "k" in line:
@@ -158,16 +171,26 @@ def resume(clock: LockstepClock, journal: Replayed) -> LockstepClock:
                     clock.on_vehicle(decode_vehicle_step(_json_bytes(v)))
                 for a in line["agents"]:
                     clock.on_agent(decode_agent_step(_json_bytes(a)))
+                _apply_deaths(clock, deaths)
                 clock.advance()
             elif "death" in line:
-                d = line["death"]
-                if d["reason"] != "agent_crash":  # the clock enacts those by itself
-                    clock.mark_dead(int(d["uav"]), str(d["kind"]), str(d["reason"]))
+                deaths.append(line["death"])
         except (KeyError, TypeError, ValueError, LockstepPayloadError) as exc:
             if isinstance(exc, JournalError):
                 raise
             raise JournalError(f"journal: line {n}: {exc}") from None
+    try:
+        _apply_deaths(clock, deaths)  # those of the step in flight
+    except (KeyError, TypeError, ValueError) as exc:
+        raise JournalError(f"journal: a death: {exc}") from None
     return clock
+
+
+def _apply_deaths(clock: LockstepClock, deaths: list[dict[str, Any]]) -> None:
+    for d in deaths:
+        if d["reason"] != "agent_crash":  # the clock enacts those by itself
+            clock.mark_dead(int(d["uav"]), str(d["kind"]), str(d["reason"]))
+    deaths.clear()
 
 
 def record_from_journal(path: Path, scenario: Scenario) -> RunRecord:

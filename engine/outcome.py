@@ -174,7 +174,8 @@ def _clock_record(run: Supervised) -> _Recorded:
         record = record_from_journal(c.out / JOURNAL_NAME, c.scenario)
         if len(record.t_s):
             return _Recorded(record, clock_summary, None, from_journal=True)
-    log = run.logs / "clock.log"
+    logs = sorted(run.logs.glob("clock*.log"), key=lambda p: p.stat().st_mtime)
+    log = logs[-1] if logs else run.logs / "clock.log"  # the newest clock's says why
     return _Recorded(None, clock_summary, (
         "no safety numbers: the clock recorded no run"
         + (f" (see {log})" if log.exists() else

@@ -53,7 +53,9 @@ class Recovery:
         self._starts: Counter[str] = Counter()
         self._unpaid: list[tuple[dict[str, Any], int, float]] = []  # (entry, k, wall)
         self._causes: dict[str, str] = {}  # role -> the flag that killed it last
+        self._killed: set[int] = set()  # pids the faults killed (one not reaped yet is dead)
         self.gcs_done = False  # told to stop (every vehicle ended): never restarted then
+        self.gave_up: str | None = None  # a router dead for good: the run cannot go on
 
     def current(self, role: str) -> Child | None:
         """The newest child of `role` (a restart's, or the first)."""
@@ -78,8 +80,10 @@ class Recovery:
                                         "killed_by": "--stop-agent"})
             return
         target = self.current(fault.role)
-        if target is not None and target.proc is not None and target.returncode is None:
+        if (target is not None and target.proc is not None and target.returncode is None
+                and target.proc.pid not in self._killed):
             self._causes[fault.role] = fault.flag
+            self._killed.add(target.proc.pid)
             target.proc.kill()
             print(f"formation-sitl up: {fault.flag}: killed {target.name} at step {tick.k}",
                   file=sys.stderr, flush=True)
@@ -94,6 +98,9 @@ class Recovery:
             if ch is None or ch.expected_exit or ch.returncode is None:
                 continue
             if not self.restartable(ch, vehicles_done):
+                if role == "router" and self._starts[role] >= MAX_RESTARTS:
+                    self.gave_up = (f"the zenoh router died {MAX_RESTARTS + 1} times (exit "
+                                    f"{ch.returncode}; see {ch.log_path}): not restarted again")
                 continue
             ch.expected_exit = True  # replaced: not a death
             self._starts[role] += 1
@@ -106,7 +113,8 @@ class Recovery:
                 "at_sim_s": None if tick is None else tick.t_s, "at_step": k,
                 "returncode": ch.returncode,
                 "cause": self._causes.pop(role, "died unasked"),
-                "log": str(new.log_path.relative_to(self.cfg.out))}
+                "log": str(new.log_path.relative_to(self.cfg.out)),
+                "wall_s": None, "steps_redone": None}  # filled in once the run moves on
             self.recovered.append(entry)
             self._unpaid.append((entry, k, time.monotonic()))
             print(f"formation-sitl up: {ch.name} exited with {ch.returncode}, restarted "
@@ -117,8 +125,9 @@ class Recovery:
         """Whether `ch`, dead, is to be started again."""
         if self._starts[ch.role] >= MAX_RESTARTS:
             return False
-        if ch.role == "clock":  # a clock that ended in order wrote its summary
-            return ch.returncode != 0 and not (self.cfg.out / "clock.json").exists() \
+        if ch.role == "clock":  # a clock that ended in order wrote its summary; one that
+            # refused its journal (exit 2) would refuse it again
+            return ch.returncode not in (0, 2) and not (self.cfg.out / "clock.json").exists() \
                 and (self.cfg.out / "journal.jsonl").exists()
         if ch.role == "gcs":
             return not (self.gcs_done or vehicles_done)

@@ -98,7 +98,7 @@ class Supervisor:
             else:
                 self._run_realtime(run, env, deadline)
         except ConfigError as exc:  # a child did not start: stop the others, still report
-            self.start_error = str(exc)
+            self.start_error = self._start_cause(str(exc))
         except KeyboardInterrupt:
             print("formation-sitl up: interrupted, stopping", file=sys.stderr)
             if self.stop_signal is None:  # Python's own handler (no on_signal installed)
@@ -107,6 +107,17 @@ class Supervisor:
             if not self._stopped:
                 self._stop()
         return time.monotonic() - wall0
+
+    def _start_cause(self, error: str) -> str:
+        """A start-up that failed: the router's death first, if it died (the others
+        could not reach the mesh then)."""
+        for ch in self.children:
+            if ch.role == "router" and ch.returncode is not None:
+                self.deaths.append({"process": ch.name, "returncode": ch.returncode,
+                                    "during": "start-up"})
+                return (f"the zenoh router exited with {ch.returncode} during the start-up "
+                        f"(see {ch.log_path}): {error}")
+        return error
 
     def _issue_keys(self, directory: Path) -> None:
         """A throw-away CA and a certificate for every process of the run (wire/mesh_keys.py),
@@ -270,6 +281,10 @@ class Supervisor:
             vehicles_done = all(v.returncode == 0 for v in vehicles)
             if rec.revive(tick, vehicles_done):
                 last_change = now  # a restart is progress: the stall clock starts again
+            if rec.gave_up is not None:
+                print(f"formation-sitl up: {rec.gave_up}, stopping", file=sys.stderr)
+                self.start_error = rec.gave_up
+                return
             rec.settle(tick)
             self._check_children(t0, reported)
             view.refresh()

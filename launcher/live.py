@@ -20,7 +20,7 @@ import zenoh
 from formation_core.plan import STATE_NAMES
 from formation_core.scenario import Scenario
 from wire.keys import tick_key
-from wire.lockstep import Tick, TickBox
+from wire.lockstep import Tick, decode_tick
 from wire.session import client_config
 
 __all__ = ["LiveView"]
@@ -34,7 +34,6 @@ class LiveView:
         self.steps = scenario.steps
         self._lock = threading.Lock()
         self._latest: Tick | None = None
-        self._box = TickBox()
         self._printed = -1
         self._live: Any = None
         self._session: zenoh.Session | None = None
@@ -53,14 +52,12 @@ class LiveView:
             self._live.start()
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
+        """The newest step seen (ticks may be missed: a router outage loses some)."""
         with contextlib.suppress(Exception):
-            self._box.add_bytes(sample.payload.to_bytes())
+            tick = decode_tick(sample.payload.to_bytes())
             with self._lock:
-                for k in range((self._latest.k + 1) if self._latest else 0, self.steps + 1):
-                    t = self._box.tick(k)
-                    if t is None:
-                        break
-                    self._latest = t
+                if self._latest is None or tick.k >= self._latest.k:
+                    self._latest = tick
 
     @property
     def latest(self) -> Tick | None:

@@ -244,3 +244,82 @@ def test_the_summary_line_of_an_early_end_says_how_far_it_got() -> None:
     assert "RECOVERED 1 restart(s) (router)" in line
     assert "INCOMPLETE" not in summary_line("paper", {**r, "incomplete": False}, Path("o"))
     json.dumps(r)
+
+
+def test_a_resume_after_a_cut_line_leaves_a_journal_that_resumes_again(tmp_path) -> None:
+    path = tmp_path / "journal.jsonl"
+    journaled_clock(path, 6)
+    with path.open("a") as f:
+        f.write('{"k":6,"vehicles":[{"v":1,')  # the clock died writing it
+    first = resume(LockstepClock(SCENARIO), read_journal(path, SCENARIO))
+    w = JournalWriter(path, SCENARIO, scenario_hash(PAPER))
+    w.resumed(first.k, 1)
+    w.close()
+    again = resume(LockstepClock(SCENARIO), read_journal(path, SCENARIO))
+    assert again.k == first.k == 6 and read_journal(path).restarts == 1
+
+
+def test_a_vehicle_that_reported_and_then_died_in_a_step_keeps_its_state_on_replay(tmp_path):
+    path = tmp_path / "journal.jsonl"
+    clock = LockstepClock(SCENARIO)
+    journal = JournalWriter(path, SCENARIO, scenario_hash(PAPER))
+    clock.on_step, clock.on_death = journal.step, journal.death
+    for k in range(4):
+        for i in IDS:
+            clock.on_vehicle(vehicle_step(i, k))
+            if k == 2 and i == 3:
+                clock.mark_dead(3, "vehicle", "liveliness")  # after its report of step 2
+            if i not in clock.dead_agents:
+                clock.on_agent(agent_step(i, k))
+        clock.advance()
+    journal.close()
+    again = resume(LockstepClock(SCENARIO), read_journal(path, SCENARIO))
+    a, b = clock.record.build(), again.record.build()
+    assert a.alive[2, IDS.index(3)] and not a.alive[3, IDS.index(3)]
+    assert np.array_equal(a.states, b.states, equal_nan=True)
+    assert np.array_equal(a.alive, b.alive) and again.deaths == clock.deaths
+
+
+class _Info:
+    def __init__(self) -> None:
+        self.routers: list[int] = [1]
+
+    def routers_zid(self) -> list[int]:
+        return self.routers
+
+
+class _Session:
+    def __init__(self) -> None:
+        self.info = _Info()
+
+
+def test_the_clock_judges_a_lost_token_by_its_link_when_it_went(monkeypatch) -> None:
+    from clock import cli
+
+    session = _Session()
+    mesh = cli._Mesh(session)  # type: ignore[arg-type]
+    inbox = cli._Inbox("paper", IDS)
+    # lost while the router was away, read after it came back (a paced clock slept): no death
+    assert mesh.lost("vehicle", 1, 10.0, linked=False) is True
+    assert mesh.settle(inbox, 10.5) is None  # back, but its token did not return yet
+    # the router drops again within the grace: the grace starts afresh when it returns
+    session.info.routers = []
+    assert mesh.settle(inbox, 15.0) is None
+    session.info.routers = [1]
+    assert mesh.settle(inbox, 15.5) is None
+    assert mesh.settle(inbox, 15.5 + cli.RECONNECT_GRACE_S - 1) is None
+    assert mesh.settle(inbox, 15.5 + cli.RECONNECT_GRACE_S + 1) == [("vehicle", 1)]
+    # lost while linked: a death at once
+    assert mesh.lost("agent", 2, 30.0, linked=True) is False
+
+
+def test_a_done_tick_says_the_record_is_whole() -> None:
+    clock = LockstepClock(SCENARIO)
+    tick = clock.tick(done=True)
+    assert tick.done and tick.end and decode_tick(encode(tick)).done
+    assert not decode_tick(encode(clock.tick())).done
+    box = TickBox()
+    box.add(clock.tick())
+    assert not box.done
+    box.add(tick)
+    assert box.done

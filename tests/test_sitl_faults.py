@@ -231,3 +231,28 @@ def test_a_clock_dead_for_good_leaves_its_journal_and_up_keeps_every_step_flown(
     assert rec.t_s[-1] == reached and rec.alive.all() and len(rec.t_s) == reached + 1
     assert not (run.out / "clock.json").exists()
     assert run.leftovers == [], run.leftovers
+
+
+@pytest.mark.parametrize("flag", ["--kill-clock", "--kill-router"])
+def test_a_fault_in_the_last_step_loses_nothing(flag, tmp_path):
+    """At the end the vehicles wait for the clock's word that the record is whole (a clock
+    gone is not that word: it may be back), and a clock resumed after its last step ends."""
+    from test_sitl_e2e import run_sim
+
+    scen = paper_until(tmp_path / "paper40.toml", 40.0)
+    sim = run_sim(scen, tmp_path / "sim")
+    run = run_to_end(scen, tmp_path / "run", flag, "39.5")
+    clean_end(run)
+    same_as_sim(run, tmp_path / "sim")
+    assert sim["returncode"] == 0
+    assert [e["process"] for e in run.report["recovered"]] == [flag.rsplit("-", 1)[1]]
+    assert run.report["deaths"] == []
+
+
+def test_a_clock_resumed_under_a_pace_cap_does_not_wait_for_the_time_already_flown(tmp_path):
+    scen = paper_until(tmp_path / "paper50.toml", 50.0)
+    run = run_to_end(scen, tmp_path / "run", "--speedup", "2", "--kill-clock", "30")
+    clean_end(run)
+    [entry] = run.report["recovered"]
+    # paced from its own start, the new clock would sleep 30 / 2 = 15 s before its first step
+    assert entry["wall_s"] < 8.0, entry

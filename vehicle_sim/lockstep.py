@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import selectors
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -30,6 +31,7 @@ from wire.session import client_config, put_undeclared, undeclare_all
 __all__ = ["ClockLink", "LockstepFleet", "run_lockstep"]
 
 MAX_BATCH = 64
+CLOCK_GONE_GRACE_S = 30.0  # wall
 STEP_SAMPLE = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
@@ -108,6 +110,7 @@ class ClockLink:
         self.ticks = TickBox()
         self._fid, self._grid = formation_id, grid
         self.clock_seen = self.clock_gone = False
+        self.clock_gone_at: float | None = None  # monotonic s
         self._wake = WakePipe()
         self.session = zenoh.open(client_config(connect, config_file))
         self._entities: list[Any] = []
@@ -130,6 +133,7 @@ class ClockLink:
     def _on_clock(self, sample: zenoh.Sample) -> None:
         self.clock_seen = True
         self.clock_gone = sample.kind != zenoh.SampleKind.PUT
+        self.clock_gone_at = time.monotonic() if self.clock_gone else None
         self._wake.set()
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
@@ -166,10 +170,16 @@ def run_lockstep(nodes: Sequence[VehicleNode], clock: ClockLink,
     for node in nodes:
         for li, link in enumerate(node.links):
             sel.register(link.sock, selectors.EVENT_READ, (node, li))
+    def over() -> bool:
+        """After the last tick the vehicles stay (MAVLink up, state final) until the clock
+        says the record is whole (Tick.done); a clock gone without saying so (it died at
+        the end, or a router outage took its token) may come back: CLOCK_GONE_GRACE_S."""
+        gone = clock.clock_gone_at
+        return fleet.ended and (clock.ticks.done or (
+            gone is not None and time.monotonic() - gone > CLOCK_GONE_GRACE_S))
+
     try:
-        # after the last tick the vehicles stay (MAVLink up, state final) until the clock is
-        # gone: it has their last states then, whatever order zenoh delivers things in
-        while not should_stop() and not (fleet.ended and clock.clock_gone):
+        while not should_stop() and not over():
             if fleet.say_again(clock.ticks.resend):
                 clock.ticks.counters["resends"] += 1
             tick = clock.ticks.tick(fleet.k + 1)

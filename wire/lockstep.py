@@ -77,6 +77,9 @@ class Tick:
     # a new value asks every participant to put its last reports and plans again: what a
     # router outage or a clock restart lost in flight (clock/cli.py); never in the record
     resend: int = 0
+    # the run's record is whole (after the last step): the vehicles may leave. A clock that
+    # dies at the end, or a router outage, takes the clock's token too: that is no leave
+    done: bool = False
 
     def __post_init__(self) -> None:
         if len(self.plan_cells) not in (0, len(self.plans)) or len(self.vehicle_cells) not in (
@@ -143,7 +146,8 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                                 "view": [list(v) for v in msg.view],
                                 "vehicles": list(msg.vehicles),
                                 "pc": [list(c) for c in msg.plan_cells],
-                                "vc": [list(c) for c in msg.vehicle_cells], "r": msg.resend}
+                                "vc": [list(c) for c in msg.vehicle_cells], "r": msg.resend,
+                                "done": msg.done}
     elif isinstance(msg, VehicleStep):
         body = {"id": msg.uav, "k": msg.k, "x": list(msg.state), "applied": msg.applied,
                 "mode": msg.mode, "t": msg.t_s,
@@ -238,7 +242,8 @@ def decode_tick(data: bytes) -> Tick:
                 end=end, view=_rows(obj.get("view", []), "view", 3),  # type: ignore[arg-type]
                 vehicles=vehicles, plan_cells=_cells(obj.get("pc", []), "pc", len(plans)),
                 vehicle_cells=_cells(obj.get("vc", []), "vc", len(vehicles)),
-                resend=_int({"r": obj.get("r", 0)}, "r", 0, 2**31))
+                resend=_int({"r": obj.get("r", 0)}, "r", 0, 2**31),
+                done=obj.get("done", False) is True)
 
 
 def decode_vehicle_step(data: bytes) -> VehicleStep:
@@ -300,12 +305,14 @@ class TickBox:
         self._keep = keep
         self.counters = {"ticks": 0, "dropped_tick": 0, "reports": 0, "resends": 0}
         self.resend = 0  # the newest tick's resend request (Tick.resend)
+        self.done = False  # a done tick came (Tick.done)
 
     def add(self, tick: Tick) -> None:
         with self._lock:
             self._ticks[tick.k] = tick
             self.counters["ticks"] += 1
             self.resend = tick.resend
+            self.done = self.done or tick.done
             for k in [k for k in self._ticks if k < tick.k - self._keep]:
                 del self._ticks[k]
 
