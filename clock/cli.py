@@ -153,16 +153,21 @@ class _Inbox:
 
 
 RECONNECT_GRACE_S = 10.0  # wall: after a router outage, how long a token may take to come back
+CONFIRM_S = 1.0  # wall: a token lost while linked is a death if the clock stays linked this long
 RESEND_S = 2.0  # wall: after an outage, a step still incomplete asks for its reports again
 
 
 class _Mesh:
     """The clock's view of its router: whether it is connected, and an outage's course. A
     token that goes while the clock has no router is no death: every token goes then. Once
-    the clock is back, a token that does not return within RECONNECT_GRACE_S is one."""
+    the clock is back, a token that does not return within RECONNECT_GRACE_S is one. A token
+    that goes while the clock seems linked is a death once CONFIRM_S passed with the clock
+    still linked: a router whose leases run out (hung) takes the tokens a moment before
+    zenoh drops it from the session's routers."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
+        self.pending: dict[tuple[str, int], float] = {}  # lost while linked: since when
         self.gone: set[tuple[str, int]] = set()  # tokens lost in the outage, not back yet
         self.down_since: float | None = None
         self.back_since: float | None = None
@@ -171,15 +176,37 @@ class _Mesh:
     def connected(self) -> bool:
         return any(True for _ in self.session.info.routers_zid())
 
-    def lost(self, kind: str, uav: int, now: float, linked: bool) -> bool:
-        """A token went (`linked`: the clock had its router when it went): True if that is
-        an outage's doing (judged later), not a death."""
+    def lost(self, kind: str, uav: int, now: float, linked: bool) -> None:
+        """A token went (`linked`: the clock had its router when it went): a death to
+        confirm (`confirm`), or an outage's doing (`settle`)."""
         if self.down_since is None and linked:
-            return False
+            self.pending.setdefault((kind, uav), now)
+            return
+        self._down(now)
+        self.gone.add((kind, uav))
+
+    def _down(self, now: float) -> None:
         if self.down_since is None:
             self.down_since, self.back_since = now, None
-        self.gone.add((kind, uav))
-        return True
+        self.gone |= set(self.pending)  # what went just before is the outage's too
+        self.pending = {}
+
+    def confirm(self, inbox: _Inbox, now: float) -> list[tuple[str, int]]:
+        """The deaths confirmed now: tokens gone CONFIRM_S ago with the clock linked since
+        (one back meanwhile was a flap, none)."""
+        if not self.pending:
+            return []
+        if not self.connected():
+            self._down(now)
+            return []
+        with inbox.cond:
+            back = {(k, u) for k, u in self.pending
+                    if u in (inbox.vehicles if k == "vehicle" else inbox.agents)}
+        dead = sorted(key for key, t in self.pending.items()
+                      if key not in back and now - t >= CONFIRM_S)
+        for key in [*back, *dead]:
+            del self.pending[key]
+        return dead
 
     def settle(self, inbox: _Inbox, now: float) -> list[tuple[str, int]] | None:
         """During an outage: None while it lasts; once the router is back and every lost
@@ -307,9 +334,11 @@ def _complete_step(clock: LockstepClock, inbox: _Inbox, mesh: _Mesh, pub: Any,
                 clock.on_vehicle(value)
             elif kind == "agent":
                 clock.on_agent(value)
-            elif not mesh.lost(value[0], value[1], progress, value[2]):
-                clock.mark_dead(value[1], value[0], "liveliness")
+            else:
+                mesh.lost(value[0], value[1], progress, value[2])
         now = time.monotonic()
+        for kind, uav in mesh.confirm(inbox, now):
+            clock.mark_dead(uav, kind, "liveliness")
         dead = mesh.settle(inbox, now)
         if dead is not None:  # an outage is over: what it lost is asked for again
             for kind, uav in dead:
@@ -317,8 +346,8 @@ def _complete_step(clock: LockstepClock, inbox: _Inbox, mesh: _Mesh, pub: Any,
             resend_at = progress = now
         if clock.complete() or stop.is_set():
             break
-        if mesh.down_since is not None:
-            progress = now  # an outage is no hang
+        if mesh.down_since is not None or mesh.pending:
+            progress = now  # an outage (or a loss being confirmed) is no hang
         elif resend_at is not None and now >= resend_at:
             clock.resend += 1
             pub.put(encode(clock.tick()))

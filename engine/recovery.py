@@ -88,6 +88,14 @@ class Recovery:
             print(f"formation-sitl up: {fault.flag}: killed {target.name} at step {tick.k}",
                   file=sys.stderr, flush=True)
 
+    def kill_hung(self, ch: Child, why: str) -> None:
+        """SIGKILL a child that hangs (then restarted as after a death), saying why."""
+        if ch.proc is not None and ch.proc.pid not in self._killed:
+            self._causes[ch.role] = why
+            self._killed.add(ch.proc.pid)
+            ch.proc.kill()
+            print(f"formation-sitl up: {ch.name} {why}: killed", file=sys.stderr, flush=True)
+
     # ------------------------------------------------------------------ restarts
 
     def revive(self, tick: Tick | None, vehicles_done: bool) -> list[Child]:

@@ -33,6 +33,10 @@ GCS_STOP_GRACE_S = 40.0  # its drain takes at most 30 s
 REALTIME_OVERRUN_S = 60.0  # wall: how long a vehicle may run past the scenario's end
 LAST_STOPPED = ("gcs", "router")  # the roles stopped after every other child, in this order
 DONE_ROLES = ("vehicle", "agent", "clock")  # roles whose exit status 0 is not a death
+# wall: up's own view without its router this long while the router runs (after the
+# sessions' 30 s leases: a router alive but silent, SIGSTOPped or deadlocked) is a hung
+# router: killed, so that it is restarted
+ROUTER_HANG_S = 10.0
 
 
 class TickView(Protocol):
@@ -42,6 +46,8 @@ class TickView(Protocol):
     def latest(self) -> Tick | None: ...
 
     def refresh(self) -> None: ...
+
+    def linked(self) -> bool: ...
 
     def close(self) -> None: ...
 
@@ -269,8 +275,18 @@ class Supervisor:
         reported: set[str] = set()
         stall_s = c.startup_timeout_s + c.hang_grace_s + 60.0
         last_k, last_change = -1, t0
+        unlinked_since: float | None = None  # the view without its router, the router alive
         while True:
             now = time.monotonic()
+            router = rec.current("router")
+            if router is None or router.returncode is not None or view.linked():
+                unlinked_since = None
+            elif unlinked_since is None:
+                unlinked_since = now
+            elif now - unlinked_since > ROUTER_HANG_S:  # its sessions' leases ran out
+                rec.kill_hung(router, f"hung: no session for {ROUTER_HANG_S:g} s after "
+                                      "the leases ran out")
+                unlinked_since = None
             tick = view.latest
             if tick is not None:
                 while kills and tick.t_s >= kills[0][1]:

@@ -59,6 +59,11 @@ class LiveView:
                 if self._latest is None or tick.k >= self._latest.k:
                     self._latest = tick
 
+    def linked(self) -> bool:
+        """Whether the view's session has its router now (True without a session)."""
+        session = self._session
+        return session is None or any(True for _ in session.info.routers_zid())
+
     @property
     def latest(self) -> Tick | None:
         with self._lock:

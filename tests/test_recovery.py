@@ -293,14 +293,15 @@ class _Session:
         self.info = _Info()
 
 
-def test_the_clock_judges_a_lost_token_by_its_link_when_it_went(monkeypatch) -> None:
+def test_the_clock_judges_a_lost_token_by_its_link_when_it_went() -> None:
     from clock import cli
 
     session = _Session()
     mesh = cli._Mesh(session)  # type: ignore[arg-type]
     inbox = cli._Inbox("paper", IDS)
     # lost while the router was away, read after it came back (a paced clock slept): no death
-    assert mesh.lost("vehicle", 1, 10.0, linked=False) is True
+    mesh.lost("vehicle", 1, 10.0, linked=False)
+    assert mesh.down_since == 10.0 and mesh.confirm(inbox, 20.0) == []
     assert mesh.settle(inbox, 10.5) is None  # back, but its token did not return yet
     # the router drops again within the grace: the grace starts afresh when it returns
     session.info.routers = []
@@ -309,8 +310,15 @@ def test_the_clock_judges_a_lost_token_by_its_link_when_it_went(monkeypatch) -> 
     assert mesh.settle(inbox, 15.5) is None
     assert mesh.settle(inbox, 15.5 + cli.RECONNECT_GRACE_S - 1) is None
     assert mesh.settle(inbox, 15.5 + cli.RECONNECT_GRACE_S + 1) == [("vehicle", 1)]
-    # lost while linked: a death at once
-    assert mesh.lost("agent", 2, 30.0, linked=True) is False
+    # lost while linked: a death once the clock stayed linked CONFIRM_S ...
+    mesh.lost("agent", 2, 30.0, linked=True)
+    assert mesh.confirm(inbox, 30.0 + cli.CONFIRM_S / 2) == []
+    assert mesh.confirm(inbox, 30.0 + cli.CONFIRM_S) == [("agent", 2)]
+    # ... but the outage's if the link goes meanwhile (a hung router's leases ran out)
+    mesh.lost("agent", 3, 40.0, linked=True)
+    session.info.routers = []
+    assert mesh.confirm(inbox, 40.0 + 2 * cli.CONFIRM_S) == []
+    assert mesh.down_since is not None and ("agent", 3) in mesh.gone
 
 
 def test_a_done_tick_says_the_record_is_whole() -> None:

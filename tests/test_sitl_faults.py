@@ -11,6 +11,7 @@ holds every step flown.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -256,3 +257,30 @@ def test_a_clock_resumed_under_a_pace_cap_does_not_wait_for_the_time_already_flo
     [entry] = run.report["recovered"]
     # paced from its own start, the new clock would sleep 30 / 2 = 15 s before its first step
     assert entry["wall_s"] < 8.0, entry
+
+
+def test_a_hung_router_is_killed_and_restarted_once_its_sessions_are_gone(tmp_path, request):
+    """SIGSTOPped: every session's 30 s lease runs out, then up's own view has no router for
+    ROUTER_HANG_S while the process lives: a hang, killed and restarted as a death is."""
+    from test_sitl_e2e import run_sim
+
+    from engine.supervision import ROUTER_HANG_S
+
+    scen = paper_until(tmp_path / "paper40.toml", 40.0)
+    run_sim(scen, tmp_path / "sim")
+    run = start_up(scen, tmp_path / "run")
+    try:
+        when_agent_reached(run, 1, 20.0)
+        router = pid_of(run, "router")
+        os.kill(router, signal.SIGSTOP)
+        run.finish(timeout_s=RUN_TIMEOUT_S)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(router, signal.SIGKILL)
+        run.kill()
+    clean_end(run)
+    same_as_sim(run, tmp_path / "sim")
+    [entry] = run.report["recovered"]
+    assert entry["process"] == "router" and entry["cause"].startswith("hung"), entry
+    assert f"no session for {ROUTER_HANG_S:g} s" in entry["cause"]
+    assert run.report["deaths"] == []  # the leases that ran out were the router's doing

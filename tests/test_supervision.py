@@ -108,6 +108,9 @@ class _NoTicks:
 
     def refresh(self) -> None: ...
 
+    def linked(self) -> bool:
+        return True
+
     def close(self) -> None: ...
 
 
