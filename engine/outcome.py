@@ -27,7 +27,7 @@ from engine.up_plan import (
     agent_process_groups,
     layout_facts,
     mesh_security_facts,
-    vehicle_process_groups,
+    run_identities,
 )
 from formation_core.errors import PayloadError
 from formation_core.metrics import compute_report, report_extras
@@ -224,7 +224,7 @@ def _reached(sc: Scenario, record: RunRecord | None) -> float | None:
 
 def _recovered(run: Supervised) -> list[dict[str, Any]]:
     """report.json's "recovered", a ground station's restart with the gap in its tlog."""
-    entries = [dict(e) for e in getattr(run, "recovered", [])]
+    entries = [dict(e) for e in run.recovered]
     tlog = run.cfg.out / "run.tlog"
     for e in entries:
         if e["process"] == "gcs" and isinstance(e.get("tlog_offset"), int) and tlog.exists():
@@ -302,14 +302,7 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 def _hosts(c: UpConfig) -> dict[tuple[str, int], str]:
     """(kind, uav) -> the name of the process that hosts it."""
-    from wire.mesh_keys import process_name
-
-    out = {}
-    for kind, groups in (("agent", agent_process_groups(c)),
-                         ("vehicle", vehicle_process_groups(c))):
-        for group in groups:
-            out.update(((kind, uav), process_name(kind, group)) for uav in group)
-    return out
+    return {(i.role, uav): i.name for i in run_identities(c) for uav in i.uav_ids}
 
 
 def _merge_clock_deaths(deaths: list[dict[str, Any]], seen: list[dict[str, Any]],

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
+from clock.journal import JOURNAL_NAME
 from engine.children import Child
 from engine.faults import Fault
 from engine.up_plan import UpConfig
@@ -80,21 +81,22 @@ class Recovery:
                                         "killed_by": "--stop-agent"})
             return
         target = self.current(fault.role)
-        if (target is not None and target.proc is not None and target.returncode is None
-                and target.proc.pid not in self._killed):
-            self._causes[fault.role] = fault.flag
-            self._killed.add(target.proc.pid)
-            target.proc.kill()
-            print(f"formation-sitl up: {fault.flag}: killed {target.name} at step {tick.k}",
-                  file=sys.stderr, flush=True)
+        if target is not None and target.returncode is None:
+            self._kill(target, fault.flag, f"{fault.flag}: killed {target.name} at step "
+                                           f"{tick.k}")
 
     def kill_hung(self, ch: Child, why: str) -> None:
         """SIGKILL a child that hangs (then restarted as after a death), saying why."""
+        self._kill(ch, why, f"{ch.name} {why}: killed")
+
+    def _kill(self, ch: Child, cause: str, message: str) -> None:
+        """SIGKILL `ch` once (a process killed but not yet reaped is dead), its restart's
+        cause noted."""
         if ch.proc is not None and ch.proc.pid not in self._killed:
-            self._causes[ch.role] = why
+            self._causes[ch.role] = cause
             self._killed.add(ch.proc.pid)
             ch.proc.kill()
-            print(f"formation-sitl up: {ch.name} {why}: killed", file=sys.stderr, flush=True)
+            print(f"formation-sitl up: {message}", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------ restarts
 
@@ -136,7 +138,7 @@ class Recovery:
         if ch.role == "clock":  # a clock that ended in order wrote its summary; one that
             # refused its journal (exit 2) would refuse it again
             return ch.returncode not in (0, 2) and not (self.cfg.out / "clock.json").exists() \
-                and (self.cfg.out / "journal.jsonl").exists()
+                and (self.cfg.out / JOURNAL_NAME).exists()
         if ch.role == "gcs":
             return not (self.gcs_done or vehicles_done)
         return True

@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
+from clock.journal import JOURNAL_NAME
 from engine.children import Child
 from engine.recovery import Recovery
 from engine.up_plan import UpConfig, UpPlan, plan, run_identities
@@ -88,7 +89,7 @@ class Supervisor:
         c = self.cfg
         c.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(parents=True, exist_ok=True)
-        for name in ("report.json", "trajectories.npz", "clock.json", "journal.jsonl",
+        for name in ("report.json", "trajectories.npz", "clock.json", JOURNAL_NAME,
                      "run.tlog"):  # not a stale run's (a restarted station appends to it)
             (c.out / name).unlink(missing_ok=True)
         env = dict(os.environ)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_sitl_e2e import run_sim
 
 from formation_core import mission as ms
 from formation_core.errors import ScenarioError
@@ -148,11 +149,9 @@ def test_check_shows_the_legs() -> None:
 
 def test_sim_flies_the_mission_and_its_run_directory_keeps_the_file(tmp_path) -> None:
     out = tmp_path / "sim"
-    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(MISSION),
-                        "--out", str(out), "--no-figures"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=900)
-    assert p.returncode == 0, p.stderr
-    rep = json.loads((out / "report.json").read_text())
+    sim = run_sim(MISSION, out)
+    assert sim["returncode"] == 0
+    rep = sim["report"]
     assert rep["separation_violations"] == 0 and rep["comm_violations"] == 0
     assert (out / WPL.name).read_text() == WPL.read_text()  # the copy of the scenario loads
     from wire.runfile import load_record
@@ -171,10 +170,7 @@ def test_lockstep_up_of_a_qgc_plan_mission_is_sims_run(tmp_path) -> None:
 
     scen = scenario_with(tmp_path, plan=json.dumps(str(PLAN)))
     sim = tmp_path / "sim"
-    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(scen), "--out",
-                        str(sim), "--no-figures"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=900)
-    assert p.returncode == 0, p.stderr
+    assert run_sim(scen, sim)["returncode"] == 0
     run = run_to_end(scen, tmp_path / "up")
     assert run.returncode == 0, run.stderr()[-2000:]
     a, b = json.loads((sim / "report.json").read_text()), run.report
@@ -190,11 +186,9 @@ def test_a_plans_exclusion_geofence_is_a_no_fly_zone_the_formation_avoids(tmp_pa
     assert zone.polygon_m is not None and len(zone.polygon_m) == 4
     assert abs(zone.north_m - 4500.0) < 1 and abs(zone.east_m - 750.0) < 1
     out = tmp_path / "sim"
-    p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(fenced),
-                        "--out", str(out), "--no-figures"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=900)
-    assert p.returncode == 0, p.stderr
-    rep = json.loads((out / "report.json").read_text())
+    sim = run_sim(fenced, out)
+    assert sim["returncode"] == 0
+    rep = sim["report"]
     assert rep["nfz_incursions"] == 0 and rep["separation_violations"] == 0
     assert any(t["event"] == "I3" for t in rep["fsm_timeline"])  # it detoured
     from wire.runfile import load_record
