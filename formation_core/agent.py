@@ -35,7 +35,7 @@ from formation_core import dmpc
 from formation_core.assignment import FormationPlaces, choose_jammers, sensed_now
 from formation_core.fsm import Step, apply_events
 from formation_core.geometry import is_connected, pairwise_distances
-from formation_core.jamming import radar_keys
+from formation_core.jamming import noncooperative_hold_radius, radar_keys
 from formation_core.membership import BroadcastsHeard, KnownState, Membership, Traffic
 from formation_core.plan import (
     I1,
@@ -204,6 +204,25 @@ class FormationAgent:
             v.ready for v in views if v.epoch == self.view.epoch and v.state == self.view.state
         ))
         self.view = replace(self.view, sensed=sensed, ready=ready)
+
+    def _noncooperative_near(self, t_s: float) -> bool:
+        """A vehicle whose agent is gone is within `noncooperative_hold_radius` of the
+        reference point (by its predicted failsafe): the tasks' layouts wait, everyone
+        flies the slots. A station or strobe place may lie where it loiters, and a UAV
+        sent round it can be pushed against a zone it cannot turn from under the heading
+        bounds (docs/MODEL-CHOICES.md, "S4 under jamming")."""
+        sc = self.scenario
+        if not sc.fsm.jammer_stations or not self.view.jammers:
+            return False
+        m = self.membership
+        wild = sorted(i for i in set(m.known) | set(m.traffic) if i != self.id and not m.alive(i))
+        if not wild:
+            return False
+        ref = self.reference().at(t_s)
+        reach = noncooperative_hold_radius(sc)
+        now = np.array([t_s])
+        return any(math.hypot(*(self.prediction.track(i, t_s, now, {})[0, :2] - ref[:2]))
+                   <= reach for i in wild)
 
     def _own_ready(self, t_s: float, own: NDArray[np.float64], desired: NDArray) -> bool:
         """I2 for this UAV: own slot and heading errors within tolerance, pair constraints met
@@ -386,6 +405,7 @@ class FormationAgent:
         if self.seq == 0:
             m.assume_layout(t_s, sc.vehicles)
         self._merge(t_s, own, plans)
+        self.places.hold_slots = self._noncooperative_near(t_s)
         cmd_events = m.command_events(commands)
         members = m.members(t_s, plans, sc.fsm.plan_timeout_s, alive)
         sensed = sensed_now(sc, self.radars, m.positions(t_s, members))

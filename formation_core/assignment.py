@@ -41,6 +41,9 @@ class FormationPlaces:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self._references: dict[tuple[tuple[float, int], ...], ReferenceSamples] = {}
+        # the tasks' layouts are held back (everyone flies the slots) while a vehicle that
+        # will not give way is near (`FormationAgent._noncooperative_near`, each step)
+        self.hold_slots = False
 
     def reference(self, view: FormationView) -> ReferenceSamples:
         """The reference of `view`'s detour chain."""
@@ -55,11 +58,15 @@ class FormationPlaces:
     def stationed(self, view: FormationView) -> set[int]:
         """The UAVs that fly a jammer station instead of their slot (none unless the
         scenario turns stations on)."""
-        return stationed(view.jammers) if self.scenario.fsm.jammer_stations else set()
+        return stationed(view.jammers) if self.tasks_shape(view) else set()
+
+    def tasks_shape(self, view: FormationView) -> bool:
+        """Whether cooperative tasks may move anyone off their slot now."""
+        return self.scenario.fsm.jammer_stations and not self.hold_slots and bool(view.jammers)
 
     def reshaped(self, view: FormationView) -> bool:
         """Whether a cooperative task moves anyone off their slot (`task_places`)."""
-        return self.scenario.fsm.jammer_stations and (
+        return self.tasks_shape(view) and (
             bool(stationed(view.jammers)) or strobe_task(view.jammers) is not None)
 
     def task_places(self, view: FormationView, r: NDArray[np.float64],

@@ -52,6 +52,7 @@ from formation_core.threats import (
     adr_violation,
     ewr_effective_radius,
     ewr_violation,
+    nfz_escape_violation,
     nfz_violation,
 )
 from formation_core.vehicle import VehicleParams, discrete_step, predict, wrap
@@ -65,6 +66,10 @@ register_pending()
 # Constraint priority: communication is weighted below safety (collision, zones, radars), so
 # that a plan which cannot satisfy everything gives up connectivity first.
 COMM_WEIGHT = 0.1
+# A plan that leaves no way out of a zone (`nfz_escape_violation`) is worse than one that
+# cuts the clearance kept from a vehicle that will not give way: the zone's metres count
+# this many times over
+ESCAPE_WEIGHT = 10.0
 # A jammer's share of the others' radar shadow: each of them holds its own shadow at full
 # weight in its own problem; the jammer leads where it can, but never trades a zone or a
 # collision for it (its station can lie against a zone: formation_core.jamming)
@@ -389,6 +394,8 @@ def dmpc_cost_kernel(U, params):  # type: ignore[no-untyped-def]
                 else:
                     g += adr_violation(rho_i, 0.0, 1.0, adr[r, 2], adr[r, 3], adr[r, 4],
                                        margin, False)
+        if nfz.shape[0] > 0:
+            g += ESCAPE_WEIGHT * nfz_escape_violation(n, e, v, chi, nfz, margin, p)
         cost[m] = c
         viol[m] = g
     return cost, viol
@@ -475,7 +482,12 @@ def dmpc_cost_numpy(U: NDArray[np.float64], params: Params) -> tuple[NDArray, ND
                                True)
         else:
             g += adr_violation(rho_i, 0.0, 1.0, adr[r, 2], adr[r, 3], adr[r, 4], margin, False)
-    return cost, g.sum(axis=1)
+    viol = g.sum(axis=1)
+    if len(nfz):
+        last = X[:, -1]
+        viol = viol + ESCAPE_WEIGHT * nfz_escape_violation(last[:, 0], last[:, 1], last[:, 2],
+                                                           last[:, 3], nfz, margin, p)
+    return cost, viol
 
 
 # --------------------------------------------------------------------------- solving

@@ -74,6 +74,14 @@ def station_reach(scenario: Scenario) -> float:
     return scenario.formation.radius_m + scenario.formation.d_safe_m
 
 
+def noncooperative_hold_radius(scenario: Scenario) -> float:
+    """How near the reference point a vehicle whose agent is gone holds the tasks' layouts
+    back (`FormationAgent._noncooperative_near`): the reach of a station, plus d_safe and
+    the clearance kept from such a vehicle."""
+    return (station_reach(scenario) + scenario.formation.d_safe_m
+            + scenario.dmpc.noncooperative_clearance_m)
+
+
 def within_reach(ref_ne: NDArray[np.float64], points_ne: NDArray[np.float64],
                  reach_m: float) -> NDArray[np.float64]:
     """`points_ne` (T, 2) pulled towards the reference point `ref_ne` (T, 2) to at most

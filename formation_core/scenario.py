@@ -189,10 +189,10 @@ class FsmConfig:
     # a jammer's interference station leads the most radar-ward other UAV by this, towards
     # its radar (formation_core.jamming): d_safe + margin + 240 m of room to reach it
     jammer_lead_m: float = 800.0
-    # true: S4 reshapes the formation around each EWR jammer's station
-    # (formation_core.jamming); off by default: with it, a UAV out of its declared slot
-    # breaks the failsafe loiter's sense rule when its agent dies (docs/MODEL-CHOICES.md)
-    jammer_stations: bool = False
+    # S4 reshapes the formation around each jammer: EWR stations, the ADR strobe
+    # (formation_core.jamming, docs/MODEL-CHOICES.md "S4 under jamming"); false: every
+    # jammer keeps its slot and the DMPC's radar constraints alone shape the formation
+    jammer_stations: bool = True
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,11 @@ import math
 import numpy as np
 
 from formation_core.jitable import register_jitable
+from formation_core.vehicle import P_CHIHI, P_CHILO, P_VMIN, discrete_step
+
+# steps of the way out simulated before its straight line (`nfz_escape_violation`): a 30 deg
+# turn at the rate limit, then the heading lag's tail
+ESCAPE_STEPS = 10
 
 
 @register_jitable
@@ -64,3 +69,43 @@ def cos_between(ax: float, ay: float, bx: float, by: float) -> float:
     if na == 0.0 or nb == 0.0:
         return 1.0
     return (ax * bx + ay * by) / (na * nb)
+
+
+@register_jitable
+def _escape_path_violation(n, e, v, chi, heading, zn, ze, radius_m, margin_m, p):  # type: ignore[no-untyped-def]
+    """Metres inside one zone (+ margin) at the worst point of one way out: ESCAPE_STEPS
+    steps commanded to `heading` at v_min (the tightest turn), then the straight line on."""
+    worst = nfz_violation(np.sqrt((n - zn) ** 2 + (e - ze) ** 2), radius_m, margin_m)
+    for _ in range(ESCAPE_STEPS):
+        n, e, v, chi = discrete_step(n, e, v, chi, p[P_VMIN], heading, p)
+        worst = np.maximum(worst, nfz_violation(np.sqrt((n - zn) ** 2 + (e - ze) ** 2),
+                                                radius_m, margin_m))
+    wn, we = zn - n, ze - e
+    along = np.maximum(0.0, wn * np.cos(chi) + we * np.sin(chi))
+    gap = np.sqrt((wn - along * np.cos(chi)) ** 2 + (we - along * np.sin(chi)) ** 2)
+    return np.maximum(worst, nfz_violation(gap, radius_m, margin_m))
+
+
+@register_jitable
+def nfz_escape_violation(n, e, v, chi, nfz, margin_m, p):  # type: ignore[no-untyped-def]
+    """A longer look at the no-fly zones than the horizon's (MODEL-CHOICES "S4 under
+    jamming"): from a plan's last state, the best of three ways out - turn to either heading
+    bound, or hold the heading - each flown on for good, must clear every zone (+ margin).
+    Metres inside, summed over the zones, for the best way; 0 when one clears them all and
+    always 0 without heading bounds (a vehicle that may turn round never is cornered).
+
+    Under the paper's 80-110 deg bounds a UAV on a zone's near side cannot turn away from
+    it: a plan may be clear for its 8 steps and still leave no way out (paper run with
+    stations, the lead's agent lost at 80 s: UAV 3 went round its loiter on the zone side
+    and 62 steps into zone 2)."""
+    if math.isnan(p[P_CHILO]):
+        return 0.0 * n
+    best = 0.0 * n + np.inf
+    for way in range(3):
+        total = 0.0 * n
+        for z in range(nfz.shape[0]):
+            heading = p[P_CHILO] if way == 0 else (p[P_CHIHI] if way == 1 else chi)
+            total = total + _escape_path_violation(n, e, v, chi, heading, nfz[z, 0],
+                                                   nfz[z, 1], nfz[z, 2], margin_m, p)
+        best = np.minimum(best, total)
+    return best

@@ -25,6 +25,7 @@ from formation_core.threats import (
     cos_between,
     ewr_effective_radius,
     ewr_violation,
+    nfz_escape_violation,
     nfz_violation,
 )
 
@@ -269,3 +270,83 @@ def test_compiled_scalars_match_numpy() -> None:
             comm_violation(d, 2000.0, 0.0),
         )
         assert [float(x) for x in got] == pytest.approx([float(x) for x in want], rel=1e-12)
+
+
+# --------------------------------------------------------------------------- the way out
+
+
+def _paper_vehicle() -> np.ndarray:
+    from formation_core.vehicle import VehicleParams
+
+    return VehicleParams(dt_s=1.0, v_min_mps=100.0, v_max_mps=200.0, dv_max_mps2=20.0,
+                         dheading_max_rps=math.radians(5.0), alpha_v=2.0, alpha_heading=2.0,
+                         heading_min_rad=math.radians(80.0),
+                         heading_max_rad=math.radians(110.0)).as_array()
+
+
+def _flown_out(x: tuple[float, ...], heading: float, p: np.ndarray, zone: tuple[float, ...],
+               steps: int = 4000) -> float:
+    """Brute force: the model commanded to `heading` at v_min for `steps` steps of 0.1 s
+    (the same turn, then the straight line, sampled every 10-20 m); metres inside."""
+    from formation_core.vehicle import discrete_step
+
+    fine = p.copy()
+    fine[0] = 0.1  # dt
+    fine[3] *= 0.1  # dv per step
+    fine[4] *= 0.1  # dchi per step
+    fine[5] *= 10.0  # lags in steps
+    fine[6] *= 10.0
+    n, e, v, chi = x
+    worst = 0.0
+    for _ in range(steps):
+        worst = max(worst, float(nfz_violation(math.hypot(n - zone[0], e - zone[1]),
+                                               zone[2], 0.0)))
+        n, e, v, chi = discrete_step(n, e, v, chi, p[1], heading, fine)
+    return worst
+
+
+def test_the_way_out_is_the_best_of_the_bounds_and_the_course() -> None:
+    p = _paper_vehicle()
+    east = math.radians(90.0)
+    # a zone 3 km to the north-east: holding the course east clears it (it passes 3 km off)
+    zone = np.array([[3000.0, 6000.0, 2000.0]])
+    assert nfz_escape_violation(0.0, 0.0, 150.0, east, zone, 0.0, p) == 0.0
+    # a zone ahead wider than the bounds' spread: 80, 90 and 110 deg all run into it (the
+    # 110 deg line passes 8 km x sin 20 deg = 2.74 km from its centre, 3 km off)
+    wall = np.array([[0.0, 8000.0, 3000.0]])
+    got = nfz_escape_violation(0.0, 0.0, 150.0, east, wall, 0.0, p)
+    assert got > 260.0
+    # without heading bounds a vehicle may turn round: never cornered
+    free = p.copy()
+    free[7] = free[8] = math.nan
+    assert nfz_escape_violation(0.0, 0.0, 150.0, east, wall, 0.0, free) == 0.0
+
+
+def test_a_vehicle_heading_into_a_zone_at_its_bound_is_cornered_as_flown() -> None:
+    """At the 80 deg bound, 200 m/s, a zone ahead: the way out is the turn to 110 deg; the
+    violation is what the model itself flies into (brute force, 0.1 s steps), within the
+    coarser turn of the 1 s steps. 12 km off the zone is passed, 8 km off it is not."""
+    p = _paper_vehicle()
+    x = (0.0, 0.0, 200.0, math.radians(80.0))
+    for zone, cornered in (((0.0, 8000.0, 3000.0), True), ((0.0, 12000.0, 3000.0), False)):
+        got = float(nfz_escape_violation(*x, np.array([zone]), 0.0, p))
+        flown = min(_flown_out(x, h, p, zone) for h in (p[7], p[8], x[3]))
+        assert (got > 0.0) == cornered, (zone, got, flown)
+        assert got == pytest.approx(flown, abs=60.0), (zone, got, flown)
+
+
+def test_the_way_out_compiled_matches_numpy() -> None:
+    p = _paper_vehicle()
+    zones = np.array([[3200.0, 9000.0, 2500.0], [-4000.0, 7000.0, 1500.0]])
+    rng = np.random.default_rng(5)
+    n, e = rng.uniform(-3000, 3000, 40), rng.uniform(-2000, 2000, 40)
+    v, chi = rng.uniform(100, 200, 40), np.radians(rng.uniform(80, 110, 40))
+    arrays = nfz_escape_violation(n, e, v, chi, zones, 60.0, p)
+    assert (arrays > 0).any() and (arrays == 0).any()
+    scalars = [_compiled_escape(n[k], e[k], v[k], chi[k], zones, 60.0, p) for k in range(40)]
+    np.testing.assert_allclose(scalars, arrays, rtol=1e-9, atol=1e-6)
+
+
+@numba.njit(cache=False)
+def _compiled_escape(n, e, v, chi, zones, margin, p):  # type: ignore[no-untyped-def]
+    return nfz_escape_violation(n, e, v, chi, zones, margin, p)

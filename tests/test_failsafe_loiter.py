@@ -193,6 +193,35 @@ def test_an_agent_never_forgets_a_silent_vehicle_whose_agent_is_gone() -> None:
     np.testing.assert_allclose(flown, expect)
 
 
+def test_a_vehicle_that_will_not_give_way_holds_the_tasks_layouts_back() -> None:
+    """While a vehicle whose agent is gone is near the reference point, everyone flies the
+    slots: a jammer's station may lie where it loiters (paper, the lead lost at its station
+    at 80 s: going round it took the next jammer into zone 2). Far off, the station is back."""
+    from formation_core.jamming import noncooperative_hold_radius
+    from formation_core.plan import S4, FormationView
+
+    agent = FormationAgent(SC, 2)
+    view = FormationView(state=S4, members=frozenset({2, 3, 4, 5}),
+                         slots=((2, 1), (3, 2), (4, 3), (5, 4)), jammers=(("ewr0", 3),))
+    agent.view = view
+    t = 20.0
+    ref = agent.reference().at(t)
+    now = np.array([t])
+    station = agent.places.desired(view, 3, now)[0]
+    agent.places.hold_slots = True
+    slot = agent.places.desired(view, 3, now)[0]
+    agent.places.hold_slots = False
+    assert math.hypot(*(station[:2] - slot[:2])) > 300.0  # the station leads the others
+    reach = noncooperative_hold_radius(SC)
+    agent.alive_ids = frozenset({2, 3, 4, 5})  # agent 1 is gone
+    for off_m, near in ((0.5 * reach, True), (2.0 * reach, False)):
+        agent.known[1] = KnownState(t, ref[0] + off_m, ref[1], 150.0, math.pi / 2)
+        assert agent._noncooperative_near(t) is near, off_m
+    agent.known[1] = KnownState(t, ref[0] + 0.5 * reach, ref[1], 150.0, math.pi / 2)
+    agent.alive_ids = frozenset({1, 2, 3, 4, 5})
+    assert not agent._noncooperative_near(t), "its agent alive: it gives way, no hold"
+
+
 # --------------------------------------------------------------------------- sim
 
 
@@ -207,15 +236,21 @@ def crash_scenario(tmp: Path, uav: int, t_s: float, extra: str = "") -> Path:
     return path
 
 
-@pytest.mark.parametrize(("uav", "t_s", "extra"), [
-    # the lead: its neighbours are 523 m off, right and left behind it
-    (1, 80.0, ""),
+@pytest.mark.parametrize(("uav", "t_s", "extra", "sense"), [
+    # the lead, the EWR's jammer, at its station left of the course: it turns away from the
+    # formation (counter-clockwise, -1); the next jammer's station lay on its loiter
+    (1, 80.0, "", -1),
+    # the lead's agent lost leading the ADR strobe, and UAV 3 at 80 s in the detour (left of
+    # the course: counter-clockwise): both failed with the stations before the hold and the
+    # way out (issue 27)
+    (1, 140.0, "", 1),
+    (3, 80.0, "", -1),
     # the left front, 1.4 km from no-fly zone 2 on its left, its broadcast blacked out too:
     # it must loiter clockwise (away from the zone) and the others predict that
-    (3, 140.0, "\n[network]\n[[network.blackouts]]\nstart_s = 140.0\nend_s = 200.0\nid = 3\n"),
+    (3, 140.0, "\n[network]\n[[network.blackouts]]\nstart_s = 140.0\nend_s = 200.0\nid = 3\n", 1),
 ])  # every agent at 30, 80 and 140 s, with loss and latency too: docs/SITL.md (measured)
 def test_sim_agent_crash_keeps_everyone_apart(tmp_path: Path, uav: int, t_s: float,
-                                              extra: str) -> None:
+                                              extra: str, sense: int) -> None:
     scenario = crash_scenario(tmp_path, uav, t_s, extra)
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "formation_sitl_cli", "sim", str(scenario),
@@ -241,11 +276,10 @@ def test_sim_agent_crash_keeps_everyone_apart(tmp_path: Path, uav: int, t_s: flo
     later = rec.states[k0 + 2:, col, :2]
     d = np.hypot(later[:, 0] - x[0], later[:, 1] - x[1])
     assert d.max() < 2.2 * radius, d.max()
-    # clockwise both: the lead by its default, UAV 3 against its default (counter-clockwise,
-    # which would take it into zone 2)
+    # in the sense its place asks (away from the formation) unless that enters a zone
     on = rec.states[k0 + 40:, col]
     r_x_v = (on[:, 0] - x[0]) * np.sin(on[:, 3]) - (on[:, 1] - x[1]) * np.cos(on[:, 3])
-    assert np.all(r_x_v > 0), "clockwise"
+    assert np.all(sense * r_x_v > 0), "clockwise" if sense > 0 else "counter-clockwise"
     # the others saw it leave: I6, or (inside a detour) a leave without a transition
     leaves = [tr for tr in rep["fsm_timeline"] if tr["event"] == "I6" and tr["t_s"] >= t_s]
     assert leaves or any(tr["to"] == "S5" and tr["t_s"] <= t_s for tr in rep["fsm_timeline"])
