@@ -74,6 +74,11 @@ class RecordBuilder:
         solve_cost: list[float] = []
         solve_viol: list[float] = []
         fcost = np.full((T, n), np.nan)
+        step_ms = np.full((T, n), np.nan)
+        # the longest plan any agent put (a plan is N + 1 points; NaN-padded)
+        width = max((len(a.plan) for _, ag in self._rows for a in ag.values()), default=0)
+        plans = np.full((T, n, width, 2), np.nan)
+        heard = np.zeros((T, n, n), dtype=bool)
         transitions: list[Transition] = []
         for k, (st, ag) in enumerate(self._rows):
             for i, x in st.items():
@@ -93,6 +98,10 @@ class RecordBuilder:
                 commands[k, c] = a.command
                 desired[k, c] = a.desired
                 fsm[k, c] = a.fsm
+                step_ms[k, c] = a.solve_ms
+                if a.plan:
+                    plans[k, c, :len(a.plan)] = a.plan
+                heard[k, c, [col[h] for h in a.heard_ids if h in col]] = True
                 if a.solved:
                     solve_ms.append(a.solve_ms)
                     solve_cost.append(a.cost)
@@ -113,6 +122,7 @@ class RecordBuilder:
             desired=desired, fsm_state=fsm, jammer=jam, agree=agree, alive=alive,
             solve_ms=solve_ms, solve_cost=solve_cost, solve_violation=solve_viol,
             transitions=transitions, reference=reference, acting=acting, formation_cost=fcost,
+            plans=plans, heard=heard, step_solve_ms=step_ms,
         )
 
 

@@ -40,6 +40,12 @@ class RunRecord:
     - `transitions` every agent's transitions; `timeline` the formation-level one
     - `formation_cost` (T, n) or None: each agent's formation cost (16) of the step
     - `traces` optional {optimizer: (iterations,) best-cost trace} for Fig. 14
+    - `plans` (T, n, P, 2) or None: the plan each agent published in the step, (north_m,
+      east_m) of its P = N + 1 points, step 0 first (NaN: none); what run.mcap draws
+    - `heard` (T, n, n) bool or None: heard[k, a, b], agent a used b's plan in step k (the
+      links held or dropped)
+    - `step_solve_ms` (T, n) or None: each agent's compute time of the step (wall ms, NaN:
+      did not act); like `solve_ms` never compared, never in trajectories.npz
     """
 
     t_s: NDArray[np.float64]
@@ -60,6 +66,9 @@ class RunRecord:
     reference: NDArray[np.float64] | None = None  # (T, 4) virtual leader state
     acting: NDArray[np.bool_] | None = None
     formation_cost: NDArray[np.float64] | None = None  # (T, n) (16) per agent-step, NaN: none
+    plans: NDArray[np.float64] | None = None  # (T, n, P, 2)
+    heard: NDArray[np.bool_] | None = None  # (T, n, n)
+    step_solve_ms: NDArray[np.float64] | None = None  # (T, n) wall
 
     @property
     def members(self) -> NDArray[np.bool_]:

@@ -39,6 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from formation_core import dmpc
 from formation_core.agent import AgentOutput, FormationAgent, PendingStep, radar_keys
 from formation_core.dmpc import DmpcSolution
+from formation_core.plan import Plan
 from formation_core.radio import RadioModel
 from formation_core.scenario import FAULT_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
@@ -481,7 +482,8 @@ class OnboardAgent:
                 transitions=tuple((s.from_state, s.to_state, s.event) for s in out.steps),
                 solved=out.solved, cost=float(out.cost), violation=float(out.violation),
                 solve_ms=solve_ms, reference=tuple(map(float, ref)),  # type: ignore[arg-type]
-                heard=len(inbox.plans), formation_cost=float(out.formation_cost), cell=cell))
+                heard=len(inbox.plans), formation_cost=float(out.formation_cost), cell=cell,
+                plan=plan_points_of(out.plan), heard_ids=tuple(sorted(inbox.plans))))
         self.stats.late_s.append(late_s)
         self.stats.steps += 1
         if out.solved:
@@ -579,8 +581,7 @@ class OnboardAgent:
         for name, value in zip(FLOAT_NAMES, floats, strict=True):
             link.send(mavlink2.MAVLink_named_value_float_message(ms, name.encode(), float(value)))
         # the plan as published (for the ground station's map) and whose plans it holds
-        plan = out.plan
-        points = [plan.state0[:2], *(s[:2] for s in plan.states)]
+        points = plan_points_of(out.plan)
         usec = round(t_s * 1e6)
         for name, values in ((PLAN_ARRAY, [float(x) for p in points for x in p]),
                              (HEARD_ARRAY, [float(u) for u in heard])):
@@ -590,6 +591,12 @@ class OnboardAgent:
         for st in out.steps:
             self._statustext(format_fsm_text(st.from_state, st.to_state, st.event, t_s),
                              mavlink2.MAV_SEVERITY_NOTICE)
+
+
+def plan_points_of(plan: Plan) -> tuple[tuple[float, float], ...]:
+    """A published plan's (north_m, east_m) points, step 0 (its own state) first."""
+    return ((float(plan.state0[0]), float(plan.state0[1])),
+            *((float(s[0]), float(s[1])) for s in plan.states))
 
 
 def radio_model(cfg: AgentConfig) -> RadioModel:

@@ -136,6 +136,10 @@ class AgentStep:
     heard: int = 0  # plans it used in this step
     formation_cost: float = math.nan  # (16): own cost + alpha * the neighbours' term
     cell: Cell = ORIGIN  # where its plan of this step was put (wire/cells.py)
+    # the plan it put, (north_m, east_m) step 0 first, and whose plans it used: for the
+    # record's picture of the run (run.mcap), nothing the clock decides by
+    plan: tuple[tuple[float, float], ...] = ()
+    heard_ids: tuple[int, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
 
@@ -158,7 +162,8 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                 "jam": [list(j) for j in msg.jammers], "tr": [list(t) for t in msg.transitions],
                 "solved": msg.solved, "cost": msg.cost, "viol": msg.violation,
                 "ms": msg.solve_ms, "ref": list(msg.reference), "heard": msg.heard,
-                "fcost": msg.formation_cost, "cell": list(msg.cell)}
+                "fcost": msg.formation_cost, "cell": list(msg.cell),
+                "plan": [list(p) for p in msg.plan], "hid": list(msg.heard_ids)}
     # Python's float repr round-trips exactly: the record gets the sender's bits
     return json.dumps({"v": VERSION, **body}, separators=(",", ":")).encode()
 
@@ -284,7 +289,15 @@ def decode_agent_step(data: bytes) -> AgentStep:
         formation_cost=math.nan if obj.get("fcost") is None
         else _float(obj.get("fcost"), "fcost", finite=False),
         cell=_cell(obj.get("cell", [0, 0]), "cell"),
+        plan=_points(obj.get("plan", []), "plan"),
+        heard_ids=_ids(obj.get("hid", []), "hid"),
     )
+
+
+def _points(v: Any, key: str) -> tuple[tuple[float, float], ...]:
+    if not isinstance(v, list) or not all(isinstance(p, list) and len(p) == 2 for p in v):
+        raise LockstepPayloadError(f"{key}: want [north_m, east_m] points")
+    return tuple((_float(p[0], key, False), _float(p[1], key, False)) for p in v)
 
 
 def crash_steps(scenario: Scenario) -> list[tuple[int, int]]:

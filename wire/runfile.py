@@ -14,6 +14,10 @@ One ``numpy.savez_compressed`` archive, no pickles, format version 1:
 | ``reference`` | (T, 4) float64, only when present | `reference` |
 | ``acting`` | (T, n) bool, only when present | `acting` |
 | ``formation_cost`` | (T, n) float64, only when present | `formation_cost` |
+| ``plans`` | (T, n, P, 2) float64, only when present | `plans` |
+| ``heard`` | (T, n, n) bool, only when present | `heard` |
+
+`step_solve_ms` (wall time) is never written: the same run gives the same file.
 """
 
 from __future__ import annotations
@@ -66,6 +70,10 @@ def save_record(record: RunRecord, path: str | Path) -> Path:
         data["acting"] = np.asarray(record.acting, dtype=bool)
     if record.formation_cost is not None:
         data["formation_cost"] = np.asarray(record.formation_cost, dtype=float)
+    if record.plans is not None:
+        data["plans"] = np.asarray(record.plans, dtype=float)
+    if record.heard is not None:
+        data["heard"] = np.asarray(record.heard, dtype=bool)
     np.savez_compressed(p, **data)
     return p
 
@@ -93,6 +101,8 @@ def load_record(path: str | Path) -> RunRecord:
             acting = np.asarray(z["acting"], bool) if "acting" in files else None
             fcost = (np.asarray(z["formation_cost"], float) if "formation_cost" in files
                      else None)
+            plans = np.asarray(z["plans"], float) if "plans" in files else None
+            heard = np.asarray(z["heard"], bool) if "heard" in files else None
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         if isinstance(exc, PayloadError):
             raise
@@ -111,6 +121,11 @@ def load_record(path: str | Path) -> RunRecord:
         raise PayloadError(f"{p}: acting: shape {acting.shape}, expected ({T}, {n})")
     if fcost is not None and fcost.shape != (T, n):
         raise PayloadError(f"{p}: formation_cost: shape {fcost.shape}, expected ({T}, {n})")
+    if plans is not None and (plans.ndim != 4 or plans.shape[:2] != (T, n)
+                              or plans.shape[3] != 2):
+        raise PayloadError(f"{p}: plans: shape {plans.shape}, expected ({T}, {n}, P, 2)")
+    if heard is not None and heard.shape != (T, n, n):
+        raise PayloadError(f"{p}: heard: shape {heard.shape}, expected ({T}, {n}, {n})")
     return RunRecord(
         t_s=arrays["t_s"].astype(float),
         ids=arrays["ids"].astype(np.int64),
@@ -130,4 +145,6 @@ def load_record(path: str | Path) -> RunRecord:
         reference=reference,
         acting=acting,
         formation_cost=fcost,
+        plans=plans,
+        heard=heard,
     )
