@@ -373,7 +373,7 @@ def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: Lockste
                                 extra=report_extras(record, scenario.seed, []))
         report["deaths"] = summary.get("deaths", [])
     write_rundir(out, RunResult(safety=report, record=record, scenario_path=scenario_path,
-                                clock_summary=summary))
+                                clock_summary=summary, scenario=scenario))
 
 
 def _journal(args: argparse.Namespace, scenario: Scenario, clock: LockstepClock,

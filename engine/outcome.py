@@ -132,7 +132,7 @@ def finish_run(run: Supervised, wall_s: float) -> int:
     report = write_run(c.out, RunResult(
         safety=safety, facts=facts,
         record=got.record if not lockstep or got.from_journal else None,
-        scenario_path=c.scenario_path, argv=c.argv)) or {}
+        scenario_path=c.scenario_path, argv=c.argv, scenario=c.scenario)) or {}
     if "min_separation_m" in report:
         print(summary_line(c.scenario.name, report, c.out))
     _print_end(run, wall_s, late, error)

@@ -5,7 +5,8 @@ RUN is either a directory written by `sim`/`up` (``trajectories.npz``, ``scenari
 too) or a ``.tlog`` or journal file, whose scenario comes from ``--scenario`` or a
 ``scenario.toml`` next to it. A journal is read by the loader `main` is given (the
 command's: launcher/plot.py, the clock's record of the steps it journaled). Figures and the
-summary go to ``--out`` (default: the run directory, or the tlog's directory).
+summary (and `run.mcap`, for Foxglove) go to ``--out`` (default: the run directory, or the
+tlog's directory).
 
 With ``--http HOST:PORT`` it writes nothing and serves the run in the browser map instead
 (a time slider; ``#t=SECONDS`` in the URL opens it at that time) until Ctrl-C or
@@ -31,6 +32,7 @@ from gcs.summary import write_summary
 from gcs.tlog import record_from_tlog
 from gcs.web import MapServer, parse_http_address
 from wire.cli import OneLineParser, UsageError
+from wire.rundir import write_mcap
 from wire.runfile import load_record
 
 RUN_FILE = "trajectories.npz"
@@ -125,6 +127,7 @@ def main(argv: Sequence[str], journal_loader: JournalLoader | None = None) -> in
         return 2
     paths = render_figures(record, scenario, out, args.uav)
     summary = write_summary(record, scenario, out, source=source, figures=paths, report=report)
+    paths.append(write_mcap(out, record, scenario))  # for Foxglove (docs/GCS.md)
     for p in [*paths, summary]:
         print(p)
     return 0

@@ -63,7 +63,7 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
         result.record.traces.update(traces)
     report = write_run(out, RunResult(safety=result.report, facts=facts or RunFacts(),
                                       record=result.record, scenario_path=scenario_path,
-                                      argv=argv))
+                                      argv=argv, scenario=scenario))
     if figures:
         from gcs.figures import render_figures
 

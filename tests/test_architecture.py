@@ -24,7 +24,7 @@ SOURCE_DIRS = ("formation_core", "wire", "vehicle_sim", "onboard", "clock", "gcs
                "launcher", "benchmarks", "docker", "scenarios")
 MAX_MODULE_LINES = 700
 MAX_FUNCTION_LINES = 100
-RUN_FILES = {"report.json", "trajectories.npz", "scenario.toml", "provenance.json"}
+RUN_FILES = {"report.json", "trajectories.npz", "scenario.toml", "provenance.json", "run.mcap"}
 RUN_DIR_WRITER = "wire/rundir.py"
 
 

@@ -12,6 +12,7 @@ module alone writes the files from it:
 | ``scenario.toml`` | a copy of the scenario file | sim, clock, up |
 | ``provenance.json`` | what made the run (:func:`provenance`) | sim, up (and mc's directory) |
 | ``clock.json`` | the lockstep clock's summary | clock |
+| ``run.mcap`` | the record as Foxglove topics (wire/runmcap.py) | sim, clock, up, plot |
 
 (`up` in lockstep leaves trajectories.npz to its clock; in real time it writes the record
 it made from the ground station's tlog.)
@@ -33,10 +34,13 @@ from typing import Any
 
 from formation_core.metrics import json_ready
 from formation_core.record import RunRecord
+from formation_core.scenario import Scenario
 from wire.runfile import save_record
 
-__all__ = ["EXIT_SAFETY", "RUN_FACT_KEYS", "SAFETY_KEYS", "UNSET", "RunFacts", "RunResult",
-           "exit_status", "provenance", "summary_line", "write_provenance", "write_run"]
+__all__ = ["EXIT_SAFETY", "MCAP_FILE", "RUN_FACT_KEYS", "SAFETY_KEYS", "UNSET", "RunFacts",
+           "RunResult", "exit_status", "provenance", "summary_line", "write_mcap",
+           "write_provenance", "write_run"]
+MCAP_FILE = "run.mcap"
 
 # the report's safety counts: any of them non-zero makes `sim`, `up` and `mc` exit 4
 SAFETY_KEYS = ("separation_violations", "nfz_incursions", "radar_detections",
@@ -153,6 +157,8 @@ class RunResult:
     scenario_path: Path | None = None  # copied as scenario.toml
     argv: list[str] | None = None  # the command line for provenance.json; None: not written
     clock_summary: dict[str, Any] | None = None  # written as clock.json
+    # with `record`: run.mcap is written from them (None: not written)
+    scenario: Scenario | None = None
 
     def report(self) -> dict[str, Any]:
         """report.json's content: the safety report, then the facts."""
@@ -168,12 +174,15 @@ def write_run(out: Path, result: RunResult) -> dict[str, Any] | None:
     an OSError there is ignored (as is a scenario that is already `out`/scenario.toml)."""
     out.mkdir(parents=True, exist_ok=True)
     if result.record is not None:
-        save_record(dataclasses.replace(result.record, solve_ms=[]), out / "trajectories.npz")
+        save_record(dataclasses.replace(result.record, solve_ms=[], step_solve_ms=None),
+                    out / "trajectories.npz")
     report = None
     if result.safety is not None:
         report = result.report()
         (out / "report.json").write_text(
             json.dumps(json_ready(report), indent=2, default=str, allow_nan=False) + "\n")
+    if result.record is not None and result.scenario is not None:
+        write_mcap(out, result.record, result.scenario)
     with contextlib.suppress(OSError):
         if result.scenario_path is not None and \
                 result.scenario_path.resolve() != (out / "scenario.toml").resolve():
@@ -187,6 +196,14 @@ def write_run(out: Path, result: RunResult) -> dict[str, Any] | None:
         with contextlib.suppress(OSError):
             write_provenance(out, result.argv)
     return report
+
+
+def write_mcap(out: Path, record: RunRecord, scenario: Scenario) -> Path:
+    """`out`/run.mcap from the record (what `plot` writes too)."""
+    from wire.runmcap import write_mcap as write_record_mcap  # foxglove-sdk: only when needed
+
+    out.mkdir(parents=True, exist_ok=True)
+    return write_record_mcap(out / MCAP_FILE, record, scenario)
 
 
 def _companions(scenario_path: Path) -> list[str]:
