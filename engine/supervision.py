@@ -174,6 +174,9 @@ class Supervisor:
         if self.cfg.http is not None:
             print(f"formation-sitl up: map at {gcs.ready[0].get('http')}", file=sys.stderr,
                   flush=True)
+        if self.cfg.foxglove is not None:  # open Foxglove, connect to this URL
+            print(f"formation-sitl up: Foxglove at {gcs.ready[0].get('foxglove')}",
+                  file=sys.stderr, flush=True)
 
     def _run_lockstep(self, run: UpPlan, clock: Child, env: dict[str, str],
                       deadline: float) -> None:

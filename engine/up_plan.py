@@ -48,6 +48,7 @@ class UpConfig:
     hang_grace_s: float = 60.0
     live: bool = False  # a live view in the terminal
     http: tuple[str, int] | None = None  # the ground station's browser map
+    foxglove: tuple[str, int] | None = None  # the ground station's Foxglove server
     agents_per_process: int = 1  # `agent --count K`: K agents share one process (lockstep)
     vehicles_per_process: int = 1  # `vehicle --count K`: K vehicles share one process
     layout_rule: str = "flags"  # how the two were chosen: "flags" or default_layout's rule
@@ -271,7 +272,9 @@ def _gcs(c: UpConfig, logs: Path) -> Child | None:
         str(c.out / "run.tlog"), "--scenario", str(c.scenario_path), "--no-view",
         "--relay", f"udpin:127.0.0.1:{c.relay_port}",
         "--snapshot", str(c.out / "gcs_snapshot.json"),
-        *(["--http", f"{c.http[0]}:{c.http[1]}"] if c.http else []), *_signing(c)),
+        *(["--http", f"{c.http[0]}:{c.http[1]}"] if c.http else []),
+        *(["--foxglove", f"{c.foxglove[0]}:{c.foxglove[1]}"] if c.foxglove else []),
+        *_signing(c)),
         logs / "gcs.log", background=True)
 
 

@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink2
 from rich.live import Live
@@ -34,6 +35,9 @@ from gcs.view import render
 from gcs.web import MapServer, parse_http_address
 from wire.cli import OneLineParser, UsageError, print_line
 from wire.signing import load_key
+
+if TYPE_CHECKING:
+    from gcs.foxglove_live import FoxgloveLive
 
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
 DEFAULT_RELAY = "udpin:127.0.0.1:14551"
@@ -98,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between summary lines without the live view (default 5)")
     p.add_argument("--http", metavar="HOST:PORT",
                    help="serve the live map in a browser at http://HOST:PORT/ (port 0: any)")
+    p.add_argument("--foxglove", metavar="HOST:PORT",
+                   help="serve the run to Foxglove at ws://HOST:PORT (the Foxglove WebSocket "
+                        "protocol; port 0: any; needs --scenario)")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key (the vehicles'): what the station sends is signed")
     p.add_argument("--check", action="store_true",
@@ -124,6 +131,7 @@ class MonitorConfig:
     http: tuple[str, int] | None = None
     signing_key: bytes | None = None
     tlog_append: bool = False
+    foxglove: tuple[str, int] | None = None
 
 
 def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
@@ -147,12 +155,16 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
             _output_file(flag, Path(path))
     if args.tlog_append and not args.tlog:
         raise UsageError("gcs: --tlog-append: needs --tlog FILE")
-    http = None
-    if args.http is not None:
-        try:
+    http = fox = None
+    try:
+        if args.http is not None:
             http = parse_http_address("gcs: --http", args.http)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
+        if args.foxglove is not None:
+            fox = parse_http_address("gcs: --foxglove", args.foxglove)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if fox is not None and not args.scenario:
+        raise UsageError("gcs: --foxglove: needs --scenario FILE (the origin, ids, threats)")
     return MonitorConfig(
         listen=listen, relay=relay, relay_is_default=args.relay == DEFAULT_RELAY,
         forwards=forwards, scenario=_scenario(args.scenario),
@@ -161,6 +173,7 @@ def parse_monitor_args(argv: Sequence[str]) -> MonitorConfig:
         duration_s=args.duration, view=not args.no_view, sysid=args.sysid,
         log_interval_s=args.log_interval, check=args.check, http=http,
         signing_key=_signing_key(args.signing_key), tlog_append=args.tlog_append,
+        foxglove=fox,
     )
 
 
@@ -240,16 +253,12 @@ def monitor_main(argv: Sequence[str]) -> int:
     except OSError as exc:
         print(f"gcs: cannot open links: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    web = None
-    if cfg.http is not None:
-        try:
-            web = MapServer(*cfg.http, scene_of(cfg.scenario))
-        except OSError as exc:
-            station.close()
-            print(f"gcs: --http {cfg.http[0]}:{cfg.http[1]}: cannot serve: "
-                  f"{exc.strerror or exc}", file=sys.stderr)
-            return 1
-        print(f"gcs: map at {web.url}", file=sys.stderr, flush=True)
+    try:
+        web, fox = _open_views(cfg)
+    except _ServeError as exc:
+        station.close()
+        print(exc, file=sys.stderr)
+        return 1
     stop = {"flag": False}
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -270,8 +279,10 @@ def monitor_main(argv: Sequence[str]) -> int:
             ready["tlog_offset"] = station.tlog.start_offset
         if web is not None:
             ready["http"] = web.url
+        if fox is not None:
+            ready["foxglove"] = fox.url
         print_line(ready, file=sys.stderr)
-        _run(station, cfg, header, live, lambda: stop["flag"], web)
+        _run(station, cfg, header, live, lambda: stop["flag"], web, fox)
     except KeyboardInterrupt:
         pass
     finally:
@@ -279,16 +290,47 @@ def monitor_main(argv: Sequence[str]) -> int:
             signal.signal(signal.SIGTERM, old)
         if web is not None:
             web.close()
+        if fox is not None:
+            fox.close()
         if cfg.snapshot is not None:
             station.write_snapshot(cfg.snapshot)
         station.close()
     return 0
 
 
+class _ServeError(Exception):
+    """--http or --foxglove could not be served (one line)."""
+
+
+def _open_views(cfg: MonitorConfig) -> tuple[MapServer | None, FoxgloveLive | None]:
+    """The browser map and the Foxglove server the flags ask for."""
+    web = fox = None
+    if cfg.http is not None:
+        try:
+            web = MapServer(*cfg.http, scene_of(cfg.scenario))
+        except OSError as exc:
+            raise _ServeError(f"gcs: --http {cfg.http[0]}:{cfg.http[1]}: cannot serve: "
+                              f"{exc.strerror or exc}") from None
+        print(f"gcs: map at {web.url}", file=sys.stderr, flush=True)
+    if cfg.foxglove is not None and cfg.scenario is not None:
+        from gcs.foxglove_live import FoxgloveLive  # the SDK only when asked for
+
+        try:
+            fox = FoxgloveLive(*cfg.foxglove, cfg.scenario)
+        except Exception as exc:  # the SDK raises its own error for a port in use
+            if web is not None:
+                web.close()
+            raise _ServeError(f"gcs: --foxglove {cfg.foxglove[0]}:{cfg.foxglove[1]}: "
+                              f"cannot serve: {exc}") from None
+        print(f"gcs: Foxglove at {fox.url}", file=sys.stderr, flush=True)
+    return web, fox
+
+
 def _run(station: GroundStation, cfg: MonitorConfig, header: str, live: bool,
-         should_stop: Callable[[], bool], web: MapServer | None = None) -> None:
+         should_stop: Callable[[], bool], web: MapServer | None = None,
+         fox: FoxgloveLive | None = None) -> None:
     t0 = station.clock()
-    last = {"snap": -1e9, "log": t0, "view": -1e9, "map": -1e9, "map_msgs": -1}
+    last = {"snap": -1e9, "log": t0, "view": -1e9, "map": -1e9, "map_msgs": -1, "fox": -1e9}
     lv: Live | None = None
 
     def on_tick(events: list[ModelEvent]) -> None:
@@ -298,6 +340,11 @@ def _run(station: GroundStation, cfg: MonitorConfig, header: str, live: bool,
         if web is not None and now - last["map"] >= MAP_PERIOD_S and msgs != last["map_msgs"]:
             web.publish(live_frame(station.model, now))
             last["map"], last["map_msgs"] = now, msgs
+        if fox is not None:  # a sample per new control step, looked for at most 20 times/s
+            fox.note(events, station.model)
+            if now - last["fox"] >= MAP_PERIOD_S:
+                fox.publish(station.model, now)
+                last["fox"] = now
         if cfg.snapshot is not None and now - last["snap"] >= 1.0:
             station.write_snapshot(cfg.snapshot)
             last["snap"] = now

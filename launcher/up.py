@@ -183,6 +183,9 @@ def build_parser(prog: str = "formation-sitl up", demo: bool = False
         p.add_argument("--http", default=None, metavar="HOST:PORT",
                        help="serve the live map in a browser at http://HOST:PORT/ "
                             "(the ground station's; port 0: any free port)")
+    p.add_argument("--foxglove", default=None, metavar="HOST:PORT",
+                   help="serve the run live to Foxglove at ws://HOST:PORT (the ground "
+                        "station's; port 0: any free port; docs/GCS.md, \"Foxglove\")")
     return p
 
 
@@ -323,6 +326,20 @@ def layout_from_flags(args: argparse.Namespace, n_uavs: int) -> Layout:
         else args.vehicles_per_process, rule)
 
 
+def _foxglove(args: argparse.Namespace) -> tuple[str, int] | None:
+    """The Foxglove server's address (port 0: any free one), or None."""
+    if args.foxglove is None:
+        return None
+    if args.no_gcs:
+        raise ConfigError("--foxglove: the stream is the ground station's; drop --no-gcs")
+    from gcs.web import parse_http_address
+
+    try:
+        return parse_http_address("--foxglove", args.foxglove)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def _http(args: argparse.Namespace) -> tuple[str, int] | None:
     """The map's address (port 0: any free one), or None."""
     if args.http is None or args.http.lower() == "none":
@@ -448,6 +465,9 @@ def _check_ports_free(cfg: UpConfig) -> None:
     if cfg.http is not None and cfg.http[1] and cfg.http[0] in ("127.0.0.1", "localhost") \
             and not port_free(cfg.http[1], socket.SOCK_STREAM):
         busy.append(f"--http {cfg.http[0]}:{cfg.http[1]} (TCP)")
+    if cfg.foxglove is not None and cfg.foxglove[1] and cfg.foxglove[0] in (
+            "127.0.0.1", "localhost") and not port_free(cfg.foxglove[1], socket.SOCK_STREAM):
+        busy.append(f"--foxglove {cfg.foxglove[0]}:{cfg.foxglove[1]} (TCP)")
     if not cfg.zenoh_connect and not port_free(cfg.zenoh_port, socket.SOCK_STREAM):
         busy.append(f"--zenoh-port {cfg.zenoh_port} (TCP)")
     if busy:
@@ -477,6 +497,7 @@ def config_from_args(args: argparse.Namespace, argv: Sequence[str] = ()) -> UpCo
         kill_agent=kills, faults=_faults(args, scenario, kills), figures=not args.no_figures,
         extra_gcs_url=list(args.gcs_url), realtime=args.realtime, allow_late=args.allow_late,
         hang_grace_s=args.hang_grace_s, live=sys.stdout.isatty(), http=http,
+        foxglove=_foxglove(args),
         agents_per_process=layout.agents_per_process,
         vehicles_per_process=layout.vehicles_per_process, layout_rule=layout.rule,
         signing_key=key, argv=list(argv),
