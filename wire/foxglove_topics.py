@@ -50,7 +50,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from formation_core.geometry import ned_to_geodetic, pairwise_distances
+from formation_core.geometry import EARTH_RADIUS_M, pairwise_distances
 from formation_core.jamming import radar_keys, radar_of
 from formation_core.plan import S4, S5, STATE_NAMES
 from formation_core.record import Transition
@@ -235,6 +235,11 @@ def _line(points: Sequence[Point3], rgb: tuple[float, float, float], px: float =
                          color=_rgba(rgb))
 
 
+def _feature(geometry: str, coords: Any, **props: Any) -> dict[str, Any]:
+    return {"type": "Feature", "geometry": {"type": geometry, "coordinates": coords},
+            "properties": props}
+
+
 def _placed(u: UavSample) -> bool:
     return u.alive and math.isfinite(u.north_m) and math.isfinite(u.east_m)
 
@@ -266,10 +271,19 @@ class Publisher:
         self._formation = foxglove.Channel(FORMATION, schema=_json_schema(FORMATION_SCHEMA),
                                            message_encoding="json", context=ctx)
         self._log = LogChannel(LOG, context=ctx)
+        self._lon_radius_m = EARTH_RADIUS_M * math.cos(math.radians(scene.lat0_deg))
+        # what the scenario fixes, made once: the threats' outlines in 3D and on the map
+        self._threat_lines = [
+            ([_p3(a, b) for a, b in _circle(n, e, r)], key, n, e, r)
+            for key, n, e, r in scene.radars]
+        self._nfz_lines = [[_p3(a, b) for a, b in (*zone, zone[0])] for zone in scene.nfz]
+        self._static_features = json.dumps(self._threat_features(), separators=(",", ":"))
 
     def _geo(self, north_m: float, east_m: float) -> tuple[float, float]:
-        lat, lon = ned_to_geodetic(self.scene.lat0_deg, self.scene.lon0_deg, north_m, east_m)
-        return float(lat), float(lon)
+        """formation_core.geometry.ned_to_geodetic for one point, without numpy's per-call
+        cost (the same formula: the vehicles' GLOBAL_POSITION_INT)."""
+        return (self.scene.lat0_deg + math.degrees(north_m / EARTH_RADIUS_M),
+                self.scene.lon0_deg + math.degrees(east_m / self._lon_radius_m))
 
     def log(self, s: Sample) -> None:
         """Every topic's message of sample `s`, at its simulated time."""
@@ -361,38 +375,38 @@ class Publisher:
 
     def _threat_entities(self, stamp: Timestamp) -> list[SceneEntity]:
         out = []
-        for key, n, e, r in self.scene.radars:
+        for points, key, n, e, r in self._threat_lines:
             rgb = (0.85, 0.1, 0.1) if key[:3].lower() == "ewr" else (0.5, 0.0, 0.5)
             out.append(SceneEntity(
                 timestamp=stamp, frame_id=MAP_FRAME, id=f"radar_{key}",
-                lines=[_line([_p3(a, b) for a, b in _circle(n, e, r)], rgb)],
+                lines=[_line(points, rgb)],
                 cylinders=[CylinderPrimitive(
                     pose=Pose(position=Vector3(x=e, y=n, z=0.0),
                               orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
                     size=Vector3(x=2 * r, y=2 * r, z=1.0), bottom_scale=1.0, top_scale=1.0,
                     color=_rgba(rgb, 0.08))]))
-        for k, zone in enumerate(self.scene.nfz):
+        for k, points in enumerate(self._nfz_lines):
             out.append(SceneEntity(timestamp=stamp, frame_id=MAP_FRAME, id=f"nfz_{k}",
-                                   lines=[_line([_p3(a, b) for a, b in (*zone, zone[0])],
-                                                (0.3, 0.3, 0.3))]))
+                                   lines=[_line(points, (0.3, 0.3, 0.3))]))
         return out
 
+    def _lonlat(self, n: float, e: float) -> list[float]:
+        lat, lon = self._geo(n, e)
+        return [round(lon, 7), round(lat, 7)]
+
+    def _threat_features(self) -> list[dict[str, Any]]:
+        lonlat = self._lonlat
+        feats = [_feature("Polygon", [[lonlat(a, b) for a, b in _circle(n, e, r)]],
+                          name=key, kind="radar", range_m=r)
+                 for key, n, e, r in self.scene.radars]
+        feats += [_feature("Polygon", [[lonlat(a, b) for a, b in (*zone, zone[0])]],
+                           name=f"NFZ{k + 1}", kind="nfz")
+                  for k, zone in enumerate(self.scene.nfz)]
+        return feats
+
     def _geojson(self, s: Sample, placed: Sequence[UavSample]) -> str:
-        def lonlat(n: float, e: float) -> list[float]:
-            lat, lon = self._geo(n, e)
-            return [round(lon, 7), round(lat, 7)]
-
-        def feature(geometry: str, coords: Any, **props: Any) -> dict[str, Any]:
-            return {"type": "Feature", "geometry": {"type": geometry, "coordinates": coords},
-                    "properties": props}
-
+        lonlat, feature = self._lonlat, _feature
         feats = []
-        for key, n, e, r in self.scene.radars:
-            feats.append(feature("Polygon", [[lonlat(a, b) for a, b in _circle(n, e, r)]],
-                                 name=key, kind="radar", range_m=r))
-        for k, zone in enumerate(self.scene.nfz):
-            feats.append(feature("Polygon", [[lonlat(a, b) for a, b in (*zone, zone[0])]],
-                                 name=f"NFZ{k + 1}", kind="nfz"))
         at = {u.id: (u.north_m, u.east_m) for u in placed}
         for u in placed:
             if len(u.plan) > 1:
@@ -413,8 +427,10 @@ class Publisher:
         if s.reference is not None:
             feats.append(feature("Point", lonlat(*s.reference), name="virtual leader",
                                  kind="leader"))
-        return json.dumps({"type": "FeatureCollection", "features": feats},
-                          separators=(",", ":"))
+        # the threats' features were serialised once: spliced in before this sample's
+        moving = json.dumps(feats, separators=(",", ":"))[1:-1]
+        both = ",".join(p for p in (self._static_features[1:-1], moving) if p)
+        return '{"type":"FeatureCollection","features":[' + both + "]}"
 
     def _formation_status(self, s: Sample, placed: Sequence[UavSample]) -> dict[str, Any]:
         costs = [u.formation_cost for u in s.uavs if math.isfinite(u.formation_cost)]
