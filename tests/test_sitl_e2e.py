@@ -35,13 +35,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from foxglove_client import FoxgloveClient, read_mcap
 from proc_support import alive, all_pids, children_of, proc_cmdline
 from pymavlink import mavutil
+from test_foxglove import assert_run_mcap, without_wall_clock
 
 from formation_core.scenario import load_scenario
 from gcs.tlog import iter_tlog
 from launcher.up import port_free
 from vehicle_sim.testing import free_port_block, free_tcp_port, free_udp_port
+from wire.foxglove_topics import topics_of
 from wire.rundir import RUN_FACT_KEYS
 from wire.runfile import load_record
 
@@ -384,16 +387,34 @@ def watch_map(run: SitlRun, port: int) -> dict[str, Any]:
     return notes
 
 
+@contextlib.contextmanager
+def foxglove_clients(port: int) -> Iterator[dict[str, Any]]:
+    """During the run: a Foxglove client (tests/foxglove_client.py, to the protocol's spec)
+    on a position and a plan topic, and one that subscribes to every topic and then never
+    reads again."""
+    url = f"ws://127.0.0.1:{port}"
+    reader = FoxgloveClient(url, ["/uav1/fix", "/uav1/plan"]).start()
+    stalled = FoxgloveClient(url, topics_of(IDS), stalled=True).start()
+    got: dict[str, Any] = {}
+    try:
+        yield got
+    finally:
+        got["subscribed"] = reader.subscribed.is_set() and stalled.subscribed.is_set()
+        got["reader"], got["stalled"] = reader.stop(), stalled.stop()
+
+
 @pytest.fixture(scope="module")
 def run_paper(tmp_path_factory: pytest.TempPathFactory) -> SitlRun:
     """The paper run, watched the whole time: the live map in a browser and a stalled event
-    stream (a browser that reads nothing). The tests below hold it to `sim`'s run bit for
-    bit all the same."""
-    http_port = free_tcp_port()
+    stream (a browser that reads nothing), a Foxglove client and a stalled one. The tests
+    below hold it to `sim`'s run bit for bit all the same."""
+    http_port, fox_port = free_tcp_port(), free_tcp_port()
     run = start_up(PAPER, tmp_path_factory.mktemp("up_paper") / "run",
-                   "--http", f"127.0.0.1:{http_port}")
+                   "--http", f"127.0.0.1:{http_port}", "--foxglove", f"127.0.0.1:{fox_port}")
     try:
-        run.notes["map"] = watch_map(run, http_port)
+        with foxglove_clients(fox_port) as fox:
+            run.notes["map"] = watch_map(run, http_port)
+        run.notes["foxglove"] = fox
         run.notes["http_port"] = http_port
         run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
@@ -978,7 +999,10 @@ def test_the_live_map_shows_every_uav_its_plan_the_threats_and_fsm_changes(run_p
 
 def test_a_stalled_browser_loses_the_tlog_nothing(run_paper) -> None:
     """Every agent's FSM value and plan of every step is in the tlog of the run that had a
-    stream reading nothing (and its report is `sim`'s: test_lockstep_up_is_sim_bit_for_bit)."""
+    stream reading nothing and a Foxglove client that stopped reading (and its report is
+    `sim`'s: test_lockstep_up_is_sim_bit_for_bit)."""
+    fox = run_paper.notes["foxglove"]
+    assert fox["subscribed"] and fox["stalled"].error is None, fox["stalled"].error
     fsm: dict[int, set[int]] = {v: set() for v in IDS}
     plans: dict[int, set[int]] = {v: set() for v in IDS}
     for _, m in iter_tlog(run_paper.out / "run.tlog"):
@@ -993,6 +1017,36 @@ def test_a_stalled_browser_loses_the_tlog_nothing(run_paper) -> None:
     for vid in IDS:
         assert steps <= fsm[vid], (vid, sorted(steps - fsm[vid])[:5])
         assert steps <= plans[vid], (vid, sorted(steps - plans[vid])[:5])
+
+
+def test_lockstep_up_writes_sims_run_mcap(run_paper, sim_paper_out) -> None:
+    """run.mcap of lockstep `up` (its clock's record) and of `sim`: every documented topic,
+    one position per UAV per sample at its simulated time, the same messages (topic, log
+    time, payload) but the solve times' payloads (wall clock)."""
+    assert run_paper.returncode == 0, run_paper.stderr()
+    record = load_record(run_paper.out / "trajectories.npz")
+    up = assert_run_mcap(run_paper.out / "run.mcap", record)
+    sim = read_mcap(sim_paper_out / "run.mcap")[1]
+    assert len(up) == len(sim)
+    assert without_wall_clock(up) == without_wall_clock(sim)
+
+
+def test_a_foxglove_client_follows_up_in_simulated_time(run_paper) -> None:
+    """The live stream of `up --foxglove`: the channels advertised, the server's time
+    capability, and a position and a plan topic whose messages come in simulated time."""
+    assert re.search(r"Foxglove at ws://127\.0\.0\.1:\d+", run_paper.stderr())
+    got = run_paper.notes["foxglove"]["reader"]
+    assert got.error is None, got.error
+    assert "time" in got.server_info["capabilities"]
+    assert set(topics_of(IDS)) <= set(got.channels)
+    assert got.channels["/uav1/fix"]["schemaName"] == "foxglove.LocationFix"
+    fixes = [ns for t, ns, _ in got.messages if t == "/uav1/fix"]
+    plans = [ns for t, ns, _ in got.messages if t == "/uav1/plan"]
+    assert len(fixes) > 20 and len(plans) > 20, (len(fixes), len(plans))
+    assert fixes == sorted(set(fixes))  # one sample per step, simulated time advancing
+    assert fixes[-1] - fixes[0] >= 100e9  # it followed most of the 200 s
+    assert all(ns % round(DT * 1e9) == 0 for ns in fixes)  # at control times
+    assert got.times_ns == sorted(got.times_ns) and got.times_ns[-1] >= fixes[-1]
 
 
 def _replay(run: Path, *extra: str) -> tuple[subprocess.Popen, str]:
