@@ -407,22 +407,26 @@ class Publisher:
     def _geojson(self, s: Sample, placed: Sequence[UavSample]) -> str:
         lonlat, feature = self._lonlat, _feature
         feats = []
-        at = {u.id: (u.north_m, u.east_m) for u in placed}
+        at = {u.id: lonlat(u.north_m, u.east_m) for u in placed}  # once per UAV
+        slots = []
         for u in placed:
             if len(u.plan) > 1:
                 feats.append(feature("LineString", [lonlat(n, e) for n, e in u.plan],
                                      name=f"UAV{u.id} plan", kind="plan"))
             if math.isfinite(u.desired_north_m) and math.isfinite(u.desired_east_m):
-                feats.append(feature("LineString", [lonlat(u.north_m, u.east_m), lonlat(
-                    u.desired_north_m, u.desired_east_m)], name=f"UAV{u.id} slot", kind="slot"))
-        for link in s.links:
-            if link.a in at and link.b in at:
-                feats.append(feature("LineString", [lonlat(*at[link.a]), lonlat(*at[link.b])],
-                                     name=f"link {link.a}-{link.b}", kind=link.kind))
-        radar_at = {key: (n, e) for key, n, e, _ in self.scene.radars}
+                slots.append([at[u.id], lonlat(u.desired_north_m, u.desired_east_m)])
+        if slots:
+            feats.append(feature("MultiLineString", slots, name="desired slots", kind="slot"))
+        # the links of a kind as one feature: a hundred UAVs have over a thousand pairs
+        for kind in ("up", "dropped", "range"):
+            lines = [[at[k.a], at[k.b]] for k in s.links
+                     if k.kind == kind and k.a in at and k.b in at]
+            if lines:
+                feats.append(feature("MultiLineString", lines, name=f"links {kind}", kind=kind))
+        radar_at = {key: lonlat(n, e) for key, n, e, _ in self.scene.radars}
         for key, uid in s.jammers:
             if uid in at and key in radar_at:
-                feats.append(feature("LineString", [lonlat(*at[uid]), lonlat(*radar_at[key])],
+                feats.append(feature("LineString", [at[uid], radar_at[key]],
                                      name=f"UAV{uid} jams {key}", kind="jammer"))
         if s.reference is not None:
             feats.append(feature("Point", lonlat(*s.reference), name="virtual leader",
