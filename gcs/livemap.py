@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,10 +32,9 @@ from formation_core.plan import STATE_NAMES
 from formation_core.record import RunRecord, Transition
 from formation_core.reference import mission_reference
 from formation_core.scenario import Scenario
-from gcs.decode import FloatArray, decode
 from gcs.model import GcsModel
 from gcs.series import held_fsm_states
-from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
+from gcs.tlog import PlanKey, tlog_plans
 
 __all__ = ["live_frame", "live_timeline", "record_frames", "scene_of", "tlog_plans"]
 
@@ -149,33 +147,6 @@ def live_timeline(model: GcsModel) -> list[Transition]:
                                           model.lost_s)
     transitions = sorted(model.transitions, key=lambda tr: (tr.t_s, tr.uav))
     return majority_timeline(grid, states, fresh, transitions)
-
-
-PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
-
-
-def tlog_plans(path: Path) -> tuple[dict[PlanKey, list[list[float]]], dict[PlanKey, list[int]]]:
-    """The agents' PLAN and HEARD arrays in a tlog, by (UAV, simulated ms)."""
-    from gcs.tlog import iter_tlog
-
-    plans: dict[PlanKey, list[list[float]]] = {}
-    heard: dict[PlanKey, list[int]] = {}
-    asm: dict[tuple[int, str], ArrayAssembler] = {}
-    for _, msg in iter_tlog(path):
-        d = decode(msg)
-        s = d.sample
-        if not isinstance(s, FloatArray) or s.name not in (PLAN_ARRAY, HEARD_ARRAY):
-            continue
-        flat = asm.setdefault((d.sysid, s.name), ArrayAssembler()).add(
-            s.time_usec, s.array_id, s.data)
-        if flat is None:
-            continue
-        key = (d.sysid, round(s.time_usec / 1000))
-        if s.name == PLAN_ARRAY:
-            plans[key] = [[round(n, 2), round(e, 2)] for n, e in plan_points(flat)]
-        else:
-            heard[key] = heard_ids(flat)
-    return plans, heard
 
 
 def record_frames(record: RunRecord, scenario: Scenario,

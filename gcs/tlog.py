@@ -48,6 +48,7 @@ from formation_core.metrics import majority_timeline, views_agree
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
 from gcs.decode import (
+    FloatArray,
     GlobalPosition,
     Heartbeat,
     LocalPosition,
@@ -60,6 +61,7 @@ from gcs.decode import (
 )
 from gcs.series import Series, control_grid, held_states
 from wire.mavlink import split_datagram
+from wire.telemetry import HEARD_ARRAY, PLAN_ARRAY, ArrayAssembler, heard_ids, plan_points
 
 HOLD_STEPS = 2.5
 LOST_S = 3.5
@@ -312,6 +314,31 @@ def _agreement(c: _Columns, ids: list[int], n_radars: int) -> NDArray[np.bool_]:
     return agree
 
 
+PlanKey = tuple[int, int]  # (UAV id, simulated ms of the plan's step 0)
+
+
+def tlog_plans(path: Path) -> tuple[dict[PlanKey, list[list[float]]], dict[PlanKey, list[int]]]:
+    """The agents' PLAN and HEARD arrays in a tlog, by (UAV, simulated ms)."""
+    plans: dict[PlanKey, list[list[float]]] = {}
+    heard: dict[PlanKey, list[int]] = {}
+    asm: dict[tuple[int, str], ArrayAssembler] = {}
+    for _, msg in iter_tlog(path):
+        d = decode(msg)
+        s = d.sample
+        if not isinstance(s, FloatArray) or s.name not in (PLAN_ARRAY, HEARD_ARRAY):
+            continue
+        flat = asm.setdefault((d.sysid, s.name), ArrayAssembler()).add(
+            s.time_usec, s.array_id, s.data)
+        if flat is None:
+            continue
+        key = (d.sysid, round(s.time_usec / 1000))
+        if s.name == PLAN_ARRAY:
+            plans[key] = [[round(n, 2), round(e, 2)] for n, e in plan_points(flat)]
+        else:
+            heard[key] = heard_ids(flat)
+    return plans, heard
+
+
 def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = None
                      ) -> RunRecord:
     """Rebuild the run's :class:`RunRecord` from a ground-station tlog (module docstring).
@@ -352,4 +379,26 @@ def record_from_tlog(path: str | Path, scenario: Scenario, dt_s: float | None = 
         timeline=majority_timeline(grid, c.fsm_state, c.alive, transitions),
         reference=_reference(samples, ids, grid, dt),
         formation_cost=c.formation_cost,
+        **_plans_at(path, ids, grid),
     )
+
+
+def _plans_at(path: str | Path, ids: list[int], grid: NDArray[np.float64],
+              ) -> dict[str, NDArray]:
+    """The agents' PLAN and HEARD arrays at the control times, as RunRecord.plans and
+    .heard (for run.mcap); none when the tlog has no plan."""
+    plans, heard = tlog_plans(Path(path))
+    if not plans:
+        return {}
+    col = {v: c for c, v in enumerate(ids)}
+    width = max(len(p) for p in plans.values())
+    out = np.full((len(grid), len(ids), width, 2), np.nan)
+    hears = np.zeros((len(grid), len(ids), len(ids)), dtype=bool)
+    for k, t in enumerate(grid.tolist()):
+        ms = round(t * 1000)
+        for v, c in col.items():
+            points = plans.get((v, ms))
+            if points:
+                out[k, c, :len(points)] = points
+            hears[k, c, [col[h] for h in heard.get((v, ms), ()) if h in col]] = True
+    return {"plans": out, "heard": hears}
