@@ -24,10 +24,10 @@ def bench(run: Path, repeat: int = 3) -> str:
         mcap_s, npz_s = [], []
         for _ in range(repeat):
             t0 = time.perf_counter()
-            path = write_mcap(Path(tmp) / "run.mcap", record, scenario)
+            path = write_mcap(Path(tmp) / "bench.mcap", record, scenario)
             mcap_s.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            npz = save_record(record, Path(tmp) / "trajectories.npz")
+            npz = save_record(record, Path(tmp) / "baseline.npz")  # a temporary copy
             npz_s.append(time.perf_counter() - t0)
         size, npz_size = path.stat().st_size, npz.stat().st_size
     T, n = record.states.shape[:2]

@@ -1031,6 +1031,20 @@ def test_lockstep_up_writes_sims_run_mcap(run_paper, sim_paper_out) -> None:
     assert without_wall_clock(up) == without_wall_clock(sim)
 
 
+def test_the_tlog_gives_the_records_plans_and_links_for_a_real_time_runs_mcap(run_paper,
+                                                                             ) -> None:
+    """A real-time `up` writes its record (and run.mcap) from the tlog: its PLAN and HEARD
+    arrays give the clock's plans (float32 on the wire) and whose plans each agent used."""
+    from gcs.tlog import record_from_tlog
+
+    clock = load_record(run_paper.out / "trajectories.npz")
+    tlog = record_from_tlog(run_paper.out / "run.tlog", SCENARIO)
+    assert tlog.plans is not None and clock.plans is not None and tlog.heard is not None
+    T = min(len(tlog.t_s), len(clock.t_s)) - 1  # the last sample has no plan
+    assert np.allclose(tlog.plans[:T], clock.plans[:T], atol=0.05, equal_nan=False)
+    assert (tlog.heard[:T] == clock.heard[:T]).all()
+
+
 def test_a_foxglove_client_follows_up_in_simulated_time(run_paper) -> None:
     """The live stream of `up --foxglove`: the channels advertised, the server's time
     capability, and a position and a plan topic whose messages come in simulated time."""
