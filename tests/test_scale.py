@@ -68,7 +68,8 @@ def _run_key(result) -> tuple:  # type: ignore[no-untyped-def]
     arrays = tuple(
         (f.name, getattr(rec, f.name).tobytes() if isinstance(getattr(rec, f.name), np.ndarray)
          else repr(getattr(rec, f.name)))
-        for f in dataclasses.fields(rec) if f.name != "solve_ms")
+        # the solve times are wall clock, the rest the run's
+        for f in dataclasses.fields(rec) if f.name not in ("solve_ms", "step_solve_ms"))
     report = {k: v for k, v in result.report.items() if k not in ("solve_ms", "wall_s")}
     return arrays, repr(report)
 
