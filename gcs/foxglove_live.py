@@ -74,10 +74,11 @@ class FoxgloveLive:
 
     def note(self, events: list[ModelEvent], model: GcsModel) -> None:
         """Keep the STATUSTEXTs that are no FSM transition for the next sample's /log."""
+        texts = [e for e in events if e.kind == "statustext"]
+        if not texts:  # the common case: no look at the rows on every station step
+            return
         t = self._sim_time(model) or 0.0
-        for e in events:
-            if e.kind == "statustext":
-                self._texts.append(LogLine(t, f"uav{e.uav}", e.text, "info"))
+        self._texts += [LogLine(t, f"uav{e.uav}", e.text, "info") for e in texts]
 
     def publish(self, model: GcsModel, now_s: float) -> bool:
         """A sample when the formation's clock reached a new control step; whether one
