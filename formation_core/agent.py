@@ -37,6 +37,20 @@ from formation_core.fsm import Step, apply_events
 from formation_core.geometry import is_connected, pairwise_distances
 from formation_core.jamming import radar_keys
 from formation_core.membership import BroadcastsHeard, KnownState, Membership, Traffic
+from formation_core.mission import MissionError
+from formation_core.orders import (
+    FENCE,
+    MISSION,
+    Fence,
+    Route,
+    WireItem,
+    fence_zones,
+    newest,
+    plan_route,
+    route_progress,
+    route_waypoints,
+    scenario_under,
+)
 from formation_core.plan import (
     I1,
     I2,
@@ -136,6 +150,12 @@ class FormationAgent:
         self.prev_u: NDArray[np.float64] | None = None
         self.radars = radar_keys(scenario)
         self.state_since_s = 0.0
+        self.base_scenario = scenario  # self.scenario is it under the view's orders
+        self._orders: tuple[Route | None, Fence | None] = (None, None)
+        # uploads handed to this agent, adopted at its next step outside S5 (a detour is
+        # flown to its end first); the refusals of the last step, for its shell to report
+        self.pending_orders: list[tuple[int, tuple[WireItem, ...]]] = []
+        self.refused_orders: list[tuple[int, MissionError]] = []
 
     # the membership's tables, under the names they had on the agent
     @property
@@ -204,6 +224,63 @@ class FormationAgent:
             v.ready for v in views if v.epoch == self.view.epoch and v.state == self.view.state
         ))
         self.view = replace(self.view, sensed=sensed, ready=ready)
+        route, fence = self.view.route, self.view.fence
+        for v in views:
+            route, fence = newest(route, v.route), newest(fence, v.fence)
+        if (route, fence) != (self.view.route, self.view.fence):
+            self.view = _with_orders(self.view, route, fence)
+        self._fly_under()
+
+    def _fly_under(self) -> None:
+        """Fly the scenario under the view's orders (`orders.scenario_under`): the parts
+        that plan against the reference and the zones take it."""
+        orders = (self.view.route, self.view.fence)
+        if orders == self._orders:
+            return
+        self._orders = orders
+        sc = scenario_under(self.base_scenario, *orders)
+        self.scenario = self.places.scenario = self.prediction.scenario = sc
+        self.problems.scenario = sc
+        self.places.forget()
+        self.prediction.zones_from(sc)
+
+    def _adopt_orders(self, t_s: float, orders: Iterable[tuple[int, tuple[WireItem, ...]]],
+                      ) -> None:
+        """Uploads handed to this agent (issue 29): a mission becomes the route from the
+        leader's state now, a fence the zones; either is a new epoch of this agent's, as a
+        formation command's transition is, and spreads with its plans. A detour in progress
+        is flown to its end first; what cannot be flown is refused (`refused_orders`)."""
+        self.pending_orders += list(orders)
+        self.refused_orders = []
+        if not self.pending_orders or self.view.state == S5:
+            return
+        for kind, rows in self.pending_orders:
+            ref = self.reference().at(t_s)  # the leader now, on the path in force
+            view = self.view
+            try:
+                if kind == MISSION:
+                    wps = route_waypoints(self.base_scenario, rows, float(ref[2]))
+                    view = _with_orders(view, plan_route(
+                        self.base_scenario, wps, t_s, self.id,
+                        (float(ref[0]), float(ref[1]), float(ref[3]))), view.fence)
+                elif kind == FENCE:
+                    zones = fence_zones(self.base_scenario, rows)
+                    view = _with_orders(view, view.route, Fence(float(t_s), self.id, zones))
+                else:
+                    continue
+            except MissionError as exc:
+                self.refused_orders.append((kind, exc))
+                continue
+            self.view = replace(view, epoch=view.epoch + 1, author=self.id, ready=frozenset())
+            self._fly_under()
+        self.pending_orders = []
+
+    def mission_progress(self, t_s: float) -> tuple[Route, int] | None:
+        """The view's route and how many of its waypoints the leader has reached."""
+        route = self.view.route
+        if route is None:
+            return None
+        return route, route_progress(self.base_scenario, route, t_s)
 
     def _own_ready(self, t_s: float, own: NDArray[np.float64], desired: NDArray) -> bool:
         """I2 for this UAV: own slot and heading errors within tolerance, pair constraints met
@@ -353,6 +430,7 @@ class FormationAgent:
         alive: Iterable[int] | None = None,
         commands: Iterable[str | tuple[str, int]] = (),
         traffic: BroadcastsHeard | None = None,
+        orders: Iterable[tuple[int, tuple[WireItem, ...]]] = (),
     ) -> AgentOutput:
         """One control step at simulated time `t_s` (see the module docstring).
 
@@ -361,7 +439,7 @@ class FormationAgent:
         The same as `finish_step(p, solve_pending(p))` with `p = begin_step(...)`.
         """
         pending = self.begin_step(t_s, own_state, plans, alive=alive, commands=commands,
-                                  traffic=traffic)
+                                  traffic=traffic, orders=orders)
         return self.finish_step(pending, self.solve_pending(pending))
 
     def begin_step(
@@ -373,6 +451,7 @@ class FormationAgent:
         alive: Iterable[int] | None = None,
         commands: Iterable[str | tuple[str, int]] = (),
         traffic: BroadcastsHeard | None = None,
+        orders: Iterable[tuple[int, tuple[WireItem, ...]]] = (),
     ) -> PendingStep:
         """A step up to its solve: news merged, FSM stepped, the DMPC subproblem built."""
         own = np.asarray(own_state, float)
@@ -386,6 +465,8 @@ class FormationAgent:
         if self.seq == 0:
             m.assume_layout(t_s, sc.vehicles)
         self._merge(t_s, own, plans)
+        if orders or self.pending_orders:
+            self._adopt_orders(t_s, orders)
         cmd_events = m.command_events(commands)
         members = m.members(t_s, plans, sc.fsm.plan_timeout_s, alive)
         sensed = sensed_now(sc, self.radars, m.positions(t_s, members))
@@ -460,3 +541,13 @@ class FormationAgent:
                            steps=steps, desired=desired_now,
                            loiter_sense=self.places.sense_from(desired_now, view, t_s),
                            **out_kw)
+
+
+def _with_orders(view: FormationView, route: Route | None, fence: Fence | None,
+                 ) -> FormationView:
+    """`view` under these orders: a detour entered before the newest of them is dropped
+    (it went round the old path or an old zone list)."""
+    starts = [o.t_start_s for o in (route, fence) if o is not None]
+    t_min = max(starts, default=-math.inf)
+    return replace(view, route=route, fence=fence,
+                   detours=tuple(d for d in view.detours if d[0] >= t_min))

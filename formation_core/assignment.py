@@ -52,6 +52,10 @@ class FormationPlaces:
             ref = self._references[detours] = current_reference(self.scenario, detours)
         return ref
 
+    def forget(self) -> None:
+        """Drop the memoised references (the scenario changed under them)."""
+        self._references = {}
+
     def stationed(self, view: FormationView) -> set[int]:
         """The UAVs that fly a jammer station instead of their slot (none unless the
         scenario turns stations on)."""

@@ -32,15 +32,19 @@ __all__ = [
     "DEFAULT_ACCEPT_M",
     "MAX_ITEMS",
     "CompiledMission",
+    "Fence",
     "FenceZone",
     "MissionError",
     "MissionItem",
+    "Route",
     "Waypoint",
     "compile_mission",
+    "newest",
     "parse_mission_text",
     "parse_plan_fences",
     "turn_rate_limit_rps",
     "waypoints",
+    "wpl_rows",
 ]
 
 MAX_ITEMS = 256  # as the vehicles' mission store (vehicle_sim.mission)
@@ -52,7 +56,7 @@ NAV_WAYPOINT, DO_CHANGE_SPEED = 16, 178
 GLOBAL_FRAMES = (0, 3, 5, 6)  # GLOBAL, GLOBAL_RELATIVE_ALT and their _INT forms
 # MAV_MISSION_RESULT values a refusal carries (common.xml)
 MAV_MISSION_ERROR, MAV_MISSION_UNSUPPORTED_FRAME, MAV_MISSION_UNSUPPORTED = 1, 2, 3
-MAV_MISSION_NO_SPACE, MAV_MISSION_INVALID = 4, 5
+MAV_MISSION_NO_SPACE, MAV_MISSION_INVALID, MAV_MISSION_INVALID_PARAM1 = 4, 5, 6
 
 
 class MissionError(FormationError):
@@ -106,6 +110,42 @@ class CompiledMission:
     segments: tuple[tuple[float, float, float], ...]
     reached_s: tuple[float, ...]
     closest_m: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Route:
+    """A mission flown by the virtual leader from step t_start_s on, from `start` (north_m,
+    east_m, heading_rad: the leader's state there); `author`: the UAV it was uploaded to."""
+
+    t_start_s: float
+    author: int
+    start: tuple[float, float, float]
+    waypoints: tuple[Waypoint, ...]
+
+    def key(self) -> tuple[float, int]:
+        return (self.t_start_s, -self.author)
+
+
+@dataclass(frozen=True)
+class Fence:
+    """No-fly zones (north_m, east_m, radius_m) in force from t_start_s."""
+
+    t_start_s: float
+    author: int
+    zones: tuple[tuple[float, float, float], ...]
+
+    def key(self) -> tuple[float, int]:
+        return (self.t_start_s, -self.author)
+
+
+def newest(a: Route | Fence | None, b: Route | Fence | None):  # type: ignore[no-untyped-def]
+    """The newer of two orders (None is oldest)."""
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return a if a.key() >= b.key() else b
+
 
 
 # --------------------------------------------------------------------------- files
@@ -182,6 +222,21 @@ def _exclusion(fence: dict, where: str) -> None:
     if fence.get("inclusion", False):
         raise MissionError(f"{where}: an inclusion fence is not flown (exclusion fences are "
                            "no-fly zones)", MAV_MISSION_UNSUPPORTED)
+
+
+def wpl_rows(text: str, source: str = "<mission>") -> tuple[tuple, ...]:
+    """A QGC WPL 110 file's items as MAVProxy's `wp load` uploads them, home item 0
+    included: (frame, command, param1..4 as float32, x, y = int(degrees * 1e7), z float32),
+    so a scenario's mission event replays an upload bit for bit."""
+    _wpl_items(text, source)  # its checks
+    out = []
+    for line in text.splitlines()[1:]:
+        f = line.split()
+        if f:
+            p = [float(np.float32(x)) for x in f[4:8]]
+            out.append((int(f[2]), int(f[3]), *p, int(float(f[8]) * 1.0e7),
+                        int(float(f[9]) * 1.0e7), float(np.float32(f[10]))))
+    return tuple(out)
 
 
 def _wpl_items(text: str, source: str) -> list[MissionItem]:

@@ -14,6 +14,8 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
+from formation_core.mission import Fence, Route
+
 # FSM states (MODEL.md §7); the numbers are also the MAVLink custom_mode / NAMED_VALUE_INT
 S1, S2, S3, S4, S5 = 1, 2, 3, 4, 5
 STATE_NAMES = {S1: "S1", S2: "S2", S3: "S3", S4: "S4", S5: "S5"}
@@ -38,6 +40,9 @@ class FormationView:
       relayed: ((id, t_s, north_m, east_m, speed_mps, heading_rad), ...). It carries
       positions beyond radio range (a jammer's, a far member's) and liveness: a UAV not
       heard of for `plan_timeout_s` counts as gone (I6).
+    - `route` and `fence`: a ground station's mission and fence uploaded during the run
+      (formation_core/orders.py); merged newest-wins, like `sensed` independent of the
+      epoch, so an upload reaches every agent that hears the formation.
     """
 
     state: int = S1
@@ -50,6 +55,8 @@ class FormationView:
     detours: tuple[tuple[float, int], ...] = ()
     ready: frozenset[int] = frozenset()
     known: tuple[tuple[int, float, float, float, float, float], ...] = ()
+    route: Route | None = None
+    fence: Fence | None = None
 
     def order_key(self) -> tuple[int, int]:
         return (self.epoch, -self.author)

@@ -52,6 +52,10 @@ class NeighbourPrediction:
         self.places = places
         # the failsafe sense predicted for a silent vehicle, per (uid, its entry state)
         self._sense_memo: dict[tuple[int, tuple[float, ...]], int] = {}
+        self.zones_from(scenario)
+
+    def zones_from(self, scenario: Scenario) -> None:
+        """The geofence a silent vehicle's loiter keeps clear of (the scenario's zones)."""
         self._zones = np.array([[z.north_m, z.east_m, z.radius_m] for z in scenario.nfz])
 
     def track(self, uid: int, t_s: float, times: NDArray[np.float64],

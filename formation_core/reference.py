@@ -85,8 +85,11 @@ def mission_reference(scenario: Scenario, extra_s: float) -> ReferenceSamples:
     states = np.empty((n, 4))
     rates = np.empty(n)
     north, east, chi = ref.north_m, ref.east_m, math.radians(ref.heading_deg)
+    k_restart = -1 if ref.restart is None else round(ref.restart[0] / dt)
     for k in range(n):
         t = k * dt
+        if k == k_restart:  # an uploaded mission flies on from the leader's state then
+            north, east, chi = ref.restart[1:]  # type: ignore[index]
         seg = next((s for s in ref.segments if t < s.until_s), ref.segments[-1])
         v, omega = seg.speed_mps, math.radians(seg.turn_rate_dps)
         states[k] = (north, east, v, chi)
@@ -173,7 +176,11 @@ def _detour(
         sides.append((not feasible, abs(float(wrap(th - chi))), side))
     side = min(sides)[2]
 
-    i_proj = int(np.argmin(np.hypot(mpts[:, 0] - north, mpts[:, 1] - east)))
+    # the projection is sought on the path in force: an uploaded mission's from its start
+    k_from = 0 if scenario.reference.restart is None else min(
+        round(scenario.reference.restart[0] / dt), len(mpts) - 1)
+    i_proj = k_from + int(np.argmin(np.hypot(mpts[k_from:, 0] - north,
+                                             mpts[k_from:, 1] - east)))
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(mpts, axis=0).T))])
     j_rejoin = _rejoin_index(mpts, arc, (cn, ce, radius), i_proj, carrot_m)
     # plain floats in this inner loop: it runs ~1,400 times per detour, in every agent at the

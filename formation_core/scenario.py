@@ -51,10 +51,11 @@ __all__ = [
 ]
 
 # the formation commands (the FSM's vocabulary) and the faults of a run
-EVENT_NAMES = (*EVENT_BY_COMMAND, "agent_crash")
+EVENT_NAMES = (*EVENT_BY_COMMAND, "agent_crash", "mission")
 # faults of the run, not formation commands: `agent_crash` kills agent `id` at t_s (its
 # vehicle flies on into its failsafe); `sim` and `up` enact it, agents never see it
 FAULT_EVENTS = frozenset({"agent_crash"})
+CLOCK_EVENTS = frozenset({"agent_crash", "mission"})  # the clock enacts these, not an agent
 # Bounds that keep a run finite and its arrays allocatable (a typo of a few digits must be an
 # error, not a MemoryError half an hour in)
 MAX_DURATION_S = 86400.0  # one simulated day
@@ -148,6 +149,8 @@ class ScenarioEvent:
     t_s: float
     event: str
     id: int | None = None
+    # "mission": the items of `plan` (a WPL file) as uploaded to vehicle `id`
+    items: tuple[tuple, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -337,7 +340,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     vehicles, seen = _vehicles(root, limits, formation, reference, seed)
     ewr, adr, nfz = _threats(root)
     nfz += [_fence_zone(z) for z in reference.fences]  # after the scenario's own zones
-    events = _events(root, seen)
+    events = _events(root, seen, source)
     dmpc = _dmpc(root, source, dt_s)
     # a plan fits with every vehicle known, radar jammed, zone detoured (docs/WIRE.md v3)
     most = (lim.PLAN_MAX_BYTES - lim.PLAN_V3_FIXED_BYTES - lim.PLAN_V3_UAV_BYTES * len(vehicles)
@@ -552,15 +555,28 @@ def _fence_zone(z: ms.FenceZone) -> NFZ:
     return NFZ(east_m=ce, north_m=cn, radius_m=rad, polygon_m=z.polygon_en)
 
 
-def _events(root: Reader, seen: set[int]) -> list[ScenarioEvent]:
+def _mission_rows(e: Reader, source: str) -> tuple[tuple, ...]:
+    """A mission event's `plan`: a WPL file (relative to the scenario's), as uploaded."""
+    plan = e.string("plan")
+    path = Path(plan) if Path(plan).is_absolute() else Path(source).parent / plan
+    try:
+        return ms.wpl_rows(path.read_text(encoding="utf-8"), str(path))
+    except (OSError, UnicodeDecodeError, ms.MissionError) as exc:
+        e.fail("plan", str(exc))
+    raise AssertionError  # e.fail raises
+
+
+def _events(root: Reader, seen: set[int], source: str) -> list[ScenarioEvent]:
     """`[[events]]`, each of a vehicle in `seen` when it names one."""
     events = []
     for e in tables(root, "events"):
         ev = ScenarioEvent(t_s=e.number("t_s", ge=0),
                            event=e.string("event", choices=EVENT_NAMES),
                            id=e.integer("id", None, ge=1))
-        if ev.event in ("leave", "join", "agent_crash") and ev.id is None:
+        if ev.event in ("leave", "join", "agent_crash", "mission") and ev.id is None:
             e.fail("id", f"event {ev.event!r} needs the vehicle id")
+        if ev.event == "mission":
+            ev = replace(ev, items=_mission_rows(e, source))
         if ev.id is not None and ev.id not in seen:
             e.fail("id", f"no vehicle with id {ev.id}")
         events.append(ev)

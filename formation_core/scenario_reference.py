@@ -49,6 +49,9 @@ class ReferenceConfig:
     waypoints: tuple[ms.Waypoint, ...] = ()
     reached_s: tuple[float, ...] = ()
     fences: tuple[ms.FenceZone, ...] = ()  # a .plan's exclusion geoFence: no-fly zones
+    # a mission uploaded during the run (formation_core/orders.py): from its start time the
+    # leader flies on from (t_s, north_m, east_m, heading_rad)
+    restart: tuple[float, float, float, float] | None = None
 
 
 def parse_reference(root: Reader, flight: Flight, source: str) -> ReferenceConfig:

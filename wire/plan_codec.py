@@ -39,7 +39,9 @@ from formation_core.limits import (
     PLAN_V3_STEP_BYTES,
     PLAN_V3_UAV_BYTES,
 )
+from formation_core.mission import Fence, Route
 from formation_core.plan import S1, S5, FormationView, Plan
+from wire.orders_codec import OrdersError, decode_orders, encode_orders
 
 __all__ = [
     "HEADER_SIZE",
@@ -237,7 +239,15 @@ def _encode_view(view: FormationView, compact: bool = False) -> bytes:
         if not all(abs(v) < KNOWN_STATE_LIMIT for v in floats[1:]):
             raise _fail("nonfinite", f"known state of uav {uid} is beyond float32")
         out.append(entry.pack(uid, *floats))
+    out.append(_orders(view))
     return b"".join(out)
+
+
+def _orders(view: FormationView) -> bytes:
+    try:
+        return encode_orders(view.route, view.fence)
+    except OrdersError as exc:
+        raise _fail("view", str(exc)) from None
 
 
 def _bitmap(ids: Iterable[int]) -> bytes:
@@ -257,7 +267,8 @@ def _encode_view_v3(view: FormationView, ref_ne: tuple[float, float], dt_s: floa
     out += [_bitmap(v for v, _ in slots), bytes(s for _, s in slots), _detours(view),
             _bitmap(view.ready)]
     known = sorted(view.known)
-    out += [_bitmap(int(k[0]) for k in known), _known_v3(known, ref_ne, dt_s)]
+    out += [_bitmap(int(k[0]) for k in known), _known_v3(known, ref_ne, dt_s),
+            _orders(view)]
     return b"".join(out)
 
 
@@ -482,13 +493,22 @@ def _decode_view(buf: memoryview, state: int, compact: bool = False) -> Formatio
                                      "float32)")
         known.append((uid, *values))
 
-    if cur.pos != len(buf):
-        raise _fail("view", f"{len(buf) - cur.pos} bytes after the last view field")
+    route, fence = _decode_orders(buf[cur.pos:])
     return FormationView(
         state=state, epoch=epoch, author=author, members=frozenset(members), sensed=sensed,
         jammers=jammers, slots=tuple(slots), detours=detours, ready=frozenset(ready),
-        known=tuple(known),
+        known=tuple(known), route=route, fence=fence,
     )
+
+
+def _decode_orders(rest: memoryview) -> tuple[Route | None, Fence | None]:
+    """The orders block after the view's last field (wire/orders_codec.py), if any."""
+    if not len(rest):
+        return None, None
+    try:
+        return decode_orders(rest)
+    except OrdersError as exc:
+        raise _fail("view", f"after the last view field: {exc}") from None
 
 
 _BITMAP_FMT = struct.Struct(f"<{_BITMAP}s")
@@ -515,10 +535,12 @@ def _decode_view_v3(buf: memoryview, state: int, dt_s: float,
     detours = _decode_detours(cur)
     ready = _decode_bitmap(cur, "ready")
     ids = _decode_bitmap(cur, "known")
-    if len(buf) - cur.pos != _KNOWN_V3 * len(ids):
+    if len(buf) - cur.pos < _KNOWN_V3 * len(ids):
         raise _fail("view", f"{len(buf) - cur.pos} bytes for {len(ids)} known states of "
                             f"{_KNOWN_V3} bytes")
-    rows = np.frombuffer(buf, dtype=np.uint8, offset=cur.pos).reshape(-1, _KNOWN_V3)
+    end = cur.pos + _KNOWN_V3 * len(ids)
+    route, fence = _decode_orders(buf[end:])
+    rows = np.frombuffer(buf[:end], dtype=np.uint8, offset=cur.pos).reshape(-1, _KNOWN_V3)
     wide = rows.astype(np.int64)
     step, north, east = (wide[:, c] | wide[:, c + 1] << 8 | wide[:, c + 2] << 16
                          for c in (0, 3, 6))
@@ -536,6 +558,7 @@ def _decode_view_v3(buf: memoryview, state: int, dt_s: float,
         state=state, epoch=epoch, author=author, members=frozenset(members), sensed=sensed,
         jammers=jammers, slots=tuple(zip(owners, slot_of, strict=True)), detours=detours,
         ready=frozenset(ready), known=tuple((i, *r) for i, r in zip(ids, table, strict=True)),
+        route=route, fence=fence,
     )
 
 
@@ -544,7 +567,7 @@ def _v2_size(n: int, view: FormationView) -> int:
     return (HEADER_SIZE + _STATE * (n + 1) + _MIN_VIEW + len(view.members)
             + _PAIR.size * (len(view.sensed) + len(view.slots)) + _JAMMER.size * len(view.jammers)
             + _DETOUR.size * len(view.detours) + len(view.ready)
-            + _KNOWN_COMPACT.size * len(view.known))
+            + _KNOWN_COMPACT.size * len(view.known) + len(_orders(view)))
 
 
 def decode_plan(data: bytes | bytearray | memoryview) -> Plan:
