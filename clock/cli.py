@@ -49,6 +49,7 @@ from clock.journal import (
 )
 from formation_core.errors import FormationError
 from formation_core.metrics import compute_report, report_extras
+from formation_core.orders import fenced
 from formation_core.scenario import Scenario, load_scenario
 from wire.cli import OneLineParser, print_line
 from wire.keys import (
@@ -369,8 +370,11 @@ def write_run(out: Path, scenario_path: Path, scenario: Scenario, clock: Lockste
     record = report = None
     if len(clock.record):
         record = clock.record.build()
-        report = compute_report(record, scenario, scenario.dmpc.optimizer,
+        report = compute_report(record, fenced(scenario, clock.orders_log),
+                                scenario.dmpc.optimizer,
                                 extra=report_extras(record, scenario.seed, []))
+        if clock.orders_log:
+            report["missions"] = clock.orders_log
         report["deaths"] = summary.get("deaths", [])
     write_rundir(out, RunResult(safety=report, record=record, scenario_path=scenario_path,
                                 clock_summary=summary))

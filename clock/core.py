@@ -13,6 +13,7 @@ its UAV out: its agent cannot act any more.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -20,10 +21,12 @@ import numpy as np
 
 from formation_core.jamming import radar_keys
 from formation_core.metrics import views_agree
+from formation_core.mission import MissionError
+from formation_core.orders import FENCE, fence_zones
 from formation_core.record import RunRecord, Transition
 from formation_core.scenario import Scenario
 from wire.cells import Cell, CellGrid
-from wire.lockstep import AgentStep, Tick, VehicleStep, crash_steps
+from wire.lockstep import AgentStep, Order, Tick, VehicleStep, crash_steps
 
 __all__ = ["Death", "LockstepClock", "RecordBuilder"]
 
@@ -148,6 +151,15 @@ class LockstepClock:
         # t_s (the rule of the agents' own events); the agent stops when it sees that tick
         self._crashes = crash_steps(scenario)
         self._enact_crashes()
+        # uploads (issue 29): what the vehicles accepted in step k goes to their agents with
+        # tick k+1, a scenario's mission event with the tick of the first step at or after
+        # its t_s; `orders_log` is the run's record of them ({t_s, k, uav, type, items})
+        self._orders: tuple[Order, ...] = ()
+        self._scripted = sorted(
+            (max(math.ceil(e.t_s / self.dt_s - 1e-9), 0), int(e.id), e.items)
+            for e in scenario.events if e.event == "mission" and e.id is not None)
+        self.orders_log: list[dict[str, object]] = []
+        self._take_orders(())
 
     def _enact_crashes(self) -> None:
         while self._crashes and self._crashes[0][0] <= self.k:
@@ -166,7 +178,27 @@ class LockstepClock:
         return Tick(k=self.k, t_s=self.t_s, alive=self.alive_agents(), plans=self._manifest,
                     end=self.k >= self.last_k or done, view=self._view,
                     vehicles=self._broadcast, plan_cells=self._plan_cells,
-                    vehicle_cells=self._vehicle_cells, resend=self.resend, done=done)
+                    vehicle_cells=self._vehicle_cells, resend=self.resend, done=done,
+                    orders=self._orders)
+
+    def _take_orders(self, uploaded: Sequence[Order]) -> None:
+        """The orders of the current step's tick: the uploads of the step before, then the
+        scenario's mission events due now."""
+        orders = list(uploaded)
+        while self._scripted and self._scripted[0][0] <= self.k:
+            _, uav, items = self._scripted.pop(0)
+            orders.append((uav, 0, items))
+        self._orders = tuple(orders)
+        for u, t, rows in orders:
+            entry: dict[str, object] = {"t_s": self.t_s, "k": self.k, "uav": u, "type": t,
+                                        "items": [list(r) for r in rows]}
+            if t == FENCE:  # the zones it is (as the agents fly them)
+                try:
+                    entry["zones"] = [{"north_m": n, "east_m": e, "radius_m": r}
+                                      for n, e, r in fence_zones(self.scenario, rows)]
+                except MissionError as exc:
+                    entry["refused"] = str(exc)
+            self.orders_log.append(entry)
 
     # ------------------------------------------------------------------ input
 
@@ -240,12 +272,16 @@ class LockstepClock:
         self._vehicle_cells = tuple(self.grid.cell(states[i][0], states[i][1])
                                     for i in self._broadcast)
         self._view = tuple((i, a.fsm, a.heard) for i, a in sorted(agents.items()))
+        # an upload is the vehicle's only for its own UAV
+        uploaded = [o for i in sorted(self._vehicle) for o in self._vehicle[i].orders
+                    if o[0] == i]
         self._vehicle, self._agent = {}, {}
         if self.k >= self.last_k or self.dead_vehicles >= set(self.ids):
             self.done = True  # the scenario's end, or no vehicle is left to fly it
             return None
         self.k += 1
         self._enact_crashes()
+        self._take_orders(uploaded)
         return self.tick()
 
     def summary(self) -> dict[str, object]:

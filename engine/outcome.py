@@ -31,6 +31,7 @@ from engine.up_plan import (
 )
 from formation_core.errors import PayloadError
 from formation_core.metrics import compute_report, report_extras
+from formation_core.orders import fenced
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
 from wire.rundir import UNSET, RunFacts, RunResult, exit_status, summary_line, write_run
@@ -91,7 +92,8 @@ def finish_run(run: Supervised, wall_s: float) -> int:
         from gcs.figures import render_figures
 
         try:
-            render_figures(got.record, c.scenario, c.out)
+            # an uploaded fence is drawn with the scenario's zones
+            render_figures(got.record, fenced(c.scenario, safety.get("missions", [])), c.out)
         except Exception as exc:  # figures must never lose the report
             print(f"formation-sitl up: figures failed: {exc}", file=sys.stderr)
     if got.clock_summary is not None:

@@ -21,6 +21,7 @@ from clock.core import LockstepClock
 from engine.assembly import Uav, build_uavs
 from formation_core.dmpc import DmpcProblem, DmpcSolution
 from formation_core.metrics import compute_report, report_extras
+from formation_core.orders import fenced
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario
 from onboard.agent import OnboardAgent
@@ -217,8 +218,11 @@ def sim_result(clock: LockstepClock, scenario: Scenario, optimizer: str, seed: i
     """The record, the report (the radio counters summed, each agent's mesh counters as
     `up`'s report has them) and the deaths."""
     record = clock.record.build()
-    report = compute_report(record, scenario, optimizer, extra=report_extras(
-        record, seed, [a.radio for a in agents]))
+    # an uploaded fence's zones count as the scenario's do (formation_core.orders.fenced)
+    report = compute_report(record, fenced(scenario, clock.orders_log), optimizer,
+                            extra=report_extras(record, seed, [a.radio for a in agents]))
+    if clock.orders_log:
+        report["missions"] = clock.orders_log
     place = {i: n for n, i in enumerate(scenario.ids)}
     report["agents"] = {str(a.uav): {"mesh": a.mesh}
                         for a in sorted(agents, key=lambda a: place[a.uav])}

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from formation_core.errors import FormationError
+from formation_core.orders import fenced
 from formation_core.record import RunRecord
 from formation_core.scenario import Scenario, load_scenario
 from gcs.figures import render_figures
@@ -106,6 +107,9 @@ def main(argv: Sequence[str], journal_loader: JournalLoader | None = None) -> in
         http = None if args.http is None else parse_http_address("plot: --http", args.http)
         record, scenario, source, report, base, tlog = _load(Path(args.run), args.scenario,
                                                              args.dt, journal_loader)
+        # a fence uploaded during the run is drawn with the scenario's zones (issue 29)
+        scenario = fenced(scenario, report.get("missions", []) if isinstance(report, dict)
+                          else [])
         if args.uav is not None and args.uav not in set(record.ids.tolist()):
             raise UsageError(f"plot: --uav: UAV {args.uav} is not in the run "
                               f"(ids {record.ids.tolist()})")

@@ -30,6 +30,7 @@ import numpy as np
 from engine.shards import ShardError, available_cores, run_sim
 from engine.stepping import SimResult, convergence_traces
 from formation_core.errors import ScenarioError
+from formation_core.orders import fenced
 from formation_core.scenario import Scenario, load_scenario
 from launcher import SCENARIO_HELP, OneLineParser, out_problem, resolve_scenario
 from wire.rundir import RunFacts, RunResult, exit_status, summary_line, write_run
@@ -67,7 +68,8 @@ def write_outputs(result: SimResult, scenario: Scenario, scenario_path: Path, ou
     if figures:
         from gcs.figures import render_figures
 
-        render_figures(result.record, scenario, out)
+        render_figures(result.record, fenced(scenario, report.get("missions", []) if report
+                                             else []), out)
     return report or {}
 
 

@@ -40,6 +40,7 @@ __all__ = [
     "VERSION",
     "AgentStep",
     "LockstepPayloadError",
+    "Order",
     "Tick",
     "TickBox",
     "VehicleStep",
@@ -56,6 +57,10 @@ MAX_BYTES = 65536
 
 class LockstepPayloadError(PayloadError):
     """A lockstep message failed a check (the receiver drops and counts it)."""
+
+
+# an accepted upload: (uav, MAV_MISSION_TYPE, items as formation_core.orders.WireItem)
+Order = tuple[int, int, tuple[tuple[int, int, float, float, float, float, int, int, float], ...]]
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,9 @@ class Tick:
     # the run's record is whole (after the last step): the vehicles may leave. A clock that
     # dies at the end, or a router outage, takes the clock's token too: that is no leave
     done: bool = False
+    # uploads a vehicle accepted in step k-1 (or the scenario's mission events), each for
+    # the agent of its vehicle to adopt in this step (formation_core/orders.py)
+    orders: tuple[Order, ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.plan_cells) not in (0, len(self.plans)) or len(self.vehicle_cells) not in (
@@ -113,6 +121,9 @@ class VehicleStep:
     # FAILSAFE: the loiter it flies, centre north_m, east_m and radius_m; the radius is
     # signed as PX4's NAV_LOITER_RAD: negative is counter-clockwise
     loiter: tuple[float, float, float] | None = None
+    # a mission or fence upload it accepted since the last step (the clock hands it to its
+    # agent with the next tick, and keeps it in the record)
+    orders: tuple[Order, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -148,10 +159,14 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                                 "pc": [list(c) for c in msg.plan_cells],
                                 "vc": [list(c) for c in msg.vehicle_cells], "r": msg.resend,
                                 "done": msg.done}
+        if msg.orders:
+            body["orders"] = _orders_json(msg.orders)
     elif isinstance(msg, VehicleStep):
         body = {"id": msg.uav, "k": msg.k, "x": list(msg.state), "applied": msg.applied,
                 "mode": msg.mode, "t": msg.t_s,
                 "loiter": None if msg.loiter is None else list(msg.loiter)}
+        if msg.orders:
+            body["orders"] = _orders_json(msg.orders)
     else:
         body = {"id": msg.uav, "k": msg.k, "seq": msg.seq, "t": msg.t_s,
                 "cmd": list(msg.command), "des": list(msg.desired), "fsm": msg.fsm,
@@ -161,6 +176,36 @@ def encode(msg: Tick | VehicleStep | AgentStep) -> bytes:
                 "fcost": msg.formation_cost, "cell": list(msg.cell)}
     # Python's float repr round-trips exactly: the record gets the sender's bits
     return json.dumps({"v": VERSION, **body}, separators=(",", ":")).encode()
+
+
+def _orders_json(orders: tuple[Order, ...]) -> list[Any]:
+    return [[u, t, [list(r) for r in rows]] for u, t, rows in orders]
+
+
+_INT_COLUMNS = (0, 1, 6, 7)  # frame, command, x, y of an item
+_INT_RANGES = ((0, 255), (0, 65535), (-2**31, 2**31 - 1), (-2**31, 2**31 - 1))
+
+
+def _decode_orders(v: Any) -> tuple[Order, ...]:
+    if not isinstance(v, list) or len(v) > 16:
+        raise LockstepPayloadError("orders: want at most 16 [uav, type, items]")
+    out = []
+    for o in v:
+        if not (isinstance(o, list) and len(o) == 3 and isinstance(o[2], list)
+                and len(o[2]) <= 256):
+            raise LockstepPayloadError("orders: want [uav, type, items of 9 numbers]")
+        uav = _int({"u": o[0]}, "u", 1, MAX_UAV_ID)
+        kind = _int({"t": o[1]}, "t", 0, 2)
+        rows = []
+        for r in o[2]:
+            if not isinstance(r, list) or len(r) != 9:
+                raise LockstepPayloadError("orders: an item is 9 numbers")
+            row: list[Any] = [_float(x, "orders", finite=False) for x in r]
+            for c, (lo, hi) in zip(_INT_COLUMNS, _INT_RANGES, strict=True):
+                row[c] = _int({"i": r[c]}, "i", lo, hi)
+            rows.append(tuple(row))
+        out.append((uav, kind, tuple(rows)))
+    return tuple(out)  # type: ignore[return-value]
 
 
 def _load(data: bytes) -> dict[str, Any]:
@@ -243,7 +288,8 @@ def decode_tick(data: bytes) -> Tick:
                 vehicles=vehicles, plan_cells=_cells(obj.get("pc", []), "pc", len(plans)),
                 vehicle_cells=_cells(obj.get("vc", []), "vc", len(vehicles)),
                 resend=_int({"r": obj.get("r", 0)}, "r", 0, 2**31),
-                done=obj.get("done", False) is True)
+                done=obj.get("done", False) is True,
+                orders=_decode_orders(obj.get("orders", [])))
 
 
 def decode_vehicle_step(data: bytes) -> VehicleStep:
@@ -255,7 +301,8 @@ def decode_vehicle_step(data: bytes) -> VehicleStep:
     return VehicleStep(uav=_int(obj, "id", 1, MAX_UAV_ID), k=_int(obj, "k", 0, 2**31),
                        state=_floats(obj, "x", 4, finite=False),  # type: ignore[arg-type]
                        applied=_int(obj, "applied", -1, 2**31), mode=_int(obj, "mode", 0, 255),
-                       t_s=_float(obj.get("t", 0.0), "t"), loiter=loiter)  # type: ignore[arg-type]
+                       t_s=_float(obj.get("t", 0.0), "t"), loiter=loiter,  # type: ignore[arg-type]
+                       orders=_decode_orders(obj.get("orders", [])))
 
 
 def decode_agent_step(data: bytes) -> AgentStep:
