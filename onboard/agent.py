@@ -40,15 +40,17 @@ from formation_core import dmpc
 from formation_core.agent import AgentOutput, FormationAgent, PendingStep, radar_keys
 from formation_core.dmpc import DmpcSolution
 from formation_core.radio import RadioModel
-from formation_core.scenario import FAULT_EVENTS, Scenario
+from formation_core.scenario import CLOCK_EVENTS, Scenario
 from onboard.gate import ClockGate, MemoryGate
 from onboard.mesh import Mesh, MeshConfig
 from onboard.mesh_hub import MeshHub
+from onboard.mission_tell import MissionTeller
 from wire.cli import print_line
 from wire.commands import COMMAND_BY_EVENT
 from wire.link import MemoryLink, UdpLink, parse_url
 from wire.lockstep import AgentStep, crash_steps
 from wire.mavlink import (
+    AUTO,
     FAILSAFE,
     GUIDED,
     MASK_VELOCITY_YAW,
@@ -203,8 +205,9 @@ class OnboardAgent:
         self.tel = _Telemetry()
         self.stats = _Stats()
         self.pending_commands: list[str | tuple[str, int]] = []
-        # formation commands only: a fault (agent_crash) is done to the agent, not by it
-        self.events = sorted((e for e in sc.events if e.event not in FAULT_EVENTS),
+        # formation commands only: a fault (agent_crash) is done to the agent, not by it, and
+        # a mission event comes as an upload would, from the clock
+        self.events = sorted((e for e in sc.events if e.event not in CLOCK_EVENTS),
                              key=lambda e: e.t_s)
         self.next_event = 0
         self.next_step_t: float | None = None
@@ -228,6 +231,10 @@ class OnboardAgent:
         # finishes it, so that the solves of one step's agents run side by side
         self.defer_solves = False
         self.pending: _PendingControl | None = None
+        # uploads its vehicle accepted, from the step's tick (issue 29); the mission
+        # progress last told the vehicle: (route, waypoints reached, simulated s)
+        self.tick_orders: list[tuple[int, Any]] = []
+        self.told = MissionTeller(cfg.uav_id)
 
     def feed(self) -> None:
         """Handle every message the vehicle link has now."""
@@ -323,6 +330,7 @@ class OnboardAgent:
                         self.cfg.uav_id, k, missing)
         self.waiting_since_wall = None
         self.mesh.set_alive(tick.alive)
+        self.tick_orders = [(t, rows) for u, t, rows in tick.orders if u == self.cfg.uav_id]
         return True
 
     def summary(self) -> dict[str, Any]:
@@ -349,7 +357,7 @@ class OnboardAgent:
                 self.tel.mode = int(m.custom_mode)
                 self.tel.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.tel.heartbeats += 1
-                if self.handshake_done and self.tel.mode not in (GUIDED, FAILSAFE):
+                if self.handshake_done and self.tel.mode not in (GUIDED, FAILSAFE, AUTO):
                     self.handshake_done = False  # someone took GUIDED away: ask again
             elif kind == "LOCAL_POSITION_NED":
                 self.tel.t_s = m.time_boot_ms / 1000.0
@@ -433,8 +441,11 @@ class OnboardAgent:
         # gossip table keeps members that are alive but beyond radio range. In lockstep
         # `alive` is the clock's (set on the mesh from the tick)
         traffic = {u: (vs.t_s, vs.state, vs.loiter) for u, vs in inbox.traffic.items()}
+        orders, self.tick_orders = self.tick_orders, []
         core = self.core.begin_step(t_step, state, plans, alive=inbox.alive,
-                                    commands=commands, traffic=traffic)
+                                    commands=commands, traffic=traffic, orders=orders)
+        for _, exc in self.core.refused_orders:
+            self._statustext(f"mission refused: {exc}", mavlink2.MAV_SEVERITY_WARNING)
         pending = _PendingControl(core=core, t_now=t_now, inbox=inbox, w0=w0)
         if self.defer_solves:
             pending.begin_s = self.wall() - w0
@@ -456,6 +467,8 @@ class OnboardAgent:
         self._set_loiter_sense(out.loiter_sense, t_step)  # before the setpoint: a vehicle
         # that applies this step's setpoint has this step's sense
         self._send_setpoint(t_step if self.gate is not None else t_now)
+        if self.handshake_done:
+            self.told.tell(self.link, self.core.mission_progress(t_step), t_step)
         # CLOCK_MONOTONIC is one clock for every process of a machine, as is the mesh's
         # rx_monotonic_s: the jsonl's pub_mono_s and rx give publish -> receive latency
         pub_mono_s = time.monotonic()

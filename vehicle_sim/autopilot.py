@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,8 +35,8 @@ from formation_core.vehicle import (
     wrap,
 )
 from vehicle_sim import messages as msgs
-from vehicle_sim.messages import FAILSAFE, GUIDED, HOLD, Snapshot, ftp_nak, mavlink
-from vehicle_sim.mission import MISSION_MSG_IDS, MissionStore
+from vehicle_sim.messages import AUTO, FAILSAFE, GUIDED, HOLD, Snapshot, ftp_nak, mavlink
+from vehicle_sim.mission import CMD_FORMATION_MISSION, MISSION_MSG_IDS, FormationCheck, MissionStore
 from vehicle_sim.params import DEFAULT_FS_TIMEOUT_S, ParamTable
 from vehicle_sim.streams import StreamSchedule
 from wire.mavlink import MASK_VELOCITY_YAW, param_name
@@ -60,6 +60,7 @@ SAY_INTERVAL_S = 1.0  # rate limit of repeated STATUSTEXT reports (simulated s)
 SPEED_WIRE_TOL_MPS = 1e-3
 HEADING_WIRE_TOL_RAD = 1e-5
 EPS = 1e-9
+API_LINK = 1  # the onboard agent's (vehicle_sim.host.API)
 
 
 # the messages `Autopilot.handle` acts on (any other is counted unhandled)
@@ -93,6 +94,8 @@ class AutopilotConfig:
     fs_loiter_direction: int = 1  # the failsafe loiter's preferred sense (FS_LOIT_DIR)
     # the geofence: no-fly zones as enclosing circles, north_m, east_m, radius_m
     fence_circles: tuple[tuple[float, float, float], ...] = ()
+    # what an uploaded mission is checked against (None: missions are stored only)
+    scenario: Scenario | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, vid: int, n_links: int = 2,
@@ -109,6 +112,7 @@ class AutopilotConfig:
             compute_delay_s=scenario.network.compute_delay_ms / 1000.0,
             fs_loiter_direction=init.loiter_direction,
             fence_circles=tuple((z.north_m, z.east_m, z.radius_m) for z in scenario.nfz),
+            scenario=scenario,
         )
 
 
@@ -190,7 +194,9 @@ class Autopilot:
                                  cfg.fs_loiter_direction)
         self.streams = [StreamSchedule(cfg.physics_dt_s, cfg.stream_phase_s)
                         for _ in range(cfg.n_links)]
-        self.mission = MissionStore()
+        self.mission = MissionStore(
+            None if cfg.scenario is None else FormationCheck(cfg.scenario, cfg.sysid),
+            lambda text: self.say(M.MAV_SEVERITY_WARNING, text))
         self.counters = Counters()
         self._announce: list[mavlink.MAVLink_message] = []
         self._said: dict[str, float] = {}
@@ -208,6 +214,7 @@ class Autopilot:
             M.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
             M.MAV_CMD_GET_HOME_POSITION: self._cmd_home,
             CMD_COUNTERS: self._cmd_counters,
+            CMD_FORMATION_MISSION: self._cmd_formation_mission,
         }
 
     # ------------------------------------------------------------------ time and physics
@@ -280,7 +287,8 @@ class Autopilot:
             heading_cmd_rad=float(self.cmd[1]), lat0_deg=self.cfg.lat0_deg,
             lon0_deg=self.cfg.lon0_deg, alt_m=self.cfg.alt_m, home_north_m=self.cfg.north_m,
             home_east_m=self.cfg.east_m, v_min_mps=vp.v_min_mps, v_max_mps=vp.v_max_mps,
-            mode=self.mode, armed=self.armed, errors_comm=self.counters.rx_errors,
+            mode=AUTO if self.mode == GUIDED and self.mission.flying else self.mode,
+            armed=self.armed, errors_comm=self.counters.rx_errors,
         )
 
     def due_ids(self, link: int, t_s: float, fast: bool | None = None) -> list[int]:
@@ -348,7 +356,7 @@ class Autopilot:
             self._on_param_set(msg)
             return []
         if mid in MISSION_MSG_IDS:
-            return self.mission.handle(msg, src)
+            return self.mission.handle(msg, src, t_s)
         if mid == M.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:
                 return [M.MAVLink_timesync_message(tc1=round(t_s * 1e9), ts1=msg.ts1)]
@@ -503,6 +511,12 @@ class Autopilot:
         if result == M.MAV_RESULT_DENIED:
             c.cmd_denied += 1
         return [self._ack(cmd, result, src), *extra]
+
+    def _cmd_formation_mission(self, p: Sequence[float], link: int, t_s: float) -> int:
+        if link != API_LINK:  # the agent's word only
+            return M.MAV_RESULT_DENIED
+        self._announce += self.mission.progress(list(p))
+        return M.MAV_RESULT_ACCEPTED
 
     def _cmd_set_mode(self, p: Sequence[float], link: int, t_s: float) -> int:
         return self._set_mode(p[0], p[1])

@@ -25,7 +25,7 @@ from vehicle_sim.messages import FAILSAFE, mavlink, telemetry
 from wire.cells import NO_CELLS, CellGrid
 from wire.keys import clock_alive_key, tick_key, vehicle_alive_key, vehicle_step_key
 from wire.link import WakePipe
-from wire.lockstep import Tick, TickBox, VehicleStep, encode
+from wire.lockstep import Order, Tick, TickBox, VehicleStep, encode
 from wire.session import client_config, put_undeclared, undeclare_all
 
 __all__ = ["ClockLink", "LockstepFleet", "run_lockstep"]
@@ -51,6 +51,9 @@ class LockstepFleet:
         # (Tick.resend: a router outage or a clock restart may have lost them in flight)
         self._said: dict[int, dict[int, VehicleStep]] = {n.sysid: {} for n in self.nodes}
         self.resend = 0
+        # uploads accepted since the step's first report go with every report of the step
+        # after (the clock keeps a step's last); each goes with one step only
+        self._orders: dict[int, tuple[int, tuple[Order, ...]]] = {}
 
     def release(self, tick: Tick) -> None:
         """Step `tick.k`: streams and plants up to t_k, the step sample, the status."""
@@ -80,10 +83,15 @@ class LockstepFleet:
         if ap.mode == FAILSAFE and ap.loiter is not None:
             cn, ce, radius, _ = ap.loiter  # radius signed: negative is counter-clockwise
             loiter = (cn, ce, radius * ap.loiter_direction)
+        k, orders = self._orders.get(node.sysid, (self.k, ()))
+        if k != self.k:
+            orders = ()
+        orders += tuple((node.sysid, t, rows) for t, rows in ap.mission.take_orders())
+        self._orders[node.sysid] = (self.k, orders)
         step = VehicleStep(uav=node.sysid, k=self.k,
                            state=tuple(map(float, ap.state)),  # type: ignore[arg-type]
                            applied=self.applied[node.sysid], mode=ap.mode,
-                           t_s=self.t_s, loiter=loiter)
+                           t_s=self.t_s, loiter=loiter, orders=orders)
         said = self._said[node.sysid]
         said[self.k] = step
         for k in [k for k in said if k < self.k - 1]:

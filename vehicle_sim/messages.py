@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from formation_core.geometry import ned_to_geodetic, wrap_2pi, wrap_pi
 from wire.mavlink import (
+    AUTO,
     CUSTOM_MODE_NAMES,
     FAILSAFE,
     GUIDED,
@@ -29,6 +30,7 @@ from wire.mavlink import (
 )
 
 __all__ = [
+    "AUTO",
     "CUSTOM_MODE_NAMES",
     "FAILSAFE",
     "GUIDED",
@@ -156,6 +158,8 @@ def heartbeat(mode: int, armed: bool) -> mavlink.MAVLink_heartbeat_message:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     if mode == GUIDED:
         base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    elif mode == AUTO:
+        base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
     status = mavlink.MAV_STATE_CRITICAL if mode == FAILSAFE else mavlink.MAV_STATE_ACTIVE
     return mavlink.MAVLink_heartbeat_message(
         type=mavlink.MAV_TYPE_FIXED_WING, autopilot=mavlink.MAV_AUTOPILOT_GENERIC,

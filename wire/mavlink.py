@@ -27,12 +27,14 @@ from dataclasses import dataclass, replace
 from pymavlink.dialects.v20 import common as mavlink
 
 __all__ = [
+    "AUTO",
     "CUSTOM_MODE_NAMES",
     "FAILSAFE",
     "GUIDED",
     "HOLD",
     "MASK_VELOCITY_YAW",
     "MAV_CMD_FORMATION",
+    "MAV_CMD_FORMATION_MISSION",
     "Decoder",
     "Encoder",
     "Frame",
@@ -47,7 +49,10 @@ __all__ = [
 # mode_string_v10 apply to every fixed-wing: 7 CRUISE (hold heading and speed), 15 GUIDED;
 # 9 is unassigned there, so no tool shows a wrong name for the failsafe.
 HOLD, GUIDED, FAILSAFE = 7, 15, 9
-CUSTOM_MODE_NAMES = {HOLD: "HOLD", GUIDED: "GUIDED", FAILSAFE: "FAILSAFE"}
+AUTO = 10  # ArduPlane's AUTO: GUIDED while the formation flies an uploaded mission
+CUSTOM_MODE_NAMES = {HOLD: "HOLD", GUIDED: "GUIDED", FAILSAFE: "FAILSAFE", AUTO: "AUTO"}
+# agent -> its vehicle: the formation's mission progress (docs/VEHICLE.md, "Missions")
+MAV_CMD_FORMATION_MISSION = mavlink.MAV_CMD_USER_3  # 31012
 # SET_POSITION_TARGET_LOCAL_NED type_mask of a velocity + yaw setpoint (docs/WIRE.md)
 MASK_VELOCITY_YAW = 2503
 MAV_CMD_FORMATION = mavlink.MAV_CMD_USER_1  # 31010: formation commands (docs/WIRE.md)
