@@ -17,7 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 SERIAL_MODULES = frozenset({
     "test_agents_per_process", "test_gcs_cli", "test_gcs_commands", "test_gcs_link",
     "test_gcs_sitl", "test_mesh_loopback", "test_mesh_netns", "test_mesh_router",
-    "test_mission", "test_sitl_e2e", "test_sitl_faults", "test_sitl_netns", "test_up_lifecycle",
+    "test_mission", "test_mission_upload", "test_sitl_e2e", "test_sitl_faults",
+    "test_sitl_netns", "test_up_lifecycle",
     "test_vehicle_mavproxy", "test_vehicle_multi", "test_vehicle_process", "test_webmap",
 })
 
