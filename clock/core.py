@@ -13,6 +13,7 @@ its UAV out: its agent cannot act any more.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +30,12 @@ from wire.cells import Cell, CellGrid
 from wire.lockstep import AgentStep, Order, Tick, VehicleStep, crash_steps
 
 __all__ = ["Death", "LockstepClock", "RecordBuilder"]
+
+ORDERS_BUDGET = 32768  # bytes of uploads in one tick (JSON), wire.lockstep.MAX_BYTES / 2
+
+
+def _size(order: Order) -> int:
+    return len(json.dumps(order))
 
 
 @dataclass(frozen=True)
@@ -155,6 +162,7 @@ class LockstepClock:
         # tick k+1, a scenario's mission event with the tick of the first step at or after
         # its t_s; `orders_log` is the run's record of them ({t_s, k, uav, type, items})
         self._orders: tuple[Order, ...] = ()
+        self._waiting: list[Order] = []
         self._scripted = sorted(
             (max(math.ceil(e.t_s / self.dt_s - 1e-9), 0), int(e.id), e.items)
             for e in scenario.events if e.event == "mission" and e.id is not None)
@@ -184,10 +192,17 @@ class LockstepClock:
     def _take_orders(self, uploaded: Sequence[Order]) -> None:
         """The orders of the current step's tick: the uploads of the step before, then the
         scenario's mission events due now."""
-        orders = list(uploaded)
+        self._waiting += uploaded
         while self._scripted and self._scripted[0][0] <= self.k:
             _, uav, items = self._scripted.pop(0)
-            orders.append((uav, 0, items))
+            self._waiting.append((uav, 0, items))
+        # a tick carries ORDERS_BUDGET bytes of them at most (it must stay a payload of
+        # 64 KiB): the rest wait for the next ticks, in order
+        orders: list[Order] = []
+        size = 0
+        while self._waiting and (not orders or size + _size(self._waiting[0]) <= ORDERS_BUDGET):
+            size += _size(self._waiting[0])
+            orders.append(self._waiting.pop(0))
         self._orders = tuple(orders)
         for u, t, rows in orders:
             entry: dict[str, object] = {"t_s": self.t_s, "k": self.k, "uav": u, "type": t,

@@ -123,6 +123,8 @@ def fence_nfz(scenario: Scenario, rows: Sequence[WireItem]) -> tuple[NFZ, ...]:
         if cmd == FENCE_RETURN_POINT:
             i += 1
             continue
+        if not math.isfinite(p1):
+            raise ms.MissionError(f"item {i}: param1 {p1}", ms.MAV_MISSION_INVALID_PARAM1)
         n = round(p1) if cmd == POLY_EXCLUSION else 1
         group = rows[i:i + n]
         if (cmd == POLY_EXCLUSION and (n < 3 or p1 != n or len(group) < n or any(
@@ -131,6 +133,8 @@ def fence_nfz(scenario: Scenario, rows: Sequence[WireItem]) -> tuple[NFZ, ...]:
             raise ms.MissionError(f"item {i}: a polygon needs param1 = its vertex count "
                                   "(>= 3) on each vertex, a circle param1 = its radius > 0",
                                   ms.MAV_MISSION_INVALID_PARAM1)
+        if not all(abs(r[6]) <= 90e7 and abs(r[7]) <= 180e7 for r in group):
+            raise ms.MissionError(f"item {i}: latitude/longitude out of range")
         north, east = geodetic_to_ned(lat0, lon0, [r[6] / 1e7 for r in group],
                                       [r[7] / 1e7 for r in group])
         if cmd == CIRCLE_EXCLUSION:

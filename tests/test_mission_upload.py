@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import json
 import math
 import subprocess
 import sys
@@ -476,3 +477,42 @@ def test_a_fence_across_the_path_is_flown_round_as_a_no_fly_zone(run_fence, tmp_
     drawn = fenced(SC, report["missions"]).nfz
     assert len(drawn) == 1 and drawn[0].polygon_m is not None
     assert (tmp_path / "map.png").stat().st_size > 0
+
+
+def test_a_flood_of_uploads_leaves_one_of_each_kind_for_the_step() -> None:
+    ap = vehicle()
+    for _ in range(20):
+        assert ack_of(upload(ap, wpl_rows())) == M.MAV_MISSION_ACCEPTED
+    assert ack_of(upload(ap, fence_polygon(15000, 0, 600), FENCE)) == M.MAV_MISSION_ACCEPTED
+    assert [t for t, _ in ap.mission.take_orders()] == [MISSION, FENCE]
+
+
+def test_a_tick_carries_what_fits_and_the_rest_follows_in_order() -> None:
+    from clock.core import ORDERS_BUDGET, LockstepClock
+    clock = LockstepClock(SC)
+    big = tuple(item(9000.0, 0.0) for _ in range(256))
+    clock._take_orders([(1, MISSION, big), (2, MISSION, big), (3, MISSION, big)])
+    first = clock.tick()
+    assert [o[0] for o in first.orders] == [1, 2] and len(encode(first)) < 2 * ORDERS_BUDGET
+    clock._take_orders([])
+    assert [o[0] for o in clock.tick().orders] == [3]
+    assert [e["uav"] for e in clock.orders_log] == [1, 2, 3]
+
+
+@pytest.mark.parametrize("orders", [
+    [[2, 0, [[0, 16, 0, 0, 0, 0, 1, 2]]]],  # 8 numbers
+    [[2, 7, []]],  # no such mission type
+    [[2, 0, [[0, 16, 0, 0, 0, 0, 2**31, 2, 0]]]],  # x beyond int32
+    [[0, 0, []]],  # no such uav
+    "x",
+])
+def test_malformed_orders_in_a_step_report_are_refused(orders) -> None:
+    from wire.lockstep import LockstepPayloadError
+    good = json.loads(encode(VehicleStep(uav=2, k=3, state=(1.0, 2.0, 3.0, 4.0))))
+    with pytest.raises(LockstepPayloadError):
+        decode_vehicle_step(json.dumps({**good, "orders": orders}).encode())
+
+
+def test_a_fence_polygon_with_a_bad_vertex_count_is_invalid_param1() -> None:
+    bad = item(15000, 0, cmd=5002, frame=0, p=(math.nan, 0, 0, 0))
+    assert ack_of(upload(vehicle(), (bad, bad, bad), FENCE)) == M.MAV_MISSION_INVALID_PARAM1

@@ -86,7 +86,8 @@ class LockstepFleet:
         k, orders = self._orders.get(node.sysid, (self.k, ()))
         if k != self.k:
             orders = ()
-        orders += tuple((node.sysid, t, rows) for t, rows in ap.mission.take_orders())
+        for t, rows in ap.mission.take_orders():  # one of each type a step, the newest
+            orders = (*(o for o in orders if o[1] != t), (node.sysid, t, rows))
         self._orders[node.sysid] = (self.k, orders)
         step = VehicleStep(uav=node.sysid, k=self.k,
                            state=tuple(map(float, ap.state)),  # type: ignore[arg-type]

@@ -133,6 +133,9 @@ class MissionStore:
                 if self._say is not None:
                     self._say(f"mission refused: {why}"[:50])
                 return self._ack(src, result, up.mission_type)
+            # one of each type waits: a later upload replaces an earlier (the formation
+            # would fly the later anyway), so a flood cannot swell a step's report
+            self.orders = [o for o in self.orders if o[0] != up.mission_type]
             self.orders.append((up.mission_type, rows))
         self._plans[up.mission_type] = up.items
         return self._ack(src, M.MAV_MISSION_ACCEPTED, up.mission_type)
