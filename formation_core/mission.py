@@ -22,6 +22,7 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -138,8 +139,11 @@ class Fence:
         return (self.t_start_s, -self.author)
 
 
-def newest(a: Route | Fence | None, b: Route | Fence | None):  # type: ignore[no-untyped-def]
-    """The newer of two orders (None is oldest)."""
+_Order = TypeVar("_Order", Route, Fence)
+
+
+def newest(a: _Order | None, b: _Order | None) -> _Order | None:
+    """The newer of two orders of one kind (None is oldest)."""
     if a is None:
         return b
     if b is None:

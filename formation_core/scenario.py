@@ -562,8 +562,8 @@ def _mission_rows(e: Reader, source: str) -> tuple[tuple, ...]:
     try:
         return ms.wpl_rows(path.read_text(encoding="utf-8"), str(path))
     except (OSError, UnicodeDecodeError, ms.MissionError) as exc:
-        e.fail("plan", str(exc))
-    raise AssertionError  # e.fail raises
+        e.fail("plan", str(exc))  # raises
+        return ()
 
 
 def _events(root: Reader, seen: set[int], source: str) -> list[ScenarioEvent]:

@@ -73,6 +73,18 @@ def expect_after(mp: Console, n: int, text: str, timeout_s: float = 30.0) -> str
     raise AssertionError(f"MAVProxy never printed {text!r}: {mp.lines[-30:]}")
 
 
+def wp_load(mp: Console, path: Path, tries: int = 4) -> str:
+    """`wp load PATH` as a user would: typed again when no MISSION_ACK comes within 15 s
+    (MAVProxy sends MISSION_COUNT once; on a host loaded past its cores a datagram can be
+    lost); MAVProxy's line of the ACK."""
+    for _ in range(tries):
+        n = len(mp.lines)
+        mp.type(f"wp load {path}")
+        with contextlib.suppress(AssertionError):
+            return expect_after(mp, n, "Got MISSION_ACK", timeout_s=15.0)
+    raise AssertionError(f"no MISSION_ACK for {path} in {tries} tries: {mp.lines[-30:]}")
+
+
 def wpl_rows(path: Path = WPL) -> tuple[tuple, ...]:
     return ms.wpl_rows(path.read_text())
 
@@ -313,11 +325,12 @@ def bad_wpl(path: Path, command: int = 16, frame: int = 3) -> Path:
 
 @pytest.fixture(scope="module")
 def run_mavproxy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Lockstep `up` (capped at 4x: a user's pace) with MAVProxy on the ground station's
-    relay: at 40 s an upload with an unsupported command and one with a local frame
-    (refused), then `wp load` of the three waypoints."""
+    """Lockstep `up` with MAVProxy on the ground station's relay: at 40 s an upload with an
+    unsupported command and one with a local frame (refused), then `wp load` of the three
+    waypoints. Capped at 2x: a user's pace, and the relay keeps up on a loaded host (at 4x
+    under a load of 20 on 2 cores it answered 12 s late, past MAVProxy's 10 s window)."""
     base = tmp_path_factory.mktemp("upload_mavproxy")
-    run = start_up(SCENARIO, base / "run", "--speedup", "4", n=len(SC.ids))
+    run = start_up(SCENARIO, base / "run", "--speedup", "2", n=len(SC.ids))
     mp = None
     try:
         mp = Console([sys.executable, str(MAVPROXY), f"--master=udpout:127.0.0.1:"
@@ -326,17 +339,11 @@ def run_mavproxy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                       "--cmd", "set heartbeat 1"], base)
         mp.expect(f"Detected vehicle {UPLOAD_TO}:1", timeout_s=120)
         run.wait_for(lambda: latest_t(run) >= UPLOAD_AT_S - 3.0, RUN_TIMEOUT_S, "t >= 37 s")
-        results = []
-        for bad in (bad_wpl(base / "loiter.waypoints", command=17),
-                    bad_wpl(base / "local.waypoints", frame=1)):
-            n = len(mp.lines)
-            mp.type(f"wp load {bad}")
-            results.append(expect_after(mp, n, "Got MISSION_ACK"))
+        results = [wp_load(mp, bad_wpl(base / "loiter.waypoints", command=17)),
+                   wp_load(mp, bad_wpl(base / "local.waypoints", frame=1))]
         run.wait_for(lambda: latest_t(run) >= UPLOAD_AT_S, RUN_TIMEOUT_S, "t >= 40 s")
         sent_t = latest_t(run)
-        n = len(mp.lines)
-        mp.type(f"wp load {WPL}")
-        ok = expect_after(mp, n, "Got MISSION_ACK")
+        ok = wp_load(mp, WPL)
         run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
         if mp is not None:
@@ -352,9 +359,11 @@ def test_mavproxy_wp_load_flies_the_formation_through_the_waypoints(run_mavproxy
     assert run_mavproxy["refused"][1].endswith("MISSION: UNSUPPORTED_FRAME"), run_mavproxy
     assert run_mavproxy["accepted"].endswith("MISSION: ACCEPTED")
     report = run.report
-    [upload_] = report["missions"]  # the refused two never reached the run
+    # the refused two never reached the run (the accepted one twice only if its ACK was lost)
+    assert 1 <= len(report["missions"]) <= 2
+    upload_ = report["missions"][-1]
     assert upload_["uav"] == UPLOAD_TO and upload_["type"] == MISSION
-    assert run_mavproxy["sent_t"] < upload_["t_s"] <= run_mavproxy["sent_t"] + 10.0
+    assert run_mavproxy["sent_t"] < report["missions"][0]["t_s"] <= run_mavproxy["sent_t"] + 30
     assert_safe(report)
     record = load_record(run.out / "trajectories.npz")
     passes = closest_approach(record.reference, upload_["t_s"])
@@ -371,11 +380,10 @@ def test_mavproxy_wp_load_flies_the_formation_through_the_waypoints(run_mavproxy
 
 def test_the_uploaded_run_is_sims_with_the_upload_as_an_event(run_mavproxy, tmp_path):
     run = run_mavproxy["run"]
-    t_s = run.report["missions"][0]["t_s"]
     replay = tmp_path / "replay.toml"
-    replay.write_text(SCENARIO.read_text() + (
-        f'\n[[events]]\nt_s = {t_s}\nevent = "mission"\nid = {UPLOAD_TO}\n'
-        f'plan = "{WPL}"\n'))
+    replay.write_text(SCENARIO.read_text() + "".join(
+        f'\n[[events]]\nt_s = {m["t_s"]}\nevent = "mission"\nid = {UPLOAD_TO}\n'
+        f'plan = "{WPL}"\n' for m in run.report["missions"]))
     sim = run_sim(replay, tmp_path / "sim")
     diff = same_run(run.report, sim["report"])  # "missions" included: the same upload
     assert not diff, diff
@@ -383,14 +391,14 @@ def test_the_uploaded_run_is_sims_with_the_upload_as_an_event(run_mavproxy, tmp_
 
 
 def mavsdk_upload_at_40s(base: Path, rows: tuple[tuple, ...], mtype: int) -> dict[str, Any]:
-    """Lockstep `up` at 4x with MAVSDK on the ground station's relay uploading `rows`
+    """Lockstep `up` at 2x with MAVSDK on the ground station's relay uploading `rows`
     (mission_raw: upload_mission, or upload_geofence for a fence) to UAV 2 at 40 s."""
     mavsdk = pytest.importorskip("mavsdk", reason="mavsdk (PyPI) is not installed")
     if not hasattr(mavsdk, "Mavsdk"):
         pytest.skip("needs the native mavsdk binding (mavsdk>=4)")
     from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
 
-    run = start_up(SCENARIO, base / "run", "--speedup", "4", n=len(SC.ids))
+    run = start_up(SCENARIO, base / "run", "--speedup", "2", n=len(SC.ids))
     sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(
         mavsdk.ComponentType.GROUND_STATION))
     # MAVSDK waits 0.5 s for each answer of the mission protocol (5 tries): short on a
@@ -414,8 +422,14 @@ def mavsdk_upload_at_40s(base: Path, rows: tuple[tuple, ...], mtype: int) -> dic
         run.wait_for(lambda: latest_t(run) >= UPLOAD_AT_S, RUN_TIMEOUT_S, "t >= 40 s")
         sent_t = latest_t(run)
         plugin = MissionRaw(system)
-        # raises MissionRawError on a refusal
-        (plugin.upload_mission if mtype == MISSION else plugin.upload_geofence)(items)
+        send = plugin.upload_mission if mtype == MISSION else plugin.upload_geofence
+        for attempt in range(3):  # as a ground station does after a timeout
+            try:
+                send(items)  # raises MissionRawError on a refusal
+                break
+            except Exception as exc:
+                if "TIMEOUT" not in str(exc) or attempt == 2:
+                    raise
         run.finish(timeout_s=RUN_TIMEOUT_S)
     finally:
         sdk.destroy()
@@ -433,7 +447,7 @@ def test_mavsdk_mission_raw_upload_flies_the_formation_the_same(run_mavsdk) -> N
     run = run_mavsdk["run"]
     assert run.returncode == 0, run.stderr()[-3000:]
     report = run.report
-    [upload_] = report["missions"]
+    upload_ = report["missions"][-1]  # (two if an ACK was lost on the way back)
     assert upload_["uav"] == UPLOAD_TO and upload_["items"] == [list(r) for r in wpl_rows()]
     assert_safe(report)
     passes = closest_approach(load_record(run.out / "trajectories.npz").reference,
@@ -457,7 +471,7 @@ def test_a_fence_across_the_path_is_flown_round_as_a_no_fly_zone(run_fence, tmp_
     run = run_fence["run"]
     assert run.returncode == 0, run.stderr()[-3000:]
     report = run.report
-    [upload_] = report["missions"]
+    upload_ = report["missions"][-1]
     assert upload_["type"] == FENCE and len(upload_["zones"]) == 1
     zone = upload_["zones"][0]
     assert zone["north_m"] == pytest.approx(15000.0, abs=1.0)
