@@ -530,3 +530,9 @@ def test_malformed_orders_in_a_step_report_are_refused(orders) -> None:
 def test_a_fence_polygon_with_a_bad_vertex_count_is_invalid_param1() -> None:
     bad = item(15000, 0, cmd=5002, frame=0, p=(math.nan, 0, 0, 0))
     assert ack_of(upload(vehicle(), (bad, bad, bad), FENCE)) == M.MAV_MISSION_INVALID_PARAM1
+
+
+def test_a_home_position_alone_is_stored_and_not_flown() -> None:
+    ap = vehicle()
+    assert ack_of(upload(ap, (HOME,))) == M.MAV_MISSION_ACCEPTED
+    assert ap.mission.count() == 1 and ap.mission.take_orders() == []

@@ -47,7 +47,8 @@ Item = tuple[int, int, int, int, float, float, float, float, int, int, float]
 # param1 the current item, param2 the items, param3 MISSION_STATE, param4 the item just
 # reached (-1 none), param5 1 when this vehicle is the one the mission was uploaded to
 CMD_FORMATION_MISSION = MAV_CMD_FORMATION_MISSION
-Check = Callable[[int, tuple[WireItem, ...], float], tuple[int, str]]
+# (MAV_MISSION_RESULT, why refused, whether the formation flies it)
+Check = Callable[[int, tuple[WireItem, ...], float], tuple[int, str, bool]]
 
 
 class FormationCheck:
@@ -61,8 +62,11 @@ class FormationCheck:
         self.sysid = sysid
         self.route: Route | None = None
 
-    def __call__(self, mtype: int, rows: tuple[WireItem, ...], t_s: float) -> tuple[int, str]:
+    def __call__(self, mtype: int, rows: tuple[WireItem, ...], t_s: float,
+                 ) -> tuple[int, str, bool]:
         sc = self.scenario
+        if mtype == MISSION and len(rows) <= 1:
+            return M.MAV_MISSION_ACCEPTED, "", False  # a home position alone: stored only
         try:
             if mtype == MISSION:
                 k = min(math.floor(t_s / sc.dt_s + 1e-9) + 1, sc.steps)
@@ -73,8 +77,8 @@ class FormationCheck:
             elif mtype == FENCE:
                 fence_zones(sc, rows)
         except MissionError as exc:
-            return exc.result, str(exc)
-        return M.MAV_MISSION_ACCEPTED, ""
+            return exc.result, str(exc), False
+        return M.MAV_MISSION_ACCEPTED, "", True
 
 
 @dataclass
@@ -127,7 +131,7 @@ class MissionStore:
         rows = tuple((f, c, p1, p2, p3, p4, x, y, z)
                      for f, c, _, _, p1, p2, p3, p4, x, y, z in up.items)
         if self._check is not None and up.mission_type in (MISSION, FENCE):
-            result, why = self._check(up.mission_type, rows, t_s)
+            result, why, flies = self._check(up.mission_type, rows, t_s)
             if result != M.MAV_MISSION_ACCEPTED:
                 self.refused += 1
                 if self._say is not None:
@@ -135,8 +139,9 @@ class MissionStore:
                 return self._ack(src, result, up.mission_type)
             # one of each type waits: a later upload replaces an earlier (the formation
             # would fly the later anyway), so a flood cannot swell a step's report
-            self.orders = [o for o in self.orders if o[0] != up.mission_type]
-            self.orders.append((up.mission_type, rows))
+            if flies:
+                self.orders = [o for o in self.orders if o[0] != up.mission_type]
+                self.orders.append((up.mission_type, rows))
         self._plans[up.mission_type] = up.items
         return self._ack(src, M.MAV_MISSION_ACCEPTED, up.mission_type)
 
